@@ -1,0 +1,37 @@
+# Two commands are the whole set-up: `make demo` and `make test`. Each creates the
+# virtual environment when it is missing or older than pyproject.toml.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.bldgctl-installed
+
+.PHONY: demo test lint typecheck check bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	# torch first, pinned to the local CPU wheel, so no resolver pulls a CUDA build.
+	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q -e '.[dev,postgres]'
+	# The reference solver declares numpy<2; install it without its dependencies.
+	$(BIN)/python -m pip install -q --no-deps mpc==0.0.6
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/bldgctl serve --demo
+
+test: $(STAMP)
+	$(BIN)/ruff check controller service tests bench
+	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check controller service tests bench
+	$(BIN)/ruff format --check controller service tests bench
+
+typecheck: $(STAMP)
+	$(BIN)/mypy
+
+check: lint typecheck test
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
