@@ -39,7 +39,7 @@ def root(
 def _register() -> None:
     # Command modules register themselves on `app` when imported (one line each).
     # --- command registrations (keep one import per line) ---
-    pass
+    import service.cli.db  # noqa: F401
 
 
 def main() -> None:

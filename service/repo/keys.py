@@ -1,0 +1,104 @@
+"""API keys: ``bldg_<key id>_<secret>``; only the SHA-256 of the whole key is stored.
+
+The key id is public (logs, audit entries, ``keys list``); the secret never leaves the
+process that created it except once, to whoever asked for it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.db.models import ApiKey
+from service.db.session import now_ts
+from service.errors import InvalidError, NotFoundError
+from service.repo.buildings import get_building
+
+ROLES: tuple[str, ...] = ("gateway", "homeowner", "operator")
+PREFIX = "bldg"
+
+
+def _hash(token: str) -> str:
+    return hashlib.sha256(token.encode("utf-8")).hexdigest()
+
+
+def split_token(token: str) -> tuple[str, str] | None:
+    """(key id, secret) of a well-formed key, else None."""
+    parts = token.split("_", 2)
+    if len(parts) != 3 or parts[0] != PREFIX or not parts[1] or not parts[2]:
+        return None
+    return parts[1], parts[2]
+
+
+def create_key(
+    session: Session,
+    *,
+    role: str,
+    building_id: str | None = None,
+    label: str | None = None,
+    created_ts: int | None = None,
+) -> tuple[ApiKey, str]:
+    """A new key of ``role`` (scoped to ``building_id`` if given): (stored row, full key).
+
+    Gateway and homeowner keys always belong to one building; operator keys without a
+    building may act on all buildings.
+    """
+    if role not in ROLES:
+        raise InvalidError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
+    if building_id is None and role != "operator":
+        raise InvalidError(f"a {role} key needs a building")
+    if building_id is not None:
+        get_building(session, building_id=building_id)
+    key_id = secrets.token_hex(6)
+    token = f"{PREFIX}_{key_id}_{secrets.token_urlsafe(32)}"
+    row = ApiKey(
+        id=key_id,
+        key_hash=_hash(token),
+        role=role,
+        building_id=building_id,
+        label=label,
+        created_ts=now_ts() if created_ts is None else created_ts,
+        revoked_ts=None,
+    )
+    session.add(row)
+    session.flush()
+    return row, token
+
+
+def verify_key(session: Session, *, token: str) -> ApiKey | None:
+    """The active key matching ``token``, or None (unknown, malformed or revoked)."""
+    parts = split_token(token)
+    if parts is None:
+        return None
+    row = session.get(ApiKey, parts[0])
+    # Compare in constant time even for unknown ids, so timing says nothing.
+    expected = row.key_hash if row is not None else "0" * 64
+    if not hmac.compare_digest(expected, _hash(token)) or row is None:
+        return None
+    return None if row.revoked_ts is not None else row
+
+
+def revoke_key(session: Session, *, key_id: str, revoked_ts: int | None = None) -> ApiKey:
+    """Revoke a key (idempotent); NotFoundError for an unknown id."""
+    row = session.get(ApiKey, key_id)
+    if row is None:
+        raise NotFoundError(f"no API key with id {key_id!r}")
+    if row.revoked_ts is None:
+        row.revoked_ts = now_ts() if revoked_ts is None else revoked_ts
+        session.flush()
+    return row
+
+
+def list_keys(session: Session) -> list[ApiKey]:
+    """Every key, active and revoked, oldest first."""
+    return list(session.scalars(select(ApiKey).order_by(ApiKey.created_ts, ApiKey.id)))
+
+
+def has_operator_key(session: Session) -> bool:
+    """Whether an active operator key exists (bootstrap check)."""
+    stmt = select(ApiKey.id).where(ApiKey.role == "operator", ApiKey.revoked_ts.is_(None))
+    return session.scalar(stmt.limit(1)) is not None

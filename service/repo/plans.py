@@ -1,0 +1,75 @@
+"""Plans: the action and 24-hour plan per (building, hour), written by the hourly cycle."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import cast
+
+from sqlalchemy import Table
+from sqlalchemy.orm import Session
+
+from controller.resample import HOUR_S
+from service.db.models import Plan
+from service.db.session import now_ts
+from service.errors import InvalidError
+from service.repo._sql import upsert_rows
+
+SOURCES = ("mpc", "fallback")
+
+
+@dataclass(frozen=True)
+class PlanStep:
+    """One planned hour: start (epoch s), powers (kW; None: left to the thermostat), T_in (°C)."""
+
+    ts: int
+    p_hp_kw: float | None
+    p_bh_kw: float | None
+    t_in_c: float
+
+
+def save_plan(
+    session: Session,
+    *,
+    building_id: str,
+    hour_ts: int,
+    source: str,
+    setpoint_c: float,
+    p_hp_kw: float | None,
+    p_bh_kw: float | None,
+    steps: Sequence[PlanStep],
+    reason: str,
+    generated_ts: int | None = None,
+    param_version: int | None = None,
+) -> None:
+    """Store the plan for the hour starting at ``hour_ts``, replacing an earlier one."""
+    if source not in SOURCES:
+        raise InvalidError(f"plan source must be one of {SOURCES}, got {source!r}")
+    if hour_ts % HOUR_S:
+        raise InvalidError(f"hour_ts must be the start of an hour, got {hour_ts}")
+    if not math.isfinite(setpoint_c):
+        raise InvalidError("setpoint_c must be finite")
+    row = {
+        "building_id": building_id,
+        "hour_ts": int(hour_ts),
+        "source": source,
+        "setpoint_c": float(setpoint_c),
+        "p_hp_kw": p_hp_kw,
+        "p_bh_kw": p_bh_kw,
+        "steps": [asdict(s) for s in steps],
+        "reason": reason,
+        "param_version": param_version,
+        "generated_ts": now_ts() if generated_ts is None else generated_ts,
+    }
+    upsert_rows(session, cast(Table, Plan.__table__), [row], keys=("building_id", "hour_ts"))
+    session.flush()
+
+
+def get_plan(session: Session, *, building_id: str, hour_ts: int) -> Plan | None:
+    """The stored plan for the hour containing ``hour_ts``, None when there is none."""
+    plan = session.get(Plan, (building_id, int(hour_ts) // HOUR_S * HOUR_S))
+    if plan is not None:
+        # An upsert bypasses the identity map; make sure a replaced row is read fresh.
+        session.refresh(plan)
+    return plan

@@ -1,0 +1,191 @@
+"""Raw 5-minute telemetry and its hourly resampling, in bulk.
+
+A sample is the tuple ``(ts, t_in_c, t_out_c, q_sol_wm2, p_hp_kw, p_bh_kw, defrost)`` with
+``ts`` in UTC epoch seconds: plain tuples, because per-row ORM objects are far too slow for
+a year of samples in one request.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import cast
+
+import numpy as np
+from sqlalchemy import Table, func, select
+from sqlalchemy.orm import Session
+
+from controller.resample import CHANNELS, DEFAULT_MIN_COVERAGE, HOUR_S, HourlySeries
+from controller.resample import resample_hourly as _resample
+from service.db.models import Telemetry, TelemetryHourly
+from service.db.session import now_ts
+from service.repo._sql import dialect_insert, upsert_rows
+
+Sample = tuple[int, float, float, float, float, float, bool]
+SAMPLE_COLUMNS: tuple[str, ...] = ("ts", *CHANNELS, "defrost")
+_T = cast(Table, Telemetry.__table__)
+_H = cast(Table, TelemetryHourly.__table__)
+
+
+@dataclass
+class AddResult:
+    """Indices (into the ``samples`` given) of each outcome of :func:`add_samples`."""
+
+    accepted: list[int] = field(default_factory=list)
+    duplicates: list[int] = field(default_factory=list)
+    conflicts: list[int] = field(default_factory=list)
+
+
+def _select_samples(
+    session: Session, building_id: str, start_ts: int, end_ts: int, limit: int | None = None
+) -> list[Sample]:
+    cols = [_T.c[name] for name in SAMPLE_COLUMNS]
+    stmt = (
+        select(*cols)
+        .where(_T.c.building_id == building_id, _T.c.ts >= start_ts, _T.c.ts < end_ts)
+        .order_by(_T.c.ts)
+    )
+    if limit is not None:
+        stmt = stmt.limit(limit)
+    return [(int(r[0]), r[1], r[2], r[3], r[4], r[5], bool(r[6])) for r in session.execute(stmt)]
+
+
+def add_samples(
+    session: Session,
+    *,
+    building_id: str,
+    samples: Sequence[Sample],
+    received_ts: int | None = None,
+    min_coverage: float = DEFAULT_MIN_COVERAGE,
+) -> AddResult:
+    """Store new samples, classify resends, and refresh the hourly rows they touch.
+
+    A sample whose timestamp is already stored (or earlier in ``samples``) with identical
+    values is a duplicate; with different values it is a conflict and is not stored.
+    Validation of the values is the caller's job (:mod:`service.ingest`).
+    """
+    result = AddResult()
+    if not samples:
+        return result
+    received = now_ts() if received_ts is None else received_ts
+    lo = min(s[0] for s in samples) // HOUR_S * HOUR_S
+    hi = max(s[0] for s in samples) // HOUR_S * HOUR_S + HOUR_S
+    # One bulk select over the touched hours: it classifies resends and, together with the
+    # new rows, holds everything the hourly refresh needs.
+    existing = {s[0]: s for s in _select_samples(session, building_id, lo, hi)}
+    seen: dict[int, Sample] = {}
+    new_rows: list[dict[str, object]] = []
+    for i, sample in enumerate(samples):
+        ts = sample[0]
+        prior = existing.get(ts) or seen.get(ts)
+        if prior is not None:
+            (result.duplicates if prior == sample else result.conflicts).append(i)
+            continue
+        seen[ts] = sample
+        result.accepted.append(i)
+        new_rows.append(
+            {
+                "building_id": building_id,
+                "ts": ts,
+                "t_in_c": sample[1],
+                "t_out_c": sample[2],
+                "q_sol_wm2": sample[3],
+                "p_hp_kw": sample[4],
+                "p_bh_kw": sample[5],
+                "defrost": sample[6],
+                "received_ts": received,
+            }
+        )
+    if new_rows:
+        # DO NOTHING guards against a concurrent writer that stored the same ts meanwhile.
+        stmt = dialect_insert(session, _T).on_conflict_do_nothing(
+            index_elements=["building_id", "ts"]
+        )
+        session.execute(stmt, new_rows)
+        touched = {s[0] // HOUR_S * HOUR_S for s in seen.values()}
+        _refresh_hourly(
+            session, building_id, [*existing.values(), *seen.values()], touched, min_coverage
+        )
+    session.flush()
+    return result
+
+
+def _refresh_hourly(
+    session: Session,
+    building_id: str,
+    rows: Sequence[Sample],
+    touched: set[int],
+    min_coverage: float,
+) -> None:
+    arr = np.array([r[:6] for r in rows], dtype=np.float64)
+    hourly = _resample(
+        arr[:, 0].astype(np.int64),
+        arr[:, 1:6],
+        defrost=np.array([r[6] for r in rows], dtype=bool),
+        min_coverage=min_coverage,
+    )
+    computed = now_ts()
+    out: list[dict[str, object]] = []
+    values = hourly.values.tolist()
+    for i, hour in enumerate(hourly.hour_ts.tolist()):
+        if hour not in touched:
+            continue
+        row: dict[str, object] = {"building_id": building_id, "hour_ts": hour}
+        missing = bool(hourly.missing[i])
+        for j, name in enumerate(CHANNELS):
+            row[name] = None if missing else values[i][j]
+        row.update(
+            coverage=float(hourly.coverage[i]),
+            n_samples=int(hourly.n_samples[i]),
+            missing=missing,
+            defrost=bool(hourly.defrost[i]),
+            computed_ts=computed,
+        )
+        out.append(row)
+    upsert_rows(session, _H, out, keys=("building_id", "hour_ts"))
+
+
+def get_samples(
+    session: Session, *, building_id: str, start_ts: int, end_ts: int, limit: int | None = None
+) -> list[Sample]:
+    """Stored samples with ``start_ts <= ts < end_ts``, oldest first, at most ``limit``."""
+    return _select_samples(session, building_id, start_ts, end_ts, limit)
+
+
+def sample_span(session: Session, *, building_id: str) -> tuple[int, int] | None:
+    """(first ts, last ts) of the building's samples, None when it has none."""
+    lo, hi = session.execute(
+        select(func.min(_T.c.ts), func.max(_T.c.ts)).where(_T.c.building_id == building_id)
+    ).one()
+    return None if lo is None else (int(lo), int(hi))
+
+
+def get_hourly(session: Session, *, building_id: str, start_ts: int, end_ts: int) -> HourlySeries:
+    """Hourly rows for the hours in [start_ts, end_ts) on a dense grid.
+
+    Hours with no stored row have no samples: coverage 0, missing, NaN values.
+    """
+    start = start_ts // HOUR_S * HOUR_S
+    end = -(-end_ts // HOUR_S) * HOUR_S
+    n = max(0, (end - start) // HOUR_S)
+    values = np.full((n, len(CHANNELS)), np.nan)
+    coverage = np.zeros(n)
+    n_samples = np.zeros(n, dtype=np.int64)
+    missing = np.ones(n, dtype=bool)
+    defrost = np.zeros(n, dtype=bool)
+    cols = [_H.c.hour_ts, *(_H.c[c] for c in CHANNELS), _H.c.coverage, _H.c.n_samples]
+    stmt = select(*cols, _H.c.missing, _H.c.defrost).where(
+        _H.c.building_id == building_id, _H.c.hour_ts >= start, _H.c.hour_ts < end
+    )
+    for r in session.execute(stmt):
+        i = (int(r[0]) - start) // HOUR_S
+        values[i] = [np.nan if v is None else v for v in r[1:6]]
+        coverage[i], n_samples[i], missing[i], defrost[i] = r[6], r[7], bool(r[8]), bool(r[9])
+    return HourlySeries(
+        hour_ts=start + HOUR_S * np.arange(n, dtype=np.int64),
+        values=values,
+        coverage=coverage,
+        n_samples=n_samples,
+        missing=missing,
+        defrost=defrost,
+    )
