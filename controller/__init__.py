@@ -5,7 +5,9 @@ the reverse.
 """
 
 from controller.cop import ConstantCop, StaffellCop
+from controller.losses import ImitationLoss, imitation_loss
 from controller.model import LinearDynamics, discretise, rollout, simulate_hours
+from controller.mpc import MpcConvergenceError, MpcSolution, mpc_plan, solve_tracking_qp
 from controller.params import (
     COST_NAMES,
     STATE_NAMES,
@@ -18,6 +20,7 @@ from controller.params import (
     UnconstrainedParameterisation,
     parameterisation,
 )
+from controller.reward import reward_eq7
 
 __version__ = "0.1.0"
 
@@ -28,7 +31,10 @@ __all__ = [
     "BoundedParameterisation",
     "ConstantCop",
     "CostParams",
+    "ImitationLoss",
     "LinearDynamics",
+    "MpcConvergenceError",
+    "MpcSolution",
     "ParamBounds",
     "ParameterError",
     "StaffellCop",
@@ -36,7 +42,11 @@ __all__ = [
     "UnconstrainedParameterisation",
     "__version__",
     "discretise",
+    "imitation_loss",
+    "mpc_plan",
     "parameterisation",
+    "reward_eq7",
     "rollout",
     "simulate_hours",
+    "solve_tracking_qp",
 ]

@@ -1,0 +1,243 @@
+r"""Box-constrained, batched, differentiable MPC of Eq. 2 over the 2R1C model.
+
+For each building the plan minimises, over a horizon of T steps,
+
+.. math::
+
+    \sum_{k=1}^{T} \tfrac12 O\,(x_k - x_{target,k})^2
+    + \sum_{k=0}^{T-1} \tfrac12 u_k^\top \mathrm{diag}(R_1, R_2)\,u_k + s_k^\top u_k
+
+subject to :math:`x_{k+1} = A_k x_k + B_{u,k} u_k + f_k` and
+:math:`u_{min} \le u_k \le u_{max}` (p = −O·x_target as in the paper, s = 0 unless
+``u_lin`` is given). The forward pass is the exact constrained optimum
+(:func:`controller.qp.solve_box_qp`); gradients of x*, u* with respect to θ_cost,
+θ_state, x0, the disturbances, targets and bounds follow by implicit differentiation of
+the KKT conditions of the final active set (Amos et al. 2018), not through iterations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from controller.model import DEFAULT_COP, CopModel, LinearDynamics, discretise
+from controller.params import CostParams, ThermalParams
+from controller.qp import MpcConvergenceError, TrackingQp, solve_box_qp
+
+__all__ = ["MpcConvergenceError", "MpcSolution", "mpc_plan", "solve_tracking_qp"]
+
+
+@dataclass(frozen=True)
+class MpcSolution:
+    """An optimal plan for B buildings over T steps.
+
+    Attributes
+    ----------
+    x:
+        (B, T) predicted indoor temperature after each step, °C.
+    u:
+        (B, T, 2) electrical powers in kW, heat pump first, then backup heater.
+    iterations:
+        Projected Newton iterations the solve took (0 when the warm start was optimal).
+    converged:
+        Always True: a solve that does not converge raises :class:`MpcConvergenceError`.
+    """
+
+    x: Tensor
+    u: Tensor
+    iterations: int
+    converged: bool = True
+
+
+def _check(name: str, value: Tensor, shape: tuple[int, ...], like: Tensor) -> None:
+    if not isinstance(value, Tensor):
+        raise ValueError(f"{name}: expected a tensor of shape {shape}, got {type(value).__name__}")
+    if tuple(value.shape) != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {tuple(value.shape)}")
+    if value.dtype != like.dtype or value.device != like.device:
+        raise ValueError(
+            f"{name}: expected dtype {like.dtype} on {like.device}, got {value.dtype} "
+            f"on {value.device}"
+        )
+    if not bool(torch.isfinite(value).all()):
+        raise ValueError(f"{name}: contains non-finite values")
+
+
+def _bounds(name: str, value: Tensor, B: int, T: int, like: Tensor) -> Tensor:
+    if isinstance(value, Tensor) and value.ndim == 2:
+        _check(name, value, (B, 2), like)
+        return value[:, None, :].expand(B, T, 2)
+    _check(name, value, (B, T, 2), like)
+    return value
+
+
+def solve_tracking_qp(
+    dynamics: LinearDynamics,
+    x0_c: Tensor,
+    cost: CostParams,
+    x_target_c: Tensor,
+    u_min_kw: Tensor,
+    u_max_kw: Tensor,
+    *,
+    u_lin: Tensor | None = None,
+    u_init: Tensor | None = None,
+    tol: float = 1e-9,
+    max_iter: int = 100,
+) -> MpcSolution:
+    """Solve Eq. 2 with box constraints for B buildings on given LTV dynamics.
+
+    Parameters
+    ----------
+    dynamics:
+        A (B, T), Bu (B, T, 2) in °C/kW, f (B, T) in °C.
+    x0_c:
+        (B,) indoor temperature now, °C.
+    cost:
+        θ_cost: O ≥ 0 (1/°C²), R1, R2 > 0 (1/kW²), each (B,).
+    x_target_c:
+        (B, T) target for x[k+1], the temperature at the end of step k, °C.
+    u_min_kw, u_max_kw:
+        (B, 2) or time-varying (B, T, 2) power bounds in kW, heat pump first.
+    u_lin:
+        Optional (B, T, 2) linear cost s_k on the controls, in 1/kW.
+    u_init:
+        Optional (B, T, 2) warm start, e.g. the previous plan shifted by one step.
+    tol:
+        Convergence tolerance in kW (see :func:`controller.qp.solve_box_qp`).
+    max_iter:
+        Maximum number of projected Newton iterations.
+
+    Returns
+    -------
+    MpcSolution
+        The optimal x (B, T) and u (B, T, 2), differentiable w.r.t. every input.
+
+    Raises
+    ------
+    ValueError
+        For a malformed, non-finite or infeasible input (named in the message).
+    MpcConvergenceError
+        When the iterations do not converge within ``max_iter``.
+    """
+    A = dynamics.A
+    if not isinstance(A, Tensor) or A.ndim != 2 or A.shape[1] < 1 or A.shape[0] < 1:
+        raise ValueError("dynamics.A: expected a tensor of shape (B, T) with B, T ≥ 1")
+    B, T = A.shape
+    if not A.is_floating_point():
+        raise ValueError(f"dynamics.A: expected a floating-point tensor, got {A.dtype}")
+    _check("dynamics.A", A, (B, T), A)
+    _check("dynamics.Bu", dynamics.Bu, (B, T, 2), A)
+    _check("dynamics.f", dynamics.f, (B, T), A)
+    _check("x0_c", x0_c, (B,), A)
+    _check("x_target_c", x_target_c, (B, T), A)
+    for name in ("O", "R1", "R2"):
+        _check(f"cost.{name}", getattr(cost, name), (B,), A)
+    if bool((cost.O < 0).any()):
+        raise ValueError("cost.O: must be ≥ 0")
+    if bool((cost.R1 <= 0).any()) or bool((cost.R2 <= 0).any()):
+        raise ValueError("cost.R1, cost.R2: must be > 0 (the QP must be strictly convex)")
+    lo = _bounds("u_min_kw", u_min_kw, B, T, A)
+    hi = _bounds("u_max_kw", u_max_kw, B, T, A)
+    if bool((lo > hi).any()):
+        raise ValueError("u_min_kw, u_max_kw: need u_min_kw ≤ u_max_kw everywhere")
+    if u_lin is None:
+        s = torch.zeros_like(dynamics.Bu)
+    else:
+        _check("u_lin", u_lin, (B, T, 2), A)
+        s = u_lin
+    if u_init is not None:
+        _check("u_init", u_init, (B, T, 2), A)
+    if not tol > 0:
+        raise ValueError(f"tol: must be positive, got {tol}")
+    if max_iter < 0:
+        raise ValueError(f"max_iter: must be ≥ 0, got {max_iter}")
+
+    problem = TrackingQp(
+        A=A,
+        b=dynamics.Bu,
+        f=dynamics.f,
+        x0=x0_c,
+        O=cost.O,
+        R=torch.stack([cost.R1, cost.R2], dim=1),
+        r=x_target_c,
+        s=s,
+        lo=lo,
+        hi=hi,
+    )
+    result = solve_box_qp(problem, u_init=u_init, tol=tol, max_iter=max_iter)
+    return MpcSolution(x=result.x, u=result.u, iterations=result.iterations, converged=True)
+
+
+def mpc_plan(
+    params: ThermalParams,
+    cost: CostParams,
+    x0_c: Tensor,
+    t_out_c: Tensor,
+    q_sol_wm2: Tensor,
+    x_target_c: Tensor,
+    u_min_kw: Tensor,
+    u_max_kw: Tensor,
+    dt_h: float = 1.0,
+    *,
+    cop: CopModel = DEFAULT_COP,
+    u_lin: Tensor | None = None,
+    u_init: Tensor | None = None,
+    tol: float = 1e-9,
+    max_iter: int = 100,
+) -> MpcSolution:
+    """Discretise the 2R1C model on the forecast and solve the MPC (Eq. 2, 5).
+
+    Parameters
+    ----------
+    params:
+        θ_state, each field (B,).
+    cost:
+        θ_cost, each field (B,).
+    x0_c:
+        (B,) indoor temperature now, °C.
+    t_out_c, q_sol_wm2:
+        (B, T) forecast outdoor temperature (°C) and solar irradiance (W/m²) per step.
+    x_target_c:
+        (B, T) target for the temperature at the end of each step, °C.
+    u_min_kw, u_max_kw:
+        (B, 2) or (B, T, 2) power bounds in kW, heat pump first.
+    dt_h:
+        Step length in hours.
+    cop, u_lin, u_init, tol, max_iter:
+        As in :func:`controller.model.discretise` and :func:`solve_tracking_qp`.
+
+    Returns
+    -------
+    MpcSolution
+        Differentiable w.r.t. θ_state, θ_cost, x0, the forecasts, targets and bounds.
+    """
+    B = params.batch_size
+    for name, value in (("t_out_c", t_out_c), ("q_sol_wm2", q_sol_wm2)):
+        if not isinstance(value, Tensor) or value.ndim != 2 or value.shape[0] != B:
+            shape = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
+            raise ValueError(f"{name}: expected shape (B={B}, T), got {shape}")
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{name}: contains non-finite values")
+    if t_out_c.shape != q_sol_wm2.shape:
+        raise ValueError(
+            f"q_sol_wm2: expected the shape of t_out_c {tuple(t_out_c.shape)}, "
+            f"got {tuple(q_sol_wm2.shape)}"
+        )
+    stacked = params.stack()
+    if not bool(torch.isfinite(stacked).all()):
+        raise ValueError("params: contains non-finite values")
+    dynamics = discretise(params, t_out_c, q_sol_wm2, dt_h, cop)
+    return solve_tracking_qp(
+        dynamics,
+        x0_c,
+        cost,
+        x_target_c,
+        u_min_kw,
+        u_max_kw,
+        u_lin=u_lin,
+        u_init=u_init,
+        tol=tol,
+        max_iter=max_iter,
+    )
