@@ -1,0 +1,231 @@
+r"""How well the data determine each θ_state parameter (Gauss–Newton / Fisher approximation).
+
+For building b with the multi-step residuals :math:`r \in \mathbb{R}^N` of the windowed
+rollout (N valid transitions, see :mod:`controller.learning.state_loss`) and their
+Jacobian :math:`J = \partial r/\partial\theta` (N × 6, physical units),
+
+.. math::
+
+    \hat\sigma^2 = \max\!\Big(\frac{\lVert r\rVert^2}{N - 6},\ \sigma_{floor}^2\Big), \qquad
+    \mathrm{Cov}(\hat\theta) \approx \hat\sigma^2 (J^\top J)^{-1}, \qquad
+    \mathrm{rel\_se}_j = \frac{\sqrt{\mathrm{Cov}_{jj}}}{s_j}, \qquad
+    s_j = \max\big(|\theta_j|,\ 0.01\,(h_j - l_j)\big),
+
+The floor :math:`\sigma_{floor}` (default 0.01 °C, below any thermostat's resolution)
+keeps noiseless or over-fitted data from claiming perfect identification. The scale
+:math:`s_j` is :math:`|\theta_j|` except near 0, where 1 % of the bound range
+:math:`[l_j, h_j]` stands in (α = 0 of a shaded house, determined to ±0.1 m², is
+identified, not infinitely uncertain). The inverse is taken in the scaled coordinates
+:math:`\theta_j / s_j` by an eigen-decomposition :math:`V\Lambda V^\top` of the scaled
+:math:`J^\top J`: directions with :math:`\lambda_i \le \mathrm{rtol}\cdot\lambda_{max}` are
+the null space, and every parameter with a component in it gets an infinite standard
+error instead of a number from a near-singular inverse.
+
+A parameter is *identified* when its rel_se is at most ``threshold`` (default 0.5).
+Independently, a parameter *at a bound* (within 0.1 % of the range) is reported: the
+data push it toward physically impossible values, so its value is a limit, not an
+estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from controller.learning.data import HourlyData
+from controller.learning.errors import LearningError
+from controller.learning.jacobian import batched_jacobian
+from controller.learning.state_loss import predict
+from controller.model import DEFAULT_COP, CopModel
+from controller.params import STATE_NAMES, ParamBounds, ThermalParams
+
+_N_PARAMS = len(STATE_NAMES)
+
+
+@dataclass(frozen=True)
+class Identifiability:
+    """Per-parameter identification of θ_state for B buildings; tensors are (B, 6) or (B,).
+
+    Attributes
+    ----------
+    values:
+        θ_state, columns in :data:`~controller.params.STATE_NAMES` order, physical units.
+    se:
+        Standard errors in physical units (inf where not determined).
+    rel_se:
+        ``se / max(|θ|, 1 % of the bound range)`` (dimensionless; inf where not determined).
+    identified, at_bound:
+        bool flags, see the module docstring.
+    sigma2_c2:
+        (B,) residual variance σ̂² used, °C².
+    n_transitions:
+        (B,) number of valid transitions N.
+    backup_kwh, solar_kwh_m2:
+        (B,) backup-heater energy and solar irradiation over the valid transitions, the
+        excitation of η and α.
+    """
+
+    values: Tensor
+    se: Tensor
+    rel_se: Tensor
+    identified: Tensor
+    at_bound: Tensor
+    sigma2_c2: Tensor
+    n_transitions: Tensor
+    backup_kwh: Tensor
+    solar_kwh_m2: Tensor
+
+    def summary(self, building: int = 0) -> str:
+        """Plain-language sentence for one building, with data-specific reasons."""
+        hints = {}
+        if float(self.backup_kwh[building]) < 1e-6:
+            hints["eta"] = "the backup heater never ran"
+        if float(self.solar_kwh_m2[building]) < 1e-6:
+            hints["alpha"] = "there was no sunshine in the data"
+        return summarise(self.to_json()[building], hints)
+
+    def to_json(self) -> list[dict[str, dict[str, Any]]]:
+        """Per building ``{name: {"value", "rel_se", "identified", "at_bound"}}``.
+
+        ``rel_se`` is ``None`` where it is infinite (the data do not determine the
+        parameter), so the structure is strict JSON.
+        """
+        out = []
+        for b in range(self.values.shape[0]):
+            row: dict[str, dict[str, Any]] = {}
+            for j, name in enumerate(STATE_NAMES):
+                rel = float(self.rel_se[b, j])
+                row[name] = {
+                    "value": float(self.values[b, j]),
+                    "rel_se": rel if rel < float("inf") else None,
+                    "identified": bool(self.identified[b, j]),
+                    "at_bound": bool(self.at_bound[b, j]),
+                }
+            out.append(row)
+        return out
+
+
+def identifiability(
+    params: ThermalParams,
+    data: HourlyData,
+    *,
+    window_h: int = 24,
+    threshold: float = 0.5,
+    bounds: ParamBounds | None = None,
+    sigma_floor_c: float = 0.01,
+    eig_rtol: float = 1e-12,
+    bound_tol: float = 1e-3,
+    dt_h: float = 1.0,
+    cop: CopModel = DEFAULT_COP,
+) -> Identifiability:
+    """Relative standard errors of θ_state from the Fisher approximation on ``data``.
+
+    Parameters
+    ----------
+    params:
+        θ_state, fields (B,) (the current estimate).
+    data:
+        The recent window of hourly data, (B, N).
+    window_h:
+        Rollout window of the residuals (transitions), as used for fitting.
+    threshold:
+        Largest rel_se counted as identified.
+    bounds:
+        Physical bounds for the at-bound flag and the scale floor (default bounds).
+    sigma_floor_c, eig_rtol, bound_tol:
+        Noise floor (°C), null-space tolerance relative to the largest eigenvalue, and
+        at-bound tolerance as a fraction of each range.
+    dt_h, cop:
+        Step length (hours) and COP model.
+
+    Returns
+    -------
+    Identifiability
+    """
+    if not threshold > 0:
+        raise LearningError(f"threshold: must be positive, got {threshold}")
+    bounds = bounds or ParamBounds()
+    dtype = data.t_in_c.dtype
+    theta = params.to(dtype).stack().detach()
+
+    def residuals(t: Tensor) -> Tensor:
+        return predict(ThermalParams.from_tensor(t), data, window_h, dt_h=dt_h, cop=cop).residual_c
+
+    r, jac = batched_jacobian(residuals, theta)
+    valid = data.valid_transitions()
+    n = valid.sum(1)
+    dof = (n - _N_PARAMS).to(dtype)
+    sigma2 = torch.where(dof > 0, (r**2).sum(1) / dof.clamp_min(1), torch.full_like(dof, torch.inf))
+    sigma2 = sigma2.clamp_min(sigma_floor_c**2)
+
+    low, high = bounds.low_high(dtype)
+    scale = torch.maximum(theta.abs(), 0.01 * (high - low))
+    js = jac * scale[:, None, :]
+    fisher = js.transpose(1, 2) @ js  # (B, 6, 6), scaled coordinates
+    eigval, eigvec = torch.linalg.eigh(fisher)
+    lam_max = eigval.amax(1, keepdim=True)
+    informative = eigval > eig_rtol * lam_max.clamp_min(torch.finfo(dtype).tiny)
+    # Cov_s = σ² V diag(1/λ) Vᵀ on the informative subspace; its diagonal:
+    inv = torch.where(informative, 1.0 / eigval.clamp_min(torch.finfo(dtype).tiny), 0.0)
+    var_scaled = sigma2[:, None] * (eigvec**2 * inv[:, None, :]).sum(2)
+    in_null = ((eigvec**2) * (~informative)[:, None, :]).sum(2) > 1e-6
+    rel_se = torch.where(in_null, torch.inf, var_scaled.sqrt())
+    rel_se = torch.where(torch.isfinite(sigma2)[:, None], rel_se, torch.inf)
+    se = rel_se * scale
+    margin = bound_tol * (high - low)
+    at_bound = (theta <= low + margin) | (theta >= high - margin)
+    return Identifiability(
+        values=theta,
+        se=se,
+        rel_se=rel_se,
+        identified=rel_se <= threshold,
+        at_bound=at_bound,
+        sigma2_c2=sigma2,
+        n_transitions=n,
+        backup_kwh=(data.u_kw[:, :-1, 1] * valid).sum(1) * dt_h,
+        solar_kwh_m2=(data.q_sol_wm2[:, :-1] * valid).sum(1) * dt_h / 1000.0,
+    )
+
+
+def _join(names: list[str]) -> str:
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
+
+
+def summarise(row: dict[str, dict[str, Any]], hints: dict[str, str] | None = None) -> str:
+    """One plain-language sentence for one building's :meth:`Identifiability.to_json` row.
+
+    ``hints`` maps a parameter name to a specific reason it is undetermined (e.g. ``"eta":
+    "the backup heater never ran"``); poorly identified parameters without one get the
+    generic reason.
+
+    Example: ``"C and eta are well identified; T_m and R_m are poorly identified from this
+    data: the house has not been excited enough."``
+    """
+    good = [n for n in STATE_NAMES if n in row and row[n]["identified"]]
+    poor = [n for n in STATE_NAMES if n in row and not row[n]["identified"]]
+    bound = [n for n in STATE_NAMES if n in row and row[n]["at_bound"]]
+    parts = []
+    if good:
+        verb = "is" if len(good) == 1 else "are"
+        parts.append(
+            f"{_join(good)} {verb} well identified"
+            if poor
+            else f"all parameters ({_join(good)}) are well identified"
+        )
+    if poor:
+        verb = "is" if len(poor) == 1 else "are"
+        hints = hints or {}
+        reasons = [hints[n] for n in poor if n in hints]
+        if len(reasons) < len(poor):
+            reasons.append("the house has not been excited enough")
+        parts.append(f"{_join(poor)} {verb} poorly identified from this data: {'; '.join(reasons)}")
+    text = "; ".join(parts) if parts else "no parameters to report"
+    if bound:
+        verb = "sits" if len(bound) == 1 else "sit"
+        text += (
+            f". {_join(bound)} {verb} at a physical bound, so the value is a limit, not an estimate"
+        )
+    return text[0].upper() + text[1:] + "."
