@@ -284,6 +284,9 @@ class BoundedParameterisation:
         low_t, high_t, is_log = self._limits(raw.dtype)
         scaled = low_t + (high_t - low_t) * torch.sigmoid(raw)
         values = torch.where(is_log, torch.exp(scaled), scaled)
+        # exp(log h) can round one ulp above h: keep the closed bounds exact.
+        low, high = self.bounds.low_high(raw.dtype)
+        values = torch.minimum(torch.maximum(values, low), high)
         return ThermalParams.from_tensor(values)
 
     def to_raw(self, params: ThermalParams) -> Tensor:
