@@ -1,0 +1,129 @@
+"""The action a gateway applies: from a stored plan, or the comfort-schedule fallback.
+
+Both the API (serving ``/action``) and the hourly cycle (storing a fallback plan when the
+MPC cannot run) build actions here, so a fallback looks the same wherever it comes from.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+from zoneinfo import ZoneInfo
+
+from sqlalchemy.orm import Session
+
+from controller.resample import HOUR_S
+from service.db.models import Building, Plan
+from service.repo.params import latest_param_version
+from service.repo.plans import PlanStep, get_plan
+from service.timeutil import iso
+
+PLAN_HOURS = 24
+_ON_KW = 1e-6  # below this a planned power counts as off
+
+
+@dataclass(frozen=True)
+class Action:
+    """What the gateway should do during [valid_from, valid_until) (epoch seconds)."""
+
+    setpoint_c: float
+    hvac_mode: str  # heat | off
+    p_hp_kw: float | None  # None: left to the thermostat
+    p_bh_kw: float | None
+    backup_allowed: bool
+    valid_from: int
+    valid_until: int
+    generated_at: int
+    source: str  # mpc | fallback
+    reason: str
+    plan: tuple[PlanStep, ...]
+    param_version: int | None = None
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "setpoint_c": self.setpoint_c,
+            "hvac_mode": self.hvac_mode,
+            "p_hp_kw": self.p_hp_kw,
+            "p_bh_kw": self.p_bh_kw,
+            "backup_allowed": self.backup_allowed,
+            "valid_from": iso(self.valid_from),
+            "valid_until": iso(self.valid_until),
+            "generated_at": iso(self.generated_at),
+            "source": self.source,
+            "reason": self.reason,
+            "param_version": self.param_version,
+            "plan": [
+                {"ts": iso(s.ts), "p_hp_kw": s.p_hp_kw, "p_bh_kw": s.p_bh_kw, "t_in_c": s.t_in_c}
+                for s in self.plan
+            ],
+        }
+
+
+def comfort_setpoint_c(building: Building, ts: int) -> float:
+    """The comfort-schedule setpoint (°C) at ``ts``, by local hour in the building's zone."""
+    local = datetime.fromtimestamp(ts, UTC).astimezone(ZoneInfo(building.timezone))
+    return float(building.comfort_schedule_c[local.hour])
+
+
+def fallback_action(building: Building, *, at_ts: int, reason: str) -> Action:
+    """A reactive thermostat following the comfort schedule, for the hour holding ``at_ts``.
+
+    Powers are left to the thermostat (None) and backup heat is allowed, as without any
+    controller; the plan lists the schedule's setpoints for the next 24 hours. Its
+    ``generated_at`` is the start of its validity, so its ETag is stable within the hour.
+    """
+    hour = int(at_ts) // HOUR_S * HOUR_S
+    steps = tuple(
+        PlanStep(ts=t, p_hp_kw=None, p_bh_kw=None, t_in_c=comfort_setpoint_c(building, t))
+        for t in range(hour, hour + PLAN_HOURS * HOUR_S, HOUR_S)
+    )
+    return Action(
+        setpoint_c=steps[0].t_in_c,
+        hvac_mode="heat",
+        p_hp_kw=None,
+        p_bh_kw=None,
+        backup_allowed=True,
+        valid_from=hour,
+        valid_until=hour + HOUR_S,
+        generated_at=hour,
+        source="fallback",
+        reason=reason,
+        plan=steps,
+    )
+
+
+def action_from_plan(plan: Plan) -> Action:
+    """The action of a stored plan row (source ``mpc`` or a stored ``fallback``)."""
+    steps = tuple(
+        PlanStep(ts=int(s["ts"]), p_hp_kw=s["p_hp_kw"], p_bh_kw=s["p_bh_kw"], t_in_c=s["t_in_c"])
+        for s in plan.steps
+    )
+    total = (plan.p_hp_kw or 0.0) + (plan.p_bh_kw or 0.0)
+    mpc = plan.source == "mpc"
+    return Action(
+        setpoint_c=plan.setpoint_c,
+        hvac_mode="heat" if not mpc or total > _ON_KW else "off",
+        p_hp_kw=plan.p_hp_kw,
+        p_bh_kw=plan.p_bh_kw,
+        backup_allowed=(plan.p_bh_kw or 0.0) > _ON_KW if mpc else True,
+        valid_from=plan.hour_ts,
+        valid_until=plan.hour_ts + HOUR_S,
+        generated_at=plan.generated_ts,
+        source=plan.source,
+        reason=plan.reason,
+        plan=steps,
+        param_version=plan.param_version,
+    )
+
+
+def current_action(session: Session, *, building: Building, at_ts: int) -> Action:
+    """The stored plan's action for the hour holding ``at_ts``, else the fallback."""
+    plan = get_plan(session, building_id=building.id, hour_ts=at_ts)
+    if plan is not None:
+        return action_from_plan(plan)
+    if latest_param_version(session, building_id=building.id) is None:
+        reason = "no plan: no parameters have been learned for this building yet"
+    else:
+        reason = f"no plan stored for the hour starting {iso(at_ts // HOUR_S * HOUR_S)}"
+    return fallback_action(building, at_ts=at_ts, reason=reason)

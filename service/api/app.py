@@ -1,0 +1,115 @@
+"""The FastAPI application: ``create_app(settings)``.
+
+Application state (``app.state``): ``settings``, ``engine``, ``sessionmaker``, ``metrics``,
+``scheduler`` (None until the hourly cycle sets one; ``/readyz`` reports it) and
+``lifespan_hooks``: async context managers ``hook(app)`` entered at start-up in order and
+exited at shutdown, so later issues extend the daemon without editing this module.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import AsyncIterator, Callable, Sequence
+from contextlib import AbstractAsyncContextManager, AsyncExitStack, asynccontextmanager
+
+from fastapi import FastAPI
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from controller import __version__
+from service.api.metrics import Metrics, RequestMetricsMiddleware
+from service.api.problem import install_problem_handlers, problem_response
+from service.api.routers import action, buildings, discomfort, forecast, health, params, telemetry
+from service.db.engine import make_engine
+from service.db.session import make_sessionmaker, session_scope
+from service.repo.keys import create_key, has_operator_key
+from service.settings import Settings
+
+log = logging.getLogger("bldgctl.app")
+LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
+_PER_BUILDING = (telemetry, forecast, action, discomfort, params)
+
+
+class BodyLimitMiddleware:
+    """413 for any request that declares a body over the limit, before reading it."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            for name, value in scope.get("headers", ()):
+                if name == b"content-length" and value.isdigit() and int(value) > self.max_bytes:
+                    response = problem_response(
+                        413, f"body larger than {self.max_bytes} bytes", slug="too-large"
+                    )
+                    await response(scope, receive, send)
+                    return
+        await self.app(scope, receive, send)
+
+
+@asynccontextmanager
+async def bootstrap_operator_key(app: FastAPI) -> AsyncIterator[None]:
+    """With ``bootstrap_key_file`` set and no operator key stored, create one into that file.
+
+    The key goes to a file readable by the owner only, never to the log.
+    """
+    settings: Settings = app.state.settings
+    path = settings.bootstrap_key_file
+    if path is not None:
+        with session_scope(app.state.sessionmaker) as session:
+            if not has_operator_key(session):
+                row, token = create_key(session, role="operator", label="bootstrap")
+                fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+                with os.fdopen(fd, "w") as fh:
+                    fh.write(token + "\n")
+                log.warning("created bootstrap operator key id=%s in %s", row.id, path)
+    yield
+
+
+def create_app(
+    settings: Settings | None = None, *, lifespan_hooks: Sequence[LifespanHook] = ()
+) -> FastAPI:
+    """The daemon's API on the database of ``settings`` (default: from the environment).
+
+    The database must already be migrated (``bldgctl db upgrade``; ``bldgctl serve`` does
+    it at start-up). Operators get their first key from ``bldgctl keys create --role
+    operator``, or from ``BLDGCTL_BOOTSTRAP_KEY_FILE``.
+    """
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        async with AsyncExitStack() as stack:
+            for hook in list(app.state.lifespan_hooks):
+                await stack.enter_async_context(hook(app))
+            yield
+
+    app = FastAPI(
+        title="bldgctl",
+        version=__version__,
+        summary="Learning, physics-informed MPC for homes with a heat pump and backup heater.",
+        lifespan=lifespan,
+        docs_url="/docs",
+    )
+    engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.sessionmaker = make_sessionmaker(engine)
+    app.state.metrics = Metrics()
+    app.state.scheduler = None
+    app.state.lifespan_hooks = [bootstrap_operator_key, *lifespan_hooks]
+
+    install_problem_handlers(app)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(RequestMetricsMiddleware, metrics=app.state.metrics)
+    app.include_router(health.router)
+    app.include_router(buildings.router)
+    for module in _PER_BUILDING:
+        app.include_router(module.make_router(single=False), prefix="/v1/buildings/{building_id}")
+    # With exactly one building, /action, /params, /discomfort-price, /telemetry (and
+    # /forecast) serve it.
+    for module in _PER_BUILDING:
+        app.include_router(module.make_router(single=True))
+    return app

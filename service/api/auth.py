@@ -1,0 +1,85 @@
+"""API-key authentication and role/building authorisation (no FastAPI wiring here).
+
+Roles: ``gateway`` posts telemetry and forecasts and reads the action; ``homeowner`` reads
+the action and reads/sets w_c; ``operator`` may do everything, for its building or, when
+created without one, for all buildings. Keys are never logged: only their public id.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Collection
+from dataclasses import dataclass
+
+from sqlalchemy.orm import Session
+
+from service.api.problem import ProblemError
+from service.repo.keys import split_token, verify_key
+
+log = logging.getLogger("bldgctl.auth")
+
+GATEWAY, HOMEOWNER, OPERATOR = "gateway", "homeowner", "operator"
+READ_ACTION = frozenset({GATEWAY, HOMEOWNER, OPERATOR})
+POST_DATA = frozenset({GATEWAY, OPERATOR})
+PRICE = frozenset({HOMEOWNER, OPERATOR})
+OPERATOR_ONLY = frozenset({OPERATOR})
+_CHALLENGE = 'Bearer realm="bldgctl"'
+
+
+@dataclass(frozen=True)
+class Principal:
+    """The authenticated caller: key id (public), role, building scope (None: all)."""
+
+    key_id: str
+    role: str
+    building_id: str | None
+
+    def may_access(self, building_id: str) -> bool:
+        return self.building_id is None or self.building_id == building_id
+
+
+def _unauthorized(detail: str, error: str) -> ProblemError:
+    return ProblemError(
+        401,
+        detail,
+        slug="unauthorized",
+        headers={"WWW-Authenticate": f'{_CHALLENGE}, error="{error}"'},
+    )
+
+
+def authenticate(session: Session, authorization: str | None) -> Principal:
+    """The principal of an ``Authorization: Bearer <key>`` header; 401 otherwise."""
+    if not authorization:
+        raise ProblemError(
+            401,
+            "missing API key: send Authorization: Bearer <key>",
+            slug="unauthorized",
+            headers={"WWW-Authenticate": _CHALLENGE},
+        )
+    scheme, _, token = authorization.partition(" ")
+    token = token.strip()
+    if scheme.lower() != "bearer" or not token:
+        raise _unauthorized("the Authorization header must be 'Bearer <key>'", "invalid_request")
+    row = verify_key(session, token=token)
+    if row is None:
+        parts = split_token(token)
+        log.info("rejected API key id=%s", parts[0] if parts else "<malformed>")
+        raise _unauthorized("unknown or revoked API key", "invalid_token")
+    return Principal(key_id=row.id, role=row.role, building_id=row.building_id)
+
+
+def require_role(principal: Principal, roles: Collection[str]) -> None:
+    """403 unless the principal's role is one of ``roles``."""
+    if principal.role not in roles:
+        log.info("key id=%s role=%s refused: needs %s", principal.key_id, principal.role, roles)
+        raise ProblemError(
+            403, f"a {principal.role} key may not do this (needs {', '.join(sorted(roles))})",
+            slug="forbidden",
+        )  # fmt: skip
+
+
+def require_building(principal: Principal, building_id: str) -> None:
+    """403 unless the principal may act on ``building_id``."""
+    if not principal.may_access(building_id):
+        log.info("key id=%s refused for building %s", principal.key_id, building_id)
+        raise ProblemError(403, "this key belongs to another building", slug="forbidden")

@@ -1,0 +1,112 @@
+"""Typed FastAPI dependencies, in one place (``SessionDep``, ``PrincipalDep``, …).
+
+Building-scoped endpoints take an :class:`Access` from :func:`building_access`, which
+authenticates (401), checks the role (403), resolves the building (from the path, or the
+only building for the short paths) and checks the key's building scope (403) before the
+endpoint runs: order matters, so an unauthenticated caller learns nothing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Collection, Iterator
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Path, Request
+from sqlalchemy.orm import Session
+
+from service.api.auth import Principal, authenticate, require_building, require_role
+from service.api.metrics import Metrics
+from service.api.problem import ProblemError
+from service.db.models import Building
+from service.errors import NotFoundError
+from service.repo.buildings import get_building, single_building_id
+from service.settings import Settings
+
+BUILDING_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
+
+
+def get_db(request: Request) -> Iterator[Session]:
+    """A session per request, closed afterwards (endpoints commit what they change)."""
+    with request.app.state.sessionmaker() as session:
+        yield session
+
+
+def get_settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_metrics(request: Request) -> Metrics:
+    metrics: Metrics = request.app.state.metrics
+    return metrics
+
+
+SessionDep = Annotated[Session, Depends(get_db)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+
+
+def get_principal(request: Request, session: SessionDep) -> Principal:
+    return authenticate(session, request.headers.get("authorization"))
+
+
+PrincipalDep = Annotated[Principal, Depends(get_principal)]
+
+
+@dataclass(frozen=True)
+class Access:
+    """An authorised caller and the building it acts on."""
+
+    principal: Principal
+    building: Building
+
+
+def _load(session: Session, principal: Principal, building_id: str) -> Access:
+    require_building(principal, building_id)
+    try:
+        return Access(principal, get_building(session, building_id=building_id))
+    except NotFoundError as exc:
+        raise ProblemError(404, str(exc)) from None
+
+
+def building_access(roles: Collection[str], *, single: bool) -> Callable[..., Access]:
+    """A dependency giving :class:`Access` for ``roles``.
+
+    ``single=False``: the building is the ``{building_id}`` path parameter.
+    ``single=True``: the daemon's only building (404 when there are none or several).
+    """
+    if single:
+
+        def single_dep(principal: PrincipalDep, session: SessionDep) -> Access:
+            require_role(principal, roles)
+            building_id, count = single_building_id(session)
+            if building_id is None:
+                raise ProblemError(
+                    404,
+                    f"short paths serve a daemon with exactly one building; it has {count}: "
+                    "use /v1/buildings/{id}/…",
+                )
+            return _load(session, principal, building_id)
+
+        return single_dep
+
+    def path_dep(
+        building_id: Annotated[str, Path(pattern=BUILDING_ID_PATTERN, description="Building id.")],
+        principal: PrincipalDep,
+        session: SessionDep,
+    ) -> Access:
+        require_role(principal, roles)
+        return _load(session, principal, building_id)
+
+    return path_dep
+
+
+def role_access(roles: Collection[str]) -> Callable[..., Principal]:
+    """A dependency for endpoints without a building: authenticate and check the role."""
+
+    def dep(principal: PrincipalDep) -> Principal:
+        require_role(principal, roles)
+        return principal
+
+    return dep

@@ -1,0 +1,123 @@
+"""Errors as ``application/problem+json`` (RFC 9457), for every error the API returns.
+
+A problem has ``type``, ``title``, ``status``, ``detail`` and, for invalid input, an
+``errors`` list naming each field: ``{"field": "samples[3].t_in_c", "rule": "..."}``.
+FastAPI's own validation errors and HTTP errors are converted to the same form.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.errors import ConflictError, FieldError, InvalidError, NotFoundError
+
+MEDIA_TYPE = "application/problem+json"
+TYPE_BASE = "urn:bldgctl:problem:"
+MAX_LISTED_ERRORS = 100
+
+
+class ProblemError(Exception):
+    """Raise anywhere in a request to answer with a problem document."""
+
+    def __init__(
+        self,
+        status: int,
+        detail: str,
+        *,
+        slug: str | None = None,
+        errors: Sequence[FieldError] = (),
+        headers: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+        self.slug = slug or HTTPStatus(status).phrase.lower().replace(" ", "-")
+        self.errors = list(errors)
+        self.headers = headers
+
+
+def problem_response(
+    status: int,
+    detail: str,
+    *,
+    slug: str | None = None,
+    errors: Sequence[FieldError] = (),
+    headers: dict[str, str] | None = None,
+) -> JSONResponse:
+    """The problem+json response; long error lists are cut to the first 100."""
+    body: dict[str, Any] = {
+        "type": TYPE_BASE + (slug or HTTPStatus(status).phrase.lower().replace(" ", "-")),
+        "title": HTTPStatus(status).phrase,
+        "status": status,
+        "detail": detail,
+    }
+    if errors:
+        body["errors"] = [e.as_dict() for e in errors[:MAX_LISTED_ERRORS]]
+        if len(errors) > MAX_LISTED_ERRORS:
+            body["errors_total"] = len(errors)
+    return JSONResponse(body, status_code=status, headers=headers, media_type=MEDIA_TYPE)
+
+
+def field_path(loc: Sequence[str | int]) -> str:
+    """``("body", "samples", 3, "t_in_c")`` → ``samples[3].t_in_c`` (source dropped)."""
+    parts = list(loc)
+    if parts and parts[0] in ("body", "query", "path", "header", "cookie"):
+        parts = parts[1:]
+    out = ""
+    for part in parts:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out or "body"
+
+
+def _validation_errors(exc: RequestValidationError) -> list[FieldError]:
+    return [
+        FieldError(field_path(e.get("loc", ())), str(e.get("msg", "invalid"))) for e in exc.errors()
+    ]
+
+
+def install_problem_handlers(app: FastAPI) -> None:
+    """Make every error response of ``app`` a problem document."""
+
+    async def on_problem(_request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, ProblemError)
+        return problem_response(
+            exc.status, exc.detail, slug=exc.slug, errors=exc.errors, headers=exc.headers
+        )
+
+    async def on_validation(_request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, RequestValidationError)
+        errors = _validation_errors(exc)
+        detail = f"{len(errors)} invalid field(s)"
+        return problem_response(422, detail, slug="validation", errors=errors)
+
+    async def on_http(_request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, StarletteHTTPException)
+        headers = dict(exc.headers) if exc.headers else None
+        return problem_response(exc.status_code, str(exc.detail), headers=headers)
+
+    async def on_invalid(_request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, InvalidError)
+        return problem_response(422, exc.detail, slug="validation", errors=exc.errors)
+
+    async def on_not_found(_request: Request, exc: Exception) -> JSONResponse:
+        return problem_response(404, str(exc))
+
+    async def on_conflict(_request: Request, exc: Exception) -> JSONResponse:
+        return problem_response(409, str(exc))
+
+    app.add_exception_handler(ProblemError, on_problem)
+    app.add_exception_handler(RequestValidationError, on_validation)
+    app.add_exception_handler(StarletteHTTPException, on_http)
+    app.add_exception_handler(InvalidError, on_invalid)
+    app.add_exception_handler(NotFoundError, on_not_found)
+    app.add_exception_handler(ConflictError, on_conflict)

@@ -1,0 +1,65 @@
+"""``/v1/buildings``: create, list and read buildings (operators)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Response
+
+from service.api.auth import OPERATOR_ONLY, Principal
+from service.api.deps import Access, SessionDep, building_access, role_access
+from service.api.problem import ProblemError
+from service.api.schemas import BuildingCreate, BuildingOut
+from service.errors import InvalidError
+from service.repo.buildings import create_building, list_buildings
+from service.repo.params import add_param_version, check_theta_state
+
+router = APIRouter(prefix="/v1/buildings", tags=["buildings"])
+OperatorDep = Annotated[Principal, Depends(role_access(OPERATOR_ONLY))]
+
+
+@router.post("", status_code=201, response_model=BuildingOut)
+def create(
+    body: BuildingCreate, principal: OperatorDep, session: SessionDep, response: Response
+) -> BuildingOut:
+    """Create a building; an initial θ_state must lie within the physical bounds."""
+    if principal.building_id is not None:
+        raise ProblemError(403, "only an operator key without a building may create buildings")
+    if body.theta_state is not None:
+        errors = check_theta_state(body.theta_state.model_dump(), prefix="theta_state.")
+        if errors:
+            raise InvalidError("physically implausible theta_state", errors)
+    building = create_building(
+        session, building_id=body.id, name=body.name, timezone=body.timezone,
+        p_hp_max_kw=body.p_hp_max_kw, p_bh_max_kw=body.p_bh_max_kw,
+        comfort_schedule_c=body.comfort_schedule_c, calibration_mode=body.calibration_mode,
+        w_c=body.w_c_usd_per_degc_h, w_e=body.w_e_usd_per_kwh, w_d=body.w_d_usd_per_kw,
+        latitude=body.latitude, longitude=body.longitude,
+        forecast_provider=body.forecast_provider,
+    )  # fmt: skip
+    if body.theta_state is not None:
+        add_param_version(
+            session,
+            building_id=building.id,
+            theta_state=body.theta_state.model_dump(),
+            theta_cost=None if body.theta_cost is None else body.theta_cost.model_dump(),
+            reason=f"initial, set by operator key {principal.key_id}",
+        )
+    session.commit()
+    response.headers["Location"] = f"/v1/buildings/{building.id}"
+    return BuildingOut.of(building)
+
+
+@router.get("", response_model=list[BuildingOut])
+def list_all(principal: OperatorDep, session: SessionDep) -> list[BuildingOut]:
+    """Every building the operator key may see."""
+    only = None if principal.building_id is None else [principal.building_id]
+    return [BuildingOut.of(b) for b in list_buildings(session, only_ids=only)]
+
+
+@router.get("/{building_id}", response_model=BuildingOut)
+def read(
+    access: Annotated[Access, Depends(building_access(OPERATOR_ONLY, single=False))],
+) -> BuildingOut:
+    """One building."""
+    return BuildingOut.of(access.building)

@@ -1,0 +1,51 @@
+"""``/healthz`` (liveness), ``/readyz`` (database and scheduler), ``/metrics`` (Prometheus)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from sqlalchemy import text
+from sqlalchemy.exc import SQLAlchemyError
+
+from service.api.deps import MetricsDep, SessionDep
+from service.repo.params import count_param_versions
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz")
+def healthz() -> dict[str, str]:
+    """The process is alive."""
+    return {"status": "ok"}
+
+
+@router.get("/readyz")
+def readyz(request: Request, session: SessionDep) -> JSONResponse:
+    """Ready when the database answers and, if a scheduler is configured, it runs.
+
+    ``app.state.scheduler`` is None (none configured) or any object with ``running``.
+    """
+    checks: dict[str, Any] = {}
+    try:
+        session.execute(text("SELECT 1"))
+        checks["database"] = "ok"
+    except SQLAlchemyError as exc:
+        checks["database"] = f"error: {type(exc).__name__}"
+    scheduler = getattr(request.app.state, "scheduler", None)
+    if scheduler is None:
+        checks["scheduler"] = "not configured"
+    else:
+        checks["scheduler"] = "running" if getattr(scheduler, "running", False) else "stopped"
+    ready = checks["database"] == "ok" and checks["scheduler"] != "stopped"
+    return JSONResponse({"ready": ready, "checks": checks}, status_code=200 if ready else 503)
+
+
+@router.get("/metrics", response_class=Response)
+def metrics(session: SessionDep, m: MetricsDep) -> Response:
+    """Prometheus text exposition of this app's registry."""
+    for building, count in count_param_versions(session).items():
+        m.param_versions.labels(building).set(count)
+    return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,65 @@
+"""``…/params``: what the controller learned, with units, bounds and identifiability."""
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Query, Request
+
+from controller.params import STATE_NAMES, STATE_UNITS, ParamBounds
+from service.api.auth import OPERATOR_ONLY
+from service.api.deps import Access, SessionDep, building_access
+from service.api.problem import ProblemError
+from service.db.models import ParamVersion
+from service.repo.params import latest_param_version, list_param_versions
+from service.timeutil import iso
+
+COST_UNITS = {"O": "1/°C²", "R1": "1/kW²", "R2": "1/kW²"}
+
+
+def version_json(v: ParamVersion) -> dict[str, Any]:
+    """A parameter version with units and bounds of each θ_state parameter."""
+    ranges = ParamBounds().ranges
+    return {
+        "version": v.version,
+        "updated_at": iso(v.created_ts),
+        "reason": v.reason,
+        "theta_state": {
+            n: {"value": v.theta_state[n], "unit": STATE_UNITS[n], "bounds": list(ranges[n])}
+            for n in STATE_NAMES
+        },
+        "theta_cost": None
+        if v.theta_cost is None
+        else {n: {"value": x, "unit": COST_UNITS[n]} for n, x in v.theta_cost.items()},
+        "identifiability": v.identifiability,
+        "losses": v.losses,
+    }
+
+
+def make_router(*, single: bool) -> APIRouter:
+    router = APIRouter(tags=["short paths" if single else "params"])
+    access_dep = Annotated[Access, Depends(building_access(OPERATOR_ONLY, single=single))]
+
+    @router.get("/params")
+    def read_params(access: access_dep, session: SessionDep) -> dict[str, Any]:
+        """The current parameter version."""
+        v = latest_param_version(session, building_id=access.building.id)
+        if v is None:
+            raise ProblemError(404, "no parameters have been learned for this building yet")
+        return version_json(v)
+
+    @router.get("/params/history")
+    def read_history(
+        request: Request, access: access_dep, session: SessionDep,
+        limit: Annotated[int, Query(ge=1, le=500)] = 50,
+        before: Annotated[int | None, Query(ge=1, description="Cursor: a version.")] = None,
+    ) -> dict[str, Any]:  # fmt: skip
+        """Every parameter version, newest first, paged by ``next``."""
+        rows = list_param_versions(
+            session, building_id=access.building.id, before_version=before, limit=limit + 1
+        )
+        next_url = None
+        if len(rows) > limit:
+            rows = rows[:limit]
+            next_url = str(request.url.include_query_params(before=rows[-1].version))
+        return {"versions": [version_json(v) for v in rows], "next": next_url}
+
+    return router

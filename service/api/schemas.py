@@ -1,0 +1,151 @@
+"""Request and response models of the small JSON endpoints (telemetry is parsed by hand)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Annotated, Any, Literal
+from zoneinfo import available_timezones
+
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from service.api.deps import BUILDING_ID_PATTERN
+from service.db.models import Building
+from service.repo.buildings import default_comfort_schedule
+from service.timeutil import iso
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Setpoint = Annotated[float, Field(ge=5.0, le=35.0, allow_inf_nan=False)]
+
+
+@lru_cache(maxsize=1)
+def _zones() -> frozenset[str]:
+    return frozenset(available_timezones())
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ThetaStateIn(_Strict):
+    """θ_state (units: kWh/°C, °C/kW, °C/kW, °C, 1, m²); checked against ParamBounds."""
+
+    C: Finite
+    R_m: Finite
+    R_out: Finite
+    T_m: Finite
+    eta: Finite
+    alpha: Finite
+
+
+class ThetaCostIn(_Strict):
+    O: Annotated[float, Field(gt=0, allow_inf_nan=False)]  # noqa: E741 (the paper's name)
+    R1: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    R2: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+
+class BuildingCreate(_Strict):
+    id: str = Field(pattern=BUILDING_ID_PATTERN, examples=["house-1"])
+    name: str = Field(min_length=1, max_length=200)
+    timezone: str = Field(description="IANA time zone, e.g. Europe/Berlin.")
+    p_hp_max_kw: float = Field(gt=0, le=1000, allow_inf_nan=False)
+    p_bh_max_kw: float = Field(ge=0, le=1000, allow_inf_nan=False)
+    comfort_schedule_c: list[Setpoint] = Field(
+        default_factory=default_comfort_schedule,
+        min_length=24,
+        max_length=24,
+        description="Setpoint (°C) per local hour 0–23; default 21 °C 06–22 h, else 18 °C.",
+    )
+    calibration_mode: Literal["online", "initial"] = "online"
+    w_c_usd_per_degc_h: float = Field(0.2, gt=0, le=100, allow_inf_nan=False)
+    w_e_usd_per_kwh: float = Field(0.15, ge=0, le=100, allow_inf_nan=False)
+    w_d_usd_per_kw: float = Field(0.8, ge=0, le=100, allow_inf_nan=False)
+    theta_state: ThetaStateIn | None = None
+    theta_cost: ThetaCostIn | None = None
+    latitude: float | None = Field(None, ge=-90, le=90)
+    longitude: float | None = Field(None, ge=-180, le=180)
+    forecast_provider: Literal["open-meteo"] | None = None
+
+    @field_validator("timezone")
+    @classmethod
+    def _known_zone(cls, value: str) -> str:
+        if value not in _zones():
+            raise ValueError("must be an IANA time zone name such as Europe/Berlin")
+        return value
+
+    @model_validator(mode="after")
+    def _provider_needs_location(self) -> BuildingCreate:
+        if self.forecast_provider and (self.latitude is None or self.longitude is None):
+            raise ValueError("forecast_provider needs latitude and longitude")
+        return self
+
+
+class BuildingOut(BaseModel):
+    id: str
+    name: str
+    timezone: str
+    p_hp_max_kw: float
+    p_bh_max_kw: float
+    comfort_schedule_c: list[float]
+    calibration_mode: str
+    w_c_usd_per_degc_h: float
+    w_e_usd_per_kwh: float
+    w_d_usd_per_kw: float
+    latitude: float | None
+    longitude: float | None
+    forecast_provider: str | None
+    created_at: str
+    updated_at: str
+    learned_until: str | None
+    calibration_needed: bool
+
+    @classmethod
+    def of(cls, b: Building) -> BuildingOut:
+        return cls(
+            id=b.id, name=b.name, timezone=b.timezone, p_hp_max_kw=b.p_hp_max_kw,
+            p_bh_max_kw=b.p_bh_max_kw, comfort_schedule_c=list(b.comfort_schedule_c),
+            calibration_mode=b.calibration_mode, w_c_usd_per_degc_h=b.w_c,
+            w_e_usd_per_kwh=b.w_e, w_d_usd_per_kw=b.w_d, latitude=b.latitude,
+            longitude=b.longitude, forecast_provider=b.forecast_provider,
+            created_at=iso(b.created_ts), updated_at=iso(b.updated_ts),
+            learned_until=None if b.learned_until_ts is None else iso(b.learned_until_ts),
+            calibration_needed=bool(b.calibration_needed),
+        )  # fmt: skip
+
+
+class DiscomfortPrice(_Strict):
+    w_c_usd_per_degc_h: float = Field(
+        gt=0, le=100, allow_inf_nan=False, description="Price of discomfort, $/°C/h."
+    )
+
+
+class DiscomfortPriceOut(BaseModel):
+    w_c_usd_per_degc_h: float
+    calibration_mode: str
+    calibration_needed: bool
+
+
+class ForecastHourIn(_Strict):
+    ts: AwareDatetime = Field(description="Start of the hour, with an offset.")
+    t_out_c: float = Field(ge=-60, le=60, allow_inf_nan=False)
+    q_sol_wm2: float = Field(ge=0, le=1500, allow_inf_nan=False)
+
+    @field_validator("ts")
+    @classmethod
+    def _on_the_hour(cls, value: Any) -> Any:
+        if value.minute or value.second or value.microsecond:
+            raise ValueError("must be the start of an hour")
+        return value
+
+
+class ForecastIn(_Strict):
+    issued_at: AwareDatetime | None = Field(
+        None, description="When the forecast was issued (default: now); newest issue wins."
+    )
+    hours: list[ForecastHourIn] = Field(min_length=1, max_length=24 * 16)
+
+
+class ForecastStored(BaseModel):
+    stored: int
+    first_hour: str
+    last_hour: str
+    issued_at: str
