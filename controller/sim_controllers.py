@@ -1,0 +1,165 @@
+"""Controllers for simulation by name: thermostat, oracle and the MPC, plus a registry.
+
+``build_controller(name, ...)`` makes any registered controller for a batch of houses; a
+learned controller (imitation, mpc-initial, mpc-online) registers a factory with
+:func:`register_controller` and is then available to ``bldgctl simulate`` by name.
+
+The MPC plans 24 hours every hour with :func:`controller.mpc.mpc_plan` on the house's
+θ_state (its one-node model: constant T_m, no internal gains) from the *measured* indoor
+temperature and a perfect hourly weather forecast, and applies the first hour.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from controller.closed_loop import Controller, Environment, Observation
+from controller.house import House
+from controller.kpis import CostWeights
+from controller.model import CopModel
+from controller.mpc import mpc_plan
+from controller.oracle import OracleController
+from controller.params import CostParams, ThermalParams
+from controller.simulator import TrueHouse
+from controller.thermostat import ThermostatController
+
+FloatArray = NDArray[np.float64]
+
+
+def default_cost_params(house: House, weights: CostWeights) -> CostParams:
+    r"""A plausible, uncalibrated θ_cost from the prices and the equipment limits.
+
+    Each quadratic weight is set so that its marginal cost equals the linear price of
+    Eq. 7 at a reference point: :math:`O\,\delta = w_c` at a deviation δ = 0.5 °C,
+    :math:`R_1 u = \bar w_e` at half the heat-pump limit, and
+    :math:`R_2 u = \bar w_e + w_d` at half the backup limit (the backup heater is what
+    sets the daily peak). :math:`\bar w_e` is the mean energy price. A later calibration
+    (initial or online, Appendix B.2) replaces this.
+    """
+    w_e = float(np.mean(np.atleast_1d(np.asarray(weights.w_e, dtype=float))))
+    w_c = max(weights.w_c, 1e-6)
+    half_bh = 0.5 * max(house.p_bh_max_kw, 1e-3)
+    return CostParams.create(
+        O=w_c / 0.5,
+        R1=max(w_e, 1e-6) / (0.5 * house.p_hp_max_kw),
+        R2=(max(w_e, 1e-6) + weights.w_d) / half_bh,
+    )
+
+
+class MpcController:
+    """Hourly 24-hour MPC on the 2R1C model (see the module docstring)."""
+
+    name = "mpc"
+    period_h = 1.0
+
+    def __init__(
+        self,
+        params: ThermalParams,
+        cost: CostParams,
+        u_max_kw: FloatArray,
+        cop: CopModel,
+        horizon_h: int = 24,
+    ) -> None:
+        if params.batch_size != cost.batch_size or params.batch_size != len(u_max_kw):
+            raise ValueError("mpc: θ_state, θ_cost and limits need one row per house")
+        self.params, self.cost, self.cop, self.horizon_h = params, cost, cop, horizon_h
+        self.u_max = torch.as_tensor(np.asarray(u_max_kw, dtype=float))
+        self._u_prev: torch.Tensor | None = None
+
+    def act(self, obs: Observation) -> tuple[FloatArray, FloatArray]:
+        """Plan from the measured temperature; apply the first hour's powers."""
+        B, H = self.params.batch_size, self.horizon_h
+        forecast = obs.env.hourly_forecast(obs.t_h, H)
+
+        def rows(values: FloatArray) -> torch.Tensor:
+            return torch.as_tensor(np.tile(values, (B, 1)), dtype=torch.float64)
+
+        u_init = None
+        if self._u_prev is not None:  # warm start: last plan shifted by one hour
+            u_init = torch.cat([self._u_prev[:, 1:], self._u_prev[:, -1:]], dim=1)
+        with torch.no_grad():
+            solution = mpc_plan(
+                self.params,
+                self.cost,
+                torch.as_tensor(np.asarray(obs.t_in_c, dtype=float)),
+                rows(forecast.t_out_c),
+                rows(forecast.q_sol_wm2),
+                rows(forecast.x_target_c),
+                torch.zeros_like(self.u_max),
+                self.u_max,
+                1.0,
+                cop=self.cop,
+                u_init=u_init,
+            )
+        self._u_prev = solution.u
+        u0 = solution.u[:, 0].numpy()
+        return u0[:, 0].copy(), u0[:, 1].copy()
+
+
+ControllerFactory = Callable[[Sequence[House], TrueHouse, Environment, CostWeights], Controller]
+
+
+@dataclass(frozen=True)
+class _Entry:
+    factory: ControllerFactory
+    help: str
+
+
+def _thermostat(
+    houses: Sequence[House], truth: TrueHouse, env: Environment, weights: CostWeights
+) -> Controller:
+    return ThermostatController(truth.u_max_kw)
+
+
+def _oracle(
+    houses: Sequence[House], truth: TrueHouse, env: Environment, weights: CostWeights
+) -> Controller:
+    return OracleController(truth, env, weights)
+
+
+def _mpc(
+    houses: Sequence[House], truth: TrueHouse, env: Environment, weights: CostWeights
+) -> Controller:
+    costs = [h.cost_params() or default_cost_params(h, weights) for h in houses]
+    cost = CostParams(*(torch.cat([getattr(c, n) for c in costs]) for n in ("O", "R1", "R2")))
+    params = ThermalParams.from_dicts([h.theta_state for h in houses])
+    return MpcController(params, cost, truth.u_max_kw, houses[0].cop())
+
+
+_REGISTRY: dict[str, _Entry] = {
+    "thermostat": _Entry(_thermostat, "reactive PI thermostat with staged backup, every 5 min"),
+    "oracle": _Entry(_oracle, "hourly LP with the true house and a perfect forecast"),
+    "mpc": _Entry(_mpc, "hourly 24 h MPC on the house's θ_state and θ_cost"),
+}
+
+
+def register_controller(name: str, factory: ControllerFactory, help: str = "") -> None:
+    """Make a controller available by ``name`` (replacing any of the same name)."""
+    _REGISTRY[name] = _Entry(factory, help)
+
+
+def controller_names() -> list[str]:
+    """Registered controller names, in registration order."""
+    return list(_REGISTRY)
+
+
+def controller_help(name: str) -> str:
+    return _REGISTRY[name].help
+
+
+def build_controller(
+    name: str,
+    houses: Sequence[House],
+    truth: TrueHouse,
+    env: Environment,
+    weights: CostWeights,
+) -> Controller:
+    """The controller registered as ``name`` for the houses; ``KeyError`` if unknown."""
+    if name not in _REGISTRY:
+        raise KeyError(f"unknown controller {name!r}; expected one of {controller_names()}")
+    return _REGISTRY[name].factory(houses, truth, env, weights)

@@ -1,0 +1,315 @@
+"""``bldgctl simulate``: run controllers in closed loop on a simulated house and score them.
+
+The house is stepped every 5 minutes; the thermostat acts every 5 minutes, the oracle and
+the MPC every hour. One run writes ``kpis.json``, ``timeseries.csv`` and PNG plots into
+``--out``; ``--compare a,b,c`` runs several controllers on the same weather, prints one
+table, writes it to ``comparison.json``, overlays them in the plots and keeps each run's
+files in ``--out/<controller>/``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import typer
+
+from service.cli.main import app
+
+if TYPE_CHECKING:  # the heavy imports (torch, matplotlib, pvlib) wait for the command
+    import pandas as pd
+    from rich.table import Table
+
+    from controller.closed_loop import ClosedLoopResult
+    from controller.house import House
+    from controller.kpis import CostWeights, Kpis
+    from controller.weather import WeatherYear
+
+_TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("cost_usd", "cost $", "{:.2f}"),
+    ("energy_kwh", "energy kWh", "{:.1f}"),
+    ("backup_kwh", "backup kWh", "{:.1f}"),
+    ("discomfort_degch", "discomfort °C·h", "{:.1f}"),
+    ("daily_peak_sum_kw", "Σ daily peaks kW", "{:.1f}"),
+    ("peak_kw", "peak kW", "{:.2f}"),
+    ("ppd_mean", "PPD mean %", "{:.1f}"),
+    ("t_min_c", "T min °C", "{:.2f}"),
+)
+
+
+class _OptionError(Exception):
+    """A bad command-line value; printed as one line naming the option."""
+
+    def __init__(self, option: str, message: str) -> None:
+        first_line = message.strip().splitlines()[0] if message.strip() else "invalid value"
+        super().__init__(f"{option}: {first_line}")
+
+
+def _parse_controllers(controller: str, compare: str | None) -> list[str]:
+    from controller.sim_controllers import controller_names
+
+    option = "--compare" if compare else "--controller"
+    names = [n.strip() for n in (compare or controller).split(",") if n.strip()]
+    known = controller_names()
+    for name in names:
+        if name not in known:
+            raise _OptionError(option, f"unknown controller {name!r}; expected {', '.join(known)}")
+    if not names or len(set(names)) != len(names):
+        raise _OptionError(option, "give one or more distinct controller names")
+    return names
+
+
+def _parse_theta_cost(text: str | None) -> dict[str, float] | None:
+    if text is None:
+        return None
+    parts = text.split(",")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        values = []
+    if len(values) != 3 or not all(math.isfinite(v) and v > 0 for v in values):
+        raise _OptionError("--theta-cost", f"need three positive numbers O,R1,R2, got {text!r}")
+    return dict(zip(("O", "R1", "R2"), values, strict=True))
+
+
+def _load_inputs(
+    weather: str, house_file: Path | None, theta_cost: str | None
+) -> tuple[WeatherYear, House]:
+    from controller.house import House, HouseError, load_house
+    from controller.weather import WeatherError, load_weather
+
+    try:
+        year = load_weather(weather)
+    except WeatherError as exc:
+        raise _OptionError("--weather", str(exc)) from None
+    try:
+        house = load_house(house_file)
+    except HouseError as exc:
+        raise _OptionError("--house", str(exc)) from None
+    cost = _parse_theta_cost(theta_cost)
+    if cost is not None:
+        house = House(**{**house.__dict__, "theta_cost": cost})
+    return year, house
+
+
+def _timeseries(result: ClosedLoopResult, weights: CostWeights) -> pd.DataFrame:
+    import pandas as pd
+
+    from controller.kpis import cumulative_cost
+
+    return pd.DataFrame(
+        {
+            "ts": result.ts[:-1],
+            "t_h": result.t_h[:-1],
+            "t_in_c": result.t_in_c[0, :-1],
+            "t_in_measured_c": result.telemetry.t_in_c[0],
+            "target_c": result.target_c[:-1],
+            "t_out_c": result.t_out_c,
+            "q_sol_wm2": result.q_sol_wm2,
+            "p_hp_kw": result.p_hp_kw[0],
+            "p_bh_kw": result.p_bh_kw[0],
+            "cost_cum_usd": cumulative_cost(result, weights)[1:],
+        }
+    )
+
+
+def _write_run(
+    out: Path, result: ClosedLoopResult, kpis: Kpis, weights: CostWeights, meta: dict[str, Any]
+) -> None:
+    from controller.kpis import COMFORT_ASSUMPTIONS
+
+    out.mkdir(parents=True, exist_ok=True)
+    document = {
+        "controller": result.controller,
+        **meta,
+        "weights": weights.to_dict(),
+        "comfort_assumptions": COMFORT_ASSUMPTIONS,
+        "kpis": kpis.to_dict(),
+        "wall_s": result.wall_s,
+    }
+    (out / "kpis.json").write_text(json.dumps(document, indent=2) + "\n", encoding="utf-8")
+    _timeseries(result, weights).to_csv(out / "timeseries.csv", index=False, float_format="%.10g")
+
+
+def _table(kpis: dict[str, Kpis], wall_s: dict[str, float]) -> Table:
+    from rich.table import Table
+
+    table = Table(title="Closed-loop KPIs (true indoor temperature, 5-minute resolution)")
+    table.add_column("controller", style="bold")
+    for _, header, _ in _TABLE_COLUMNS:
+        table.add_column(header, justify="right")
+    first = next(iter(kpis))
+    table.add_column(f"cost vs {first}", justify="right")
+    table.add_column("runtime s", justify="right")
+    for name, k in kpis.items():
+        values = k.to_dict()
+        change = 100.0 * (k.cost_usd / kpis[first].cost_usd - 1.0) if kpis[first].cost_usd else 0.0
+        table.add_row(
+            name,
+            *(fmt.format(values[key]) for key, _, fmt in _TABLE_COLUMNS),
+            f"{change:+.1f} %",
+            f"{wall_s[name]:.1f}",
+        )
+    return table
+
+
+def _number(
+    option: str,
+    text: str,
+    low: float,
+    high: float,
+    steps_per_unit: int = 0,
+    *,
+    open_low: bool = False,
+) -> float:
+    """``text`` as a finite number in [low, high] (or (low, high]), whole steps if asked."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise _OptionError(option, f"must be a number, got {text!r}") from None
+    if not (math.isfinite(value) and (low < value if open_low else low <= value) and value <= high):
+        interval = f"{'(' if open_low else '['}{low:g}, {high:g}]"
+        raise _OptionError(option, f"must lie in {interval}, got {text}")
+    if steps_per_unit and abs(value * steps_per_unit - round(value * steps_per_unit)) > 1e-6:
+        what = "an integer" if steps_per_unit == 1 else "a whole number of 5-minute steps"
+        raise _OptionError(option, f"must be {what}, got {text}")
+    return value
+
+
+@app.command("simulate")
+def simulate(
+    controller: str = typer.Option(
+        "mpc", "--controller", help="Controller to run: thermostat, oracle, mpc (or registered)."
+    ),
+    compare: str | None = typer.Option(
+        None, "--compare", help="Comma-separated controllers to run on the same weather."
+    ),
+    weather: str = typer.Option(
+        "greensboro", "--weather", help="Built-in weather name or a TMY3 / EPW file path."
+    ),
+    start_day: str = typer.Option("11", "--start-day", metavar="N", help="First day, 1–365."),
+    days: str = typer.Option("14", "--days", metavar="N", help="Length of the run in days."),
+    house_file: Path | None = typer.Option(
+        None, "--house", help="House JSON file (default: the shipped example house)."
+    ),
+    w_c: str = typer.Option("0.2", "--w-c", metavar="X", help="Discomfort price, $/(°C·h)."),
+    w_e: str = typer.Option("0.15", "--w-e", metavar="X", help="Energy price, $/kWh."),
+    w_d: str = typer.Option("0.8", "--w-d", metavar="X", help="Daily peak-power price, $/kW."),
+    theta_cost: str | None = typer.Option(
+        None, "--theta-cost", help="MPC θ_cost as O,R1,R2 (default: the house file's, or derived)."
+    ),
+    warmup_hours: str = typer.Option(
+        "24", "--warmup-hours", metavar="H", help="Hours run before the start, not scored."
+    ),
+    out: Path = typer.Option(Path("simulation"), "--out", help="Output directory."),
+) -> None:
+    """Simulate controllers on a house and weather; write KPIs, time series and plots."""
+    from controller.kpis import CostWeights
+
+    try:
+        names = _parse_controllers(controller, compare)
+        first_day = _number("--start-day", start_day, 1, 365, steps_per_unit=1)
+        n_days = _number("--days", days, 0, 366, steps_per_unit=288, open_low=True)
+        warmup_h = _number("--warmup-hours", warmup_hours, 0, 720, steps_per_unit=12)
+        prices = {
+            o: _number(o, t, 0, 1e6) for o, t in (("--w-c", w_c), ("--w-e", w_e), ("--w-d", w_d))
+        }
+        year, house = _load_inputs(weather, house_file, theta_cost)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise _OptionError("--out", f"cannot create {str(out)!r} ({exc.strerror})") from None
+    except _OptionError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+    weights = CostWeights(w_e=prices["--w-e"], w_c=prices["--w-c"], w_d=prices["--w-d"])
+    _run(names, year, house, weights, int(first_day), n_days, warmup_h, out)
+
+
+def _run(
+    names: list[str],
+    year: WeatherYear,
+    house: House,
+    weights: CostWeights,
+    start_day: int,
+    days: float,
+    warmup_h: float,
+    out: Path,
+) -> None:
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from controller.closed_loop import Environment, run_closed_loop
+    from controller.kpis import COMFORT_ASSUMPTIONS, compute_kpis
+    from controller.plots import write_plots
+    from controller.sim_controllers import MpcController, build_controller
+    from controller.simulator import TrueHouse
+
+    # A pipe or a file gets a wide table rather than rich's 80-column default.
+    console = Console() if sys.stdout.isatty() else Console(width=160)
+    status = Console(stderr=True)
+    env = Environment(year, house.schedule)
+    truth = TrueHouse.from_houses([house])
+    meta = {
+        "house": house.name,
+        "weather": year.name,
+        "start_day": start_day,
+        "days": days,
+        "warmup_hours": warmup_h,
+        "step_minutes": 5,
+    }
+    results: dict[str, ClosedLoopResult] = {}
+    kpis: dict[str, Kpis] = {}
+    wall: dict[str, float] = {}
+    for name in names:
+        started = time.perf_counter()
+        ctrl = build_controller(name, [house], truth, env, weights)
+        with Progress(
+            TextColumn(f"[bold]{name:>10}"),
+            BarColumn(),
+            TextColumn("{task.percentage:>5.1f} %"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=status,
+            transient=False,
+        ) as bar:
+            task = bar.add_task(name, total=1.0)
+
+            def advance(done: int, total: int, bar: Progress = bar, task: Any = task) -> None:
+                if done % 12 == 0 or done == total:
+                    bar.update(task, completed=done / total)
+
+            result = run_closed_loop(
+                truth, env, ctrl, start_day, days, progress=advance, warmup_h=warmup_h
+            )
+        results[name], kpis[name] = result, compute_kpis(result, weights)
+        wall[name] = time.perf_counter() - started
+        run_meta = dict(meta)
+        if isinstance(ctrl, MpcController):
+            run_meta["theta_cost"] = ctrl.cost.to_dicts()[0]
+        _write_run(out / name if len(names) > 1 else out, result, kpis[name], weights, run_meta)
+
+    write_plots(list(results.values()), weights, out)
+    if len(names) > 1:
+        for name, result in results.items():
+            write_plots([result], weights, out / name)
+        comparison = {
+            **meta,
+            "weights": weights.to_dict(),
+            "comfort_assumptions": COMFORT_ASSUMPTIONS,
+            "controllers": {n: {**k.to_dict(), "wall_s": wall[n]} for n, k in kpis.items()},
+        }
+        (out / "comparison.json").write_text(json.dumps(comparison, indent=2) + "\n", "utf-8")
+    console.print(_table(kpis, wall))
+    console.print(f"wrote {out}/")

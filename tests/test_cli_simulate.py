@@ -1,0 +1,95 @@
+"""``bldgctl simulate``: writes its files, compares controllers, and refuses bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from controller.house import example_house_path
+from service.cli.main import _register, app
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def runner() -> CliRunner:
+    _register()
+    return CliRunner()
+
+
+def _assert_run_files(out: Path, controller: str) -> None:
+    document = json.loads((out / "kpis.json").read_text())
+    assert document["controller"] == controller
+    assert document["comfort_assumptions"]["relative_humidity_pct"] == 50.0
+    assert document["kpis"]["cost_usd"] > 0
+    series = pd.read_csv(out / "timeseries.csv")
+    assert len(series) == 288
+    assert {"ts", "t_in_c", "target_c", "p_hp_kw", "p_bh_kw", "cost_cum_usd"} <= set(series)
+    assert abs(series["cost_cum_usd"].iloc[-1] - document["kpis"]["cost_usd"]) < 0.5
+
+
+def test_one_day_thermostat_run_writes_kpis_series_and_plots(
+    runner: CliRunner, tmp_path: Path
+) -> None:
+    out = tmp_path / "run"
+    result = runner.invoke(
+        app, ["simulate", "--controller", "thermostat", "--days", "1", "--out", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    _assert_run_files(out, "thermostat")
+    for name in ("temperature.png", "power.png", "cost.png"):
+        assert (out / name).read_bytes()[:8] == PNG_MAGIC
+    assert "thermostat" in result.output and "cost $" in result.output
+
+
+def test_compare_prints_one_table_and_writes_it(runner: CliRunner, tmp_path: Path) -> None:
+    out = tmp_path / "cmp"
+    args = ["simulate", "--compare", "thermostat,oracle,mpc", "--days", "1"]
+    args += ["--warmup-hours", "2", "--house", str(example_house_path()), "--out", str(out)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    table = json.loads((out / "comparison.json").read_text())
+    assert list(table["controllers"]) == ["thermostat", "oracle", "mpc"]
+    for name in table["controllers"]:
+        _assert_run_files(out / name, name)
+        assert name in result.output
+    mpc = json.loads((out / "mpc" / "kpis.json").read_text())
+    assert set(mpc["theta_cost"]) == {"O", "R1", "R2"}
+    assert (out / "temperature.png").read_bytes()[:8] == PNG_MAGIC
+
+
+@pytest.mark.parametrize(
+    ("args", "option"),
+    [
+        (["--days", "0"], "--days"),
+        (["--start-day", "400"], "--start-day"),
+        (["--weather", "atlantis"], "--weather"),
+        (["--controller", "pid9000"], "--controller"),
+        (["--compare", "thermostat,nope"], "--compare"),
+        (["--w-c", "-1"], "--w-c"),
+        (["--theta-cost", "1,2"], "--theta-cost"),
+        (["--house", "missing.json"], "--house"),
+    ],
+)
+def test_bad_input_is_one_line_naming_the_option(
+    runner: CliRunner, tmp_path: Path, args: list[str], option: str
+) -> None:
+    result = runner.invoke(app, ["simulate", *args, "--out", str(tmp_path / "x")])
+    assert result.exit_code == 2
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and option in lines[0], result.output
+    assert "Traceback" not in result.output
+
+
+def test_a_bad_house_file_names_the_field(runner: CliRunner, tmp_path: Path) -> None:
+    house = json.loads(example_house_path().read_text())
+    house["theta_state"]["R_out"] = -4.0
+    path = tmp_path / "house.json"
+    path.write_text(json.dumps(house))
+    result = runner.invoke(app, ["simulate", "--house", str(path), "--out", str(tmp_path / "x")])
+    assert result.exit_code == 2
+    assert "--house" in result.output and "theta_state.R_out" in result.output
