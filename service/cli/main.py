@@ -40,7 +40,7 @@ def _register() -> None:
     # Command modules register themselves on `app` when imported (one line each).
     # --- command registrations (keep one import per line) ---
     import service.cli.db
-    import service.cli.simulate
+    import service.cli.simulate  # noqa: F401
 
 
 def main() -> None:
