@@ -47,6 +47,19 @@ class Metrics:
         )  # fmt: skip
 
 
+def route_template(scope: Scope) -> str:
+    """The matched route's template (``/v1/buildings/{building_id}/action``), else unmatched.
+
+    Rebuilt from the path and its parameters: routes of included routers may carry only
+    their own part of the template.
+    """
+    if scope.get("route") is None:
+        return "unmatched"
+    segments = str(scope.get("path", "")).split("/")
+    names: dict[str, Any] = {str(v): k for k, v in scope.get("path_params", {}).items()}
+    return "/".join(f"{{{names[s]}}}" if s in names else s for s in segments)
+
+
 class RequestMetricsMiddleware:
     """Counts requests and their duration by route *template* (bounded cardinality)."""
 
@@ -69,7 +82,6 @@ class RequestMetricsMiddleware:
         try:
             await self.app(scope, receive, send_wrapper)
         finally:
-            route: Any = scope.get("route")
-            template = getattr(route, "path", None) or "unmatched"
+            template = route_template(scope)
             self.metrics.requests.labels(scope["method"], template, str(status["code"])).inc()
             self.metrics.request_seconds.labels(template).observe(time.perf_counter() - started)

@@ -1,0 +1,112 @@
+"""GET …/action: stored plans, the comfort-schedule fallback, ETag/304, Cache-Control."""
+
+from __future__ import annotations
+
+import time
+from datetime import UTC, datetime
+from typing import Any
+from zoneinfo import ZoneInfo
+
+import pytest
+from conftest import auth
+from fastapi import FastAPI
+from starlette.testclient import TestClient
+
+from service.actions import comfort_setpoint_c, fallback_action
+from service.db.models import Building
+from service.repo.params import add_param_version
+from service.repo.plans import PlanStep, save_plan
+
+H = 3600
+URL = "/v1/buildings/house-1/action"
+NOW_H = int(time.time()) // H * H
+
+
+def iso(ts: int) -> str:
+    return datetime.fromtimestamp(ts, UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+@pytest.fixture
+def gw(make_key: Any, building: dict[str, Any]) -> dict[str, str]:
+    return auth(make_key("gateway", "house-1"))
+
+
+def _store_plan(app: FastAPI, hour: int, setpoint: float, p_bh: float = 0.0) -> None:
+    with app.state.sessionmaker() as s:
+        save_plan(
+            s, building_id="house-1", hour_ts=hour, source="mpc", setpoint_c=setpoint,
+            p_hp_kw=1.2, p_bh_kw=p_bh,
+            steps=[PlanStep(hour + k * H, 1.2, p_bh, setpoint) for k in range(24)],
+            reason="mpc plan", generated_ts=hour + 5, param_version=1,
+        )  # fmt: skip
+        s.commit()
+
+
+def test_fallback_follows_the_local_comfort_schedule(
+    client: TestClient, gw: dict[str, str]
+) -> None:
+    # 2024-01-15 05:30 UTC is 06:30 in Berlin (UTC+1): day setpoint, 21 °C.
+    at = "2024-01-15T05:30:00Z"
+    body = client.get(URL, headers=gw, params={"at": at}).json()
+    assert body["source"] == "fallback" and body["setpoint_c"] == 21.0
+    assert body["valid_from"] == "2024-01-15T05:00:00Z"
+    assert body["valid_until"] == "2024-01-15T06:00:00Z"
+    assert body["p_hp_kw"] is None and body["backup_allowed"] is True
+    assert body["hvac_mode"] == "heat" and "no parameters" in body["reason"]
+    assert len(body["plan"]) == 24
+    # 04:00 UTC = 05:00 Berlin: night setpoint; 21:00 UTC = 22:00 Berlin: night again.
+    setpoints = [step["t_in_c"] for step in body["plan"]]
+    assert setpoints[0] == 21.0 and setpoints[16] == 18.0 and setpoints[15] == 21.0
+    earlier = client.get(URL, headers=gw, params={"at": "2024-01-15T04:59:59Z"}).json()
+    assert earlier["setpoint_c"] == 18.0
+
+
+def test_stored_plan_is_served_and_replaced(
+    client: TestClient, app: FastAPI, gw: dict[str, str]
+) -> None:
+    _store_plan(app, NOW_H, 20.5)
+    body = client.get(URL, headers=gw).json()  # default: now
+    assert body["source"] == "mpc" and body["setpoint_c"] == 20.5
+    assert body["p_hp_kw"] == 1.2 and body["backup_allowed"] is False
+    assert body["generated_at"] == iso(NOW_H + 5) and body["param_version"] == 1
+    assert body["plan"][1] == {"ts": iso(NOW_H + H), "p_hp_kw": 1.2, "p_bh_kw": 0.0, "t_in_c": 20.5}
+    _store_plan(app, NOW_H, 22.0, p_bh=2.0)
+    again = client.get(URL, headers=gw).json()
+    assert again["setpoint_c"] == 22.0 and again["backup_allowed"] is True
+    # The next hour has no plan: fallback, and the reason says which hour.
+    with app.state.sessionmaker() as s:
+        theta = {"C": 5.0, "R_m": 1.0, "R_out": 8.0, "T_m": 20.0, "eta": 0.95, "alpha": 3.0}
+        add_param_version(s, building_id="house-1", theta_state=theta, reason="t")
+        s.commit()
+    nxt = client.get(URL, headers=gw, params={"at": iso(NOW_H + H)}).json()
+    assert nxt["source"] == "fallback" and iso(NOW_H + H) in nxt["reason"]
+
+
+def test_etag_and_cache_control(client: TestClient, app: FastAPI, gw: dict[str, str]) -> None:
+    first = client.get(URL, headers=gw)
+    etag = first.headers["etag"]
+    assert "max-age=60" in first.headers["cache-control"]
+    same = client.get(URL, headers={**gw, "If-None-Match": etag})
+    assert same.status_code == 304 and same.content == b"" and same.headers["etag"] == etag
+    assert client.get(URL, headers={**gw, "If-None-Match": f'W/{etag}, "x"'}).status_code == 304
+    _store_plan(app, NOW_H, 19.0)
+    changed = client.get(URL, headers={**gw, "If-None-Match": etag})
+    assert changed.status_code == 200 and changed.headers["etag"] != etag
+
+
+def test_bad_at_is_422(client: TestClient, gw: dict[str, str]) -> None:
+    response = client.get(URL, headers=gw, params={"at": "2024-01-15T05:30:00"})
+    assert response.status_code == 422
+    assert response.json()["errors"][0]["field"] == "at"
+
+
+def test_fallback_across_dst_uses_local_hours() -> None:
+    b = Building(id="x", timezone="America/New_York", comfort_schedule_c=list(range(24)))
+    # 2024-03-10 is the spring-forward day: 07:00 UTC is 03:00 EDT (02:00 does not exist).
+    ts = int(datetime(2024, 3, 10, 7, tzinfo=UTC).timestamp())
+    assert comfort_setpoint_c(b, ts) == 3.0
+    assert comfort_setpoint_c(b, ts - H) == 1.0
+    action = fallback_action(b, at_ts=ts + 1800, reason="r")
+    local = [datetime.fromtimestamp(s.ts, ZoneInfo(b.timezone)).hour for s in action.plan]
+    assert [s.t_in_c for s in action.plan] == [float(h) for h in local]
+    assert action.valid_from == ts and action.generated_at == ts
