@@ -158,8 +158,8 @@ def fit_state(
     """
     cfg = config or SysIdConfig()
     param: Parameterisation = parameterisation(cfg.kind, cfg.bounds)
-    init = _broadcast(init, data.batch_size, "init")
-    reference = _broadcast(reference or init, data.batch_size, "reference")
+    init = broadcast_params(init, data.batch_size, "init")
+    reference = broadcast_params(reference or init, data.batch_size, "reference")
     counts = data.valid_transitions().sum(1)
     if bool((counts == 0).any()):
         b = int((counts == 0).nonzero()[0, 0])
@@ -190,7 +190,7 @@ def fit_state(
     )
 
 
-def _broadcast(params: ThermalParams, batch: int, name: str) -> ThermalParams:
+def broadcast_params(params: ThermalParams, batch: int, name: str) -> ThermalParams:
     if params.batch_size == batch:
         return params
     if params.batch_size == 1:

@@ -1,0 +1,259 @@
+r"""Calibration of θ_cost against the Eq. 7 reward through the differentiable MPC.
+
+The MPC (Eq. 2) minimises a quadratic tracking cost; the user's objective is the
+piecewise-linear reward of Eq. 7 (energy price w_e, peak price w_d, discomfort price
+w_c). Calibration adjusts θ_cost = (O, R1, R2) so that the MPC's *planned* trajectory
+maximises Eq. 7, by gradient ascent through the MPC (implicit KKT gradients):
+
+.. math::
+
+    g = \frac{\partial}{\partial \log\theta_{cost}}
+        \frac{1}{|S_b|}\sum_{s\in S_b} R_{7}\big(x^*_s(\theta), u^*_s(\theta)\big),
+
+averaged over the planning problems S_b of building b (several start states and
+forecast days, batched as the MPC batch). The step is Adam on :math:`r = \log\theta_{cost}`
+(so θ_cost > 0 by construction, and the step length is independent of the scale of the
+reward, which differs by orders of magnitude across houses and across w_c from 0.02 to
+2 $/°C/h).
+
+Scale. The plan is unchanged when O, R1 and R2 are multiplied by a common factor, so
+the reward is flat along :math:`(1,1,1)` in r. Adam's per-coordinate normalisation
+would still drift along it; each step is therefore projected onto the zero-mean
+subspace, which keeps the geometric mean of θ_cost fixed at its initial value.
+
+Piecewise linearity. Where the planned controls sit on their bounds the plan does not
+react to θ_cost, and the gradient passes only through the free controls. A start where
+the plan saturates everywhere (heater always full, or always off) gives no gradient at
+all; :func:`initial_cost_guess` starts from a quadratic cost that matches Eq. 7's prices
+at typical operating points (1 °C of error, half power), where the plan is interior.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from controller.learning.cost_optimizer import AdamSettings, CalibrationState, adam_ascent
+from controller.learning.errors import LearningError
+from controller.learning.planning import (
+    PlanningProblems,
+    RewardWeights,
+    initial_cost_guess,
+    reward_gradient,
+)
+from controller.model import DEFAULT_COP, CopModel
+from controller.params import CostParams, ThermalParams
+
+
+@dataclass(frozen=True)
+class OnlineCalibrationStep:
+    """Outcome of one hour of online calibration for B buildings.
+
+    Attributes
+    ----------
+    state:
+        The updated optimiser state, to store until the next hour.
+    reward_before:
+        (B,) mean Eq. 7 reward ($) of the plans made with θ_cost before the step(s).
+    cost:
+        θ_cost after the step(s), positive.
+    """
+
+    state: CalibrationState
+    reward_before: Tensor
+    cost: CostParams
+
+
+def online_calibration_step(
+    state: CalibrationState,
+    params: ThermalParams,
+    problems: PlanningProblems,
+    weights: RewardWeights,
+    *,
+    settings: AdamSettings | None = None,
+    steps: int = 1,
+    dt_h: float = 1.0,
+    cop: CopModel = DEFAULT_COP,
+) -> OnlineCalibrationStep:
+    """Gradient-ascent step(s) on the Eq. 7 reward of this hour's plan w.r.t. log θ_cost.
+
+    Parameters
+    ----------
+    state:
+        The persisted optimiser state (B buildings).
+    params:
+        The current θ_state (B,), held fixed.
+    problems:
+        This hour's planning problem(s): typically one per building, the current state
+        and the 24-hour forecast.
+    weights:
+        Eq. 7 prices.
+    settings:
+        Adam settings (default :class:`AdamSettings`).
+    steps:
+        Steps per hour (the paper takes one).
+    dt_h, cop:
+        Step length (hours) and COP model.
+    """
+    if steps < 1:
+        raise LearningError(f"steps: must be ≥ 1, got {steps}")
+    _check_state(state, params.batch_size)
+    _check_problems(params.batch_size, problems)
+    settings = settings or AdamSettings()
+    reward_before = None
+    for _ in range(steps):
+        reward, grad = reward_gradient(params, state.raw, problems, weights, dt_h=dt_h, cop=cop)
+        reward_before = reward if reward_before is None else reward_before
+        state = adam_ascent(state, grad, settings)
+    assert reward_before is not None
+    return OnlineCalibrationStep(state=state, reward_before=reward_before, cost=state.cost)
+
+
+@dataclass(frozen=True)
+class InitialCalibrationConfig:
+    """Options of :func:`initial_calibration`.
+
+    Attributes
+    ----------
+    lr, decay:
+        Adam step in log θ_cost at iteration k is ``lr·decay^k`` (the decay makes the
+        iterates converge although the piecewise-linear reward has kinks where the
+        gradient never vanishes).
+    tol:
+        Converged when every θ_cost component changes by less than this fraction in
+        one iteration.
+    max_iter:
+        Iteration limit.
+    """
+
+    lr: float = 0.1
+    decay: float = 0.95
+    tol: float = 1e-3
+    max_iter: int = 200
+    adam: AdamSettings = field(default_factory=AdamSettings)
+
+    def __post_init__(self) -> None:
+        if not self.lr > 0 or not 0 < self.decay <= 1:
+            raise LearningError(f"lr: need lr > 0 and decay in (0, 1], got {self.lr}, {self.decay}")
+        if not self.tol > 0 or self.max_iter < 1:
+            raise LearningError(
+                f"tol: need tol > 0 and max_iter ≥ 1, got {self.tol}, {self.max_iter}"
+            )
+
+
+@dataclass(frozen=True)
+class InitialCalibrationResult:
+    """Outcome of :func:`initial_calibration`; histories are (I + 1, B[, 3]).
+
+    Attributes
+    ----------
+    cost:
+        θ_cost with the highest mean reward seen (the start included).
+    converged:
+        (B,) bool, the relative-change criterion was met within ``max_iter``.
+    iterations:
+        (B,) iterations taken.
+    reward_history:
+        Mean Eq. 7 reward over the problems ($) at each iterate.
+    cost_history:
+        θ_cost at each iterate, columns O, R1, R2.
+    """
+
+    cost: CostParams
+    converged: Tensor
+    iterations: Tensor
+    reward_history: Tensor
+    cost_history: Tensor
+
+    @property
+    def reward_initial(self) -> Tensor:
+        return self.reward_history[0]
+
+    @property
+    def reward_best(self) -> Tensor:
+        return self.reward_history.amax(0)
+
+
+def initial_calibration(
+    params: ThermalParams,
+    problems: PlanningProblems,
+    weights: RewardWeights,
+    init_cost: CostParams | None = None,
+    config: InitialCalibrationConfig | None = None,
+    *,
+    dt_h: float = 1.0,
+    cop: CopModel = DEFAULT_COP,
+) -> InitialCalibrationResult:
+    """Iterate plan → Eq. 7 → projected Adam step on log θ_cost until θ_cost converges.
+
+    Parameters
+    ----------
+    params:
+        θ_state (B,), held fixed (the model the MPC plans with).
+    problems:
+        Representative planning problems: several start states and forecast days per
+        building (every building needs at least one).
+    weights:
+        Eq. 7 prices.
+    init_cost:
+        Start (B,); defaults to :func:`initial_cost_guess` with each building's maxima.
+    config:
+        Options; defaults to :class:`InitialCalibrationConfig`.
+    dt_h, cop:
+        Step length (hours) and COP model.
+    """
+    cfg = config or InitialCalibrationConfig()
+    B = params.batch_size
+    if init_cost is None:
+        _check_problems(B, problems)
+        u_max = torch.stack([problems.u_max_kw[problems.building == b].amax(0) for b in range(B)])
+        init_cost = initial_cost_guess(weights, u_max, problems.t_out_c.shape[1])
+    state = CalibrationState.start(init_cost)
+    _check_state(state, B)
+    _check_problems(B, problems)
+    active = torch.ones(B, dtype=torch.bool)
+    iterations = torch.zeros(B, dtype=torch.int64)
+    rewards, costs = [], [state.raw.exp()]
+    for k in range(cfg.max_iter + 1):
+        reward, grad = reward_gradient(params, state.raw, problems, weights, dt_h=dt_h, cop=cop)
+        rewards.append(reward)
+        if k == cfg.max_iter or not bool(active.any()):
+            break
+        new = adam_ascent(state, grad, cfg.adam, lr=cfg.lr * cfg.decay**k, active=active)
+        change = (new.raw - state.raw).abs().amax(1).expm1()  # max relative change of θ_cost
+        iterations = iterations + active.to(torch.int64)
+        active = active & (change >= cfg.tol)
+        state = new
+        costs.append(state.raw.exp())
+    reward_history = torch.stack(rewards)
+    cost_history = torch.stack(costs[: reward_history.shape[0]])
+    best = reward_history.argmax(0)
+    best_cost = cost_history[best, torch.arange(B)]
+    return InitialCalibrationResult(
+        cost=CostParams(*best_cost.unbind(1)),
+        converged=~active,
+        iterations=iterations,
+        reward_history=reward_history,
+        cost_history=cost_history,
+    )
+
+
+def _check_state(state: CalibrationState, batch: int) -> None:
+    if state.raw.shape[0] != batch:
+        raise LearningError(
+            f"calibration_state: {state.raw.shape[0]} buildings, but params have {batch}"
+        )
+
+
+def _check_problems(batch: int, problems: PlanningProblems) -> None:
+    if problems.count == 0:
+        raise LearningError("problems: need at least one planning problem")
+    if int(problems.building.max()) >= batch or int(problems.building.min()) < 0:
+        raise LearningError(f"problems.building: indices must lie in [0, {batch})")
+    seen = torch.zeros(batch, dtype=torch.bool)
+    seen[problems.building] = True
+    if not bool(seen.all()):
+        b = int((~seen).nonzero()[0, 0])
+        raise LearningError(f"problems: building {b} has no planning problem")

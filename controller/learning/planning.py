@@ -1,0 +1,180 @@
+"""Planning problems for calibration, the Eq. 7 prices, and the reward of a plan.
+
+A calibration step plans P problems at once (several start states and forecast days per
+building, batched as the MPC batch) and scores each plan with the Eq. 7 reward.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from controller.learning.errors import LearningError
+from controller.learning.windows import Windows, per_building_mean
+from controller.model import DEFAULT_COP, CopModel
+from controller.mpc import MpcConvergenceError, MpcSolution, mpc_plan
+from controller.params import CostParams, ThermalParams
+from controller.reward import reward_eq7
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Eq. 7 prices: discomfort w_c ($/°C/h), energy w_e ($/kWh), peak w_d ($/kW)."""
+
+    w_c: float = 0.2
+    w_e: float = 0.15
+    w_d: float = 0.8
+    band_c: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("w_c", "w_e", "w_d", "band_c"):
+            if not getattr(self, name) >= 0:
+                raise LearningError(f"{name}: must be ≥ 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class PlanningProblems:
+    """P planning problems (the MPC batch) and the building each belongs to.
+
+    Attributes
+    ----------
+    building:
+        (P,) int64 building index.
+    x0_c:
+        (P,) start temperature, °C.
+    t_out_c, q_sol_wm2, x_target_c:
+        (P, T) forecast and comfort target for the temperature after each step.
+    u_min_kw, u_max_kw:
+        (P, 2) power bounds, kW.
+    """
+
+    building: Tensor
+    x0_c: Tensor
+    t_out_c: Tensor
+    q_sol_wm2: Tensor
+    x_target_c: Tensor
+    u_min_kw: Tensor
+    u_max_kw: Tensor
+
+    @classmethod
+    def from_windows(cls, windows: Windows, u_max_kw: Tensor) -> PlanningProblems:
+        """Problems from history windows: observed start states and days as forecasts.
+
+        ``u_max_kw`` is (B, 2); the minimum is 0.
+        """
+        hi = torch.as_tensor(u_max_kw, dtype=windows.x0_c.dtype)[windows.building]
+        return cls(
+            building=windows.building,
+            x0_c=windows.x0_c,
+            t_out_c=windows.t_out_c,
+            q_sol_wm2=windows.q_sol_wm2,
+            x_target_c=windows.x_target_c,
+            u_min_kw=torch.zeros_like(hi),
+            u_max_kw=hi,
+        )
+
+    @property
+    def count(self) -> int:
+        return int(self.building.shape[0])
+
+
+def initial_cost_guess(weights: RewardWeights, u_max_kw: Tensor, horizon_h: int = 24) -> CostParams:
+    r"""A starting θ_cost whose quadratic cost matches Eq. 7 at typical operating points.
+
+    .. math::
+
+        O = 2 w_c \quad(\tfrac12 O e^2 = w_c|e| \text{ at } e = 1\,°C), \qquad
+        R_j = \frac{2\,(w_e + w_d/L)}{P^{max}_j / 2}
+        \quad(\tfrac12 R_j P^2 = (w_e + w_d/L) P \text{ at } P = P^{max}_j/2),
+
+    with the peak price spread over the L hours of the horizon. Zero prices are floored
+    at 1e-6 so that the weights stay positive.
+
+    Parameters
+    ----------
+    weights:
+        Eq. 7 prices.
+    u_max_kw:
+        (B, 2) maximum powers, kW.
+    horizon_h:
+        Planning horizon L in hours.
+    """
+    u_max = torch.as_tensor(u_max_kw, dtype=torch.float64)
+    if u_max.ndim != 2 or u_max.shape[1] != 2 or not bool((u_max > 0).all()):
+        raise LearningError(f"u_max_kw: need positive (B, 2) maxima, got {tuple(u_max.shape)}")
+    price = max(weights.w_e + weights.w_d / horizon_h, 1e-6)
+    R = 2.0 * price / (u_max / 2.0)
+    o_weight = torch.full_like(R[:, 0], 2.0 * max(weights.w_c, 1e-6))
+    return CostParams(O=o_weight, R1=R[:, 0], R2=R[:, 1])
+
+
+def plan_and_reward(
+    params: ThermalParams,
+    cost: CostParams,
+    problems: PlanningProblems,
+    weights: RewardWeights,
+    *,
+    dt_h: float = 1.0,
+    cop: CopModel = DEFAULT_COP,
+) -> tuple[MpcSolution, Tensor]:
+    """Plan every problem with its building's θ and score it by Eq. 7.
+
+    Returns
+    -------
+    tuple
+        The plan (P, T) and the (P,) reward in $ (differentiable w.r.t. θ_cost, θ_state).
+
+    Raises
+    ------
+    LearningError
+        If the MPC rejects an input or fails to converge.
+    """
+    b = problems.building
+    try:
+        plan = mpc_plan(
+            params.select(b),
+            cost.select(b),
+            problems.x0_c,
+            problems.t_out_c,
+            problems.q_sol_wm2,
+            problems.x_target_c,
+            problems.u_min_kw,
+            problems.u_max_kw,
+            dt_h,
+            cop=cop,
+        )
+    except (MpcConvergenceError, ValueError) as exc:
+        raise LearningError(f"mpc: planning failed: {exc}") from exc
+    reward = reward_eq7(
+        plan.x,
+        plan.u,
+        problems.x_target_c,
+        w_c=weights.w_c,
+        w_e=weights.w_e,
+        w_d=weights.w_d,
+        dt_h=dt_h,
+        band_c=weights.band_c,
+    )
+    return plan, reward
+
+
+def reward_gradient(
+    params: ThermalParams,
+    raw: Tensor,
+    problems: PlanningProblems,
+    weights: RewardWeights,
+    *,
+    dt_h: float = 1.0,
+    cop: CopModel = DEFAULT_COP,
+) -> tuple[Tensor, Tensor]:
+    """(B,) mean Eq. 7 reward over each building's problems and its (B, 3) gradient
+    with respect to r = log θ_cost (θ_state is held fixed)."""
+    leaf = raw.detach().clone().requires_grad_(True)
+    _, reward = plan_and_reward(
+        params.detach(), CostParams.from_raw(leaf), problems, weights, dt_h=dt_h, cop=cop
+    )
+    mean = per_building_mean(reward, problems.building, raw.shape[0])
+    (grad,) = torch.autograd.grad(mean.sum(), leaf)
+    return mean.detach(), grad
