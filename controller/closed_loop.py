@@ -66,6 +66,10 @@ class Environment:
 class Observation:
     """What a controller sees when it acts; arrays are per house, (B,).
 
+    ``step`` counts 5-minute steps from 00:00 of the start day (negative during a warm-up),
+    ``t_h`` is the clock in hours since 00:00 on 1 January of the weather year, and
+    ``history()`` returns the telemetry posted so far (warm-up included).
+
     ``true_state`` (B, n) is the simulator's exact state (air, and mass if modelled): it is
     privileged information that only the oracle may use.
     """

@@ -21,7 +21,9 @@ so far :math:`\hat p_{today}` is sunk, so only raising it costs anything. The fi
 is applied and the problem is solved again an hour later. With a perfect model and
 forecast, this is the best any hourly controller can do, up to the receding horizon.
 
-The LP is sparse and solved with HiGHS (``scipy.optimize.linprog(method="highs")``).
+Decisions are clock hours when the oracle acts on whole hours, as it does in runs that
+start at midnight with whole-hour warm-ups. The LP is sparse and solved with HiGHS
+(``scipy.optimize.linprog(method="highs")``).
 """
 
 from __future__ import annotations

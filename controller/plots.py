@@ -43,37 +43,60 @@ def _save(fig: Figure, path: Path) -> Path:
     return path
 
 
-def plot_temperature(results: Sequence[ClosedLoopResult], path: Path, house: int = 0) -> Path:
-    """Indoor temperature of each run with the comfort target and the outdoor temperature."""
-    fig = Figure(figsize=(12, 4.8), layout="constrained")
-    ax = fig.add_subplot()
+def _temperature_panel(
+    ax: Axes, results: Sequence[ClosedLoopResult], house: int, steps: slice
+) -> None:
     first = results[0]
-    times = _local_times(first)
-    ax.step(times, first.target_c, where="post", color="tab:red", ls="--", lw=1.5, label="target")
+    times = _local_times(first)[steps]
+    ax.step(
+        times, first.target_c[steps], where="post", color="tab:red", ls="--", lw=1.5, label="target"
+    )
     for colour, result in zip(_COLOURS, results, strict=False):
         ax.plot(
-            _local_times(result),
-            result.t_in_c[house],
+            times,
+            result.t_in_c[house, steps],
             color=colour,
             lw=1.2,
             label=f"indoor, {result.controller}",
         )
     ax.set_ylabel("indoor temperature (°C)")
     outdoor = ax.twinx()
-    outdoor.plot(times[:-1], first.t_out_c, color="0.6", lw=0.8, label="outdoor (right axis)")
-    outdoor.set_ylabel("outdoor temperature (°C)", color="0.4")
-    handles, labels = ax.get_legend_handles_labels()
-    more_h, more_l = outdoor.get_legend_handles_labels()
+    outdoor.plot(
+        times[:-1],
+        first.t_out_c[steps][: len(times) - 1],
+        color="0.6",
+        lw=0.8,
+        label="outdoor (right axis)",
+    )
+    outdoor.set_ylabel("outdoor (°C)", color="0.4")
+    _format_time_axis(ax, first)
+
+
+def plot_temperature(results: Sequence[ClosedLoopResult], path: Path, house: int = 0) -> Path:
+    """Indoor temperature of each run with the comfort target and the outdoor temperature.
+
+    Runs longer than three days get a second panel zoomed on their first two days.
+    """
+    first = results[0]
+    per_day = round(24.0 / first.dt_h)
+    zoom = first.t_h.shape[0] > 3 * per_day
+    fig = Figure(figsize=(12, 7.5 if zoom else 4.8), layout="constrained")
+    axes = fig.subplots(2 if zoom else 1, 1, squeeze=False)[:, 0]
+    _temperature_panel(axes[0], results, house, slice(None))
+    axes[0].set_title("Indoor temperature against the comfort target")
+    if zoom:
+        _temperature_panel(axes[1], results, house, slice(0, 2 * per_day + 1))
+        axes[1].set_title("The first two days", fontsize="medium")
+    handles, labels = axes[0].get_legend_handles_labels()
+    more_h, more_l = fig.axes[-1].get_legend_handles_labels()
     fig.legend(
         handles + more_h,
         labels + more_l,
-        loc="outside upper center",
+        loc="outside lower center",
         ncols=6,
         fontsize="small",
         frameon=False,
     )
-    fig.suptitle("Indoor temperature against the comfort target")
-    _format_time_axis(ax, first)
     return _save(fig, path)
 
 

@@ -18,7 +18,13 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from controller.closed_loop import Controller, Environment, Observation
+from controller.closed_loop import (
+    ClosedLoopResult,
+    Controller,
+    Environment,
+    Observation,
+    run_closed_loop,
+)
 from controller.house import House
 from controller.kpis import CostWeights
 from controller.model import CopModel
@@ -27,6 +33,7 @@ from controller.oracle import OracleController
 from controller.params import CostParams, ThermalParams
 from controller.simulator import TrueHouse
 from controller.thermostat import ThermostatController
+from controller.weather import WeatherYear
 
 FloatArray = NDArray[np.float64]
 
@@ -163,3 +170,24 @@ def build_controller(
     if name not in _REGISTRY:
         raise KeyError(f"unknown controller {name!r}; expected one of {controller_names()}")
     return _REGISTRY[name].factory(houses, truth, env, weights)
+
+
+def simulate_controller(
+    name: str,
+    house: House,
+    weather: WeatherYear,
+    start_day: int,
+    days: float,
+    weights: CostWeights | None = None,
+    warmup_h: float = 0.0,
+) -> ClosedLoopResult:
+    """One house, one named controller, in closed loop: the short way to run a simulation.
+
+    Score it with :func:`controller.kpis.compute_kpis`; ``.telemetry`` is what the gateway
+    would have posted (e.g. the thermostat's history for imitation learning).
+    """
+    weights = weights or CostWeights()
+    truth = TrueHouse.from_houses([house])
+    env = Environment(weather, house.schedule)
+    controller = build_controller(name, [house], truth, env, weights)
+    return run_closed_loop(truth, env, controller, start_day, days, warmup_h=warmup_h)

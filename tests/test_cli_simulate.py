@@ -9,7 +9,10 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from controller.house import example_house_path
+from controller.house import example_house_path, load_house
+from controller.kpis import CostWeights, compute_kpis
+from controller.sim_controllers import simulate_controller
+from controller.weather import load_weather
 from service.cli.main import _register, app
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -72,6 +75,7 @@ def test_compare_prints_one_table_and_writes_it(runner: CliRunner, tmp_path: Pat
         (["--compare", "thermostat,nope"], "--compare"),
         (["--w-c", "-1"], "--w-c"),
         (["--theta-cost", "1,2"], "--theta-cost"),
+        (["--warmup-hours", "0.5"], "--warmup-hours"),
         (["--house", "missing.json"], "--house"),
     ],
 )
@@ -93,3 +97,10 @@ def test_a_bad_house_file_names_the_field(runner: CliRunner, tmp_path: Path) -> 
     result = runner.invoke(app, ["simulate", "--house", str(path), "--out", str(tmp_path / "x")])
     assert result.exit_code == 2
     assert "--house" in result.output and "theta_state.R_out" in result.output
+
+
+def test_simulate_controller_runs_one_house_by_name() -> None:
+    result = simulate_controller("thermostat", load_house(), load_weather(), 40, 0.5)
+    assert result.controller == "thermostat" and result.p_hp_kw.shape == (1, 144)
+    assert len(result.telemetry.frame()) == 144
+    assert compute_kpis(result, CostWeights()).energy_kwh > 0

@@ -203,7 +203,7 @@ def simulate(
         None, "--theta-cost", help="MPC θ_cost as O,R1,R2 (default: the house file's, or derived)."
     ),
     warmup_hours: str = typer.Option(
-        "24", "--warmup-hours", metavar="H", help="Hours run before the start, not scored."
+        "24", "--warmup-hours", metavar="H", help="Whole hours run before the start, not scored."
     ),
     out: Path = typer.Option(Path("simulation"), "--out", help="Output directory."),
 ) -> None:
@@ -214,7 +214,7 @@ def simulate(
         names = _parse_controllers(controller, compare)
         first_day = _number("--start-day", start_day, 1, 365, steps_per_unit=1)
         n_days = _number("--days", days, 0, 366, steps_per_unit=288, open_low=True)
-        warmup_h = _number("--warmup-hours", warmup_hours, 0, 720, steps_per_unit=12)
+        warmup_h = _number("--warmup-hours", warmup_hours, 0, 720, steps_per_unit=1)
         prices = {
             o: _number(o, t, 0, 1e6) for o, t in (("--w-c", w_c), ("--w-e", w_e), ("--w-d", w_d))
         }
