@@ -143,15 +143,18 @@ def _table(kpis: dict[str, Kpis], wall_s: dict[str, float]) -> Table:
     for _, header, _ in _TABLE_COLUMNS:
         table.add_column(header, justify="right")
     first = next(iter(kpis))
-    table.add_column(f"cost vs {first}", justify="right")
+    compare = len(kpis) > 1
+    if compare:
+        table.add_column(f"cost vs {first}", justify="right")
     table.add_column("runtime s", justify="right")
+    base = kpis[first].cost_usd
     for name, k in kpis.items():
         values = k.to_dict()
-        change = 100.0 * (k.cost_usd / kpis[first].cost_usd - 1.0) if kpis[first].cost_usd else 0.0
+        change = [f"{100.0 * (k.cost_usd / base - 1.0):+.1f} %" if base else "n/a"]
         table.add_row(
             name,
             *(fmt.format(values[key]) for key, _, fmt in _TABLE_COLUMNS),
-            f"{change:+.1f} %",
+            *(change if compare else []),
             f"{wall_s[name]:.1f}",
         )
     return table
@@ -228,7 +231,13 @@ def simulate(
         raise typer.Exit(2) from None
 
     weights = CostWeights(w_e=prices["--w-e"], w_c=prices["--w-c"], w_d=prices["--w-d"])
-    _run(names, year, house, weights, int(first_day), n_days, warmup_h, out)
+    try:
+        _run(names, year, house, weights, int(first_day), n_days, warmup_h, out)
+    except (RuntimeError, ValueError, OSError) as exc:
+        # A solver that fails (OracleError, MpcConvergenceError) or an unwritable output.
+        text = str(exc).strip()
+        typer.echo(f"error: {text.splitlines()[0] if text else type(exc).__name__}", err=True)
+        raise typer.Exit(1) from None
 
 
 def _run(
