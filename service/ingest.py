@@ -16,6 +16,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 from sqlalchemy.orm import Session
 
 from service.db.models import Building
@@ -178,17 +179,27 @@ def _is_float(text: str) -> bool:
 def check_plausible(
     samples: Sequence[Sample], *, p_hp_max_kw: float, p_bh_max_kw: float, latest_ts: int
 ) -> tuple[list[int], list[Rejection]]:
-    """(indices of plausible samples, rejections of the others; the first failure per row)."""
+    """(indices of plausible samples, rejections of the others; the first failure per row).
+
+    The checks run vectorised over all rows; only rejected rows are examined one by one to
+    name their reason.
+    """
+    if not samples:
+        return [], []
     limits = {"p_hp_kw": p_hp_max_kw, "p_bh_kw": p_bh_max_kw}
-    good: list[int] = []
+    arr = np.array([s[:6] for s in samples], dtype=np.float64)
+    low = np.array([RANGES[n][0] for n in NUMERIC])
+    high = np.array([min(RANGES[n][1], limits.get(n, math.inf)) for n in NUMERIC])
+    values = arr[:, 1:6]
+    with np.errstate(invalid="ignore"):
+        ok = (arr[:, 0] <= latest_ts) & ((values >= low) & (values <= high)).all(axis=1)
+    ok &= np.isfinite(values).all(axis=1)
     rejected: list[Rejection] = []
-    for i, sample in enumerate(samples):
-        reason = _first_problem(sample, limits, latest_ts)
-        if reason is None:
-            good.append(i)
-        else:
-            rejected.append(Rejection(i, f"samples[{i}].{reason[0]}", reason[1]))
-    return good, rejected
+    for i in np.flatnonzero(~ok).tolist():
+        reason = _first_problem(samples[i], limits, latest_ts)
+        assert reason is not None  # the vectorised check and the reasons agree
+        rejected.append(Rejection(i, f"samples[{i}].{reason[0]}", reason[1]))
+    return np.flatnonzero(ok).tolist(), rejected
 
 
 def _first_problem(

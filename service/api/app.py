@@ -12,8 +12,11 @@ import logging
 import os
 from collections.abc import AsyncIterator, Callable, Sequence
 from contextlib import AbstractAsyncContextManager, AsyncExitStack, asynccontextmanager
+from pathlib import Path
 
 from fastapi import FastAPI
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from controller import __version__
@@ -57,15 +60,24 @@ async def bootstrap_operator_key(app: FastAPI) -> AsyncIterator[None]:
     """
     settings: Settings = app.state.settings
     path = settings.bootstrap_key_file
-    if path is not None:
-        with session_scope(app.state.sessionmaker) as session:
-            if not has_operator_key(session):
+    try:
+        _bootstrap(app.state.sessionmaker, path)
+    except SQLAlchemyError as exc:  # /readyz reports the database; do not die here
+        log.warning("could not check for an operator key: %s", type(exc).__name__)
+    yield
+
+
+def _bootstrap(factory: sessionmaker[Session], path: Path | None) -> None:
+    with session_scope(factory) as session:
+        if not has_operator_key(session):
+            if path is None:
+                log.warning("no operator key yet: run `bldgctl keys create --role operator`")
+            else:
                 row, token = create_key(session, role="operator", label="bootstrap")
                 fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
                 with os.fdopen(fd, "w") as fh:
                     fh.write(token + "\n")
                 log.warning("created bootstrap operator key id=%s in %s", row.id, path)
-    yield
 
 
 def create_app(

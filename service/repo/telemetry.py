@@ -19,7 +19,7 @@ from controller.resample import CHANNELS, DEFAULT_MIN_COVERAGE, HOUR_S, HourlySe
 from controller.resample import resample_hourly as _resample
 from service.db.models import Telemetry, TelemetryHourly
 from service.db.session import now_ts
-from service.repo._sql import dialect_insert, upsert_rows
+from service.repo._sql import upsert_rows
 
 Sample = tuple[int, float, float, float, float, float, bool]
 SAMPLE_COLUMNS: tuple[str, ...] = ("ts", *CHANNELS, "defrost")
@@ -74,7 +74,6 @@ def add_samples(
     # new rows, holds everything the hourly refresh needs.
     existing = {s[0]: s for s in _select_samples(session, building_id, lo, hi)}
     seen: dict[int, Sample] = {}
-    new_rows: list[dict[str, object]] = []
     for i, sample in enumerate(samples):
         ts = sample[0]
         prior = existing.get(ts) or seen.get(ts)
@@ -83,31 +82,28 @@ def add_samples(
             continue
         seen[ts] = sample
         result.accepted.append(i)
-        new_rows.append(
-            {
-                "building_id": building_id,
-                "ts": ts,
-                "t_in_c": sample[1],
-                "t_out_c": sample[2],
-                "q_sol_wm2": sample[3],
-                "p_hp_kw": sample[4],
-                "p_bh_kw": sample[5],
-                "defrost": sample[6],
-                "received_ts": received,
-            }
-        )
-    if new_rows:
-        # DO NOTHING guards against a concurrent writer that stored the same ts meanwhile.
-        stmt = dialect_insert(session, _T).on_conflict_do_nothing(
-            index_elements=["building_id", "ts"]
-        )
-        session.execute(stmt, new_rows)
+    if seen:
+        _insert_new(session, building_id, list(seen.values()), received)
         touched = {s[0] // HOUR_S * HOUR_S for s in seen.values()}
         _refresh_hourly(
             session, building_id, [*existing.values(), *seen.values()], touched, min_coverage
         )
     session.flush()
     return result
+
+
+def _insert_new(session: Session, building_id: str, rows: list[Sample], received: int) -> None:
+    # Straight to the driver's executemany: building SQLAlchemy parameters row by row costs
+    # more than SQLite's insert itself for a year of samples. ON CONFLICT DO NOTHING guards
+    # against a concurrent writer that stored the same ts since the classifying select.
+    conn = session.connection()
+    mark = "?" if conn.dialect.paramstyle == "qmark" else "%s"
+    columns = ("building_id", *SAMPLE_COLUMNS, "received_ts")
+    sql = (
+        f"INSERT INTO telemetry ({', '.join(columns)}) VALUES ({', '.join([mark] * len(columns))})"
+        " ON CONFLICT (building_id, ts) DO NOTHING"
+    )
+    conn.exec_driver_sql(sql, [(building_id, *r, received) for r in rows])
 
 
 def _refresh_hourly(

@@ -1,0 +1,48 @@
+"""``bldgctl serve``: migrate the database, then run the API under uvicorn, in one process.
+
+Kept small on purpose: later issues add options (``--demo``) and lifespan hooks (the
+hourly scheduler) through :func:`run_server`'s ``hooks``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import typer
+import uvicorn
+
+from service.api.app import LifespanHook, create_app
+from service.cli.common import migrated_engine
+from service.cli.main import app
+from service.settings import Settings
+
+log = logging.getLogger("bldgctl.serve")
+
+
+def run_server(settings: Settings, *, hooks: Sequence[LifespanHook] = ()) -> None:
+    """Upgrade a fresh or old database, then serve ``create_app(settings)`` until stopped."""
+    logging.basicConfig(
+        level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    with migrated_engine(settings):
+        pass
+    application = create_app(settings, lifespan_hooks=hooks)
+    log.info("serving on http://%s:%d (database %s)", settings.host, settings.port,
+             settings.database_url.split("@")[-1])  # fmt: skip
+    try:
+        uvicorn.run(application, host=settings.host, port=settings.port,
+                    log_level=settings.log_level.lower())  # fmt: skip
+    finally:
+        application.state.engine.dispose()
+
+
+@app.command("serve")
+def serve_command(
+    host: str | None = typer.Option(None, "--host", help="Listen address (BLDGCTL_HOST)."),
+    port: int | None = typer.Option(None, "--port", min=1, max=65535, help="BLDGCTL_PORT."),
+) -> None:
+    """Run the daemon: create or migrate the database, then serve the API."""
+    settings = Settings()
+    updates = {k: v for k, v in {"host": host, "port": port}.items() if v is not None}
+    run_server(settings.model_copy(update=updates))
