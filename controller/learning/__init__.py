@@ -26,7 +26,7 @@ from controller.learning.planning import (
     plan_and_reward,
 )
 from controller.learning.state_loss import Prediction, predict, state_loss
-from controller.learning.sysid import SysIdConfig, SysIdResult, fit_state
+from controller.learning.sysid import SysIdConfig, SysIdResult, fit_state, fit_state_multistart
 from controller.learning.windows import Windows, cut_windows
 
 __all__ = [
@@ -51,6 +51,7 @@ __all__ = [
     "Windows",
     "cut_windows",
     "fit_state",
+    "fit_state_multistart",
     "identifiability",
     "imitate",
     "initial_calibration",

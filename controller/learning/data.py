@@ -12,7 +12,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
+from numpy.typing import ArrayLike
 from torch import Tensor
 
 from controller.learning.errors import LearningError
@@ -128,6 +130,57 @@ class HourlyData:
             q_sol_wm2=torch.where(m, q_sol, zero),
             u_kw=torch.where(m[..., None], u, zero),
             mask=m,
+        )
+
+    @classmethod
+    def from_hourly_means(
+        cls,
+        *,
+        t_in_mean_c: ArrayLike,
+        t_out_c: ArrayLike,
+        q_sol_wm2: ArrayLike,
+        p_hp_kw: ArrayLike,
+        p_bh_kw: ArrayLike,
+        observed: ArrayLike,
+        dtype: torch.dtype = torch.float64,
+    ) -> HourlyData:
+        r"""From hourly *means* (as resampled telemetry gives), (N,) or (B, N) each.
+
+        Powers and disturbances are hour means already, as the zero-order hold wants.
+        The indoor temperature is needed at the hour boundaries instead; the boundary
+        value at the start of hour k is estimated as the mean of the two adjacent hourly
+        means, :math:`x_k \approx (\bar x_{k-1} + \bar x_k)/2` (exact for a trend
+        that is linear over the two hours), and hour k counts as observed only when
+        hours k−1 and k both are. Hour 0 therefore is never observed: the first
+        boundary value needs the hour before it. Using the means directly instead would
+        shift the state by half an hour against the inputs.
+
+        Raises
+        ------
+        LearningError
+            As :meth:`create`.
+        """
+        arrays = [
+            np.atleast_2d(np.asarray(a, dtype=np.float64))
+            for a in (t_in_mean_c, t_out_c, q_sol_wm2, p_hp_kw, p_bh_kw)
+        ]
+        obs = np.atleast_2d(np.asarray(observed, dtype=bool))
+        shapes = {a.shape for a in [*arrays, obs]}
+        if len(shapes) != 1:
+            raise LearningError(f"hourly means: every series needs the same shape, got {shapes}")
+        t_mean = arrays[0]
+        obs = obs & np.isfinite(arrays).all(0)
+        boundary = np.full_like(t_mean, np.nan)
+        boundary[:, 1:] = 0.5 * (t_mean[:, :-1] + t_mean[:, 1:])
+        mask = np.zeros_like(obs)
+        mask[:, 1:] = obs[:, :-1] & obs[:, 1:]
+        return cls.create(
+            t_in_c=torch.as_tensor(boundary),
+            t_out_c=torch.as_tensor(arrays[1]),
+            q_sol_wm2=torch.as_tensor(arrays[2]),
+            u_kw=torch.as_tensor(np.stack([arrays[3], arrays[4]], axis=-1)),
+            mask=torch.as_tensor(mask),
+            dtype=dtype,
         )
 
     @property

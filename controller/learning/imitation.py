@@ -24,6 +24,7 @@ starting point, and calibration against Eq. 7 sets the behaviour.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -116,6 +117,7 @@ def imitate(
     config: ImitationConfig | None = None,
     *,
     cop: CopModel = DEFAULT_COP,
+    on_epoch: Callable[[int, Tensor, Tensor], None] | None = None,
 ) -> ImitationResult:
     """Fit θ_state and θ_cost by Adam on Eq. 6.
 
@@ -133,6 +135,9 @@ def imitate(
         Options; defaults to :class:`ImitationConfig`.
     cop:
         Heat-pump COP model.
+    on_epoch:
+        Called after each evaluation as ``on_epoch(epoch, loss_state (B,), loss_action
+        (B,))`` (epoch 0 is the start), e.g. to drive a progress bar.
 
     Returns
     -------
@@ -179,6 +184,8 @@ def imitate(
         l_action = _action_loss(params, cost, win, lo, hi, B, cfg.dt_h, cop)
         hist_s.append(l_state.detach())
         hist_a.append(l_action.detach())
+        if on_epoch is not None:
+            on_epoch(epoch, hist_s[-1], hist_a[-1])
         if epoch == cfg.epochs:
             break
         opt.zero_grad()

@@ -37,7 +37,13 @@ from controller.learning.errors import LearningError
 from controller.learning.jacobian import batched_jacobian
 from controller.learning.state_loss import Prediction, predict, state_loss
 from controller.model import DEFAULT_COP, CopModel
-from controller.params import ParamBounds, Parameterisation, ThermalParams, parameterisation
+from controller.params import (
+    BoundedParameterisation,
+    ParamBounds,
+    Parameterisation,
+    ThermalParams,
+    parameterisation,
+)
 
 
 @dataclass(frozen=True)
@@ -273,3 +279,53 @@ def _fit_lm(
         if bool(stalled.all()):
             break
     return raw, torch.stack(history)
+
+
+def fit_state_multistart(
+    data: HourlyData,
+    config: SysIdConfig | None = None,
+    *,
+    starts: int = 4,
+    seed: int = 0,
+    cop: CopModel = DEFAULT_COP,
+) -> SysIdResult:
+    """:func:`fit_state` from several spread-out starts per building; keep the best.
+
+    The thermal model has local minima (the paper's Section 3.1), so a single start can
+    settle in a poor one. The starts are the centre of the bounded box (raw 0) and
+    ``starts − 1`` scrambled Sobol points in raw [−2, 2]^6, all inside the bounds; the
+    B·K fits run as one batch and, per building, the lowest multi-step loss wins.
+
+    Parameters
+    ----------
+    data:
+        Hourly series for B buildings.
+    config:
+        As for :func:`fit_state` (``prior_weight`` pulls toward each run's own start).
+    starts:
+        K ≥ 1 starting points per building.
+    seed:
+        Seed of the Sobol scrambling, so the result is reproducible.
+    """
+    cfg = config or SysIdConfig()
+    if starts < 1:
+        raise LearningError(f"starts: must be ≥ 1, got {starts}")
+    dtype = data.t_in_c.dtype
+    raw = torch.zeros(starts, 6, dtype=dtype)
+    if starts > 1:
+        sobol = torch.quasirandom.SobolEngine(6, scramble=True, seed=seed)
+        raw[1:] = 4.0 * sobol.draw(starts - 1, dtype=dtype) - 2.0
+    B = data.batch_size
+    start_params = BoundedParameterisation(cfg.bounds).to_params(raw.repeat(B, 1))  # (B·K,)
+    rows = torch.arange(B).repeat_interleave(starts)
+    fits = fit_state(data.select(rows), start_params, cfg, cop=cop)
+    score = torch.nan_to_num(fits.loss_multi_step, nan=float("inf")).reshape(B, starts)
+    best = score.argmin(1) + starts * torch.arange(B)
+    return SysIdResult(
+        params=fits.params.select(best),
+        loss_history=fits.loss_history[:, best],
+        loss_multi_step=fits.loss_multi_step[best],
+        loss_one_step=fits.loss_one_step[best],
+        within_bounds=fits.within_bounds[best],
+        violations=[fits.violations[int(i)] for i in best],
+    )

@@ -42,7 +42,8 @@ def _register() -> None:
     import service.cli.db
     import service.cli.keys
     import service.cli.serve
-    import service.cli.simulate  # noqa: F401
+    import service.cli.simulate
+    import service.cli.train  # noqa: F401
 
 
 def main() -> None:
