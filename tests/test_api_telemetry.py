@@ -206,6 +206,7 @@ def test_oversized_body_is_413_declared_or_streamed(
 
         streamed = c.post(URL, content=chunks(), headers={**gw, "content-type": "text/csv"})
         assert streamed.status_code == 413
+        # sample(0) was in both refused bodies: accepted now means neither stored anything.
         small = c.post(
             URL, content=csv_body([sample(0)]), headers={**gw, "content-type": "text/csv"}
         )

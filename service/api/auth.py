@@ -8,6 +8,7 @@ created without one, for all buildings. Keys are never logged: only their public
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Collection
 from dataclasses import dataclass
 
@@ -24,6 +25,7 @@ POST_DATA = frozenset({GATEWAY, OPERATOR})
 PRICE = frozenset({HOMEOWNER, OPERATOR})
 OPERATOR_ONLY = frozenset({OPERATOR})
 _CHALLENGE = 'Bearer realm="bldgctl"'
+_PUBLIC_ID = re.compile(r"[0-9a-f]{12}")
 
 
 @dataclass(frozen=True)
@@ -63,7 +65,9 @@ def authenticate(session: Session, authorization: str | None) -> Principal:
     row = verify_key(session, token=token)
     if row is None:
         parts = split_token(token)
-        log.info("rejected API key id=%s", parts[0] if parts else "<malformed>")
+        # Only a well-formed public id is logged, never anything that might be a secret.
+        key_id = parts[0] if parts and _PUBLIC_ID.fullmatch(parts[0]) else "<malformed>"
+        log.info("rejected API key id=%s", key_id)
         raise _unauthorized("unknown or revoked API key", "invalid_token")
     return Principal(key_id=row.id, role=row.role, building_id=row.building_id)
 
