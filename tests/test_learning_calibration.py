@@ -76,9 +76,14 @@ def test_initial_calibration_converges_and_improves_the_reward() -> None:
     assert float(result.reward_best[0]) > float(result.reward_initial[0])
     _, reward = plan_and_reward(TRUE, result.cost, PROBLEMS, weights)
     assert_allclose(float(reward.mean()), float(result.reward_best[0]), rtol=1e-9)
+    # The winning start is the guess with O scaled by one of the multipliers.
+    start = initial_cost_guess(weights, U_MAX).stack()[0]
+    first = result.cost_history[0, 0]
+    ratios = (first / start).tolist()
+    assert_allclose(ratios[1:], [1.0, 1.0], rtol=1e-12)
+    assert min(abs(ratios[0] / m - 1) for m in InitialCalibrationConfig().o_multipliers) < 1e-12
     # The common scale of θ_cost does not change the plan and is held fixed.
-    start = initial_cost_guess(weights, U_MAX)
-    assert_allclose(result.cost.stack().log().sum(), start.stack().log().sum(), rtol=1e-9)
+    assert_allclose(result.cost.stack().log().sum(), first.log().sum(), rtol=1e-9)
 
 
 def _plan_metrics(w_c: float) -> tuple[float, float]:

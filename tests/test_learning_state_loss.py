@@ -155,3 +155,26 @@ def test_non_finite_observed_value_is_rejected() -> None:
             u_kw=torch.zeros(1, 5, 2),
             mask=torch.ones(1, 5, dtype=torch.bool),
         )
+
+
+def test_from_hourly_means_estimates_boundaries_and_masks_neighbours() -> None:
+    n = 10
+    # A linear warm-up of 0.5 °C/h: the mean of hour k is the value at k + 1/2.
+    means = 18.0 + 0.5 * (np.arange(n) + 0.5)
+    observed = np.ones(n, dtype=bool)
+    observed[5] = False
+    means[5] = np.nan
+    data = HourlyData.from_hourly_means(
+        t_in_mean_c=means,
+        t_out_c=np.zeros(n),
+        q_sol_wm2=np.zeros(n),
+        p_hp_kw=np.ones(n),
+        p_bh_kw=np.zeros(n),
+        observed=observed,
+    )
+    expected_mask = np.ones(n, dtype=bool)
+    expected_mask[[0, 5, 6]] = False  # hour 0 has no hour before it; 5 and 6 touch the gap
+    assert data.mask[0].tolist() == expected_mask.tolist()
+    keep = data.mask[0].numpy()
+    assert_allclose(data.t_in_c[0].numpy()[keep], 18.0 + 0.5 * np.arange(n)[keep], rtol=1e-12)
+    assert_allclose(data.u_kw[0, keep, 0].numpy(), 1.0)

@@ -8,9 +8,15 @@ import pytest
 import torch
 from numpy.testing import assert_allclose
 
-from controller.learning import HourlyData, LearningError, SysIdConfig, fit_state
+from controller.learning import (
+    HourlyData,
+    LearningError,
+    SysIdConfig,
+    fit_state,
+    fit_state_multistart,
+)
 from controller.learning.synthetic import random_actions, random_weather, simulate_data
-from controller.params import ParamBounds, ThermalParams
+from controller.params import BoundedParameterisation, ParamBounds, ThermalParams
 
 TRUE = ThermalParams.create(
     C=[8.0, 4.0],
@@ -191,3 +197,15 @@ def test_no_valid_transition_is_an_error() -> None:
 def test_bad_config_is_an_error(kwargs: dict[str, object]) -> None:
     with pytest.raises(LearningError):
         SysIdConfig(**kwargs)  # type: ignore[arg-type]
+
+
+def test_multistart_keeps_the_best_start_and_recovers_the_truth() -> None:
+    data = _data(TRUE, seed=1, hours=96)
+    cfg = SysIdConfig(optimizer="lm", epochs=25)
+    best = fit_state_multistart(data, cfg, starts=4)
+    centre = BoundedParameterisation().to_params(torch.zeros(2, 6, dtype=torch.float64))
+    single = fit_state(data, centre, cfg)
+    assert (best.loss_multi_step <= single.loss_multi_step * (1 + 1e-9) + 1e-30).all()
+    assert_allclose(best.params.stack().numpy(), TRUE.stack().numpy(), rtol=1e-5)
+    again = fit_state_multistart(data, cfg, starts=4)
+    assert torch.equal(again.params.stack(), best.params.stack())

@@ -126,17 +126,22 @@ class InitialCalibrationConfig:
         one iteration.
     max_iter:
         Iteration limit.
+    o_multipliers:
+        Starts: the initial O times each of these (see :func:`initial_calibration`).
     """
 
     lr: float = 0.1
     decay: float = 0.95
     tol: float = 1e-3
     max_iter: int = 200
+    o_multipliers: tuple[float, ...] = (0.1, 1.0, 10.0)
     adam: AdamSettings = field(default_factory=AdamSettings)
 
     def __post_init__(self) -> None:
         if not self.lr > 0 or not 0 < self.decay <= 1:
             raise LearningError(f"lr: need lr > 0 and decay in (0, 1], got {self.lr}, {self.decay}")
+        if not self.o_multipliers or not all(m > 0 for m in self.o_multipliers):
+            raise LearningError(f"o_multipliers: need positive values, got {self.o_multipliers}")
         if not self.tol > 0 or self.max_iter < 1:
             raise LearningError(
                 f"tol: need tol > 0 and max_iter ≥ 1, got {self.tol}, {self.max_iter}"
@@ -188,6 +193,14 @@ def initial_calibration(
 ) -> InitialCalibrationResult:
     """Iterate plan → Eq. 7 → projected Adam step on log θ_cost until θ_cost converges.
 
+    The iteration runs from several starts per building, ``init_cost`` with O multiplied
+    by each of ``config.o_multipliers`` (the comfort–energy axis; the common scale does
+    not matter), batched with the problems; the start whose best iterate has the highest
+    reward wins. Several starts matter because the reward is piecewise linear: from a
+    start whose plan saturates (always off, or bang-bang at full power) the gradient is
+    small or zero, and the decaying step can travel only about ``lr / (1 − decay)`` in
+    log θ_cost (2, i.e. a factor e² ≈ 7, by default).
+
     Parameters
     ----------
     params:
@@ -203,16 +216,55 @@ def initial_calibration(
         Options; defaults to :class:`InitialCalibrationConfig`.
     dt_h, cop:
         Step length (hours) and COP model.
+
+    Returns
+    -------
+    InitialCalibrationResult
+        For the winning start of each building.
     """
     cfg = config or InitialCalibrationConfig()
     B = params.batch_size
+    _check_problems(B, problems)
     if init_cost is None:
-        _check_problems(B, problems)
         u_max = torch.stack([problems.u_max_kw[problems.building == b].amax(0) for b in range(B)])
         init_cost = initial_cost_guess(weights, u_max, problems.t_out_c.shape[1])
+    if init_cost.batch_size != B:
+        raise LearningError(f"init_cost: {init_cost.batch_size} buildings, but params have {B}")
+    S = len(cfg.o_multipliers)
+    # Start j of building b is batch entry j·B + b.
+    starts = init_cost.stack().to(torch.float64).repeat(S, 1)
+    starts[:, 0] *= torch.tensor(cfg.o_multipliers, dtype=torch.float64).repeat_interleave(B)
+    expanded = PlanningProblems(
+        *(
+            torch.cat([getattr(problems, f) + (j * B if f == "building" else 0) for j in range(S)])
+            for f in PlanningProblems.__dataclass_fields__
+        )
+    )
+    all_params = ThermalParams.from_tensor(params.stack().repeat(S, 1))
+    runs = _iterate(all_params, expanded, weights, CostParams(*starts.unbind(1)), cfg, dt_h, cop)
+    best_reward = runs.reward_history.amax(0).reshape(S, B)
+    pick = best_reward.argmax(0) * B + torch.arange(B)
+    return InitialCalibrationResult(
+        cost=runs.cost.select(pick),
+        converged=runs.converged[pick],
+        iterations=runs.iterations[pick],
+        reward_history=runs.reward_history[:, pick],
+        cost_history=runs.cost_history[:, pick],
+    )
+
+
+def _iterate(
+    params: ThermalParams,
+    problems: PlanningProblems,
+    weights: RewardWeights,
+    init_cost: CostParams,
+    cfg: InitialCalibrationConfig,
+    dt_h: float,
+    cop: CopModel,
+) -> InitialCalibrationResult:
+    """The calibration iteration from one start per batch entry."""
+    B = params.batch_size
     state = CalibrationState.start(init_cost)
-    _check_state(state, B)
-    _check_problems(B, problems)
     active = torch.ones(B, dtype=torch.bool)
     iterations = torch.zeros(B, dtype=torch.int64)
     rewards, costs = [], [state.raw.exp()]
