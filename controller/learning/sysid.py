@@ -197,6 +197,13 @@ def fit_state(
 
 
 def broadcast_params(params: ThermalParams, batch: int, name: str) -> ThermalParams:
+    """``params`` for ``batch`` buildings: unchanged, or a batch of one repeated.
+
+    Raises
+    ------
+    LearningError
+        Naming ``name`` when the batch sizes cannot be matched.
+    """
     if params.batch_size == batch:
         return params
     if params.batch_size == 1:
