@@ -101,7 +101,8 @@ def discretise(
     cop_k = cop(t_out_c)
     eta = params.eta[:, None].expand_as(cop_k)
     Bu = gain[..., None] * torch.stack([cop_k, eta], dim=-1)
-    f = gain * (params.T_m[:, None] / R_m + t_out_c / R_out + params.alpha[:, None] * q_sol_wm2 / 1000.0)
+    q_sol_kw = params.alpha[:, None] * q_sol_wm2 / 1000.0
+    f = gain * (params.T_m[:, None] / R_m + t_out_c / R_out + q_sol_kw)
     return LinearDynamics(A=A.expand_as(t_out_c), Bu=Bu, f=f)
 
 

@@ -134,7 +134,7 @@ class ThermalParams:
 class CostParams:
     """θ_cost for B buildings: O, R1, R2, each a positive tensor of shape (B,)."""
 
-    O: Tensor
+    O: Tensor  # noqa: E741 (the paper's name)
     R1: Tensor
     R2: Tensor
 
@@ -146,7 +146,7 @@ class CostParams:
     def create(
         cls,
         *,
-        O: float | Sequence[float] | Tensor,
+        O: float | Sequence[float] | Tensor,  # noqa: E741
         R1: float | Sequence[float] | Tensor,
         R2: float | Sequence[float] | Tensor,
         dtype: torch.dtype = torch.float64,
@@ -244,7 +244,8 @@ class ParamBounds:
                 low, high = self.ranges[name]
                 value = row[name]
                 if not (math.isfinite(value) and low <= value <= high):
-                    bad.append(f"{name}={value:.4g} outside [{low:g}, {high:g}] {STATE_UNITS[name]}")
+                    unit = STATE_UNITS[name]
+                    bad.append(f"{name}={value:.4g} outside [{low:g}, {high:g}] {unit}")
             out.append(bad)
         return out
 
@@ -321,4 +322,3 @@ def parameterisation(
     if kind == "unconstrained":
         return UnconstrainedParameterisation()
     raise ParameterError(f"parameterisation: unknown kind {kind!r}")
-

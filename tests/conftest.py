@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import torch
 from fastapi import FastAPI
 from sqlalchemy import Engine, create_engine, text
 from sqlalchemy.engine import make_url
@@ -34,6 +35,10 @@ with warnings.catch_warnings():
 
     warnings.simplefilter("ignore", StarletteDeprecationWarning)
     from starlette.testclient import TestClient
+
+# The suite's problems are tiny: intra-op threads only add spin-wait overhead, which on a
+# busy 2-core machine made one MPC solve ~50x slower. Benchmarks set their own threads.
+torch.set_num_threads(1)
 
 POSTGRES_ENV = "TEST_DATABASE_URL"
 BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 
 import pytest
 import torch
@@ -32,15 +31,6 @@ TRUE = ThermalParams.create(C=8.0, R_m=1.5, R_out=5.0, T_m=20.0, eta=0.95, alpha
 U_MAX = torch.tensor([[3.0, 3.0]], dtype=torch.float64)
 DT = torch.float64
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    # These problems are tiny: on a shared 2-core machine intra-op threads only contend
-    # (an MPC solve is ~50x slower with 2 threads under load). Restored afterwards.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _targets(hours: int) -> torch.Tensor:

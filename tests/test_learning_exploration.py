@@ -2,23 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 import torch
 from numpy.testing import assert_allclose
 
 from controller.learning import Exploration, LearningError
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    # These problems are tiny: on a shared 2-core machine intra-op threads only contend
-    # (an MPC solve is ~50x slower with 2 threads under load). Restored afterwards.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def test_noise_decays_with_half_life_and_stays_in_the_box() -> None:

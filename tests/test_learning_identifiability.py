@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 
 import numpy as np
-import pytest
 import torch
 from numpy.testing import assert_allclose
 
@@ -18,15 +16,6 @@ HOURS = 24 * 5
 TRUE = ThermalParams.create(C=8.0, R_m=1.5, R_out=5.0, T_m=20.0, eta=0.95, alpha=3.0)
 IDX = {n: j for j, n in enumerate(STATE_NAMES)}
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    # These problems are tiny: on a shared 2-core machine intra-op threads only contend
-    # (an MPC solve is ~50x slower with 2 threads under load). Restored afterwards.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _data(*, solar: bool = True, backup: bool = True, noise_c: float = 0.05) -> HourlyData:

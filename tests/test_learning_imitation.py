@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 import torch
 from numpy.testing import assert_allclose
@@ -29,15 +27,6 @@ INIT = ThermalParams.create(C=5.0, R_m=1.0, R_out=4.0, T_m=20.0, eta=0.7, alpha=
 COST0 = CostParams.create(O=1.0, R1=0.1, R2=0.1)
 U_MAX = torch.tensor([3.0, 3.0], dtype=DT)
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    # These problems are tiny: on a shared 2-core machine intra-op threads only contend
-    # (an MPC solve is ~50x slower with 2 threads under load). Restored afterwards.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _history() -> tuple[HourlyData, torch.Tensor]:

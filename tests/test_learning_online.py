@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 import torch
 from numpy.testing import assert_allclose
@@ -19,15 +17,6 @@ TRUE = ThermalParams.create(C=8.0, R_m=1.5, R_out=5.0, T_m=20.0, eta=0.95, alpha
 OFF = ThermalParams.create(C=10.4, R_m=1.5, R_out=4.0, T_m=20.0, eta=0.665, alpha=3.0)
 CFG = OnlineConfig(steps=10, lr=0.02)
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    # These problems are tiny: on a shared 2-core machine intra-op threads only contend
-    # (an MPC solve is ~50x slower with 2 threads under load). Restored afterwards.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _weather_actions(seed: int = 3) -> tuple[Weather, torch.Tensor]:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 import torch
 from numpy.testing import assert_allclose
@@ -29,15 +27,6 @@ TRUE = ThermalParams.create(
 INIT = ThermalParams.create(C=5.0, R_m=1.0, R_out=4.0, T_m=20.0, eta=0.7, alpha=2.0)
 HOURS = 24 * 7
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread() -> Iterator[None]:
-    # These problems are tiny: on a shared 2-core machine intra-op threads only contend
-    # (an MPC solve is ~50x slower with 2 threads under load). Restored afterwards.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _data(
