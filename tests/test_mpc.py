@@ -27,6 +27,7 @@ from controller import (
     rollout,
     solve_tracking_qp,
 )
+from controller import chain as chain_module
 from controller import qp as qp_module
 
 DT = torch.float64
@@ -268,7 +269,7 @@ def test_batched_fast_path_matches_dense_path(monkeypatch: pytest.MonkeyPatch) -
         return sol.x.detach(), sol.u.detach(), grad
 
     dense = solve_with_grad()
-    monkeypatch.setattr(qp_module, "_DENSE_MAX_BATCH", 0)
+    monkeypatch.setattr(chain_module, "DENSE_MAX_BATCH", 0)
     monkeypatch.setattr(qp_module, "_SHRINK_MIN_BATCH", 1)
     recursive = solve_with_grad()
     for a, b in zip(dense, recursive, strict=True):

@@ -1,0 +1,189 @@
+"""Benchmark: bldgctl's batched MPC against the reference mpc.pytorch 0.0.6.
+
+Prints the median wall time of the forward solve and of forward + backward (a scalar loss
+differentiated w.r.t. θ_state, θ_cost and x0) at B = 1, 100, 1000 and 10000 buildings,
+T = 24, in float64 and float32; the speed ratio; and the largest |Δu| (kW) between the
+two plans. mpc.pytorch runs only at B ≤ 1000 (it takes minutes beyond). Goals: ≥ 20×
+faster than mpc.pytorch for forward + backward at B = 1 and B = 1000, and B = 10000
+forward + backward within 1 s.
+
+Run: ``.venv/bin/python bench/mpc_vs_reference.py`` (about 1–3 minutes on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import statistics
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from controller import CostParams, ParamBounds, ThermalParams, discretise, solve_tracking_qp
+
+T = 24
+REFERENCE_MAX_B = 1000
+
+
+@dataclass
+class Problems:
+    state: Tensor
+    cost: Tensor
+    x0: Tensor
+    t_out: Tensor
+    q_sol: Tensor
+    target: Tensor
+    lo: Tensor
+    hi: Tensor
+
+
+def random_problems(B: int, dtype: torch.dtype, seed: int = 0) -> Problems:
+    """Random feasible houses (θ_state within the physical bounds), costs and weather."""
+    g = torch.Generator().manual_seed(seed)
+
+    def uniform(lo: float, hi: float, *shape: int) -> Tensor:
+        return lo + (hi - lo) * torch.rand(*shape, generator=g, dtype=torch.float64)
+
+    low, high = ParamBounds().low_high()
+    frac = torch.rand(B, 6, generator=g, dtype=torch.float64)
+    state = low + (high - low) * frac
+    state[:, :3] = torch.exp(low[:3].log() + (high[:3].log() - low[:3].log()) * frac[:, :3])
+    cost = torch.exp(torch.stack([uniform(-1, 4, B), uniform(-4, 1, B), uniform(-4, 1, B)], 1))
+    hi = torch.stack([uniform(0.5, 6, B), uniform(0.0, 8, B)], 1)[:, None, :].repeat(1, T, 1)
+    p = Problems(
+        state=state,
+        cost=cost,
+        x0=uniform(14, 24, B),
+        t_out=uniform(-15, 15, B, 1) + uniform(-5, 5, B, T),
+        q_sol=uniform(0, 600, B, T),
+        target=uniform(18, 23, B, 1) + uniform(-1, 1, B, T),
+        lo=torch.zeros(B, T, 2, dtype=torch.float64),
+        hi=hi,
+    )
+    return Problems(*(getattr(p, n).to(dtype) for n in p.__dataclass_fields__))
+
+
+def _leaves(p: Problems) -> list[Tensor]:
+    return [t.clone().requires_grad_() for t in (*p.state.unbind(1), *p.cost.unbind(1), p.x0)]
+
+
+def solve_ours(p: Problems, leaves: list[Tensor]) -> tuple[Tensor, Tensor]:
+    dyn = discretise(ThermalParams(*leaves[:6]), p.t_out, p.q_sol)
+    sol = solve_tracking_qp(dyn, leaves[9], CostParams(*leaves[6:9]), p.target, p.lo, p.hi)
+    return sol.x, sol.u
+
+
+def solve_reference(p: Problems, leaves: list[Tensor]) -> tuple[Tensor, Tensor]:
+    """mpc.pytorch on the same plan: horizon T + 1 with an inert extra stage."""
+    from mpc import mpc as mpc_ref
+
+    dyn = discretise(ThermalParams(*leaves[:6]), p.t_out, p.q_sol)
+    o_w, R1, R2, x0 = leaves[6:]
+    B, dtype = p.x0.shape[0], p.x0.dtype
+    zero = torch.zeros(B, 1, dtype=dtype)
+    O_x = torch.cat([zero, o_w[:, None].expand(B, T)], 1)
+    weights = torch.stack([O_x, R1[:, None].expand(B, T + 1), R2[:, None].expand(B, T + 1)], -1)
+    C = torch.diag_embed(weights).transpose(0, 1)
+    r = torch.cat([zero, p.target], 1)
+    c = torch.cat([(-O_x * r)[..., None], torch.zeros(B, T + 1, 2, dtype=dtype)], -1)
+    F = torch.cat([dyn.A[..., None], dyn.Bu], -1)[:, :, None, :].transpose(0, 1)
+    controller = mpc_ref.MPC(
+        1,
+        2,
+        T + 1,
+        u_lower=torch.cat([p.lo, p.lo[:, -1:]], 1).transpose(0, 1).contiguous(),
+        u_upper=torch.cat([p.hi, p.hi[:, -1:]], 1).transpose(0, 1).contiguous(),
+        lqr_iter=30,
+        exit_unconverged=False,
+        verbose=-1,
+        n_batch=B,
+    )
+    # mpc.pytorch prints "pnqp warning: Did not converge" to stdout (often in float32).
+    with contextlib.redirect_stdout(io.StringIO()):
+        x, u, _ = controller(
+            x0[:, None],
+            mpc_ref.QuadCost(C, c.transpose(0, 1)),
+            mpc_ref.LinDx(F, dyn.f.T[..., None]),
+        )
+    return x[1:, :, 0].T, u[:-1].transpose(0, 1)
+
+
+Solver = Callable[[Problems, list[Tensor]], tuple[Tensor, Tensor]]
+
+
+def timed(
+    solver: Solver, p: Problems, backward: bool, reps: int, warm_up: bool = True
+) -> tuple[float, Tensor]:
+    """Median seconds over ``reps`` runs (after an untimed warm-up) and the plan u."""
+    times = []
+    u = torch.empty(0)
+    for i in range(reps + 1 if warm_up else reps):
+        leaves = _leaves(p)
+        start = time.perf_counter()
+        if backward:
+            x, u = solver(p, leaves)
+            loss = 0.5 * ((x - p.target) ** 2).sum() + u.sum()
+            torch.autograd.grad(loss, leaves)
+        else:
+            with torch.no_grad():
+                x, u = solver(p, leaves)
+        if i > 0 or not warm_up:
+            times.append(time.perf_counter() - start)
+    return statistics.median(times), u.detach()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 100, 1000, 10000])
+    parser.add_argument("--no-reference", action="store_true", help="time bldgctl only")
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore", module=r"mpc\.")
+    warnings.filterwarnings("ignore", message=r"torch\.lu is deprecated")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); T = {T}; median s")
+    header = (
+        f"{'dtype':8} {'B':>6} | {'ours fwd':>9} {'ours f+b':>9} | {'ref fwd':>8} {'ref f+b':>8}"
+        f" | {'× fwd':>6} {'× f+b':>6} | {'max|Δu| kW':>10}"
+    )
+    print(header)
+    print("-" * len(header))
+    fb: dict[tuple[str, int], tuple[float, float | None]] = {}
+    for dtype in (torch.float64, torch.float32):
+        name = str(dtype).removeprefix("torch.")
+        for B in args.sizes:
+            p = random_problems(B, dtype)
+            reps = 9 if B <= 100 else (5 if B <= 1000 else 3)
+            ours_f, u_ours = timed(solve_ours, p, False, reps)
+            ours_fb, _ = timed(solve_ours, p, True, reps)
+            row = f"{name:8} {B:6d} | {ours_f:9.4f} {ours_fb:9.4f} | "
+            ref_fb: float | None = None
+            if B <= REFERENCE_MAX_B and not args.no_reference:
+                ref_reps, warm = (5, True) if B == 1 else (3, False)
+                ref_f, u_ref = timed(solve_reference, p, False, ref_reps, warm)
+                ref_fb, _ = timed(solve_reference, p, True, ref_reps, warm)
+                du = float((u_ours - u_ref).abs().max())
+                row += f"{ref_f:8.3f} {ref_fb:8.3f} | {ref_f / ours_f:6.0f} {ref_fb / ours_fb:6.0f}"
+                row += f" | {du:10.2e}"
+            else:
+                row += f"{'—':>8} {'—':>8} | {'—':>6} {'—':>6} | {'—':>10}"
+            fb[(name, B)] = (ours_fb, ref_fb)
+            print(row, flush=True)
+    print()
+    for name in ("float64", "float32"):
+        for B in (1, 1000):
+            ours, ref = fb.get((name, B), (None, None))
+            if ours is not None and ref is not None:
+                verdict = "met" if ref / ours >= 20 else "NOT met"
+                print(f"goal {name} B={B}: ≥ 20× faster fwd+bwd: {ref / ours:.0f}× ({verdict})")
+        if (name, 10000) in fb:
+            ours = fb[(name, 10000)][0]
+            verdict = "met" if ours <= 1.0 else "NOT met"
+            print(f"goal {name} B=10000: fwd+bwd ≤ 1 s: {ours:.3f} s ({verdict})")
+
+
+if __name__ == "__main__":
+    main()
