@@ -23,6 +23,7 @@ from controller import __version__
 from service.api.metrics import Metrics, RequestMetricsMiddleware
 from service.api.problem import install_problem_handlers, problem_response
 from service.api.routers import action, buildings, discomfort, forecast, health, params, telemetry
+from service.api.routers.dashboard import install as install_dashboard
 from service.db.engine import make_engine
 from service.db.session import make_sessionmaker, session_scope
 from service.repo.keys import create_key, has_operator_key
@@ -124,4 +125,5 @@ def create_app(
     # /forecast) serve it.
     for module in _PER_BUILDING:
         app.include_router(module.make_router(single=True))
+    install_dashboard(app)  # /dashboard and its read-only /v1/dashboard JSON
     return app

@@ -1,0 +1,145 @@
+"""The dashboard: its page at ``/dashboard`` and the read-only JSON it draws, ``/v1/dashboard``.
+
+The page never carries a key in a URL: it asks for one, keeps it in ``sessionStorage``
+and sends it as ``Authorization: Bearer`` from ``fetch``. Roles are the API's: a
+homeowner key reads its building's plan and sets w_c (``…/discomfort-price``); telemetry,
+KPIs, parameters, fallback events and the fleet are operator-only (403 otherwise).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, FastAPI, Query
+from fastapi.responses import FileResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
+from pydantic import AwareDatetime
+
+from controller.resample import HOUR_S
+from service.api.auth import OPERATOR_ONLY, PRICE, Principal
+from service.api.deps import Access, PrincipalDep, SessionDep, building_access, role_access
+from service.dashboard import STATIC_DIR
+from service.dashboard.fleet import FRESH_S, fleet_rows
+from service.dashboard.history import fallback_events, param_history
+from service.dashboard.plan import plan_view
+from service.dashboard.series import kpis_between, telemetry_window
+from service.db.session import now_ts
+from service.repo.buildings import list_buildings
+from service.repo.telemetry import sample_span
+from service.timeutil import to_epoch
+
+DAY_S = 24 * HOUR_S
+# The page loads its own scripts, styles and data only; nothing inline, nothing external.
+PAGE_HEADERS = {
+    "Content-Security-Policy": (
+        "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
+        "connect-src 'self'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
+    ),
+    "X-Content-Type-Options": "nosniff",
+    "Referrer-Policy": "no-referrer",
+    "Cache-Control": "no-cache",
+}
+
+router = APIRouter(prefix="/v1/dashboard", tags=["dashboard"])
+OperatorAccess = Annotated[Access, Depends(building_access(OPERATOR_ONLY, single=False))]
+PriceAccess = Annotated[Access, Depends(building_access(PRICE, single=False))]
+OperatorDep = Annotated[Principal, Depends(role_access(OPERATOR_ONLY))]
+Days = Annotated[int, Query(ge=1, le=31, description="Length of the window, days.")]
+Until = Annotated[AwareDatetime | None, Query(alias="to", description="Window end; now.")]
+_BUILDING = "/buildings/{building_id}"
+
+
+def _window(days: int, until: AwareDatetime | None) -> tuple[int, int]:
+    """[start, end) in epoch s: ``days`` whole days ending with the hour holding ``to``."""
+    end = (to_epoch(until) if until else now_ts()) // HOUR_S * HOUR_S + HOUR_S
+    return end - days * DAY_S, end
+
+
+@router.get("/whoami")
+def whoami(principal: PrincipalDep) -> dict[str, Any]:
+    """The key's public id, role and building scope (None: every building)."""
+    return {
+        "key_id": principal.key_id,
+        "role": principal.role,
+        "building_id": principal.building_id,
+    }
+
+
+@router.get("/fleet")
+def fleet(principal: OperatorDep, session: SessionDep) -> dict[str, Any]:
+    """Every building the operator key may see, with its state."""
+    only = None if principal.building_id is None else [principal.building_id]
+    rows = fleet_rows(session, list_buildings(session, only_ids=only), now_ts=now_ts())
+    return {"fresh_after_s": FRESH_S, "buildings": rows}
+
+
+@router.get(_BUILDING + "/telemetry")
+def telemetry(
+    access: OperatorAccess, session: SessionDep, days: Days = 7, until: Until = None
+) -> dict[str, Any]:
+    """Hourly indoor and outdoor temperature, target and powers over the window."""
+    start, end = _window(days, until)
+    return telemetry_window(session, building=access.building, start_ts=start, end_ts=end)
+
+
+@router.get(_BUILDING + "/kpis")
+def kpis(
+    access: OperatorAccess, session: SessionDep, days: Days = 7, until: Until = None
+) -> dict[str, Any]:
+    """Cost, energy and discomfort (Eq. 7) over the window and over all stored telemetry."""
+    start, end = _window(days, until)
+    b = access.building
+    span = sample_span(session, building_id=b.id)
+    total = None
+    if span is not None:
+        total = kpis_between(session, building=b, start_ts=span[0], end_ts=span[1] + 1)
+    return {
+        "building_id": b.id,
+        "window": kpis_between(session, building=b, start_ts=start, end_ts=end),
+        "all": total,
+    }
+
+
+@router.get(_BUILDING + "/params")
+def params(
+    access: OperatorAccess, session: SessionDep,
+    limit: Annotated[int, Query(ge=1, le=5000)] = 500,
+) -> dict[str, Any]:  # fmt: skip
+    """The newest parameter versions, oldest first, as one column per parameter."""
+    return param_history(session, building_id=access.building.id, limit=limit)
+
+
+@router.get(_BUILDING + "/events")
+def events(
+    access: OperatorAccess, session: SessionDep, days: Days = 7, until: Until = None
+) -> dict[str, Any]:
+    """Spans of hours without an MPC plan over the window, with their reasons."""
+    start, end = _window(days, until)
+    return fallback_events(session, building=access.building, start_ts=start, end_ts=end)
+
+
+@router.get(_BUILDING + "/plan")
+def plan(access: PriceAccess, session: SessionDep) -> dict[str, Any]:
+    """The plan the gateway gets now, with the comfort target and the prices."""
+    return plan_view(session, building=access.building, at_ts=now_ts())
+
+
+def _page() -> FileResponse:
+    return FileResponse(STATIC_DIR / "index.html", media_type="text/html", headers=PAGE_HEADERS)
+
+
+def _to_page() -> RedirectResponse:
+    return RedirectResponse("../dashboard", status_code=308)
+
+
+def install(app: FastAPI) -> None:
+    """Add the JSON routes, the page at ``/dashboard`` and its files at ``/dashboard/static``."""
+    app.include_router(router)
+    app.add_api_route("/dashboard", _page, methods=["GET"], include_in_schema=False)
+    app.add_api_route(
+        "/dashboard/",
+        _to_page,
+        methods=["GET"],
+        include_in_schema=False,
+    )
+    app.mount("/dashboard/static", StaticFiles(directory=STATIC_DIR), name="dashboard-static")
