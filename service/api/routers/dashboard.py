@@ -90,13 +90,19 @@ def kpis(
     start, end = _window(days, until)
     b = access.building
     span = sample_span(session, building_id=b.id)
-    total = None
-    if span is not None:
-        total = kpis_between(session, building=b, start_ts=span[0], end_ts=span[1] + 1)
+    if span is None:
+        return {"building_id": b.id, "window": None, "all": None}
+    # Hours before the first or after the last sample are not "missing": leave them out.
+    first, last = span[0], span[1] + 1
+    window = None
+    if start < last and end > first:
+        window = kpis_between(
+            session, building=b, start_ts=max(start, first), end_ts=min(end, last)
+        )
     return {
         "building_id": b.id,
-        "window": kpis_between(session, building=b, start_ts=start, end_ts=end),
-        "all": total,
+        "window": window,
+        "all": kpis_between(session, building=b, start_ts=first, end_ts=last),
     }
 
 

@@ -23,8 +23,11 @@ function planSummary(p) {
   return [
     el("p", { id: "plan-summary" }, bits.join("")),
     p.source === "mpc" ? null : el("p", { class: "small muted reason" }, p.reason),
-    p.calibration_needed ? el("p", { class: "small warn" }, "Recalibration pending: the next cycle applies the new price of discomfort.") : null,
-  ];
+    p.calibration_needed
+      ? el("p", { class: "small warn" },
+        "Recalibration pending: the next cycle recalibrates the controller to the current prices.")
+      : null,
+  ].filter((node) => node !== null);
 }
 
 function kpiCard(title, k) {
@@ -129,7 +132,7 @@ async function loadEvents(box, id, timeZone) {
       box.replaceChildren(summary, el("p", {}, "No fallback in this window."));
       return;
     }
-    box.replaceChildren(summary, el("table", { class: "events", id: "events-table" },
+    box.replaceChildren(summary, el("table", { class: "data events", id: "events-table" },
       el("thead", {}, el("tr", {}, ["from", "hours", "kind", "reason"].map((x) => el("th", {}, x)))),
       el("tbody", {}, e.events.map((ev) => el("tr", {},
         el("td", {}, fmtTime(ev.from, timeZone)), el("td", { class: "num" }, ev.hours),

@@ -45,7 +45,7 @@ export async function renderFleet(main) {
     main.replaceChildren(el("h1", {}, "Fleet"), notice(err, "the fleet"));
     return;
   }
-  const table = el("table", { class: "fleet", id: "fleet-table" },
+  const table = el("table", { class: "data fleet", id: "fleet-table" },
     el("thead", {}, el("tr", {},
       ["building", "data", "last cycle", "now serving", "θ_state", "w_c ($/°C·h)"].map((h) => el("th", {}, h)))),
     el("tbody", {}, data.buildings.map((b) => row(b, data.fresh_after_s))));
