@@ -13,7 +13,7 @@ import typer
 import uvicorn
 
 from service.api.app import LifespanHook, create_app
-from service.cli.common import migrated_engine
+from service.cli.common import fail, migrated_engine
 from service.cli.main import app
 from service.settings import Settings
 
@@ -41,8 +41,29 @@ def run_server(settings: Settings, *, hooks: Sequence[LifespanHook] = ()) -> Non
 def serve_command(
     host: str | None = typer.Option(None, "--host", help="Listen address (BLDGCTL_HOST)."),
     port: int | None = typer.Option(None, "--port", min=1, max=65535, help="BLDGCTL_PORT."),
+    demo: bool = typer.Option(
+        False,
+        "--demo",
+        help="Embedded demo: a simulated house behind a virtual gateway, "
+        "on ./bldgctl-demo.db unless BLDGCTL_DATABASE_URL is set.",
+    ),
+    speed: float = typer.Option(
+        2.0, "--speed", min=0.001, help="With --demo: wall-clock seconds per simulated hour."
+    ),
+    history_days: float = typer.Option(
+        14.0, "--history-days", min=0.25, hidden=True, help="With --demo: days of history."
+    ),
 ) -> None:
     """Run the daemon: create or migrate the database, then serve the API."""
     settings = Settings()
     updates = {k: v for k, v in {"host": host, "port": port}.items() if v is not None}
-    run_server(settings.model_copy(update=updates))
+    settings = settings.model_copy(update=updates)
+    if demo:
+        from service.demo.run import DemoError, DemoOptions, run_demo
+
+        try:
+            run_demo(settings, DemoOptions(speed, history_days), echo=typer.echo)
+        except DemoError as exc:
+            raise fail(str(exc)) from None
+        return
+    run_server(settings)
