@@ -114,7 +114,7 @@ def seed_demo_like(
         [(1.3, first + DAY_S), (1.1, first + 2 * DAY_S), (1.0, now - 600)]
     ):
         state = {**theta, "C": theta["C"] * dc, "R_out": theta["R_out"] / dc}
-        ident = {
+        ident: dict[str, Any] = {
             n: {"value": state[n], "rel_se": 0.05 + 0.02 * i, "identified": True, "at_bound": False}
             for n in STATE_NAMES
         }

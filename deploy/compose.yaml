@@ -1,0 +1,83 @@
+# A fleet deployment: PostgreSQL, two API replicas and one worker that runs the hourly
+# control cycles, all from the image of the repository's Dockerfile.
+#
+#   POSTGRES_PASSWORD=... docker compose -f deploy/compose.yaml up -d --build
+#   docker compose -f deploy/compose.yaml exec api bldgctl keys create --role operator
+#
+# `bldgctl serve --no-scheduler` (an API replica that leaves the cycles to the worker) and
+# `bldgctl worker` come with the fleet issue; until they land, run one `bldgctl serve`
+# instead of the replicas and the worker.
+name: bldgctl
+
+x-bldgctl: &bldgctl
+  image: bldgctl:latest
+  build:
+    context: ..
+    dockerfile: Dockerfile
+  restart: unless-stopped
+  environment:
+    BLDGCTL_DATABASE_URL: "postgresql+psycopg://bldgctl:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/bldgctl"
+    BLDGCTL_LOG_LEVEL: info
+  depends_on:
+    postgres:
+      condition: service_healthy
+    migrate:
+      condition: service_completed_successfully
+
+services:
+  postgres:
+    image: postgres:16
+    restart: unless-stopped
+    environment:
+      POSTGRES_USER: bldgctl
+      POSTGRES_DB: bldgctl
+      POSTGRES_PASSWORD: "${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}"
+    volumes:
+      - pgdata:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U bldgctl -d bldgctl"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+      start_period: 10s
+
+  # Migrate once, before any replica starts, so replicas never race on a migration.
+  migrate:
+    <<: *bldgctl
+    restart: "no"
+    command: ["db", "upgrade"]
+    depends_on:
+      postgres:
+        condition: service_healthy
+    healthcheck:
+      disable: true
+
+  api:
+    <<: *bldgctl
+    command: ["serve", "--no-scheduler"]
+    deploy:
+      replicas: 2
+    # One host port per replica; put a load balancer in front for a single address.
+    ports:
+      - "8080-8081:8080"
+    healthcheck:
+      # /readyz: the process answers and its database does (503 otherwise).
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/readyz', timeout=4)"]
+      interval: 30s
+      timeout: 5s
+      retries: 3
+      start_period: 60s
+
+  worker:
+    <<: *bldgctl
+    command: ["worker"]
+    healthcheck:
+      # The worker serves no HTTP: check that it can still reach its database.
+      test: ["CMD", "python", "-c", "import os, sqlalchemy; sqlalchemy.create_engine(os.environ['BLDGCTL_DATABASE_URL']).connect().close()"]
+      interval: 60s
+      timeout: 10s
+      retries: 3
+      start_period: 60s
+
+volumes:
+  pgdata:
