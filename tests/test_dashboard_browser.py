@@ -197,6 +197,11 @@ def test_operator_fleet_and_building(site: Site, watched: Watched) -> None:
 
 def test_homeowner_sees_plan_and_sets_w_c(site: Site, watched: Watched) -> None:
     page = watched.page
+    page.goto(f"{site.url}/dashboard")
+    page.wait_for_selector("body[data-loaded='signin']")
+    page.fill("#key", "bldg_0000_not-a-key")
+    page.click("#signin-form button[type=submit]")
+    page.wait_for_selector("#signin-error:has-text('does not know this key')")
     _sign_in(watched, site, "homeowner")
     page.wait_for_selector("body[data-loaded='building']")
     assert page.url.endswith(f"#/b/{site.seeded.building_id}")
@@ -216,6 +221,8 @@ def test_homeowner_sees_plan_and_sets_w_c(site: Site, watched: Watched) -> None:
     assert sum("/plan" in u for u in watched.urls) > plan_loads  # the plan was reloaded
     assert "Recalibration pending" in page.locator("#plan-text").inner_text()
     _shot(page, "3-building-homeowner")
-    # The only console errors are Chromium's notes on the four 403 answers.
-    assert all("403" in e for e in watched.errors), watched.errors
+    page.goto(f"{site.url}/dashboard#/b/empty")  # not this key's building
+    page.wait_for_selector(".notice.forbidden:has-text('This key may not see this building')")
+    # The only console errors are Chromium's notes on the refused key and the 403 answers.
+    assert watched.errors and all("401" in e or "403" in e for e in watched.errors)
     _key_never_in_urls(watched, site)

@@ -252,6 +252,19 @@ def test_roles(client: TestClient, seeded: Seeded, keys: dict[str, str]) -> None
     )
 
 
+def test_window_arguments_are_checked(
+    client: TestClient, seeded: Seeded, keys: dict[str, str]
+) -> None:
+    base = f"/v1/dashboard/buildings/{seeded.building_id}"
+    for query in ["days=0", "days=32", "to=9999-12-31T23:00:00Z", "to=2025-01-01T00:00:00"]:
+        response = client.get(f"{base}/telemetry?{query}", headers=auth(keys["operator"]))
+        assert response.status_code == 422, query
+        assert response.headers["content-type"].startswith("application/problem+json")
+    earlier = _get(client, f"{base}/telemetry?days=1&to=2020-06-01T12:30:00%2B02:00",
+                   keys["operator"])  # fmt: skip
+    assert earlier["to"] == "2020-06-01T11:00:00Z" and earlier["t_in_c"] == [None] * 24
+
+
 def test_telemetry_window_is_the_stored_hours_with_local_targets(
     app: FastAPI, client: TestClient, seeded: Seeded, keys: dict[str, str]
 ) -> None:

@@ -18,6 +18,7 @@ from pydantic import AwareDatetime
 from controller.resample import HOUR_S
 from service.api.auth import OPERATOR_ONLY, PRICE, Principal
 from service.api.deps import Access, PrincipalDep, SessionDep, building_access, role_access
+from service.api.problem import ProblemError
 from service.dashboard import STATIC_DIR
 from service.dashboard.fleet import FRESH_S, fleet_rows
 from service.dashboard.history import fallback_events, param_history
@@ -29,6 +30,7 @@ from service.repo.telemetry import sample_span
 from service.timeutil import to_epoch
 
 DAY_S = 24 * HOUR_S
+LATEST_TS = 4_102_444_800  # 2100-01-01: later windows are typos, not data
 # The page loads its own scripts, styles and data only; nothing inline, nothing external.
 PAGE_HEADERS = {
     "Content-Security-Policy": (
@@ -45,13 +47,16 @@ OperatorAccess = Annotated[Access, Depends(building_access(OPERATOR_ONLY, single
 PriceAccess = Annotated[Access, Depends(building_access(PRICE, single=False))]
 OperatorDep = Annotated[Principal, Depends(role_access(OPERATOR_ONLY))]
 Days = Annotated[int, Query(ge=1, le=31, description="Length of the window, days.")]
-Until = Annotated[AwareDatetime | None, Query(alias="to", description="Window end; now.")]
+Until = Annotated[AwareDatetime | None, Query(alias="to", description="Window end (default: now).")]
 _BUILDING = "/buildings/{building_id}"
 
 
 def _window(days: int, until: AwareDatetime | None) -> tuple[int, int]:
     """[start, end) in epoch s: ``days`` whole days ending with the hour holding ``to``."""
-    end = (to_epoch(until) if until else now_ts()) // HOUR_S * HOUR_S + HOUR_S
+    at = to_epoch(until) if until else now_ts()
+    if not 0 <= at < LATEST_TS:
+        raise ProblemError(422, "to: must lie between 1970 and 2100", slug="validation")
+    end = at // HOUR_S * HOUR_S + HOUR_S
     return end - days * DAY_S, end
 
 

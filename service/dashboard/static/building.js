@@ -150,7 +150,7 @@ export async function renderBuilding(main, id, me) {
   try {
     plan = await api(dashboardPath(id, "/plan"));
   } catch (err) {
-    main.replaceChildren(title, notice(err, "this building"));
+    main.replaceChildren(title, notice(err, "this building", { operatorOnly: false }));
     return;
   }
   title.replaceChildren(`${plan.name} `, el("span", { class: "muted small" }, id));

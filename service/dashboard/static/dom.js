@@ -58,10 +58,11 @@ export function fmtAge(seconds) {
 }
 
 // A section body that says why it is empty: a 403 is the API's role check.
-export function notice(err, what) {
+export function notice(err, what, { operatorOnly = true } = {}) {
   if (err && err.status === 403) {
+    const lead = operatorOnly ? "Operator only: this key may not see" : "This key may not see";
     return el("p", { class: "notice forbidden" },
-      `Operator only: this key may not see ${what} (the API answered 403: ${err.detail}).`);
+      `${lead} ${what} (the API answered 403: ${err.detail}).`);
   }
   if (err && err.status === 401) {
     return el("p", { class: "notice error" }, "The key was refused (401). Sign in again.");
