@@ -1,0 +1,495 @@
+r"""Fig. 1 of the paper: online system identification in a simulated 2R1C house.
+
+The true house is the controller's own model (Eq. 3–5, hourly zero-order hold) with known
+parameters :math:`\theta_{true}`, so there is no structural mismatch; it is driven by the
+hourly weather of a real typical year. The experiment then follows the paper:
+
+1. *History*: a reactive proportional thermostat (the "existing controller",
+   :func:`controller.learning.synthetic.reactive_thermostat`) runs the true house for
+   ``history_days`` days before ``start_day``.
+2. *Imitation*: :func:`controller.learning.imitate` fits θ_state and θ_cost jointly on
+   that history (Eq. 6), from the centre of the physical bounds.
+3. *Online*: for ``online_days`` days the agent plans every hour with the MPC on its
+   current θ_state and the imitation θ_cost, applies the first hour, and takes
+   ``steps_per_hour`` Adam steps on the multi-step :math:`\mathcal{L}_{state}` of its most
+   recent ``window_h`` hours (the paper's online fine-tuning, no guard).
+
+Conditions, run as one batch: ``imitation`` (start at the imitation θ_state, no
+exploration), ``imitation+exploration`` (the same plus decaying Gaussian noise on the
+applied powers, :class:`~controller.learning.Exploration`) and ``seed k`` (θ_state drawn at
+random inside the bounds). Every condition is run under both parameterisations:
+``unconstrained`` (the paper's: Adam on the physical values themselves) and ``bounded``
+(:class:`~controller.params.BoundedParameterisation`: Adam on logits, so no step can
+leave the bounds).
+
+The SysID loss is measured on *range-normalised* parameters,
+
+.. math::
+
+    \mathcal{L}_{SysID} = \sum_{j=1}^{6}
+        \left(\frac{\theta_{true,j} - \theta_{pred,j}}{h_j - l_j}\right)^2,
+
+with :math:`[l_j, h_j]` the physical bounds, so every parameter counts on the scale of
+its plausible range (1 means "off by one whole range") whatever its unit.
+
+Where an unconstrained θ_state cannot be planned with (non-finite, or C, R_m or R_out
+not positive: the model is then not a passive house), that condition's action for the
+hour is the thermostat's, so the house stays heated and the run goes on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor
+
+from controller.experiments.common import HourlyInputs, hourly_inputs
+from controller.learning import (
+    Exploration,
+    HourlyData,
+    ImitationConfig,
+    RewardWeights,
+    imitate,
+    initial_cost_guess,
+    state_loss,
+)
+from controller.learning.synthetic import Weather, reactive_thermostat
+from controller.model import DEFAULT_COP, CopModel, discretise
+from controller.mpc import MpcConvergenceError, mpc_plan
+from controller.params import (
+    STATE_NAMES,
+    BoundedParameterisation,
+    CostParams,
+    ParamBounds,
+    ThermalParams,
+    parameterisation,
+)
+from controller.schedule import ComfortSchedule
+from controller.weather import WeatherYear, day_start_h
+
+Kind = Literal["unconstrained", "bounded"]
+KINDS: tuple[Kind, ...] = ("unconstrained", "bounded")
+FloatArray = NDArray[np.float64]
+ProgressCallback = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class SysIdExperimentConfig:
+    """Options of :func:`run_sysid_experiment`.
+
+    Attributes
+    ----------
+    start_day:
+        Day of the year (1 = 1 January) on whose 00:00 the online phase starts; the
+        history covers the ``history_days`` days before it (wrapping into December).
+    history_days, online_days:
+        Length of the thermostat history and of the online phase, days.
+    seeds:
+        Number of randomly initialised conditions.
+    seed:
+        Seed of the random starts and of the exploration noise.
+    window_h, rollout_h, steps_per_hour, lr:
+        Online learning: the most recent ``window_h`` transitions, rolled out in windows
+        of ``rollout_h``, ``steps_per_hour`` Adam steps of rate ``lr`` (raw units: logits
+        for the bounded parameterisation, physical units for the unconstrained one).
+    imitation_epochs, imitation_lam:
+        Adam epochs and λ of Eq. 6 for the imitation agent.
+    explore_sigma_kw, explore_half_life_h:
+        Initial standard deviation (heat pump, backup) and half-life of the exploration
+        noise.
+    noise_c:
+        Standard deviation of Gaussian sensor noise on the measured indoor temperature.
+    bounds:
+        The physical bounds (the bounded parameterisation's box and the check).
+    """
+
+    start_day: int = 11
+    history_days: int = 14
+    online_days: int = 14
+    seeds: int = 5
+    seed: int = 0
+    window_h: int = 48
+    rollout_h: int = 24
+    steps_per_hour: int = 5
+    lr: float = 0.05
+    imitation_epochs: int = 30
+    imitation_lam: float = 1.0
+    explore_sigma_kw: tuple[float, float] = (1.0, 1.0)
+    explore_half_life_h: float = 72.0
+    noise_c: float = 0.0
+    bounds: ParamBounds = field(default_factory=ParamBounds)
+
+    def __post_init__(self) -> None:
+        if self.history_days < 2 or self.online_days < 1 or self.seeds < 0:
+            raise ValueError("history_days ≥ 2, online_days ≥ 1 and seeds ≥ 0 are required")
+        if self.window_h < 2 or self.rollout_h < 1 or self.steps_per_hour < 0:
+            raise ValueError("window_h ≥ 2, rollout_h ≥ 1 and steps_per_hour ≥ 0 are required")
+        if not self.lr > 0 or self.noise_c < 0:
+            raise ValueError("lr > 0 and noise_c ≥ 0 are required")
+
+
+@dataclass(frozen=True)
+class SysIdRun:
+    """One parameterisation's batch of conditions over H online hours (index 0: start).
+
+    Attributes
+    ----------
+    kind:
+        ``"unconstrained"`` or ``"bounded"``.
+    conditions:
+        Names of the C conditions, in batch order.
+    theta:
+        (H + 1, C, 6) θ_state after each hour's update, columns in STATE_NAMES order.
+    l_sysid:
+        (H + 1, C) range-normalised SysID loss (module docstring).
+    l_state:
+        (H + 1, C) one-step :math:`\\mathcal{L}_{state}` (°C²) of the current θ_state on
+        the most recent ``window_h`` hours (NaN where it cannot predict).
+    inside:
+        (H + 1, C) bool, θ_state finite and inside the physical bounds.
+    fallback_hours:
+        (C,) hours in which the θ_state could not be planned with (thermostat acted).
+    imitation:
+        Final imitation losses and whether the imitation θ_state is inside the bounds.
+    """
+
+    kind: Kind
+    conditions: tuple[str, ...]
+    theta: FloatArray
+    l_sysid: FloatArray
+    l_state: FloatArray
+    inside: NDArray[np.bool_]
+    fallback_hours: NDArray[np.int64]
+    imitation: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class SysIdExperiment:
+    """Both parameterisations' runs, the truth and the bounds."""
+
+    config: SysIdExperimentConfig
+    theta_true: FloatArray  # (6,)
+    bounds: ParamBounds
+    t_h: FloatArray  # (H + 1,) clock time of each record
+    runs: dict[str, SysIdRun]
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready: per parameterisation and condition the final θ_state, losses and
+        whether it ever left (or ends outside) the physical bounds."""
+        out: dict[str, Any] = {
+            "theta_true": dict(zip(STATE_NAMES, self.theta_true.tolist(), strict=True)),
+            "bounds": self.bounds.to_dict(),
+            "l_sysid": "sum over the 6 parameters of ((true - pred) / (high - low))^2",
+            "online_hours": int(self.t_h.shape[0] - 1),
+            "runs": {},
+        }
+        for kind, run in self.runs.items():
+            conditions = {}
+            for c, name in enumerate(run.conditions):
+                final = ThermalParams.from_tensor(torch.as_tensor(run.theta[-1, c : c + 1]))
+                conditions[name] = {
+                    "final_theta_state": _finite_dict(run.theta[-1, c]),
+                    "initial_theta_state": _finite_dict(run.theta[0, c]),
+                    "l_sysid_initial": _finite(run.l_sysid[0, c]),
+                    "l_sysid_final": _finite(run.l_sysid[-1, c]),
+                    "l_state_initial_c2": _finite(run.l_state[0, c]),
+                    "l_state_final_c2": _finite(run.l_state[-1, c]),
+                    "ever_left_bounds": bool(not run.inside[:, c].all()),
+                    "hours_outside_bounds": int((~run.inside[:, c]).sum()),
+                    "final_violations": self.bounds.violations(final)[0],
+                    "fallback_hours": int(run.fallback_hours[c]),
+                }
+            out["runs"][kind] = {
+                "imitation": run.imitation,
+                "conditions": conditions,
+                "any_left_bounds": bool(not run.inside.all()),
+            }
+        return out
+
+
+def _finite(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
+def _finite_dict(row: FloatArray) -> dict[str, float | None]:
+    return {n: _finite(v) for n, v in zip(STATE_NAMES, row.tolist(), strict=True)}
+
+
+def l_sysid(theta: Tensor, theta_true: Tensor, bounds: ParamBounds) -> Tensor:
+    """(..., ) range-normalised SysID loss of θ (..., 6) against θ_true (6,)."""
+    low, high = bounds.low_high(theta.dtype)
+    return (((theta - theta_true) / (high - low)) ** 2).sum(-1)
+
+
+def _thermostat_action(x_c: Tensor, target_c: Tensor, u_max: Tensor) -> Tensor:
+    # The reactive rule of the history: HP proportional (full power at 1 °C), backup at
+    # full power beyond 1 °C of error.
+    err = target_c - x_c
+    hp = torch.clamp(u_max[:, 0] * err, min=0.0)
+    hp = torch.minimum(hp, u_max[:, 0])
+    bh = torch.where(err > 1.0, u_max[:, 1], torch.zeros_like(err))
+    return torch.stack([hp, bh], dim=-1)
+
+
+def _plannable(theta: Tensor) -> Tensor:
+    """(B,) bool: finite, with positive C, R_m and R_out (a passive, stable model)."""
+    finite = torch.isfinite(theta).all(1)
+    positive = (theta[:, :3] > 0).all(1)
+    return finite & positive
+
+
+def _history(
+    truth: ThermalParams,
+    inputs: HourlyInputs,
+    hours: int,
+    u_max: Tensor,
+    noise: Tensor,
+    cop: CopModel,
+) -> tuple[HourlyData, Tensor]:
+    """Thermostat history (a batch of one) and the true temperature at its end."""
+    weather = Weather(
+        torch.as_tensor(inputs.t_out_c[None, :hours]),
+        torch.as_tensor(inputs.q_sol_wm2[None, :hours]),
+    )
+    setpoint = torch.as_tensor(inputs.target_c[None, 1 : hours + 1])
+    x, u = reactive_thermostat(
+        truth,
+        weather,
+        setpoint,
+        x0_c=float(inputs.target_c[0]),
+        p_hp_max_kw=float(u_max[0, 0]),
+        p_bh_max_kw=float(u_max[0, 1]),
+        cop=cop,
+    )
+    data = HourlyData.create(
+        t_in_c=x[:, :hours] + noise[None, :hours],
+        t_out_c=weather.t_out_c,
+        q_sol_wm2=weather.q_sol_wm2,
+        u_kw=u,
+    )
+    return data, x[:, hours]
+
+
+def run_sysid_experiment(
+    theta_true: ThermalParams,
+    u_max_kw: tuple[float, float],
+    weather: WeatherYear,
+    schedule: ComfortSchedule,
+    config: SysIdExperimentConfig | None = None,
+    *,
+    kinds: tuple[Kind, ...] = KINDS,
+    cop: CopModel = DEFAULT_COP,
+    progress: ProgressCallback | None = None,
+) -> SysIdExperiment:
+    """Run Fig. 1's conditions for each parameterisation in ``kinds``.
+
+    Parameters
+    ----------
+    theta_true:
+        θ_state of the simulated house (a batch of one).
+    u_max_kw:
+        Heat-pump and backup electrical power limits, kW.
+    weather, schedule:
+        The weather year and the comfort schedule.
+    config:
+        Options; defaults to :class:`SysIdExperimentConfig`.
+    kinds:
+        Parameterisations to run.
+    cop:
+        COP model of the house (and of the agent's model).
+    progress:
+        Called as ``progress(kind, hours_done, hours_total)`` after every online hour.
+    """
+    cfg = config or SysIdExperimentConfig()
+    dtype = torch.float64
+    H_hist, H_on = 24 * cfg.history_days, 24 * cfg.online_days
+    t0 = day_start_h(cfg.start_day) - H_hist
+    # One spare day of weather so the last online plan has a full 24-hour forecast.
+    inputs = hourly_inputs(weather, schedule, t0, H_hist + H_on + 25)
+    truth = theta_true.to(dtype)
+    u_max = torch.tensor([u_max_kw], dtype=dtype)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    n_cond = 2 + cfg.seeds
+    noise = cfg.noise_c * torch.randn(n_cond, H_hist + H_on + 1, generator=gen, dtype=dtype)
+    history, x_end = _history(truth, inputs, H_hist, u_max, noise[0], cop)
+    target_hist = torch.as_tensor(inputs.target_c[None, :H_hist])
+    seed_raw = 4.0 * torch.rand(cfg.seeds, 6, generator=gen, dtype=dtype) - 2.0
+    seed_params = BoundedParameterisation(cfg.bounds).to_params(seed_raw).stack()
+    centre = BoundedParameterisation(cfg.bounds).to_params(torch.zeros(1, 6, dtype=dtype))
+    guess = initial_cost_guess(RewardWeights(), u_max)
+    theta_true_t = truth.stack()[0]
+    runs: dict[str, SysIdRun] = {}
+    for kind in kinds:
+        imit = imitate(
+            history,
+            target_hist,
+            u_max,
+            centre,
+            guess,
+            ImitationConfig(
+                epochs=cfg.imitation_epochs, lam=cfg.imitation_lam, kind=kind, bounds=cfg.bounds
+            ),
+            cop=cop,
+        )
+        init = torch.cat([imit.params.stack().expand(2, 6), seed_params])
+        cost = CostParams(*(v.expand(n_cond).clone() for v in imit.cost.stack()[0]))
+        run = _online(
+            kind,
+            init,
+            cost,
+            truth,
+            history,
+            x_end,
+            inputs,
+            u_max.expand(n_cond, 2),
+            noise,
+            cfg,
+            cop,
+            _reporter(progress, kind, H_on),
+        )
+        imitation = {
+            "loss_state_c2": float(imit.loss_state[-1, 0]),
+            "loss_action_kw2": float(imit.loss_action[-1, 0]),
+            "theta_state": _finite_dict(imit.params.stack()[0].numpy()),
+            "theta_cost": imit.cost.to_dicts()[0],
+            "within_bounds": bool(imit.within_bounds[0]),
+        }
+        names = ("imitation", "imitation+exploration", *(f"seed {k}" for k in range(cfg.seeds)))
+        runs[kind] = SysIdRun(kind, names, *run, imitation=imitation)
+    t_h = inputs.t_h[H_hist : H_hist + H_on + 1]
+    return SysIdExperiment(cfg, theta_true_t.numpy(), cfg.bounds, t_h, runs)
+
+
+def _reporter(progress: ProgressCallback | None, kind: Kind, total: int) -> Callable[[int], None]:
+    def report(done: int) -> None:
+        if progress is not None:
+            progress(kind, done, total)
+
+    return report
+
+
+def _online(
+    kind: Kind,
+    init: Tensor,
+    cost: CostParams,
+    truth: ThermalParams,
+    history: HourlyData,
+    x_end: Tensor,
+    inputs: HourlyInputs,
+    u_max: Tensor,
+    noise: Tensor,
+    cfg: SysIdExperimentConfig,
+    cop: CopModel,
+    progress: Callable[[int], None],
+) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.int64]]:
+    """The online phase of one parameterisation; returns the per-hour records."""
+    dtype = init.dtype
+    B = init.shape[0]
+    H_hist, H_on = history.hours, 24 * cfg.online_days
+    param = parameterisation(kind, cfg.bounds)
+    raw = param.to_raw(ThermalParams.from_tensor(init)).detach().clone().requires_grad_(True)
+    opt = torch.optim.Adam([raw], lr=cfg.lr)
+    explore = Exploration(cfg.explore_sigma_kw, cfg.explore_half_life_h, cfg.seed)
+    t_out = torch.as_tensor(inputs.t_out_c, dtype=dtype)
+    q_sol = torch.as_tensor(inputs.q_sol_wm2, dtype=dtype)
+    target = torch.as_tensor(inputs.target_c, dtype=dtype)
+    true_dyn = discretise(truth, t_out[None], q_sol[None], 1.0, cop)
+    n_rows = H_hist + H_on + 1
+    # Measured temperatures and applied powers: the shared history, then each condition's own.
+    t_in = torch.zeros(B, n_rows, dtype=dtype)
+    t_in[:, :H_hist] = history.t_in_c
+    u_all = torch.zeros(B, n_rows, 2, dtype=dtype)
+    u_all[:, :H_hist] = history.u_kw
+    x_true = x_end.expand(B).clone()
+    t_in[:, H_hist] = x_true + noise[:, H_hist]
+    theta_true = truth.stack()[0]
+    low, high = cfg.bounds.low_high(dtype)
+    records: dict[str, list[Tensor]] = {"theta": [], "l_sysid": [], "l_state": [], "inside": []}
+    fallback = torch.zeros(B, dtype=torch.int64)
+
+    def record(n: int) -> None:
+        theta = param.to_params(raw.detach()).stack()
+        window = _window(t_in, u_all, t_out, q_sol, n, cfg.window_h)
+        with torch.no_grad():
+            one = state_loss(ThermalParams.from_tensor(theta), window, 1, cop=cop)
+        records["theta"].append(theta)
+        records["l_sysid"].append(l_sysid(theta, theta_true, cfg.bounds))
+        records["l_state"].append(torch.where(_plannable(theta), one, torch.nan))
+        finite = torch.isfinite(theta).all(1)
+        records["inside"].append(finite & ((theta >= low) & (theta <= high)).all(1))
+
+    record(H_hist)
+    for k in range(H_on):
+        n = H_hist + k
+        theta = param.to_params(raw.detach()).stack()
+        x_meas = t_in[:, n]
+        u = _thermostat_action(x_meas, target[n + 1].expand(B), u_max)
+        ok = _plannable(theta)
+        if bool(ok.any()):
+            idx = ok.nonzero()[:, 0]
+            try:
+                with torch.no_grad():
+                    plan = mpc_plan(
+                        ThermalParams.from_tensor(theta[idx]),
+                        cost.select(idx),
+                        x_meas[idx],
+                        t_out[n : n + 24].expand(len(idx), 24),
+                        q_sol[n : n + 24].expand(len(idx), 24),
+                        target[n + 1 : n + 25].expand(len(idx), 24),
+                        torch.zeros(len(idx), 2, dtype=dtype),
+                        u_max[idx],
+                        1.0,
+                        cop=cop,
+                    )
+                planned = plan.u[:, 0]
+                good = torch.isfinite(planned).all(1)
+                u[idx[good]] = planned[good]
+                ok[idx[~good]] = False
+            except (MpcConvergenceError, ValueError):
+                ok[:] = False
+        fallback += (~ok).to(torch.int64)
+        u[1] = explore.perturb(u[1], torch.zeros(2, dtype=dtype), u_max[1], k)
+        u_all[:, n] = u
+        drive = (true_dyn.Bu[0, n] * u).sum(-1) + true_dyn.f[0, n]
+        x_true = true_dyn.A[0, n] * x_true + drive
+        t_in[:, n + 1] = x_true + noise[:, n + 1]
+        window = _window(t_in, u_all, t_out, q_sol, n + 1, cfg.window_h)
+        for _ in range(cfg.steps_per_hour):
+            loss = state_loss(param.to_params(raw), window, cfg.rollout_h, cop=cop)
+            finite = torch.isfinite(loss)
+            opt.zero_grad()
+            # A condition whose model blew up must not poison the others' gradients.
+            torch.where(finite, loss, torch.zeros_like(loss)).sum().backward()
+            assert raw.grad is not None
+            raw.grad = torch.nan_to_num(raw.grad, nan=0.0, posinf=0.0, neginf=0.0)
+            opt.step()
+        record(n + 1)
+        progress(k + 1)
+    stacked = {k: torch.stack(v).numpy() for k, v in records.items()}
+    return (
+        stacked["theta"],
+        stacked["l_sysid"],
+        stacked["l_state"],
+        stacked["inside"],
+        fallback.numpy(),
+    )
+
+
+def _window(
+    t_in: Tensor, u: Tensor, t_out: Tensor, q_sol: Tensor, last: int, window_h: int
+) -> HourlyData:
+    """The ``window_h`` transitions ending at row ``last`` (its action is not used)."""
+    first = max(last - window_h, 0)
+    B = t_in.shape[0]
+    rows = slice(first, last + 1)
+    return HourlyData.create(
+        t_in_c=t_in[:, rows],
+        t_out_c=t_out[rows].expand(B, -1),
+        q_sol_wm2=q_sol[rows].expand(B, -1),
+        u_kw=u[:, rows],
+    )
