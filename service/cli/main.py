@@ -40,6 +40,7 @@ def _register() -> None:
     # Command modules register themselves on `app` when imported (one line each).
     # --- command registrations (keep one import per line) ---
     import service.cli.db
+    import service.cli.experiment
     import service.cli.keys
     import service.cli.serve
     import service.cli.simulate
