@@ -51,3 +51,52 @@ class Settings(BaseSettings):
             "to this file (mode 0600) instead of ever logging it."
         ),
     )
+    # --- the hourly cycle (service.cycle) ---
+    cycle_scheduler_enabled: bool = Field(
+        default=True, description="Run the hourly cycle inside `bldgctl serve`."
+    )
+    cycle_minute: int = Field(
+        default=2, ge=0, le=59, description="Minute past each hour at which the cycle runs."
+    )
+    cycle_catch_up_hours: int = Field(
+        default=24, ge=0, le=24 * 14, description="Missed hours the scheduler catches up on."
+    )
+    cycle_misfire_grace_s: int = Field(
+        default=900, ge=1, description="How late a scheduled run may still start."
+    )
+    cycle_poll_s: float = Field(
+        default=1.0, gt=0, le=60, description="Poll period of the scheduler under a non-wall clock."
+    )
+    cycle_history_days: int = Field(
+        default=28, ge=3, le=366, description="History the cycle fits and recalibrates on."
+    )
+    cycle_min_history_h: int = Field(
+        default=72, ge=26, description="Covered hours needed before the first fit."
+    )
+    cycle_online_window_h: int = Field(
+        default=96, ge=50, description="Recent hours each online update learns from."
+    )
+    cycle_x0_max_age_s: int = Field(
+        default=900, ge=60, description="Oldest indoor temperature the MPC may start from."
+    )
+    cycle_sysid_iter: int = Field(default=30, ge=1, description="Warm-start LM iterations.")
+    cycle_sysid_starts: int = Field(default=4, ge=1, description="Warm-start multi-starts.")
+    cycle_imitation_epochs: int = Field(default=30, ge=0, description="Imitation epochs.")
+    cycle_calibration_iter: int = Field(
+        default=200, ge=1, description="Initial-calibration iteration limit."
+    )
+    cycle_calibration_windows: int = Field(
+        default=8, ge=1, description="History windows the initial calibration plans over."
+    )
+    cycle_online_steps: int = Field(default=5, ge=1, description="Adam steps per online update.")
+    cycle_max_rejections: int = Field(
+        default=2, ge=1, description="Run of counted rejections after which the cycle falls back."
+    )
+    cycle_rejection_max_mse_c2: float = Field(
+        default=0.5,
+        ge=0.0,
+        description=(
+            "A rejected update counts toward the fallback only while the parameters in use "
+            "predict the held-out day worse than this (24 h rollout MSE, °C²); 0: every one."
+        ),
+    )

@@ -1,9 +1,10 @@
 """The FastAPI application: ``create_app(settings)``.
 
 Application state (``app.state``): ``settings``, ``engine``, ``sessionmaker``, ``metrics``,
-``scheduler`` (None until the hourly cycle sets one; ``/readyz`` reports it) and
-``lifespan_hooks``: async context managers ``hook(app)`` entered at start-up in order and
-exited at shutdown, so later issues extend the daemon without editing this module.
+``clock`` (every "now" of the API, :mod:`service.clock`), ``scheduler`` (None until the
+hourly cycle sets one; ``/readyz`` reports it) and ``lifespan_hooks``: async context
+managers ``hook(app)`` entered at start-up in order and exited at shutdown, so later
+issues extend the daemon without editing this module.
 """
 
 from __future__ import annotations
@@ -22,8 +23,18 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from controller import __version__
 from service.api.metrics import Metrics, RequestMetricsMiddleware
 from service.api.problem import install_problem_handlers, problem_response
-from service.api.routers import action, buildings, discomfort, forecast, health, params, telemetry
+from service.api.routers import (
+    action,
+    buildings,
+    cycle,
+    discomfort,
+    forecast,
+    health,
+    params,
+    telemetry,
+)
 from service.api.routers.dashboard import install as install_dashboard
+from service.clock import Clock, SystemClock
 from service.db.engine import make_engine
 from service.db.session import make_sessionmaker, session_scope
 from service.repo.keys import create_key, has_operator_key
@@ -31,7 +42,7 @@ from service.settings import Settings
 
 log = logging.getLogger("bldgctl.app")
 LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
-_PER_BUILDING = (telemetry, forecast, action, discomfort, params)
+_PER_BUILDING = (telemetry, forecast, action, discomfort, params, cycle)
 
 
 class BodyLimitMiddleware:
@@ -82,9 +93,15 @@ def _bootstrap(factory: sessionmaker[Session], path: Path | None) -> None:
 
 
 def create_app(
-    settings: Settings | None = None, *, lifespan_hooks: Sequence[LifespanHook] = ()
+    settings: Settings | None = None,
+    *,
+    clock: Clock | None = None,
+    lifespan_hooks: Sequence[LifespanHook] = (),
 ) -> FastAPI:
     """The daemon's API on the database of ``settings`` (default: from the environment).
+
+    ``clock`` answers every "now" (default: the wall clock); the demo passes an
+    accelerated one, tests a manual one.
 
     The database must already be migrated (``bldgctl db upgrade``; ``bldgctl serve`` does
     it at start-up). Operators get their first key from ``bldgctl keys create --role
@@ -111,6 +128,7 @@ def create_app(
     app.state.engine = engine
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.metrics = Metrics()
+    app.state.clock = clock or SystemClock()
     app.state.scheduler = None
     app.state.lifespan_hooks = [bootstrap_operator_key, *lifespan_hooks]
 

@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 from service.api.auth import Principal, authenticate, require_building, require_role
 from service.api.metrics import Metrics
 from service.api.problem import ProblemError
+from service.clock import Clock
 from service.db.models import Building
 from service.errors import NotFoundError
 from service.repo.buildings import get_building, single_building_id
@@ -43,9 +44,16 @@ async def get_metrics(request: Request) -> Metrics:
     return metrics
 
 
+async def get_clock(request: Request) -> Clock:
+    """The app's clock: every "now" of the API reads it (wall, manual or accelerated)."""
+    clock: Clock = request.app.state.clock
+    return clock
+
+
 SessionDep = Annotated[Session, Depends(get_db)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+ClockDep = Annotated[Clock, Depends(get_clock)]
 
 
 def get_principal(request: Request, session: SessionDep) -> Principal:

@@ -66,6 +66,8 @@ class Building(Base):
     calibrated_w_c: Mapped[float | None] = mapped_column(Float, nullable=True)
     calibrated_w_e: Mapped[float | None] = mapped_column(Float, nullable=True)
     calibrated_w_d: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # Run of counted online-update rejections (revision 0003); see controller.agent.
+    online_rejections: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
 
 
 class Telemetry(Base):
@@ -137,6 +139,10 @@ class ParamVersion(Base):
     identifiability: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     reason: Mapped[str] = mapped_column(String(200))
     created_ts: Mapped[int] = mapped_column(Epoch)
+    # Revision 0003: the last hour of data the version learned from (None: set by an
+    # operator), and the Adam state of online calibration whose ``cost`` is theta_cost.
+    learned_until_ts: Mapped[int | None] = mapped_column(Epoch, nullable=True)
+    calibration_state: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
 
 class Plan(Base):
@@ -157,6 +163,26 @@ class Plan(Base):
     reason: Mapped[str] = mapped_column(String(500))
     param_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
     generated_ts: Mapped[int] = mapped_column(Epoch)
+    # Revision 0003: per step, where its weather came from (forecast | persistence).
+    forecast_sources: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
+
+
+class CycleRun(Base):
+    """One run of the hourly cycle for (building, hour): catch-up never repeats an hour."""
+
+    __tablename__ = "cycle_runs"
+
+    building_id: Mapped[str] = mapped_column(
+        ForeignKey(_FK_BUILDING, ondelete="CASCADE"), primary_key=True
+    )
+    hour_ts: Mapped[int] = mapped_column(Epoch, primary_key=True)
+    started_ts: Mapped[int] = mapped_column(Epoch)
+    finished_ts: Mapped[int] = mapped_column(Epoch)
+    source: Mapped[str] = mapped_column(String(16))  # mpc | fallback
+    reason: Mapped[str] = mapped_column(String(500))
+    param_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    phases: Mapped[dict[str, float]] = mapped_column(JSON)  # seconds per phase
+    learning: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
 
 class ApiKey(Base):

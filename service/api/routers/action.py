@@ -9,8 +9,14 @@ from pydantic import AwareDatetime
 
 from service.actions import current_action
 from service.api.auth import READ_ACTION
-from service.api.deps import Access, MetricsDep, SessionDep, SettingsDep, building_access
-from service.db.session import now_ts
+from service.api.deps import (
+    Access,
+    ClockDep,
+    MetricsDep,
+    SessionDep,
+    SettingsDep,
+    building_access,
+)
 from service.timeutil import to_epoch
 
 
@@ -28,14 +34,14 @@ def make_router(*, single: bool) -> APIRouter:
     @router.get("/action", responses={304: {"description": "Not modified (If-None-Match)."}})
     def read_action(
         request: Request, access: access_dep, session: SessionDep, settings: SettingsDep,
-        metrics: MetricsDep,
+        metrics: MetricsDep, clock: ClockDep,
         at: Annotated[AwareDatetime | None, Query(description="Default: now.")] = None,
     ) -> Response:  # fmt: skip
         """The action valid at ``at``: the stored plan's, or the comfort-schedule fallback.
 
         Carries an ETag; send it back in If-None-Match to get 304 while nothing changed.
         """
-        at_ts = to_epoch(at) if at else now_ts()
+        at_ts = to_epoch(at) if at else clock.now_ts()
         action = current_action(session, building=access.building, at_ts=at_ts)
         body = json.dumps(action.as_json(), separators=(",", ":"), sort_keys=True).encode()
         etag = '"' + hashlib.sha256(body).hexdigest()[:32] + '"'

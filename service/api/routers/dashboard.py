@@ -17,14 +17,20 @@ from pydantic import AwareDatetime
 
 from controller.resample import HOUR_S
 from service.api.auth import OPERATOR_ONLY, PRICE, Principal
-from service.api.deps import Access, PrincipalDep, SessionDep, building_access, role_access
+from service.api.deps import (
+    Access,
+    ClockDep,
+    PrincipalDep,
+    SessionDep,
+    building_access,
+    role_access,
+)
 from service.api.problem import ProblemError
 from service.dashboard import STATIC_DIR
 from service.dashboard.fleet import FRESH_S, fleet_rows
 from service.dashboard.history import fallback_events, param_history
 from service.dashboard.plan import plan_view
 from service.dashboard.series import kpis_between, telemetry_window
-from service.db.session import now_ts
 from service.repo.buildings import list_buildings
 from service.repo.telemetry import sample_span
 from service.timeutil import to_epoch
@@ -51,9 +57,9 @@ Until = Annotated[AwareDatetime | None, Query(alias="to", description="Window en
 _BUILDING = "/buildings/{building_id}"
 
 
-def _window(days: int, until: AwareDatetime | None) -> tuple[int, int]:
+def _window(days: int, until: AwareDatetime | None, now_ts: int) -> tuple[int, int]:
     """[start, end) in epoch s: ``days`` whole days ending with the hour holding ``to``."""
-    at = to_epoch(until) if until else now_ts()
+    at = to_epoch(until) if until else now_ts
     if not 0 <= at < LATEST_TS:
         raise ProblemError(422, "to: must lie between 1970 and 2100", slug="validation")
     end = at // HOUR_S * HOUR_S + HOUR_S
@@ -71,28 +77,36 @@ def whoami(principal: PrincipalDep) -> dict[str, Any]:
 
 
 @router.get("/fleet")
-def fleet(principal: OperatorDep, session: SessionDep) -> dict[str, Any]:
+def fleet(principal: OperatorDep, session: SessionDep, clock: ClockDep) -> dict[str, Any]:
     """Every building the operator key may see, with its state."""
     only = None if principal.building_id is None else [principal.building_id]
-    rows = fleet_rows(session, list_buildings(session, only_ids=only), now_ts=now_ts())
+    rows = fleet_rows(session, list_buildings(session, only_ids=only), now_ts=clock.now_ts())
     return {"fresh_after_s": FRESH_S, "buildings": rows}
 
 
 @router.get(_BUILDING + "/telemetry")
 def telemetry(
-    access: OperatorAccess, session: SessionDep, days: Days = 7, until: Until = None
+    access: OperatorAccess,
+    session: SessionDep,
+    clock: ClockDep,
+    days: Days = 7,
+    until: Until = None,
 ) -> dict[str, Any]:
     """Hourly indoor and outdoor temperature, target and powers over the window."""
-    start, end = _window(days, until)
+    start, end = _window(days, until, clock.now_ts())
     return telemetry_window(session, building=access.building, start_ts=start, end_ts=end)
 
 
 @router.get(_BUILDING + "/kpis")
 def kpis(
-    access: OperatorAccess, session: SessionDep, days: Days = 7, until: Until = None
+    access: OperatorAccess,
+    session: SessionDep,
+    clock: ClockDep,
+    days: Days = 7,
+    until: Until = None,
 ) -> dict[str, Any]:
     """Cost, energy and discomfort (Eq. 7) over the window and over all stored telemetry."""
-    start, end = _window(days, until)
+    start, end = _window(days, until, clock.now_ts())
     b = access.building
     span = sample_span(session, building_id=b.id)
     if span is None:
@@ -122,17 +136,21 @@ def params(
 
 @router.get(_BUILDING + "/events")
 def events(
-    access: OperatorAccess, session: SessionDep, days: Days = 7, until: Until = None
+    access: OperatorAccess,
+    session: SessionDep,
+    clock: ClockDep,
+    days: Days = 7,
+    until: Until = None,
 ) -> dict[str, Any]:
     """Spans of hours without an MPC plan over the window, with their reasons."""
-    start, end = _window(days, until)
+    start, end = _window(days, until, clock.now_ts())
     return fallback_events(session, building=access.building, start_ts=start, end_ts=end)
 
 
 @router.get(_BUILDING + "/plan")
-def plan(access: PriceAccess, session: SessionDep) -> dict[str, Any]:
+def plan(access: PriceAccess, session: SessionDep, clock: ClockDep) -> dict[str, Any]:
     """The plan the gateway gets now, with the comfort target and the prices."""
-    return plan_view(session, building=access.building, at_ts=now_ts())
+    return plan_view(session, building=access.building, at_ts=clock.now_ts())
 
 
 def _page() -> FileResponse:

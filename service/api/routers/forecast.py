@@ -6,9 +6,8 @@ from fastapi import APIRouter, Depends, Query
 from pydantic import AwareDatetime
 
 from service.api.auth import POST_DATA
-from service.api.deps import Access, SessionDep, building_access
+from service.api.deps import Access, ClockDep, SessionDep, building_access
 from service.api.schemas import ForecastIn, ForecastStored
-from service.db.session import now_ts
 from service.repo.forecasts import forecast_window, store_forecast
 from service.timeutil import iso, to_epoch
 
@@ -18,9 +17,11 @@ def make_router(*, single: bool) -> APIRouter:
     access_dep = Annotated[Access, Depends(building_access(POST_DATA, single=single))]
 
     @router.post("/forecast", response_model=ForecastStored)
-    def post_forecast(body: ForecastIn, access: access_dep, session: SessionDep) -> ForecastStored:
+    def post_forecast(
+        body: ForecastIn, access: access_dep, session: SessionDep, clock: ClockDep
+    ) -> ForecastStored:
         """Store hourly ``t_out_c`` and ``q_sol_wm2``; per hour the newest issue wins."""
-        issued = to_epoch(body.issued_at) if body.issued_at else now_ts()
+        issued = to_epoch(body.issued_at) if body.issued_at else clock.now_ts()
         hours = [(to_epoch(h.ts), h.t_out_c, h.q_sol_wm2) for h in body.hours]
         stored = store_forecast(
             session, building_id=access.building.id, hours=hours, issued_ts=issued
@@ -36,11 +37,12 @@ def make_router(*, single: bool) -> APIRouter:
     def read_forecast(
         access: access_dep,
         session: SessionDep,
+        clock: ClockDep,
         at: Annotated[AwareDatetime | None, Query(description="Default: now.")] = None,
     ) -> dict[str, Any]:
         """The weather for [at, at + 24 h): stored forecast, else persistence, per hour."""
         win = forecast_window(
-            session, building_id=access.building.id, at_ts=to_epoch(at) if at else now_ts()
+            session, building_id=access.building.id, at_ts=to_epoch(at) if at else clock.now_ts()
         )
         return {
             "source": win.overall_source,

@@ -10,9 +10,15 @@ from pydantic import AwareDatetime, BaseModel
 from sqlalchemy.orm import Session
 
 from service.api.auth import OPERATOR_ONLY, POST_DATA
-from service.api.deps import Access, MetricsDep, SessionDep, SettingsDep, building_access
+from service.api.deps import (
+    Access,
+    ClockDep,
+    MetricsDep,
+    SessionDep,
+    SettingsDep,
+    building_access,
+)
 from service.api.problem import ProblemError
-from service.db.session import now_ts
 from service.ingest import REQUIRED, ingest, parse_body
 from service.repo.telemetry import get_hourly, get_samples, sample_span
 from service.timeutil import iso, to_epoch
@@ -87,7 +93,7 @@ def make_router(*, single: bool) -> APIRouter:
     @router.post("/telemetry", response_model=IngestOut, openapi_extra=_BODY_DOC)
     async def post_telemetry(
         request: Request, access: post_access, session: SessionDep, settings: SettingsDep,
-        metrics: MetricsDep,
+        metrics: MetricsDep, clock: ClockDep,
     ) -> dict[str, Any]:  # fmt: skip
         """Store 5-minute samples (JSON or CSV). Idempotent per (building, ts).
 
@@ -102,7 +108,7 @@ def make_router(*, single: bool) -> APIRouter:
             )
         body = await _read_limited(request, settings.max_body_bytes)
         samples = await run_in_threadpool(parse_body, body, media)
-        now = now_ts()
+        now = clock.now_ts()
 
         def store() -> dict[str, Any]:
             report = ingest(
