@@ -131,12 +131,17 @@ class AgentModel:
 
 @dataclass(frozen=True)
 class InitialFit:
-    """Outcome of :func:`initial_fit`; the lists hold one JSON-ready entry per building."""
+    """Outcome of :func:`initial_fit`; the lists hold one JSON-ready entry per building.
+
+    ``imitation_cost`` is θ_cost as imitation (Eq. 6) left it, before calibration: the
+    start of online calibration and the cost of an imitation-only controller.
+    """
 
     model: AgentModel
     losses: list[dict[str, Any]]
     identifiability: list[dict[str, Any]]
     summaries: list[str]
+    imitation_cost: CostParams | None = None
 
 
 def data_from_series(series: HourlySeries) -> HourlyData:
@@ -288,7 +293,7 @@ def initial_fit(
     ]
     summaries = [ident.summary(b) for b in range(data.batch_size)]
     model = AgentModel(params=params, calibration=CalibrationState.start(cost))
-    return InitialFit(model, losses, ident.to_json(), summaries)
+    return InitialFit(model, losses, ident.to_json(), summaries, imitation_cost=imit.cost)
 
 
 def recalibrate(
