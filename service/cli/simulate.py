@@ -9,6 +9,7 @@ files in ``--out/<controller>/``.
 
 from __future__ import annotations
 
+import importlib
 import json
 import math
 import sys
@@ -24,9 +25,10 @@ if TYPE_CHECKING:  # the heavy imports (torch, matplotlib, pvlib) wait for the c
     import pandas as pd
     from rich.table import Table
 
-    from controller.closed_loop import ClosedLoopResult
+    from controller.closed_loop import ClosedLoopResult, Controller, Environment
     from controller.house import House
     from controller.kpis import CostWeights, Kpis
+    from controller.learned_controllers import LearnedMpcController
     from controller.weather import WeatherYear
 
 _TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
@@ -51,6 +53,9 @@ class _OptionError(Exception):
 
 def _parse_controllers(controller: str, compare: str | None) -> list[str]:
     from controller.sim_controllers import controller_names
+
+    # Importing the module registers the learned controllers (imitation, mpc-*).
+    importlib.import_module("controller.learned_controllers")
 
     option = "--compare" if compare else "--controller"
     names = [n.strip() for n in (compare or controller).split(",") if n.strip()]
@@ -135,6 +140,62 @@ def _write_run(
     _timeseries(result, weights).to_csv(out / "timeseries.csv", index=False, float_format="%.10g")
 
 
+def _learned_meta(
+    ctrl: LearnedMpcController, env: Environment, start_day: int, days: float
+) -> dict[str, Any]:
+    """What a learned run adds to kpis.json: its options, initial fit, final θ and, for a
+    learned θ_state, its state losses on the week after the run under the thermostat."""
+    import torch
+
+    from controller.learned_controllers import heldout_losses
+    from controller.params import CostParams, ThermalParams
+
+    frame = ctrl.trajectory()
+    state = [n for n in ("C", "R_m", "R_out", "T_m", "eta", "alpha")]
+    inside = all(
+        bool(((frame[n] >= frame[f"{n}_low"]) & (frame[n] <= frame[f"{n}_high"])).all())
+        for n in state
+    )
+    meta: dict[str, Any] = {
+        "learned": {
+            "calibration": ctrl.options.calibration,
+            "cost_form": ctrl.options.cost_form,
+            "perfect_model": ctrl.options.perfect_model,
+            "explore_sigma_kw": ctrl.options.explore_sigma_kw,
+            "history_days": ctrl.options.history_days,
+            "initial_fit": ctrl.initial_fit_info(),
+            "theta_state_final": {n: float(frame[n].iloc[-1]) for n in state},
+            "theta_cost_final": {n: float(frame[n].iloc[-1]) for n in ("O", "R1", "R2")},
+            "theta_state_inside_bounds_every_hour": inside,
+            "updates_accepted": int(frame["accepted"].sum()) if "accepted" in frame else 0,
+        }
+    }
+    if not ctrl.options.perfect_model:
+        heldout_day = start_day + math.ceil(days)
+        week: dict[str, Any] = {"start_day": heldout_day, "days": 7}
+        for when, row in (("initial", frame.iloc[0]), ("final", frame.iloc[-1])):
+            theta = torch.tensor([[float(row[n]) for n in state]], dtype=torch.float64)
+            params = ThermalParams.from_tensor(theta)
+            week[f"{when}_theta_state, thermostat"] = heldout_losses(
+                params, ctrl.house, env, heldout_day
+            )
+        cost = CostParams.from_dicts([{n: float(frame[n].iloc[-1]) for n in ("O", "R1", "R2")}])
+        week["final_theta_state, mpc with it (frozen)"] = heldout_losses(
+            params, ctrl.house, env, heldout_day, cost=cost
+        )
+        meta["learned"]["heldout_week"] = week
+    return meta
+
+
+def _write_parameters(out: Path, ctrl: LearnedMpcController) -> None:
+    from controller.experiments.params_plot import plot_parameters
+
+    frame = ctrl.trajectory()
+    frame.to_csv(out / "params.csv", index=False, float_format="%.10g")
+    model = "true θ_state" if ctrl.options.perfect_model else "θ_state learned online"
+    plot_parameters(frame, out / "params.png", f"{ctrl.name}: {model}, θ_cost per hour")
+
+
 def _table(kpis: dict[str, Kpis], wall_s: dict[str, float]) -> Table:
     from rich.table import Table
 
@@ -186,7 +247,9 @@ def _number(
 @app.command("simulate")
 def simulate(
     controller: str = typer.Option(
-        "mpc", "--controller", help="Controller to run: thermostat, oracle, mpc (or registered)."
+        "mpc",
+        "--controller",
+        help="Controller to run: thermostat, oracle, mpc, imitation, mpc-initial, mpc-online.",
     ),
     compare: str | None = typer.Option(
         None, "--compare", help="Comma-separated controllers to run on the same weather."
@@ -208,6 +271,20 @@ def simulate(
     warmup_hours: str = typer.Option(
         "24", "--warmup-hours", metavar="H", help="Whole hours run before the start, not scored."
     ),
+    perfect_model: bool = typer.Option(
+        False, "--perfect-model", help="Learned controllers plan with the true θ_state."
+    ),
+    explore: str = typer.Option(
+        "0", "--explore", metavar="SIGMA_KW", help="Learned controllers: heat-pump noise σ, kW."
+    ),
+    history_days: str = typer.Option(
+        "14", "--history-days", metavar="N", help="Learned: days of thermostat history."
+    ),
+    cost_form: str = typer.Option(
+        "paper",
+        "--cost-form",
+        help="Learned mpc-*: paper (θ_cost = O, R1, R2) or shaped (hourly offsets + linear).",
+    ),
     out: Path = typer.Option(Path("simulation"), "--out", help="Output directory."),
 ) -> None:
     """Simulate controllers on a house and weather; write KPIs, time series and plots."""
@@ -221,6 +298,12 @@ def simulate(
         prices = {
             o: _number(o, t, 0, 1e6) for o, t in (("--w-c", w_c), ("--w-e", w_e), ("--w-d", w_d))
         }
+        sigma_kw = _number("--explore", explore, 0, 100)
+        n_history = _number("--history-days", history_days, 3, 365, steps_per_unit=1)
+        if cost_form not in ("paper", "shaped"):
+            raise _OptionError("--cost-form", f"expected paper or shaped, got {cost_form!r}")
+        if cost_form == "shaped" and "imitation" in names:
+            raise _OptionError("--cost-form", "imitation learns the paper's θ_cost only")
         year, house = _load_inputs(weather, house_file, theta_cost)
         try:
             out.mkdir(parents=True, exist_ok=True)
@@ -232,7 +315,13 @@ def simulate(
 
     weights = CostWeights(w_e=prices["--w-e"], w_c=prices["--w-c"], w_d=prices["--w-d"])
     try:
-        _run(names, year, house, weights, int(first_day), n_days, warmup_h, out)
+        learned = {
+            "perfect_model": perfect_model,
+            "explore_sigma_kw": sigma_kw,
+            "cost_form": cost_form,
+            "history_days": n_history,
+        }
+        _run(names, year, house, weights, int(first_day), n_days, warmup_h, out, learned)
     except (RuntimeError, ValueError, OSError) as exc:
         # A solver that fails (OracleError, MpcConvergenceError) or an unwritable output.
         text = str(exc).strip()
@@ -249,6 +338,7 @@ def _run(
     days: float,
     warmup_h: float,
     out: Path,
+    learned: dict[str, Any] | None = None,
 ) -> None:
     from rich.console import Console
     from rich.progress import (
@@ -261,6 +351,12 @@ def _run(
 
     from controller.closed_loop import Environment, run_closed_loop
     from controller.kpis import COMFORT_ASSUMPTIONS, compute_kpis
+    from controller.learned_controllers import (
+        LEARNED,
+        LearnedMpcController,
+        LearnedOptions,
+        build_learned_controller,
+    )
     from controller.plots import write_plots
     from controller.sim_controllers import MpcController, build_controller
     from controller.simulator import TrueHouse
@@ -283,7 +379,12 @@ def _run(
     wall: dict[str, float] = {}
     for name in names:
         started = time.perf_counter()
-        ctrl = build_controller(name, [house], truth, env, weights)
+        ctrl: Controller
+        if name in LEARNED:
+            options = LearnedOptions(**(learned or {}))
+            ctrl = build_learned_controller(name, [house], truth, env, weights, options)
+        else:
+            ctrl = build_controller(name, [house], truth, env, weights)
         with Progress(
             TextColumn(f"[bold]{name:>10}"),
             BarColumn(),
@@ -307,7 +408,12 @@ def _run(
         run_meta = dict(meta)
         if isinstance(ctrl, MpcController):
             run_meta["theta_cost"] = ctrl.cost.to_dicts()[0]
-        _write_run(out / name if len(names) > 1 else out, result, kpis[name], weights, run_meta)
+        run_dir = out / name if len(names) > 1 else out
+        if isinstance(ctrl, LearnedMpcController):
+            run_meta.update(_learned_meta(ctrl, env, start_day, days))
+        _write_run(run_dir, result, kpis[name], weights, run_meta)
+        if isinstance(ctrl, LearnedMpcController):
+            _write_parameters(run_dir, ctrl)
 
     write_plots(list(results.values()), weights, out)
     if len(names) > 1:
