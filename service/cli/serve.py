@@ -66,4 +66,6 @@ def serve_command(
         except DemoError as exc:
             raise fail(str(exc)) from None
         return
-    run_server(settings)
+    from service.cycle.scheduler import scheduler_hook
+
+    run_server(settings, hooks=[scheduler_hook()])

@@ -1,0 +1,163 @@
+"""The hourly scheduler inside ``bldgctl serve``: APScheduler 3 in a background thread.
+
+Every hour at ``minute`` past (default :02, so the hour's last samples have arrived) it
+runs the cycle of the hour that just started for every building. At start it first
+catches up, in order, on the last ``catch_up_hours`` hours that have no run recorded in
+``cycle_runs``; the same table makes sure no hour runs twice, across restarts too.
+
+It asks the injected :class:`~service.clock.Clock` what time it is. On the wall clock a
+cron trigger fires the job; under any other clock (the demo's accelerated one, a manual
+one in tests) an interval job polls the clock every ``poll_s`` seconds and runs each
+newly due hour. Both call :meth:`HourlyScheduler.run_pending`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import AsyncIterator, Callable
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
+from datetime import UTC, datetime
+from typing import Any
+
+from apscheduler.schedulers.background import BackgroundScheduler
+from apscheduler.triggers.cron import CronTrigger
+from apscheduler.triggers.interval import IntervalTrigger
+from fastapi import FastAPI
+from fastapi.concurrency import run_in_threadpool
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from controller.resample import HOUR_S
+from service.api.metrics import Metrics
+from service.clock import Clock, SystemClock, hour_floor
+from service.cycle.metrics import observe
+from service.cycle.runner import CycleOutcome, building_ids, run_due_cycles
+from service.db.models import CycleRun
+from service.settings import Settings
+from service.timeutil import iso
+
+log = logging.getLogger("bldgctl.scheduler")
+LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
+JOB_ID = "hourly-cycle"
+
+
+class HourlyScheduler:
+    """Runs the hourly cycle of every building on schedule (see the module docstring).
+
+    ``trigger`` replaces the default trigger (cron on the wall clock, polling otherwise).
+    """
+
+    def __init__(
+        self,
+        factory: sessionmaker[Session],
+        settings: Settings,
+        clock: Clock,
+        *,
+        minute: int = 2,
+        catch_up_hours: int = 24,
+        trigger: Any = None,
+        metrics: Metrics | None = None,
+        poll_s: float | None = None,
+    ) -> None:
+        if not 0 <= minute <= 59 or catch_up_hours < 0:
+            raise ValueError(f"minute: need 0–59 and catch_up_hours ≥ 0, got {minute}")
+        self.factory, self.settings, self.clock = factory, settings, clock
+        self.minute, self.catch_up_hours, self.metrics = minute, catch_up_hours, metrics
+        if trigger is None:
+            if isinstance(clock, SystemClock):
+                trigger = CronTrigger(minute=minute, timezone=UTC)
+            else:
+                trigger = IntervalTrigger(seconds=poll_s or settings.cycle_poll_s, timezone=UTC)
+        self.trigger = trigger
+        self._scheduler = BackgroundScheduler(timezone=UTC)
+        self._lock = threading.Lock()
+
+    @property
+    def running(self) -> bool:
+        return bool(self._scheduler.running)
+
+    def due_hour(self) -> int:
+        """Start of the newest hour whose run is due (``minute`` past it has passed)."""
+        return hour_floor(self.clock.now_ts() - self.minute * 60)
+
+    def pending(self) -> list[tuple[int, list[str]]]:
+        """Due hours, oldest first, with the buildings that have no run for them yet."""
+        due = self.due_hour()
+        hours = [due - k * HOUR_S for k in reversed(range(max(self.catch_up_hours, 1)))]
+        ids = building_ids(self.factory)
+        with self.factory() as session:
+            stmt = select(CycleRun.building_id, CycleRun.hour_ts).where(
+                CycleRun.hour_ts >= hours[0], CycleRun.hour_ts <= due
+            )
+            done = {(str(b), int(h)) for b, h in session.execute(stmt)}
+        out = []
+        for hour in hours:
+            todo = [b for b in ids if (b, hour) not in done]
+            if todo:
+                out.append((hour, todo))
+        return out
+
+    def run_pending(self) -> list[CycleOutcome]:
+        """Run every due hour without a recorded run, oldest first; none twice."""
+        outcomes: list[CycleOutcome] = []
+        with self._lock:  # the start-up catch-up and the trigger never overlap
+            for hour, todo in self.pending():
+                log.info("cycle for %s: %d building(s)", iso(hour), len(todo))
+                done = run_due_cycles(
+                    self.factory, at_ts=hour, settings=self.settings, clock=self.clock, only=todo
+                )
+                for outcome in done:
+                    observe(self.metrics, outcome, self.factory)
+                outcomes.extend(done)
+        return outcomes
+
+    def start(self) -> None:
+        """Start the background thread; the first run (the catch-up) starts at once."""
+        if not isinstance(self.trigger, CronTrigger):
+            # A poll every second would otherwise log two lines a second.
+            logging.getLogger("apscheduler.executors.default").setLevel(logging.WARNING)
+        self._scheduler.add_job(
+            self.run_pending,
+            self.trigger,
+            id=JOB_ID,
+            coalesce=True,
+            max_instances=1,
+            misfire_grace_time=self.settings.cycle_misfire_grace_s,
+            next_run_time=datetime.now(UTC),
+        )
+        self._scheduler.start()
+
+    def shutdown(self, wait: bool = True) -> None:
+        """Stop scheduling; with ``wait``, let a running cycle finish first."""
+        if self._scheduler.running:
+            self._scheduler.shutdown(wait=wait)
+
+
+def scheduler_hook(clock: Clock | None = None) -> LifespanHook:
+    """A lifespan hook for ``create_app(..., lifespan_hooks=[...])`` that runs the
+    scheduler on the app's database and sets ``app.state.scheduler``.
+
+    ``clock`` defaults to ``app.state.clock``. With ``cycle_scheduler_enabled`` false the
+    hook does nothing.
+    """
+
+    @asynccontextmanager
+    async def hook(app: FastAPI) -> AsyncIterator[None]:
+        settings: Settings = app.state.settings
+        if not settings.cycle_scheduler_enabled:
+            yield
+            return
+        scheduler = HourlyScheduler(
+            app.state.sessionmaker, settings, clock or app.state.clock,
+            minute=settings.cycle_minute, catch_up_hours=settings.cycle_catch_up_hours,
+            metrics=app.state.metrics,
+        )  # fmt: skip
+        app.state.scheduler = scheduler
+        scheduler.start()
+        try:
+            yield
+        finally:
+            await run_in_threadpool(scheduler.shutdown)
+
+    return hook
