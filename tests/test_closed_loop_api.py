@@ -6,7 +6,9 @@ the fallback thermostat, held plans, and the in-process transport."""
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -20,12 +22,17 @@ from controller.house import House, load_house
 from controller.kpis import CostWeights, compute_kpis
 from controller.thermostat import ThermostatController
 from controller.weather import WeatherYear, day_start_h, load_weather
+from service.api.app import create_app
+from service.clock import ManualClock
 from service.demo.counterfactual import Twin
 from service.demo.gateway_loop import GatewayError, VirtualGateway
 from service.demo.house import HOUR_S, SimulatedHouse
+from service.demo.replay import run_cycle_request, run_hourly_loop
 from service.demo.setup import create_demo_building, create_demo_keys, post_thermostat_history
 from service.demo.transport import in_process_client
 from service.repo.plans import PlanStep, save_plan
+from service.settings import Settings
+from service.timeutil import iso
 
 DAY_S = 86_400
 
@@ -130,9 +137,9 @@ def test_gateway_applies_plans_holds_them_then_falls_back(
     create_demo_building(app.state.sessionmaker, house, building_id="b2")
     keys = create_demo_keys(app.state.sessionmaker, "b2")
     sim = _house_at(house, weather, 15)
-    gateway = VirtualGateway(api, sim, key=keys.gateway, building_id="b2")
     h0 = sim.start_ts
     _save_mpc_plan(app, "b2", h0, [1.5, 0.7, 2.9])
+    gateway = VirtualGateway(api, sim, key=keys.gateway, building_id="b2", hold_plan_h=1)
     gateway.run_until(h0 + 3 * HOUR_S)
     modes = [gateway.stats.steps[m] for m in ("mpc", "held", "fallback")]
     assert modes == [12, 12, 12]  # the plan, its next hour held, then the thermostat
@@ -141,10 +148,18 @@ def test_gateway_applies_plans_holds_them_then_falls_back(
     assert gateway.stats.hour_source == {h0: "mpc", h0 + HOUR_S: "fallback", h0 + 7200: "fallback"}
     assert gateway.stats.fallback_hour_share(since_ts=h0 + HOUR_S) == 1.0
     # A plan stored during an hour is picked up at the next 5-minute step (ETag changes).
+    gateway.run_until(h0 + 3 * HOUR_S + 600)
     _save_mpc_plan(app, "b2", h0 + 3 * HOUR_S, [0.0])
-    no_hold = VirtualGateway(api, sim, key=keys.gateway, building_id="b2", hold_plan=False)
-    no_hold.run_until(h0 + 3 * HOUR_S + 600)
-    assert no_hold.stats.steps == {"mpc": 2} and sim.record.p_hp_kw[-2:] == [0.0, 0.0]
+    gateway.run_until(h0 + 3 * HOUR_S + 1200)
+    assert gateway.stats.steps["mpc"] == 14 and sim.record.p_hp_kw[-2:] == [0.0, 0.0]
+    # Holding for longer follows the held plan into its third hour.
+    longer = _house_at(house, weather, 15)
+    patient = VirtualGateway(api, longer, key=keys.gateway, building_id="b2", hold_plan_h=2)
+    patient.run_until(h0 + 3 * HOUR_S)
+    assert patient.stats.steps == {"mpc": 12, "held": 24}
+    assert_allclose(longer.record.p_hp_kw[24:], [2.9] * 12)
+    with pytest.raises(ValueError, match="hold_plan_h"):
+        VirtualGateway(api, longer, key=keys.gateway, hold_plan_h=-1)
 
 
 def test_gateway_errors_name_the_request(
@@ -170,3 +185,89 @@ def test_history_is_posted_through_ingest(
     rows = [sim.step(0.0, 0.0) for _ in range(2)]
     gateway.post_samples(rows + rows)
     assert gateway.stats.accepted == 302 and gateway.stats.duplicates == 2
+
+
+# Small learning budgets: the loop through the API is under test, not the model quality
+# (bench/closed_loop.py measures that with the defaults).
+FAST_CYCLE: dict[str, Any] = {
+    "cycle_sysid_iter": 8,
+    "cycle_sysid_starts": 1,
+    "cycle_imitation_epochs": 3,
+    "cycle_calibration_iter": 10,
+    "cycle_calibration_windows": 2,
+    "cycle_online_steps": 2,
+}
+
+
+@pytest.mark.slow
+def test_closed_loop_through_the_api(
+    tmp_path: Path, house: House, weather: WeatherYear, sqlite_template: Path
+) -> None:
+    """4 days of thermostat history, then 36 hours in closed loop: every hour's cycle
+    plans with the MPC (the first one fits the model), the house applies each plan, the
+    daemon learns hour by hour, and a higher discomfort price changes the plan."""
+    db = tmp_path / "loop.db"
+    shutil.copyfile(sqlite_template, db)
+    settings = Settings(database_url=f"sqlite:///{db}", **FAST_CYCLE)
+    sim = _house_at(house, weather, 15)
+    loop_start = sim.start_ts + 4 * DAY_S
+    clock = ManualClock(loop_start)
+    app = create_app(settings, clock=clock)
+    factory = app.state.sessionmaker
+    create_demo_building(factory, house, building_id="loop")
+    keys = create_demo_keys(factory, "loop")
+    op = {"Authorization": f"Bearer {keys.operator}"}
+    with in_process_client(app) as api:
+        gateway = VirtualGateway(
+            api, sim, key=keys.gateway, building_id="loop", post_every_steps=12
+        )
+        thermostat = post_thermostat_history(gateway, loop_start)
+        loop_step = sim.record.n_steps
+        twin = Twin(sim.fork(), thermostat)
+        records = run_hourly_loop(
+            gateway, clock, building_id="loop", operator_key=keys.operator,
+            until_ts=loop_start + 36 * HOUR_S,
+        )  # fmt: skip
+        assert [r.source for r in records] == ["mpc"] * 36, [r.reason for r in records]
+        assert gateway.stats.steps == {"mpc": 36 * 12}
+        assert gateway.stats.rejected == 0 and gateway.stats.accepted == 4 * 288 + 36 * 12
+        # The house applied exactly what /action said, hour by hour.
+        for i in (0, 17, 35):
+            hour = loop_start + i * HOUR_S
+            action = api.get(
+                "/v1/buildings/loop/action", params={"at": iso(hour)}, headers=op
+            ).json()
+            applied = sim.record.p_hp_kw[loop_step + 12 * i : loop_step + 12 * (i + 1)]
+            assert action["source"] == "mpc" and action["valid_from"] == iso(hour)
+            assert_allclose(applied, [action["p_hp_kw"]] * 12, rtol=0, atol=1e-12)
+        # It learned online: the watermark follows the hours, parameter versions grow.
+        building = api.get("/v1/buildings/loop", headers=op).json()
+        assert building["learned_until"] == iso(loop_start + 34 * HOUR_S)
+        params = api.get("/v1/buildings/loop/params", headers=op)
+        assert params.status_code == 200, params.text
+        # The MPC pre-heats instead of calling the backup heater at the morning set-up.
+        twin.run_until(sim.now_ts)
+        weights = CostWeights()
+        ours, theirs = sim.kpis(weights, start=loop_step), twin.kpis(weights)
+        assert ours.daily_peak_sum_kw < theirs.daily_peak_sum_kw
+        assert ours.backup_kwh < theirs.backup_kwh
+        # A higher discomfort price, set by the homeowner, changes the plan of the hour.
+        hour = sim.now_ts
+        clock.set(hour)
+        gateway.prepare_hour()
+        before = run_cycle_request(gateway, "loop", hour, keys.operator)
+        plan_before = api.get("/v1/buildings/loop/action", params={"at": iso(hour)}, headers=op)
+        owner = {"Authorization": f"Bearer {keys.homeowner}"}
+        put = api.put(
+            "/v1/buildings/loop/discomfort-price", json={"w_c_usd_per_degc_h": 5.0}, headers=owner
+        )
+        assert put.status_code == 200, put.text
+        after = run_cycle_request(gateway, "loop", hour, keys.operator)
+        plan_after = api.get("/v1/buildings/loop/action", params={"at": iso(hour)}, headers=op)
+        assert before.source == after.source == "mpc"
+        energy = [
+            sum(s["p_hp_kw"] + s["p_bh_kw"] for s in p.json()["plan"])
+            for p in (plan_before, plan_after)
+        ]
+        assert energy[1] > energy[0], energy
+    app.state.engine.dispose()

@@ -8,10 +8,11 @@ Every 5 minutes of simulated time, at the step boundary ``T``, the gateway
 2. reads ``GET …/action?at=T`` (revalidating with the ETag it holds) and decides:
 
    * ``mpc`` — the action carries planned powers: apply ``p_hp_kw`` and ``p_bh_kw``;
-   * ``held`` — the answer is a fallback but the gateway holds an MPC plan, issued for
-     this hour or the one before, that covers this hour: apply that plan's powers for
+   * ``held`` — the answer is a fallback but the gateway holds an MPC plan, issued at
+     most ``hold_plan_h`` hours ago, that covers this hour: apply that plan's powers for
      the hour. This covers the minutes between the top of the hour and the moment the
-     scheduler has stored the new plan, as a real gateway keeps following its last plan;
+     scheduler has stored the new plan (and an hour the daemon was too busy to plan), as
+     a real gateway keeps following its last plan for a while;
    * ``fallback`` — otherwise: a local reactive thermostat
      (:class:`controller.thermostat.ThermostatController`) toward ``setpoint_c``, with
      backup heat only if ``backup_allowed``, nothing at all if ``hvac_mode`` is ``off``;
@@ -105,8 +106,9 @@ class VirtualGateway:
         Telemetry rows per request (1: every 5 minutes, like a live gateway).
     forecast_hours:
         Hours of forecast posted at each top of the hour.
-    hold_plan:
-        Whether to follow a held MPC plan while the daemon has none for the hour yet.
+    hold_plan_h:
+        How many hours a held MPC plan may be followed while the daemon has none for the
+        hour (0: never).
     retries:
         Retries of a request that failed to connect or got a 5xx answer.
     thermostat:
@@ -124,18 +126,18 @@ class VirtualGateway:
         building_id: str | None = None,
         post_every_steps: int = 1,
         forecast_hours: int = 26,
-        hold_plan: bool = True,
+        hold_plan_h: int = 3,
         retries: int = 5,
         thermostat: ThermostatConfig | None = None,
         stop: threading.Event | None = None,
     ) -> None:
-        if post_every_steps < 1 or forecast_hours < 1:
-            raise ValueError("post_every_steps and forecast_hours must be ≥ 1")
+        if post_every_steps < 1 or forecast_hours < 1 or hold_plan_h < 0:
+            raise ValueError("post_every_steps, forecast_hours ≥ 1 and hold_plan_h ≥ 0 needed")
         self.client, self.house = client, house
         self.base = "" if building_id is None else f"/v1/buildings/{building_id}"
         self.headers = {"Authorization": f"Bearer {key}"}
         self.post_every_steps, self.forecast_hours = post_every_steps, forecast_hours
-        self.hold_plan, self.retries = hold_plan, retries
+        self.hold_plan_h, self.retries = hold_plan_h, retries
         self.stop = stop or threading.Event()
         self.thermostat = ThermostatController(house.u_max_kw, thermostat)
         self.stats = GatewayStats()
@@ -226,7 +228,7 @@ class VirtualGateway:
             self._held = action
             p_hp, p_bh = float(action["p_hp_kw"]), float(action.get("p_bh_kw") or 0.0)
             return Decision(ts, "mpc", 0.0 if off else p_hp, 0.0 if off else p_bh, source, reason)
-        held = self._held_step(hour) if self.hold_plan else None
+        held = self._held_step(hour)
         if held is not None:
             return Decision(ts, "held", held[0], held[1], source, reason)
         setpoint = float(action["setpoint_c"])
@@ -264,7 +266,7 @@ class VirtualGateway:
 
     def _held_step(self, hour: int) -> tuple[float, float] | None:
         held = self._held
-        if held is None or parse_aware(str(held["valid_from"])) < hour - HOUR_S:
+        if held is None or parse_aware(str(held["valid_from"])) < hour - self.hold_plan_h * HOUR_S:
             return None
         for entry in held.get("plan", []):
             if parse_aware(str(entry["ts"])) == hour and entry.get("p_hp_kw") is not None:

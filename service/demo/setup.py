@@ -26,6 +26,10 @@ from service.repo.keys import create_key
 DEMO_BUILDING_ID = "demo"
 DEMO_TIMEZONE = "America/New_York"
 OPERATOR_LABEL = "demo-operator"
+# In ``initial`` mode a new discomfort price is recalibrated in full at the next cycle, so
+# the demo's plan answers a price change at once; ``online`` moves θ_cost one gradient
+# step per hour (the API's default for a building).
+DEMO_CALIBRATION_MODE = "initial"
 
 
 @dataclass(frozen=True)
@@ -61,8 +65,10 @@ def create_demo_building(
     *,
     building_id: str = DEMO_BUILDING_ID,
     timezone: str = DEMO_TIMEZONE,
+    calibration_mode: str = DEMO_CALIBRATION_MODE,
 ) -> None:
-    """The building for ``house``: its power limits and comfort schedule, default prices."""
+    """The building for ``house``: its power limits and comfort schedule, default prices
+    (w_e 0.15 $/kWh, w_c 0.2 $/°C·h, w_d 0.8 $/kW)."""
     with session_scope(factory) as session:
         create_building(
             session,
@@ -72,6 +78,7 @@ def create_demo_building(
             p_hp_max_kw=house.p_hp_max_kw,
             p_bh_max_kw=house.p_bh_max_kw,
             comfort_schedule_c=list(house.schedule.hourly_c),
+            calibration_mode=calibration_mode,
         )
 
 
