@@ -11,13 +11,25 @@ import torch
 from numpy.testing import assert_allclose
 from typer.testing import CliRunner
 
+from controller.agent import AgentConfig
+from controller.experiments.calibration import (
+    CalibrationExperimentConfig,
+    run_calibration_experiment,
+)
+from controller.experiments.calibration_plots import (
+    kpi_table_markdown,
+    write_calibration_plots,
+)
 from controller.experiments.sysid import (
     SysIdExperiment,
     SysIdExperimentConfig,
-    l_sysid,
     run_sysid_experiment,
 )
+from controller.experiments.sysid_online import l_sysid
 from controller.house import load_house
+from controller.learned_controllers import LearnedOptions
+from controller.learning import ImitationConfig, InitialCalibrationConfig
+from controller.learning.shaping import ShapedCalibrationConfig
 from controller.params import ParamBounds, ThermalParams
 from controller.weather import load_weather
 from service.cli.main import _register, app
@@ -106,3 +118,74 @@ def test_experiment_sysid_rejects_bad_options(runner: CliRunner, tmp_path: Path)
     result = runner.invoke(app, ["experiment", "sysid", "--days", "0", "--out", str(tmp_path)])
     assert result.exit_code == 2
     assert "--days" in result.output
+
+
+LIGHT = LearnedOptions(
+    window_h=48,
+    agent=AgentConfig(
+        imitation=ImitationConfig(epochs=3),
+        calibration=InitialCalibrationConfig(max_iter=15, o_multipliers=(1.0,)),
+        calibration_windows=2,
+    ),
+    shaping=ShapedCalibrationConfig(max_iter=10, o_multipliers=(1.0,), linear_fractions=(0.1,)),
+)
+
+
+def test_calibration_experiment_runs_compares_and_sweeps(tmp_path: Path) -> None:
+    config = CalibrationExperimentConfig(
+        days=1,
+        warmup_h=2,
+        history_days=3,
+        w_c_sweep=(0.02, 2.0),
+        cost_forms=("paper",),
+        learned=LIGHT,
+    )
+    house = load_house()
+    result = run_calibration_experiment(house, load_weather("greensboro"), config)
+    assert list(result.runs) == [
+        "thermostat",
+        "oracle",
+        "imitation",
+        "mpc-initial (paper)",
+        "mpc-online (paper)",
+    ]
+    for run in result.runs.values():
+        # The daily costs add up to the run's cost (one whole day here).
+        assert_allclose(run.daily_cost_usd.sum(), run.kpis.cost_usd, rtol=1e-9)
+    online = result.runs["mpc-online (paper)"].parameters
+    assert online is not None and len({row["O"] for row in online}) > 1
+    sweep = result.sweep["paper"]
+    assert sweep[2.0].kpis.discomfort_degch < sweep[0.02].kpis.discomfort_degch
+    assert sweep[2.0].kpis.energy_kwh > sweep[0.02].kpis.energy_kwh
+    summary = result.summary()
+    json.dumps(summary, allow_nan=False)
+    assert summary["findings"]["w_c sweep (paper)"]["discomfort_strictly_decreases"] is True
+    assert "vs_oracle_pct" in summary["findings"]["cost mpc-initial (paper)"]
+    table = kpi_table_markdown(result)
+    assert table.count("\n") == 2 + len(result.runs)
+    paths = write_calibration_plots(result, tmp_path)
+    assert {p.name for p in paths} == {"calibration_paper.png", "daily_cost.png", "wc_sweep.png"}
+    for path in paths:
+        assert path.read_bytes()[:8] == PNG_MAGIC
+
+
+def test_experiment_calibration_command_writes_its_files(runner: CliRunner, tmp_path: Path) -> None:
+    out = tmp_path / "cal"
+    args = ["experiment", "calibration", "--out", str(out), "--days", "1", "--history-days", "3"]
+    args += ["--sweep", "", "--cost-forms", "paper", "--no-references", "--warmup-hours", "1"]
+    result = runner.invoke(app, [*args, "--imitation-epochs", "2", "--calibration-iter", "5"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["runs"]) == {"imitation", "mpc-initial (paper)", "mpc-online (paper)"}
+    assert summary["w_c_sweep"] == {}
+    assert (out / "kpis.md").read_text().startswith("| controller |")
+    for name in ("calibration_paper.png", "daily_cost.png"):
+        assert (out / name).read_bytes()[:8] == PNG_MAGIC
+
+
+def test_experiment_calibration_rejects_an_unknown_cost_form(
+    runner: CliRunner, tmp_path: Path
+) -> None:
+    args = ["experiment", "calibration", "--cost-forms", "cubic", "--out", str(tmp_path)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2 and "--cost-forms" in result.output

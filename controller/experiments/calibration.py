@@ -60,6 +60,9 @@ class CalibrationExperimentConfig:
         Remove the simulator's departures from the 2R1C model (see the module docstring).
     history_days:
         Days of thermostat history for the learned controllers' imitation.
+    learned:
+        Template of the learned controllers' options (agent and calibration settings);
+        ``perfect_model``, ``cost_form`` and ``history_days`` are set per run.
     """
 
     start_day: int = 11
@@ -71,6 +74,7 @@ class CalibrationExperimentConfig:
     references: bool = True
     ideal_house: bool = False
     history_days: float = 14.0
+    learned: LearnedOptions = field(default_factory=LearnedOptions)
 
     def __post_init__(self) -> None:
         if not self.days > 0 or self.warmup_h < 0 or self.history_days < 2:
@@ -213,7 +217,8 @@ def run_calibration_experiment(
         if form is None:
             ctrl = build_controller(name, [house], truth, env, weights)
         else:
-            options = LearnedOptions(
+            options = replace(
+                cfg.learned,
                 perfect_model=True,
                 cost_form="shaped" if form == "shaped" else "paper",
                 history_days=cfg.history_days,

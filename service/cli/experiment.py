@@ -198,3 +198,116 @@ def _run_sysid(cfg: Any, year: WeatherYear, house: House, out: Path) -> None:
             )
     Console(width=160).print(table)
     typer.echo(f"wrote {out}/")
+
+
+@experiment_app.command("calibration")
+def calibration(
+    out: Path = typer.Option(Path("experiment-calibration"), "--out", help="Output directory."),
+    days: str = typer.Option("14", "--days", metavar="N", help="Days of the scored run."),
+    start_day: str = typer.Option("11", "--start-day", metavar="N", help="First day, 1–365."),
+    history_days: str = typer.Option(
+        "14", "--history-days", metavar="N", help="Days of thermostat history for imitation."
+    ),
+    weather: str = typer.Option("greensboro", "--weather", help="Weather name or TMY3/EPW path."),
+    house_file: Path | None = typer.Option(None, "--house", help="House JSON (default: example)."),
+    w_c: str = typer.Option("0.2", "--w-c", metavar="X", help="Discomfort price, $/(°C·h)."),
+    w_e: str = typer.Option("0.15", "--w-e", metavar="X", help="Energy price, $/kWh."),
+    w_d: str = typer.Option("0.8", "--w-d", metavar="X", help="Daily peak-power price, $/kW."),
+    sweep: str = typer.Option(
+        "0.02,0.2,2", "--sweep", metavar="LIST", help="w_c values for the sweep ('' for none)."
+    ),
+    cost_forms: str = typer.Option(
+        "paper,shaped", "--cost-forms", metavar="LIST", help="θ_cost forms: paper, shaped."
+    ),
+    ideal_house: bool = typer.Option(
+        False, "--ideal-house", help="Simulate the house as an exact 2R1C (no mass, gains, noise)."
+    ),
+    references: bool = typer.Option(
+        True, "--references/--no-references", help="Also run the thermostat and the oracle."
+    ),
+    warmup_hours: str = typer.Option("24", "--warmup-hours", metavar="H"),
+    imitation_epochs: str = typer.Option("30", "--imitation-epochs", metavar="N"),
+    calibration_iter: str = typer.Option(
+        "200", "--calibration-iter", metavar="N", help="Iterations of initial calibration."
+    ),
+) -> None:
+    """Fig. 2: imitation vs initial vs online calibration under a perfect model."""
+    from dataclasses import replace
+
+    from controller.experiments.calibration import CalibrationExperimentConfig
+    from controller.kpis import CostWeights
+    from controller.learned_controllers import LearnedOptions
+
+    try:
+        n_days = _float("--days", days, 1 / 288, 366)
+        if abs(n_days * 288 - round(n_days * 288)) > 1e-6:
+            raise _OptionError(f"--days: must be a whole number of 5-minute steps, got {days}")
+        prices = [
+            _float(option, text, 0.0, 1e6)
+            for option, text in (("--w-c", w_c), ("--w-e", w_e), ("--w-d", w_d))
+        ]
+        sweep_values = tuple(
+            _float("--sweep", part, 0.0, 1e6) for part in sweep.split(",") if part.strip()
+        )
+        forms = tuple(f.strip() for f in cost_forms.split(",") if f.strip())
+        if not forms or not set(forms) <= {"paper", "shaped"} or len(set(forms)) != len(forms):
+            raise _OptionError(f"--cost-forms: expected paper and/or shaped, got {cost_forms!r}")
+        warmup = _int("--warmup-hours", warmup_hours, 0, 720)
+        epochs = _int("--imitation-epochs", imitation_epochs, 0, 10_000)
+        iters = _int("--calibration-iter", calibration_iter, 1, 100_000)
+        template = LearnedOptions()
+        agent_cfg = replace(
+            template.agent,
+            imitation=replace(template.agent.imitation, epochs=epochs),
+            calibration=replace(template.agent.calibration, max_iter=iters),
+        )
+        learned = replace(
+            template, agent=agent_cfg, shaping=replace(template.shaping, max_iter=iters)
+        )
+        cfg = CalibrationExperimentConfig(
+            start_day=_int("--start-day", start_day, 1, 365),
+            days=n_days,
+            warmup_h=float(warmup),
+            weights=CostWeights(w_e=prices[1], w_c=prices[0], w_d=prices[2]),
+            w_c_sweep=sweep_values,
+            cost_forms=forms,
+            references=references,
+            ideal_house=ideal_house,
+            history_days=float(_int("--history-days", history_days, 2, 365)),
+            learned=learned,
+        )
+        year, house = _inputs(weather, house_file)
+        out = _out_dir(out)
+    except _OptionError as exc:
+        raise _fail(exc, 2) from None
+    try:
+        _run_calibration(cfg, year, house, out)
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise _fail(exc, 1) from None
+
+
+def _run_calibration(cfg: Any, year: WeatherYear, house: House, out: Path) -> None:
+    import torch
+    from rich.console import Console
+
+    from controller.experiments.calibration import run_calibration_experiment
+    from controller.experiments.calibration_plots import (
+        kpi_table_markdown,
+        write_calibration_plots,
+    )
+
+    torch.set_num_threads(1)
+    status = Console(stderr=True)
+    with status.status("calibration experiment…") as spinner:
+        result = run_calibration_experiment(
+            house, year, cfg, progress=lambda label: spinner.update(f"running {label}…")
+        )
+    summary = {"experiment": "calibration (paper Fig. 2)", "weather": year.name}
+    summary.update(result.summary())
+    _write_json(out / "summary.json", summary)
+    table = kpi_table_markdown(result)
+    (out / "kpis.md").write_text(table, encoding="utf-8")
+    write_calibration_plots(result, out)
+    typer.echo(table)
+    typer.echo(json.dumps(summary["findings"], indent=2))
+    typer.echo(f"wrote {out}/")
