@@ -39,14 +39,14 @@ def plot_parameters(frame: pd.DataFrame, path: Path, title: str = "") -> Path:
             ax.axhline(
                 float(frame[f"{name}_true"].iloc[0]), color="k", ls="--", lw=1.2, label="true"
             )
-        spread = max(float(np.nanmax(values)) - float(np.nanmin(values)), 1e-9)
-        centre = 0.5 * (float(np.nanmax(values)) + float(np.nanmin(values)))
-        # Zoom on the trajectory, but never wider than the bounds it must stay inside.
-        half = max(spread, 0.1 * (high - low)) * 0.75
-        ax.set_ylim(
-            max(low, centre - half) - 0.02 * (high - low),
-            min(high, centre + half) + 0.02 * (high - low),
-        )
+        shown = values[np.isfinite(values)]
+        if f"{name}_true" in frame:
+            shown = np.append(shown, float(frame[f"{name}_true"].iloc[0]))
+        # Zoom on the trajectory (and the true value), never wider than the bounds.
+        lo_v, hi_v = float(shown.min()), float(shown.max())
+        pad = max(0.15 * (hi_v - lo_v), 0.02 * (high - low))
+        margin = 0.02 * (high - low)
+        ax.set_ylim(max(low - margin, lo_v - pad), min(high + margin, hi_v + pad))
         ax.set_title(f"{name} ({STATE_UNITS[name]}), bounds [{low:g}, {high:g}]", fontsize="medium")
     for j, name in enumerate(COST_NAMES):
         ax = axes[2, j]
