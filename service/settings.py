@@ -92,6 +92,15 @@ class Settings(BaseSettings):
     cycle_max_rejections: int = Field(
         default=2, ge=1, description="Run of counted rejections after which the cycle falls back."
     )
+    cycle_torch_threads: int = Field(
+        default=1,
+        ge=0,
+        description=(
+            "Intra-op threads of torch in a process that runs cycles (0: torch's default). "
+            "The cycle's tensors are small; more threads than idle cores slow it down "
+            "many times over."
+        ),
+    )
     cycle_rejection_max_mse_c2: float = Field(
         default=0.5,
         ge=0.0,

@@ -14,6 +14,7 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import torch
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -38,6 +39,12 @@ def _building_lock(building_id: str) -> threading.Lock:
     # One cycle per building at a time in this process (API and scheduler may race).
     with _LOCKS_GUARD:
         return _LOCKS.setdefault(building_id, threading.Lock())
+
+
+def _torch_threads(threads: int) -> None:
+    # Process-wide: measured on 2 busy cores, 2 threads made a first fit ~8× slower than 1.
+    if threads > 0 and torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
 
 
 @dataclass(frozen=True)
@@ -79,6 +86,7 @@ def run_cycle(
     hour = hour_floor(at_ts)
     clock = clock or SystemClock()
     cfg = agent_config(settings)
+    _torch_threads(settings.cycle_torch_threads)
     with _building_lock(building_id):
         timer = PhaseTimer()
         started = clock.now_ts()

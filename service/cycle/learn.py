@@ -1,0 +1,157 @@
+"""The learning steps of the cycle (2–4): first fit, online update, calibration.
+
+Each records what it did in ``Decision.learning`` and what changed in the model; a
+learning failure that leaves the last model usable is recorded, not raised.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+import torch
+
+from controller import agent
+from controller.learning import (
+    CalibrationState,
+    HourlyData,
+    LearningError,
+    PlanningProblems,
+    RewardWeights,
+    identifiability,
+)
+from controller.params import CostParams, ThermalParams
+from controller.resample import HOUR_S
+from service.cycle.decision import Decision
+from service.cycle.errors import FitError
+from service.cycle.inputs import INITIAL_FIT, CycleInputs, VersionState
+
+log = logging.getLogger("bldgctl.cycle")
+
+
+def model_of(v: VersionState) -> agent.AgentModel:
+    assert v.theta_cost is not None
+    params = ThermalParams.from_dicts([v.theta_state])
+    cost = CostParams.from_dicts([v.theta_cost])
+    state = None
+    if v.calibration_state is not None:
+        try:
+            state = CalibrationState.from_json([v.calibration_state])
+        except LearningError:
+            log.warning("malformed calibration state of version %d: restarting it", v.version)
+    # A θ_cost set by hand since the state was saved wins over the state's.
+    if state is None or not torch.allclose(state.cost.stack(), cost.stack(), rtol=1e-9):
+        state = CalibrationState.start(cost)
+    return agent.AgentModel(params=params, calibration=state)
+
+
+def history(inputs: CycleInputs) -> tuple[HourlyData, torch.Tensor, torch.Tensor]:
+    data = agent.data_from_series(inputs.history)
+    target = torch.as_tensor(inputs.history_target_c, dtype=torch.float64)[None]
+    u_max = torch.tensor([inputs.u_max_kw], dtype=torch.float64)
+    return data, target, u_max
+
+
+def initial_fit(
+    inputs: CycleInputs, cfg: agent.AgentConfig, d: Decision, weights: RewardWeights
+) -> None:
+    data, target, u_max = history(inputs)
+    v = inputs.version
+    init = None if v is None else ThermalParams.from_dicts([v.theta_state])
+    init_cost = None if v is None or v.theta_cost is None else CostParams.from_dicts([v.theta_cost])
+    try:
+        fit = agent.initial_fit(data, target, u_max, weights, cfg, init=init, init_cost=init_cost)
+    except (agent.AgentError, LearningError) as exc:
+        raise FitError(f"the first fit failed: {exc}") from exc
+    d.model = fit.model
+    d.watermark_ts = inputs.hour_ts - HOUR_S
+    d.rejections = 0
+    d.calibrated = True
+    d.changed.append(INITIAL_FIT)
+    d.new_identifiability = {**fit.identifiability[0], "summary": fit.summaries[0]}
+    d.learning["initial_fit"] = {**fit.losses[0], "identifiability": fit.summaries[0]}
+
+
+def online_update(
+    inputs: CycleInputs, cfg: agent.AgentConfig, d: Decision, window_h: int, last_hour: int
+) -> None:
+    assert d.model is not None
+    data, _, _ = history(inputs)
+    window = data.take_hours(max(0, data.hours - window_h), None)
+    d.watermark_ts = last_hour
+    try:
+        upd = agent.update_state(d.model.params, window, torch.tensor([inputs.rejections]), cfg)
+    except LearningError as exc:
+        d.learning["online_update"] = {"status": "skipped", "reason": str(exc)}
+        return
+    res = upd.result
+    accepted = bool(res.accepted[0])
+    status = "accepted" if accepted else "skipped" if bool(upd.skipped[0]) else "rejected"
+    info: dict[str, Any] = {
+        "status": status,
+        "reason": res.reasons[0],
+        "loss_before_c2": _finite(res.loss_before[0]),
+        "loss_after_c2": _finite(res.loss_after[0]),
+        "rejections_in_a_row": int(upd.rejections[0]),
+    }
+    d.rejections = int(upd.rejections[0])
+    if accepted:
+        d.model = agent.AgentModel(upd.params, d.model.calibration)
+        d.changed.append("online-update")
+        ident = identifiability(upd.params, window, bounds=cfg.bounds)
+        d.new_identifiability = {**ident.to_json()[0], "summary": ident.summary()}
+    if bool(upd.fallback[0]):
+        info["fallback"] = (
+            f"learning rejected {d.rejections} times in a row while the model predicts the "
+            f"last day poorly ({_fmt(res.loss_before[0])} °C² over "
+            f"{cfg.rejection_max_mse_c2:g}): {res.reasons[0]}"
+        )
+    d.learning["online_update"] = info
+
+
+def recalibrate(
+    inputs: CycleInputs, cfg: agent.AgentConfig, d: Decision, weights: RewardWeights
+) -> None:
+    assert d.model is not None
+    data, target, u_max = history(inputs)
+    try:
+        d.model, info = agent.recalibrate(d.model, data, target, u_max, weights, cfg)
+    except LearningError as exc:
+        d.learning["calibration"] = {"status": "failed, retried next hour", "reason": str(exc)}
+        return
+    d.calibrated = True
+    d.changed.append("recalibration")
+    d.learning["calibration"] = {"status": "recalibrated", "weights": list(inputs.weights), **info}
+
+
+def online_calibration(
+    inputs: CycleInputs,
+    cfg: agent.AgentConfig,
+    d: Decision,
+    weights: RewardWeights,
+    problem: PlanningProblems,
+) -> None:
+    assert d.model is not None
+    try:
+        d.model, reward = agent.calibrate_online(d.model, problem, weights, cfg)
+    except LearningError as exc:
+        d.learning["calibration"] = {"status": "skipped", "reason": str(exc)}
+        return
+    d.calibrated = d.calibrated or inputs.needs_calibration
+    d.changed.append("online-calibration")
+    d.learning["calibration"] = {
+        "status": "stepped",
+        "reward_before_usd": float(reward[0]),
+        "theta_cost": d.model.cost.to_dicts()[0],
+    }
+
+
+def _finite(value: torch.Tensor) -> float | None:
+    number = float(value)
+    return number if np.isfinite(number) else None
+
+
+def _fmt(value: torch.Tensor) -> str:
+    number = float(value)
+    return f"{number:.3g}" if np.isfinite(number) else "nothing"
