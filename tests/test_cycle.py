@@ -317,3 +317,47 @@ def test_one_buildings_bad_data_does_not_touch_another(
         assert outs["h1"].source == "mpc"
         plans[name] = outs["h1"].action_json()["plan"]
     assert plans["alone"] == plans["neighbour"]
+
+
+def test_an_operators_theta_plans_early_and_starts_the_first_fit(tmp_path: Path) -> None:
+    from controller import agent
+    from controller.learning import state_loss
+    from service.db.migrate import upgrade_url
+    from service.repo.params import add_param_version
+    from service.repo.telemetry import get_hourly
+
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    upgrade_url(url)
+    engine = make_engine(url)
+    factory = make_sessionmaker(engine)
+    samples = thermostat_samples(5)
+    try:
+        new_building(factory, "h1", samples[: 12 * 48])
+        with factory() as s:
+            add_param_version(
+                s, building_id="h1", theta_state=HOUSE.theta_state,
+                theta_cost={"O": 0.4, "R1": 0.1, "R2": 0.2}, reason="initial, set by operator",
+            )  # fmt: skip
+            s.commit()
+        early = run_cycle(
+            factory, building_id="h1", at_ts=START + 48 * H, settings=fast_settings(url)
+        )
+        assert early.source == "mpc" and early.param_version == 1
+        assert early.learning["initial_fit"] == "waiting: 48 of 72 hours covered"
+
+        with factory() as s:
+            add_samples(
+                s, building_id="h1", samples=list(samples[12 * 48 : 12 * 96]), received_ts=0
+            )
+            s.commit()
+        out = run_cycle(factory, building_id="h1", at_ts=FIT_H, settings=fast_settings(url))
+        assert out.source == "mpc" and out.param_version == 2
+        assert [v.reason for v in versions(factory, "h1")][-1] == "initial-fit"
+        # The fit started from the operator's θ_state (no warm start of its own).
+        with factory() as s:
+            series = get_hourly(s, building_id="h1", start_ts=FIT_H - 28 * 24 * H, end_ts=FIT_H)
+        theta = ThermalParams.from_dicts([HOUSE.theta_state])
+        ref = state_loss(theta, agent.data_from_series(series), 24)
+        assert_allclose(out.learning["initial_fit"]["warm_start_state_c2"], float(ref[0]))
+    finally:
+        engine.dispose()

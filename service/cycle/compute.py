@@ -57,7 +57,7 @@ def compute(
         d.error = UnexpectedError(f"internal error ({type(exc).__name__}); see the daemon log")
     finish_version(inputs, d)
     if d.error is not None:
-        log.info("%s %s: fallback: %s", inputs.building_id, iso(inputs.hour_ts), d.error)
+        log.warning("%s %s: fallback: %s", inputs.building_id, iso(inputs.hour_ts), d.error)
     return d
 
 
@@ -72,13 +72,11 @@ def _learn_and_plan(
     v = inputs.version
     weights = RewardWeights(*inputs.weights)
     last_hour = inputs.hour_ts - HOUR_S
-    just_fitted = False
     if not inputs.fitted:
         covered = inputs.covered_hours
         if covered >= min_history_h:
             with timer.phase("fit"):
                 learn.initial_fit(inputs, cfg, d, weights)
-            just_fitted = True
         elif v is not None and v.theta_cost is not None:
             d.model = learn.model_of(v)
             d.learning["initial_fit"] = f"waiting: {covered} of {min_history_h} hours covered"
@@ -100,7 +98,7 @@ def _learn_and_plan(
                 "predicts the house poorly"
             )
     assert d.model is not None
-    if inputs.calibration_mode == "initial" and inputs.needs_calibration and not just_fitted:
+    if inputs.calibration_mode == "initial" and inputs.needs_calibration and inputs.fitted:
         with timer.phase("calibrate"):
             learn.recalibrate(inputs, cfg, d, weights)
     if isinstance(d.learning.get("online_update"), dict) and d.learning["online_update"].get(
@@ -129,7 +127,8 @@ def _learn_and_plan(
         torch.tensor([inputs.x0_c], dtype=torch.float64), row(fc.t_out_c), row(fc.q_sol_wm2),
         row(inputs.plan_target_c), u_max,
     )  # fmt: skip
-    if inputs.calibration_mode == "online" and inputs.new_hours and not just_fitted:
+    # Learning (and its watermark) starts with the first fit; an operator's θ only plans.
+    if inputs.calibration_mode == "online" and inputs.fitted and inputs.new_hours:
         with timer.phase("calibrate"):
             learn.online_calibration(inputs, cfg, d, weights, problem)
     u_init = None

@@ -83,6 +83,7 @@ def online_update(
     try:
         upd = agent.update_state(d.model.params, window, torch.tensor([inputs.rejections]), cfg)
     except LearningError as exc:
+        log.warning("%s: online update skipped: %s", inputs.building_id, exc)
         d.learning["online_update"] = {"status": "skipped", "reason": str(exc)}
         return
     res = upd.result
@@ -118,6 +119,7 @@ def recalibrate(
     try:
         d.model, info = agent.recalibrate(d.model, data, target, u_max, weights, cfg)
     except LearningError as exc:
+        log.warning("%s: recalibration failed, retried next hour: %s", inputs.building_id, exc)
         d.learning["calibration"] = {"status": "failed, retried next hour", "reason": str(exc)}
         return
     d.calibrated = True
@@ -136,6 +138,7 @@ def online_calibration(
     try:
         d.model, reward = agent.calibrate_online(d.model, problem, weights, cfg)
     except LearningError as exc:
+        log.warning("%s: calibration step skipped: %s", inputs.building_id, exc)
         d.learning["calibration"] = {"status": "skipped", "reason": str(exc)}
         return
     d.calibrated = d.calibrated or inputs.needs_calibration

@@ -43,6 +43,7 @@ def _store_version(session: Session, building_id: str, d: Decision, now_ts: int)
     except InvalidError as exc:  # the agent keeps θ inside the bounds; never publish otherwise
         fields = "; ".join(f"{e.field} {e.rule}" for e in exc.errors)
         d.error = FitError(f"implausible parameters were not published: {fields}")
+        log.error("%s: %s", building_id, d.error)
         d.new_version = None
         return None
     row.learned_until_ts = nv.learned_until_ts
