@@ -1,11 +1,12 @@
 """Benchmark: bldgctl's batched MPC against the reference mpc.pytorch 0.0.6.
 
-Prints the median wall time of the forward solve and of forward + backward (a scalar loss
-differentiated w.r.t. θ_state, θ_cost and x0) at B = 1, 100, 1000 and 10000 buildings,
-T = 24, in float64 and float32; the speed ratio; and the largest |Δu| (kW) between the
-two plans. mpc.pytorch runs only at B ≤ 1000 (it takes minutes beyond). Goals: ≥ 20×
-faster than mpc.pytorch for forward + backward at B = 1 and B = 1000, and B = 10000
-forward + backward within 1 s.
+Prints the median wall time, over distinct random batches, of the forward solve and of
+forward + backward (a scalar loss differentiated w.r.t. θ_state, θ_cost and x0) at
+B = 1, 100, 1000 and 10000 buildings, T = 24, in float64 and float32; the speed ratio;
+and the largest |Δu| (kW) between the two plans. mpc.pytorch runs only at B ≤ 1000 (it
+takes minutes beyond). Goals: ≥ 20× faster than mpc.pytorch for forward + backward at
+B = 1 and B = 1000, and B = 10000 forward + backward within 1 s. Timings are wall-clock
+and sensitive to other load on the machine: the load average is printed first.
 
 Run: ``.venv/bin/python bench/mpc_vs_reference.py`` (about 1–3 minutes on 2 cores).
 """
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import os
 import statistics
 import time
 import warnings
@@ -117,12 +119,13 @@ Solver = Callable[[Problems, list[Tensor]], tuple[Tensor, Tensor]]
 
 
 def timed(
-    solver: Solver, p: Problems, backward: bool, reps: int, warm_up: bool = True
-) -> tuple[float, Tensor]:
-    """Median seconds over ``reps`` runs (after an untimed warm-up) and the plan u."""
+    solver: Solver, problems: list[Problems], backward: bool, warm_up: bool = True
+) -> tuple[float, list[Tensor]]:
+    """Median seconds over the problems (one run each, after an untimed warm-up on the
+    first) and the plans u."""
     times = []
-    u = torch.empty(0)
-    for i in range(reps + 1 if warm_up else reps):
+    plans = []
+    for i, p in enumerate([problems[0], *problems] if warm_up else problems):
         leaves = _leaves(p)
         start = time.perf_counter()
         if backward:
@@ -134,7 +137,8 @@ def timed(
                 x, u = solver(p, leaves)
         if i > 0 or not warm_up:
             times.append(time.perf_counter() - start)
-    return statistics.median(times), u.detach()
+            plans.append(u.detach())
+    return statistics.median(times), plans
 
 
 def main() -> None:
@@ -144,7 +148,11 @@ def main() -> None:
     args = parser.parse_args()
     warnings.filterwarnings("ignore", module=r"mpc\.")
     warnings.filterwarnings("ignore", message=r"torch\.lu is deprecated")
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s); T = {T}; median s")
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {os.cpu_count()} CPU(s),"
+        f" load average {load}; T = {T}; median seconds"
+    )
     header = (
         f"{'dtype':8} {'B':>6} | {'ours fwd':>9} {'ours f+b':>9} | {'ref fwd':>8} {'ref f+b':>8}"
         f" | {'× fwd':>6} {'× f+b':>6} | {'max|Δu| kW':>10}"
@@ -155,17 +163,18 @@ def main() -> None:
     for dtype in (torch.float64, torch.float32):
         name = str(dtype).removeprefix("torch.")
         for B in args.sizes:
-            p = random_problems(B, dtype)
+            # Each timed run solves a different random batch (seed = run index).
             reps = 9 if B <= 100 else (5 if B <= 1000 else 3)
-            ours_f, u_ours = timed(solve_ours, p, False, reps)
-            ours_fb, _ = timed(solve_ours, p, True, reps)
+            problems = [random_problems(B, dtype, seed) for seed in range(reps)]
+            ours_f, u_ours = timed(solve_ours, problems, False)
+            ours_fb, _ = timed(solve_ours, problems, True)
             row = f"{name:8} {B:6d} | {ours_f:9.4f} {ours_fb:9.4f} | "
             ref_fb: float | None = None
             if B <= REFERENCE_MAX_B and not args.no_reference:
-                ref_reps, warm = (5, True) if B == 1 else (3, False)
-                ref_f, u_ref = timed(solve_reference, p, False, ref_reps, warm)
-                ref_fb, _ = timed(solve_reference, p, True, ref_reps, warm)
-                du = float((u_ours - u_ref).abs().max())
+                ref_reps, warm = (9, True) if B == 1 else (3, False)
+                ref_f, u_ref = timed(solve_reference, problems[:ref_reps], False, warm)
+                ref_fb, _ = timed(solve_reference, problems[:ref_reps], True, warm)
+                du = max(float((a - b).abs().max()) for a, b in zip(u_ours, u_ref, strict=False))
                 row += f"{ref_f:8.3f} {ref_fb:8.3f} | {ref_f / ours_f:6.0f} {ref_fb / ours_fb:6.0f}"
                 row += f" | {du:10.2e}"
             else:

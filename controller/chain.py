@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 # Below this batch size one dense batched kernel beats T small vector operations.
-DENSE_MAX_BATCH = 256
+DENSE_MAX_BATCH = 128
 
 
 def transition_matrix(A: Tensor) -> Tensor:

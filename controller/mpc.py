@@ -61,8 +61,18 @@ def _check(name: str, value: Tensor, shape: tuple[int, ...], like: Tensor) -> No
             f"{name}: expected dtype {like.dtype} on {like.device}, got {value.dtype} "
             f"on {value.device}"
         )
-    if not bool(torch.isfinite(value).all()):
-        raise ValueError(f"{name}: contains non-finite values")
+
+
+def _check_finite(named: dict[str, Tensor]) -> None:
+    """ValueError naming the first argument with a NaN or ±inf."""
+    # One reduction for the common case: any NaN/inf makes its tensor's sum non-finite;
+    # a finite overflow only sends us to the exact per-tensor check.
+    sums = torch.stack([value.sum() for value in named.values()])
+    if bool(torch.isfinite(sums).all()):
+        return
+    for name, value in named.items():
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{name}: contains non-finite values")
 
 
 def _bounds(name: str, value: Tensor, B: int, T: int, like: Tensor) -> Tensor:
@@ -134,21 +144,34 @@ def solve_tracking_qp(
     _check("x_target_c", x_target_c, (B, T), A)
     for name in ("O", "R1", "R2"):
         _check(f"cost.{name}", getattr(cost, name), (B,), A)
+    lo = _bounds("u_min_kw", u_min_kw, B, T, A)
+    hi = _bounds("u_max_kw", u_max_kw, B, T, A)
+    named = {
+        "dynamics.A": A,
+        "dynamics.Bu": dynamics.Bu,
+        "dynamics.f": dynamics.f,
+        "x0_c": x0_c,
+        "x_target_c": x_target_c,
+        "cost.O": cost.O,
+        "cost.R1": cost.R1,
+        "cost.R2": cost.R2,
+        "u_min_kw": lo,
+        "u_max_kw": hi,
+    }
+    if u_lin is not None:
+        _check("u_lin", u_lin, (B, T, 2), A)
+        named["u_lin"] = u_lin
+    if u_init is not None:
+        _check("u_init", u_init, (B, T, 2), A)
+        named["u_init"] = u_init
+    _check_finite(named)
     if bool((cost.O < 0).any()):
         raise ValueError("cost.O: must be ≥ 0")
     if bool((cost.R1 <= 0).any()) or bool((cost.R2 <= 0).any()):
         raise ValueError("cost.R1, cost.R2: must be > 0 (the QP must be strictly convex)")
-    lo = _bounds("u_min_kw", u_min_kw, B, T, A)
-    hi = _bounds("u_max_kw", u_max_kw, B, T, A)
     if bool((lo > hi).any()):
         raise ValueError("u_min_kw, u_max_kw: need u_min_kw ≤ u_max_kw everywhere")
-    if u_lin is None:
-        s = torch.zeros_like(dynamics.Bu)
-    else:
-        _check("u_lin", u_lin, (B, T, 2), A)
-        s = u_lin
-    if u_init is not None:
-        _check("u_init", u_init, (B, T, 2), A)
+    s = torch.zeros_like(dynamics.Bu) if u_lin is None else u_lin
     if not tol > 0:
         raise ValueError(f"tol: must be positive, got {tol}")
     if max_iter < 0:

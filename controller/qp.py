@@ -161,8 +161,9 @@ def _clip(u: Tensor, q: _Centred) -> Tensor:
 
 def _reduced_solve(
     q: _Centred, free: Tensor, u_fixed: Tensor, s: Tensor, drive: Tensor | None, dense: bool
-) -> Tensor:
-    """Minimiser over the free controls (B,T,2 bool), the others held at ``u_fixed``.
+) -> tuple[Tensor, Tensor]:
+    """Minimiser u over the free controls (B,T,2 bool), the others held at ``u_fixed``,
+    and μ (B, T), with which the tracking error is e = Lᵀμ (and λ = O·μ).
 
     ``s`` is the linear cost and ``drive`` the affine error drive (None: zero).
     """
@@ -175,7 +176,12 @@ def _reduced_solve(
         rhs = rhs + drive
     mu = tridiag_solve(torch.addcmul(q.base_diag, q.O[:, None], beta), q.off, rhs, dense)
     u_free = -torch.addcmul(s, q.b, (q.O[:, None] * mu)[:, :, None]) / q.R
-    return torch.where(free, u_free, fixed)
+    return torch.where(free, u_free, fixed), mu
+
+
+def _error_from_mu(q: _Centred, mu: Tensor) -> Tensor:
+    """(B, T) e = Lᵀμ: e_k = μ_k − A_{k+1} μ_{k+1} (the last without a successor)."""
+    return mu - torch.cat([q.A[:, 1:] * mu[:, 1:], torch.zeros_like(mu[:, :1])], dim=1)
 
 
 def _gradient(q: _Centred, chain: Chain, u: Tensor) -> Tensor:
@@ -192,9 +198,12 @@ def _decrease(q: _Centred, chain: Chain, grad: Tensor, step: Tensor) -> Tensor:
     return -(grad * step).sum((1, 2)) - 0.5 * quad
 
 
-def _hessian_diagonal(q: _Centred) -> Tensor:
+def _hessian_diagonal(q: _Centred, chain: Chain) -> Tensor:
     """(B,T,2) diagonal of the condensed Hessian: R_c + O b_kc² Σ_{j≥k} M[j,k]²."""
-    col_sq = adjoint_recursion(q.A * q.A, torch.ones_like(q.A))
+    if chain.M is not None:
+        col_sq = (chain.M * chain.M).sum(1)
+    else:
+        col_sq = adjoint_recursion(q.A * q.A, torch.ones_like(q.A))
     return torch.addcmul(q.R, q.O[:, None, None] * q.b * q.b, col_sq[:, :, None])
 
 
@@ -216,13 +225,13 @@ def _iterate(q: _Centred, u_init: Tensor | None, tol: float, max_iter: int) -> t
     dense = B <= chain_module.DENSE_MAX_BATCH
     if u_init is None:
         all_free = torch.ones_like(q.b, dtype=torch.bool)
-        u_init = _reduced_solve(q, all_free, torch.zeros_like(q.b), q.s, q.f, dense)
+        u_init = _reduced_solve(q, all_free, torch.zeros_like(q.b), q.s, q.f, dense)[0]
     u_all = _clip(u_init, q)
     tol_w = effective_tolerance(tol, q.lo, q.hi)
     work = torch.arange(B, device=q.A.device)
     sub, u = q, u_all
     chain = Chain(sub.A, dense)
-    h_diag = _hessian_diagonal(sub)
+    h_diag = _hessian_diagonal(sub, chain)
     iterations = 0
     while True:
         grad = _gradient(sub, chain, u)
@@ -269,7 +278,7 @@ def _iterate(q: _Centred, u_init: Tensor | None, tol: float, max_iter: int) -> t
         clamped = ((u <= sub.lo + eps) & (grad > 0)) | ((u >= sub.hi - eps) & (grad < 0))
         # The Newton step solves the QP in the step itself (linear term g, no drive), so the
         # solve's rounding shrinks with g: iterative refinement for free.
-        newton = _reduced_solve(sub, ~clamped, torch.zeros_like(u), grad, None, dense)
+        newton = _reduced_solve(sub, ~clamped, torch.zeros_like(u), grad, None, dense)[0]
         diag_step = _clip(u - grad / h_diag, sub) - u
         direction = torch.where(clamped, diag_step, newton) * (~done)[:, None, None]
 
@@ -322,18 +331,21 @@ def solve_box_qp(
         start = None if u_init is None else u_init.detach()
         u_star, iterations = _iterate(q.detach(), start, tol, max_iter)
     dense = p.A.shape[0] <= chain_module.DENSE_MAX_BATCH
+    with torch.no_grad():
+        x_star = Chain(p.A, dense).propagate(_dot2(p.b, u_star) + q.f) + p.r
     differentiable = torch.is_grad_enabled() and any(
         getattr(p, f.name).requires_grad for f in fields(p)
     )
     if not differentiable:
-        err = Chain(p.A, dense).propagate(_dot2(p.b, u_star) + q.f)
-        return QpResult(u=u_star, x=err + p.r, iterations=iterations)
+        return QpResult(u=u_star, x=x_star, iterations=iterations)
     at_lo = u_star <= p.lo.detach()
     at_hi = u_star >= p.hi.detach()
     u_bound = torch.where(at_lo, p.lo, p.hi)
-    u_replay = _reduced_solve(q, ~(at_lo | at_hi), u_bound, q.s, q.f, dense)
-    # The value is the refined iterate (the one-shot replay is less accurate in float32);
-    # the derivative is the replay's, i.e. that of the KKT system of the final active set.
+    u_replay, mu = _reduced_solve(q, ~(at_lo | at_hi), u_bound, q.s, q.f, dense)
+    x_replay = p.r + _error_from_mu(q, mu)
+    # The values are the refined iterate and its rollout (the one-shot replay is less
+    # accurate in float32); the derivatives are the replay's, i.e. those of the KKT system
+    # of the final active set.
     u = u_star + (u_replay - u_replay.detach())
-    err = Chain(p.A, dense).propagate(_dot2(p.b, u) + q.f)
-    return QpResult(u=u, x=err + p.r, iterations=iterations)
+    x = x_star + (x_replay - x_replay.detach())
+    return QpResult(u=u, x=x, iterations=iterations)

@@ -285,6 +285,22 @@ def test_float32_close_to_float64() -> None:
     assert_allclose(sol32.x.double().numpy(), sol64.x.numpy(), atol=2e-3)
 
 
+def test_float32_gradients_close_to_float64() -> None:
+    grads = []
+    for dtype in (torch.float64, torch.float32):
+        case = random_case(8, seed=14, dtype=dtype)
+        leaves = [t.clone().requires_grad_() for t in (case.cost.O, case.cost.R1, case.params.C)]
+        params = replace(case.params, C=leaves[2])
+        sol = solve_case(
+            replace(case, params=params, cost=CostParams(leaves[0], leaves[1], case.cost.R2))
+        )
+        loss = ((sol.x - case.target) ** 2).sum() + sol.u.sum()
+        grads.append(torch.autograd.grad(loss, leaves))
+    for g64, g32 in zip(*grads, strict=True):
+        scale = float(g64.abs().max())
+        assert_allclose(g32.double().numpy(), g64.numpy(), rtol=1e-2, atol=1e-3 * scale)
+
+
 def test_disabled_backup_heater_and_zero_state_weight() -> None:
     case = random_case(4, seed=10)
     case.hi = case.hi.clone()
