@@ -76,6 +76,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start-day", type=int, default=11, help="First closed-loop day.")
     parser.add_argument("--house", type=Path, default=None, help="House file (default: example).")
     parser.add_argument("--weather", default="greensboro")
+    parser.add_argument(
+        "--calibration-mode", choices=("online", "initial"), default="online",
+        help="The building's θ_cost calibration (online: the API's default).",
+    )  # fmt: skip
     parser.add_argument("--json", type=Path, default=None, help="Also write the figures here.")
     args = parser.parse_args(argv)
 
@@ -92,7 +96,9 @@ def main(argv: list[str] | None = None) -> int:
         clock = ManualClock(loop_start)
         app = create_app(settings, clock=clock)
         factory = app.state.sessionmaker
-        create_demo_building(factory, house_file, building_id=BUILDING)
+        create_demo_building(
+            factory, house_file, building_id=BUILDING, calibration_mode=args.calibration_mode
+        )
         keys = create_demo_keys(factory, BUILDING)
         with in_process_client(app) as client:
             gateway = VirtualGateway(
@@ -145,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         "history_days": args.history_days,
         "closed_loop_days": args.days,
         "start_day": args.start_day,
+        "calibration_mode": args.calibration_mode,
         "weights": WEIGHTS.to_dict(),
         "kpis": {name: k.to_dict() for name, k in kpis.items()},
         "cost_vs_thermostat": ours / base - 1.0,
@@ -169,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"closed loop through the API: {house_file.name} house, {weather.name}, "
         f"{args.history_days} days of thermostat history, then {args.days} days from day "
-        f"{args.start_day}"
+        f"{args.start_day} ({args.calibration_mode} calibration)"
     )
     print(_table(kpis))
     print(

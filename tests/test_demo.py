@@ -74,7 +74,7 @@ def test_serve_demo_plans_with_mpc_and_stops_on_ctrl_c(tmp_path: Path) -> None:
         "BLDGCTL_PORT": str(port),
         "BLDGCTL_LOG_LEVEL": "warning",
     }
-    args = ["serve", "--demo", "--speed", "1", "--history-days", "4"]
+    args = ["serve", "--demo", "--speed", "0.25", "--history-days", "4"]
     server = subprocess.Popen(
         [sys.executable, "-c", BLDGCTL, *args], cwd=tmp_path, env=env, text=True,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -85,7 +85,7 @@ def test_serve_demo_plans_with_mpc_and_stops_on_ctrl_c(tmp_path: Path) -> None:
     seen: list[str] = []
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 50
+        deadline = time.monotonic() + 55
         url = _wait_line(lines, r"bldgctl demo on (http://\S+)", deadline, seen)
         assert url == base
         operator = _wait_line(lines, r"operator key:\s+(bldg_\S+)", deadline, seen)
@@ -115,15 +115,20 @@ def test_serve_demo_plans_with_mpc_and_stops_on_ctrl_c(tmp_path: Path) -> None:
         price = httpx.get(f"{base}/v1/buildings/demo/discomfort-price", headers=owner, timeout=5)
         assert price.json()["w_c_usd_per_degc_h"] == 0.2
         assert httpx.get(f"{base}/v1/buildings/demo", headers=owner, timeout=5).status_code == 403
+        # After a simulated day: its cost next to the thermostat's on the same weather.
+        cost = _wait_line(
+            lines, r"day 1 \(2023-01-11\): cost so far \$(\d+\.\d\d), thermostat", deadline, seen
+        )
+        assert float(cost) > 0
         server.send_signal(signal.SIGINT)
         code = server.wait(timeout=30)
     finally:
         if server.poll() is None:
             server.kill()
             server.wait()
-    reader.join(timeout=10)  # the pipe is at its end once the process has exited
-    assert server.stdout is not None
-    server.stdout.close()
+        reader.join(timeout=10)  # the pipe is at its end once the process has exited
+        assert server.stdout is not None
+        server.stdout.close()
     while not lines.empty():
         seen.append(lines.get())
     output = "".join(seen)
