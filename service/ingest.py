@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session
 from service.db.models import Building
 from service.errors import FieldError, InvalidError
 from service.repo.telemetry import Sample, add_samples
-from service.timeutil import TimestampError, parse_aware
+from service.timeutil import EARLIEST_TS, TimestampError, parse_aware
 
 NUMERIC = ("t_in_c", "t_out_c", "q_sol_wm2", "p_hp_kw", "p_bh_kw")
 REQUIRED = ("ts", *NUMERIC)
@@ -192,7 +192,8 @@ def check_plausible(
     high = np.array([min(RANGES[n][1], limits.get(n, math.inf)) for n in NUMERIC])
     values = arr[:, 1:6]
     with np.errstate(invalid="ignore"):
-        ok = (arr[:, 0] <= latest_ts) & ((values >= low) & (values <= high)).all(axis=1)
+        ok = (arr[:, 0] >= EARLIEST_TS) & (arr[:, 0] <= latest_ts)
+        ok &= ((values >= low) & (values <= high)).all(axis=1)
     ok &= np.isfinite(values).all(axis=1)
     rejected: list[Rejection] = []
     for i in np.flatnonzero(~ok).tolist():
@@ -207,6 +208,8 @@ def _first_problem(
 ) -> tuple[str, str] | None:
     if sample[0] > latest_ts:
         return "ts", "more than the allowed tolerance in the future"
+    if sample[0] < EARLIEST_TS:
+        return "ts", "before 1970-01-01: not a plausible sample time"
     for name, value in zip(NUMERIC, sample[1:6], strict=True):
         if not math.isfinite(value):
             return name, "must be finite"

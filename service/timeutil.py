@@ -4,6 +4,16 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 
+#: Instants the API accepts: [1970-01-01, 2100-01-01) UTC. Anything else is a typo or a
+#: unit mix-up, not data, and beyond it the calendar arithmetic of plans overflows.
+EARLIEST_TS = 0
+LATEST_TS = 4_102_444_800
+
+
+def in_range(ts: int) -> bool:
+    """Whether ``ts`` lies in [EARLIEST_TS, LATEST_TS)."""
+    return EARLIEST_TS <= ts < LATEST_TS
+
 
 class TimestampError(ValueError):
     """A timestamp that is not ISO 8601 or has no UTC offset."""

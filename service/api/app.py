@@ -22,7 +22,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from controller import __version__
 from service.api.metrics import Metrics, RequestMetricsMiddleware
-from service.api.problem import install_problem_handlers, problem_response
+from service.api.problem import install_problem_handlers, problem_response, problem_responses
 from service.api.routers import (
     action,
     buildings,
@@ -43,6 +43,11 @@ from service.settings import Settings
 log = logging.getLogger("bldgctl.app")
 LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
 _PER_BUILDING = (telemetry, forecast, action, discomfort, params, cycle)
+# Documented errors (problem+json) of each group of routes; a route adds its own (415, 409).
+# Any request may be 413 (BodyLimitMiddleware), any authenticated one 401/403/422.
+_ANY = problem_responses(413)
+_AUTHENTICATED = problem_responses(401, 403, 413, 422)
+_SCOPED = problem_responses(401, 403, 404, 413, 422)
 
 
 class BodyLimitMiddleware:
@@ -122,6 +127,7 @@ def create_app(
         summary="Learning, physics-informed MPC for homes with a heat pump and backup heater.",
         lifespan=lifespan,
         docs_url="/docs",
+        responses=_ANY,
     )
     engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     app.state.settings = settings
@@ -136,12 +142,15 @@ def create_app(
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestMetricsMiddleware, metrics=app.state.metrics)
     app.include_router(health.router)
-    app.include_router(buildings.router)
+    app.include_router(buildings.router, responses=_SCOPED)
     for module in _PER_BUILDING:
-        app.include_router(module.make_router(single=False), prefix="/v1/buildings/{building_id}")
+        app.include_router(
+            module.make_router(single=False), prefix="/v1/buildings/{building_id}",
+            responses=_SCOPED,
+        )  # fmt: skip
     # With exactly one building, /action, /params, /discomfort-price, /telemetry (and
     # /forecast) serve it.
     for module in _PER_BUILDING:
-        app.include_router(module.make_router(single=True))
+        app.include_router(module.make_router(single=True), responses=_SCOPED)
     install_dashboard(app)  # /dashboard and its read-only /v1/dashboard JSON
     return app

@@ -21,6 +21,41 @@ from service.errors import ConflictError, FieldError, InvalidError, NotFoundErro
 MEDIA_TYPE = "application/problem+json"
 TYPE_BASE = "urn:bldgctl:problem:"
 MAX_LISTED_ERRORS = 100
+#: JSON schema of a problem document: ``#/components/schemas/Problem`` of the OpenAPI.
+PROBLEM_SCHEMA: dict[str, Any] = {
+    "title": "Problem",
+    "type": "object",
+    "required": ["type", "title", "status", "detail"],
+    "properties": {
+        "type": {"type": "string"},
+        "title": {"type": "string"},
+        "status": {"type": "integer", "minimum": 400, "maximum": 599},
+        "detail": {"type": "string"},
+        "errors": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["field", "rule"],
+                "properties": {"field": {"type": "string"}, "rule": {"type": "string"}},
+            },
+        },
+        "errors_total": {"type": "integer"},
+    },
+}
+
+
+PROBLEM_REF = "#/components/schemas/Problem"
+
+
+def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` entries for error statuses answered with a problem document."""
+    return {
+        status: {
+            "description": HTTPStatus(status).phrase,
+            "content": {MEDIA_TYPE: {"schema": {"$ref": PROBLEM_REF}}},
+        }
+        for status in statuses
+    }
 
 
 class ProblemError(Exception):
@@ -80,9 +115,14 @@ def field_path(loc: Sequence[str | int]) -> str:
 
 
 def _validation_errors(exc: RequestValidationError) -> list[FieldError]:
-    return [
-        FieldError(field_path(e.get("loc", ())), str(e.get("msg", "invalid"))) for e in exc.errors()
-    ]
+    out = []
+    for e in exc.errors():
+        if e.get("type") == "json_invalid":  # loc is ("body", character position)
+            error = (e.get("ctx") or {}).get("error", "invalid")
+            out.append(FieldError("body", f"must be JSON: {error} at position {e['loc'][-1]}"))
+        else:
+            out.append(FieldError(field_path(e.get("loc", ())), str(e.get("msg", "invalid"))))
+    return out
 
 
 def install_problem_handlers(app: FastAPI) -> None:
@@ -115,6 +155,14 @@ def install_problem_handlers(app: FastAPI) -> None:
     async def on_conflict(_request: Request, exc: Exception) -> JSONResponse:
         return problem_response(409, str(exc))
 
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        schema = generate()
+        schema.setdefault("components", {}).setdefault("schemas", {})["Problem"] = PROBLEM_SCHEMA
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]  # the documented way to extend it
     app.add_exception_handler(ProblemError, on_problem)
     app.add_exception_handler(RequestValidationError, on_validation)
     app.add_exception_handler(StarletteHTTPException, on_http)

@@ -2,17 +2,48 @@
 
 from __future__ import annotations
 
+import re
+from datetime import datetime
 from functools import lru_cache
 from typing import Annotated, Any, Literal
 from zoneinfo import available_timezones
 
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    AwareDatetime,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    field_validator,
+    model_validator,
+)
 
 from service.api.deps import BUILDING_ID_PATTERN
 from service.db.models import Building
 from service.repo.buildings import default_comfort_schedule
-from service.timeutil import iso
+from service.timeutil import in_range, iso, to_epoch
 
+_ISO_DATE = re.compile(r"\d{4}-\d\d-\d\d[Tt ]")
+
+
+def _iso_string(value: Any) -> Any:
+    # Pydantic's lax mode reads numbers (and digit strings) as epoch seconds or
+    # milliseconds; the API documents ISO 8601 strings, so nothing else gets through.
+    if isinstance(value, datetime) or (isinstance(value, str) and _ISO_DATE.match(value)):
+        return value
+    raise ValueError("must be an ISO 8601 timestamp with a UTC offset, e.g. 2024-01-15T06:00:00Z")
+
+
+def _within_range(value: datetime) -> datetime:
+    if not in_range(to_epoch(value)):
+        raise ValueError("must lie between 1970-01-01 and 2100-01-01 (UTC)")
+    return value
+
+
+#: An aware datetime given as an ISO 8601 string (JSON body or query parameter), within
+#: the years the API accepts (:data:`service.timeutil.LATEST_TS`).
+IsoDatetime = Annotated[AwareDatetime, BeforeValidator(_iso_string), AfterValidator(_within_range)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Setpoint = Annotated[float, Field(ge=5.0, le=35.0, allow_inf_nan=False)]
 
@@ -125,7 +156,7 @@ class DiscomfortPriceOut(BaseModel):
 
 
 class ForecastHourIn(_Strict):
-    ts: AwareDatetime = Field(description="Start of the hour, with an offset.")
+    ts: IsoDatetime = Field(description="Start of the hour, with an offset.")
     t_out_c: float = Field(ge=-60, le=60, allow_inf_nan=False)
     q_sol_wm2: float = Field(ge=0, le=1500, allow_inf_nan=False)
 
@@ -138,7 +169,7 @@ class ForecastHourIn(_Strict):
 
 
 class ForecastIn(_Strict):
-    issued_at: AwareDatetime | None = Field(
+    issued_at: IsoDatetime | None = Field(
         None, description="When the forecast was issued (default: now); newest issue wins."
     )
     hours: list[ForecastHourIn] = Field(min_length=1, max_length=24 * 16)

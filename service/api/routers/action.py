@@ -5,7 +5,6 @@ import json
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request, Response
-from pydantic import AwareDatetime
 
 from service.actions import current_action
 from service.api.auth import READ_ACTION
@@ -17,6 +16,7 @@ from service.api.deps import (
     SettingsDep,
     building_access,
 )
+from service.api.schemas import IsoDatetime
 from service.timeutil import to_epoch
 
 
@@ -35,7 +35,7 @@ def make_router(*, single: bool) -> APIRouter:
     def read_action(
         request: Request, access: access_dep, session: SessionDep, settings: SettingsDep,
         metrics: MetricsDep, clock: ClockDep,
-        at: Annotated[AwareDatetime | None, Query(description="Default: now.")] = None,
+        at: Annotated[IsoDatetime | None, Query(description="Default: now.")] = None,
     ) -> Response:  # fmt: skip
         """The action valid at ``at``: the stored plan's, or the comfort-schedule fallback.
 

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Response
 
 from service.api.auth import OPERATOR_ONLY, Principal
 from service.api.deps import Access, SessionDep, building_access, role_access
-from service.api.problem import ProblemError
+from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import BuildingCreate, BuildingOut
 from service.errors import InvalidError
 from service.repo.buildings import create_building, list_buildings
@@ -18,7 +18,7 @@ router = APIRouter(prefix="/v1/buildings", tags=["buildings"])
 OperatorDep = Annotated[Principal, Depends(role_access(OPERATOR_ONLY))]
 
 
-@router.post("", status_code=201, response_model=BuildingOut)
+@router.post("", status_code=201, response_model=BuildingOut, responses=problem_responses(400, 409))
 def create(
     body: BuildingCreate, principal: OperatorDep, session: SessionDep, response: Response
 ) -> BuildingOut:

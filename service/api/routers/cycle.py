@@ -8,10 +8,12 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Depends, Query, Request
 from fastapi.concurrency import run_in_threadpool
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from service.api.auth import OPERATOR_ONLY
 from service.api.deps import Access, ClockDep, MetricsDep, SettingsDep, building_access
+from service.api.problem import problem_responses
+from service.api.schemas import IsoDatetime
 from service.clock import hour_floor
 from service.cycle.metrics import observe
 from service.cycle.runner import CycleOutcome, run_cycle
@@ -21,7 +23,7 @@ from service.timeutil import iso, to_epoch
 class CycleRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    at: AwareDatetime | None = Field(
+    at: IsoDatetime | None = Field(
         default=None, description="Any time in the hour to plan (default: the current hour)."
     )
 
@@ -45,12 +47,12 @@ def make_router(*, single: bool) -> APIRouter:
     router = APIRouter(tags=["short paths" if single else "cycle"])
     access_dep = Annotated[Access, Depends(building_access(OPERATOR_ONLY, single=single))]
 
-    @router.post("/cycle")
+    @router.post("/cycle", responses=problem_responses(400))
     async def post_cycle(
         request: Request, access: access_dep, settings: SettingsDep, clock: ClockDep,
         metrics: MetricsDep,
         body: Annotated[CycleRequest | None, Body()] = None,
-        at: Annotated[AwareDatetime | None, Query(description="As the body's at.")] = None,
+        at: Annotated[IsoDatetime | None, Query(description="As the body's at.")] = None,
     ) -> dict[str, Any]:  # fmt: skip
         """Run the cycle for the hour holding ``at`` now and return its action.
 

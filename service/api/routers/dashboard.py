@@ -8,12 +8,12 @@ KPIs, parameters, fallback events and the fleet are operator-only (403 otherwise
 
 from __future__ import annotations
 
+from datetime import datetime
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, FastAPI, Query
 from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
-from pydantic import AwareDatetime
 
 from controller.resample import HOUR_S
 from service.api.auth import OPERATOR_ONLY, PRICE, Principal
@@ -25,12 +25,14 @@ from service.api.deps import (
     building_access,
     role_access,
 )
-from service.api.problem import ProblemError
+from service.api.problem import ProblemError, problem_responses
+from service.api.schemas import IsoDatetime
 from service.dashboard import STATIC_DIR
 from service.dashboard.fleet import FRESH_S, fleet_rows
 from service.dashboard.history import fallback_events, param_history
 from service.dashboard.plan import plan_view
 from service.dashboard.series import kpis_between, telemetry_window
+from service.errors import FieldError
 from service.repo.buildings import list_buildings
 from service.repo.telemetry import sample_span
 from service.timeutil import to_epoch
@@ -53,15 +55,18 @@ OperatorAccess = Annotated[Access, Depends(building_access(OPERATOR_ONLY, single
 PriceAccess = Annotated[Access, Depends(building_access(PRICE, single=False))]
 OperatorDep = Annotated[Principal, Depends(role_access(OPERATOR_ONLY))]
 Days = Annotated[int, Query(ge=1, le=31, description="Length of the window, days.")]
-Until = Annotated[AwareDatetime | None, Query(alias="to", description="Window end (default: now).")]
+Until = Annotated[IsoDatetime | None, Query(alias="to", description="Window end (default: now).")]
 _BUILDING = "/buildings/{building_id}"
 
 
-def _window(days: int, until: AwareDatetime | None, now_ts: int) -> tuple[int, int]:
+def _window(days: int, until: datetime | None, now_ts: int) -> tuple[int, int]:
     """[start, end) in epoch s: ``days`` whole days ending with the hour holding ``to``."""
     at = to_epoch(until) if until else now_ts
     if not 0 <= at < LATEST_TS:
-        raise ProblemError(422, "to: must lie between 1970 and 2100", slug="validation")
+        raise ProblemError(
+            422, "to: must lie between 1970 and 2100", slug="validation",
+            errors=[FieldError("to", "must lie between 1970 and 2100")],
+        )  # fmt: skip
     end = at // HOUR_S * HOUR_S + HOUR_S
     return end - days * DAY_S, end
 
@@ -163,7 +168,7 @@ def _to_page() -> RedirectResponse:
 
 def install(app: FastAPI) -> None:
     """Add the JSON routes, the page at ``/dashboard`` and its files at ``/dashboard/static``."""
-    app.include_router(router)
+    app.include_router(router, responses=problem_responses(401, 403, 404, 413, 422))
     app.add_api_route("/dashboard", _page, methods=["GET"], include_in_schema=False)
     app.add_api_route(
         "/dashboard/",

@@ -6,6 +6,7 @@ from fastapi import APIRouter, Depends
 
 from service.api.auth import PRICE
 from service.api.deps import Access, SessionDep, building_access
+from service.api.problem import problem_responses
 from service.api.schemas import DiscomfortPrice, DiscomfortPriceOut
 from service.repo.buildings import set_discomfort_price
 
@@ -27,7 +28,9 @@ def make_router(*, single: bool) -> APIRouter:
         """The current price of discomfort."""
         return _out(access)
 
-    @router.put("/discomfort-price", response_model=DiscomfortPriceOut)
+    @router.put(
+        "/discomfort-price", response_model=DiscomfortPriceOut, responses=problem_responses(400)
+    )
     def set_price(
         body: DiscomfortPrice, access: access_dep, session: SessionDep
     ) -> DiscomfortPriceOut:

@@ -3,11 +3,11 @@
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query
-from pydantic import AwareDatetime
 
 from service.api.auth import POST_DATA
 from service.api.deps import Access, ClockDep, SessionDep, building_access
-from service.api.schemas import ForecastIn, ForecastStored
+from service.api.problem import problem_responses
+from service.api.schemas import ForecastIn, ForecastStored, IsoDatetime
 from service.repo.forecasts import forecast_window, store_forecast
 from service.timeutil import iso, to_epoch
 
@@ -16,7 +16,7 @@ def make_router(*, single: bool) -> APIRouter:
     router = APIRouter(tags=["short paths" if single else "forecast"])
     access_dep = Annotated[Access, Depends(building_access(POST_DATA, single=single))]
 
-    @router.post("/forecast", response_model=ForecastStored)
+    @router.post("/forecast", response_model=ForecastStored, responses=problem_responses(400))
     def post_forecast(
         body: ForecastIn, access: access_dep, session: SessionDep, clock: ClockDep
     ) -> ForecastStored:
@@ -38,7 +38,7 @@ def make_router(*, single: bool) -> APIRouter:
         access: access_dep,
         session: SessionDep,
         clock: ClockDep,
-        at: Annotated[AwareDatetime | None, Query(description="Default: now.")] = None,
+        at: Annotated[IsoDatetime | None, Query(description="Default: now.")] = None,
     ) -> dict[str, Any]:
         """The weather for [at, at + 24 h): stored forecast, else persistence, per hour."""
         win = forecast_window(

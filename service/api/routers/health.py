@@ -14,6 +14,15 @@ from service.api.deps import MetricsDep, SessionDep
 from service.repo.params import count_param_versions
 
 router = APIRouter(tags=["health"])
+_READY_SCHEMA = {
+    "type": "object",
+    "required": ["ready", "checks"],
+    "properties": {"ready": {"type": "boolean"}, "checks": {"type": "object"}},
+}
+_READY_DOC: dict[int | str, dict[str, Any]] = {
+    code: {"description": text, "content": {"application/json": {"schema": _READY_SCHEMA}}}
+    for code, text in ((200, "Ready."), (503, "Not ready: the database or scheduler is down."))
+}
 
 
 @router.get("/healthz")
@@ -22,7 +31,7 @@ def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@router.get("/readyz")
+@router.get("/readyz", responses=_READY_DOC)
 def readyz(request: Request, session: SessionDep) -> JSONResponse:
     """Ready when the database answers and, if a scheduler is configured, it runs.
 

@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from pydantic import AwareDatetime, BaseModel
+from pydantic import BaseModel
 from sqlalchemy.orm import Session
 
 from service.api.auth import OPERATOR_ONLY, POST_DATA
@@ -18,7 +18,8 @@ from service.api.deps import (
     SettingsDep,
     building_access,
 )
-from service.api.problem import ProblemError
+from service.api.problem import ProblemError, problem_responses
+from service.api.schemas import IsoDatetime
 from service.ingest import REQUIRED, ingest, parse_body
 from service.repo.telemetry import get_hourly, get_samples, sample_span
 from service.timeutil import iso, to_epoch
@@ -90,7 +91,10 @@ def make_router(*, single: bool) -> APIRouter:
     post_access = Annotated[Access, Depends(building_access(POST_DATA, single=single))]
     read_access = Annotated[Access, Depends(building_access(OPERATOR_ONLY, single=single))]
 
-    @router.post("/telemetry", response_model=IngestOut, openapi_extra=_BODY_DOC)
+    @router.post(
+        "/telemetry", response_model=IngestOut, openapi_extra=_BODY_DOC,
+        responses=problem_responses(415),
+    )  # fmt: skip
     async def post_telemetry(
         request: Request, access: post_access, session: SessionDep, settings: SettingsDep,
         metrics: MetricsDep, clock: ClockDep,
@@ -127,8 +131,8 @@ def make_router(*, single: bool) -> APIRouter:
     @router.get("/telemetry", responses={200: {"content": {"text/csv": {}}}})
     def read_telemetry(
         request: Request, access: read_access, session: SessionDep, settings: SettingsDep,
-        from_: Annotated[AwareDatetime | None, Query(alias="from")] = None,
-        to: Annotated[AwareDatetime | None, Query()] = None,
+        from_: Annotated[IsoDatetime | None, Query(alias="from")] = None,
+        to: Annotated[IsoDatetime | None, Query()] = None,
         resolution: Annotated[Literal["5min", "hourly"], Query()] = "5min",
         limit: Annotated[int | None, Query(ge=1)] = None,
         cursor: Annotated[str | None, Query(pattern=r"^-?\d{1,12}$")] = None,

@@ -1,0 +1,154 @@
+"""Schemathesis over the app's own OpenAPI: every operation, each role's key, both back-ends.
+
+For each operation and each key (operator for all buildings, operator for one building,
+gateway, homeowner) Schemathesis generates schema-valid and schema-invalid requests, on
+the real building's path and on generated ids. Every response must be a non-5xx one whose
+status code is documented and whose body and content type match the documented schema
+(errors are ``application/problem+json``). Examples are few per operation and derandomised
+(fixed seed), so CI runs the same requests each time.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import schemathesis
+from conftest import BACKENDS, BUILDING, auth
+from fastapi import FastAPI
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from schemathesis import GenerationMode
+from schemathesis.specs.openapi.checks import positive_data_acceptance
+from sqlalchemy import create_engine, text
+from starlette.testclient import TestClient
+
+from service.api.app import create_app
+from service.db.models import Base
+from service.repo.keys import create_key
+from service.settings import Settings
+
+THETA = {"C": 5.0, "R_m": 1.0, "R_out": 8.0, "T_m": 20.0, "eta": 0.95, "alpha": 3.0}
+ROLES = ("operator", "operator-for-building", "gateway", "homeowner")
+# Generated requests per (operation, role, back-end): PostgreSQL repeats the SQLite run's
+# kinds of request to catch dialect differences, so fewer suffice there.
+EXAMPLES = {"sqlite": 10, "postgres": 4}
+
+
+def _operations() -> list[tuple[str, str]]:
+    """(method, path) of every documented operation (an in-memory app, no I/O)."""
+    app = create_app(Settings(database_url="sqlite://"))
+    spec = app.openapi()
+    app.state.engine.dispose()
+    return [(m.upper(), p) for p, ops in spec["paths"].items() for m in ops]
+
+
+OPERATIONS = _operations()
+
+
+class Env:
+    """An app on a fresh database with one building (``house-1``) and a key per role."""
+
+    def __init__(self, url: str, backend: str) -> None:
+        self.backend = backend
+        self.app: FastAPI = create_app(Settings(database_url=url))
+        with self.app.state.sessionmaker() as s:
+            _, root = create_key(s, role="operator")
+            s.commit()
+        self.tokens = {"operator": root}
+        with TestClient(self.app) as c:
+            body = {**BUILDING, "theta_state": THETA}
+            assert c.post("/v1/buildings", json=body, headers=auth(root)).status_code == 201
+        with self.app.state.sessionmaker() as s:
+            for name, role in (
+                ("operator-for-building", "operator"),
+                ("gateway", "gateway"),
+                ("homeowner", "homeowner"),
+            ):
+                self.tokens[name] = create_key(s, role=role, building_id="house-1")[1]
+            s.commit()
+        self.schema = schemathesis.openapi.from_asgi("/openapi.json", self.app)
+
+    def reset_buildings(self) -> None:
+        """Drop the buildings generated POSTs created, so short paths serve house-1 again."""
+        with self.app.state.sessionmaker() as s:
+            s.execute(text("DELETE FROM buildings WHERE id <> 'house-1'"))
+            s.commit()
+
+
+SEMANTIC = positive_data_acceptance
+
+
+def _assert_semantic_refusal(response: Any) -> None:
+    """A schema-valid request may still fail a rule the schema cannot state (a known time
+    zone, a CSV header, θ within the physical bounds, a forecast hour on the hour, a
+    window within 1970–2100): then the problem must name each offending field."""
+    problem = response.json()
+    fields = [e["field"] for e in problem.get("errors", [])]
+    assert fields and all(fields), problem
+
+
+def _fresh_url(request: pytest.FixtureRequest, tmp: Path) -> str:
+    if request.param == "sqlite":
+        target = tmp / "schemathesis.db"
+        shutil.copyfile(request.getfixturevalue("sqlite_template"), target)
+        return f"sqlite:///{target}"
+    url: str = request.getfixturevalue("postgres_migrated_url")
+    engine = create_engine(url)
+    tables = ", ".join(f'"{t.name}"' for t in Base.metadata.sorted_tables)
+    with engine.begin() as conn:
+        conn.execute(text(f"TRUNCATE {tables} RESTART IDENTITY CASCADE"))
+    engine.dispose()
+    return url
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def env(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
+    e = Env(_fresh_url(request, tmp_path_factory.mktemp("schemathesis")), request.param)
+    yield e
+    e.app.state.engine.dispose()
+
+
+def _strategy(env: Env, method: str, path: str) -> st.SearchStrategy[Any]:
+    operation = env.schema[path][method]
+    strategies = [
+        operation.as_strategy(GenerationMode.POSITIVE),
+        operation.as_strategy(GenerationMode.NEGATIVE),
+    ]
+    if "{building_id}" in path:
+        # Most generated ids name no building; the real one reaches the endpoint's logic.
+        fixed = {"building_id": "house-1"}
+        strategies += [
+            operation.as_strategy(GenerationMode.POSITIVE, path_parameters=fixed),
+            operation.as_strategy(GenerationMode.NEGATIVE, path_parameters=fixed),
+        ]
+    return st.one_of(strategies)
+
+
+@pytest.mark.parametrize("role", ROLES)
+@pytest.mark.parametrize(("method", "path"), OPERATIONS, ids=[f"{m} {p}" for m, p in OPERATIONS])
+def test_operation_conforms_for_every_role(env: Env, method: str, path: str, role: str) -> None:
+    env.reset_buildings()
+    headers = auth(env.tokens[role])
+    seen: set[int] = set()
+
+    @settings(
+        max_examples=EXAMPLES[env.backend],
+        derandomize=True,
+        deadline=None,
+        database=None,
+        suppress_health_check=list(HealthCheck),
+    )
+    @given(case=_strategy(env, method, path))
+    def check(case: Any) -> None:
+        # The stock "valid data is accepted" check is replaced by the rule below.
+        response = case.call_and_validate(headers=headers, excluded_checks=[SEMANTIC])
+        seen.add(response.status_code)
+        if case.meta.generation.mode.is_positive and response.status_code == 422:
+            _assert_semantic_refusal(response)
+
+    check()
+    assert seen and max(seen) < 500, seen
