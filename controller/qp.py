@@ -160,22 +160,31 @@ def _clip(u: Tensor, q: _Centred) -> Tensor:
 
 
 def _reduced_solve(
-    q: _Centred, free: Tensor, u_fixed: Tensor, s: Tensor, drive: Tensor | None, dense: bool
+    q: _Centred,
+    free: Tensor,
+    u_fixed: Tensor | None,
+    s: Tensor,
+    drive: Tensor | None,
+    dense: bool,
 ) -> tuple[Tensor, Tensor]:
     """Minimiser u over the free controls (B,T,2 bool), the others held at ``u_fixed``,
     and μ (B, T), with which the tracking error is e = Lᵀμ (and λ = O·μ).
 
-    ``s`` is the linear cost and ``drive`` the affine error drive (None: zero).
+    ``s`` is the linear cost and ``drive`` the affine error drive; None means zero for
+    ``u_fixed`` and ``drive``.
     """
     b_over_r = torch.where(free, q.b_over_r, 0.0)
     beta = _dot2(b_over_r, q.b)
     rhs = -_dot2(b_over_r, s)
-    fixed = torch.where(free, 0.0, u_fixed)
-    rhs = rhs + _dot2(q.b, fixed)
+    if u_fixed is not None:
+        fixed = torch.where(free, 0.0, u_fixed)
+        rhs = rhs + _dot2(q.b, fixed)
     if drive is not None:
         rhs = rhs + drive
     mu = tridiag_solve(torch.addcmul(q.base_diag, q.O[:, None], beta), q.off, rhs, dense)
     u_free = -torch.addcmul(s, q.b, (q.O[:, None] * mu)[:, :, None]) / q.R
+    if u_fixed is None:
+        return torch.where(free, u_free, 0.0), mu
     return torch.where(free, u_free, fixed), mu
 
 
@@ -225,7 +234,7 @@ def _iterate(q: _Centred, u_init: Tensor | None, tol: float, max_iter: int) -> t
     dense = B <= chain_module.DENSE_MAX_BATCH
     if u_init is None:
         all_free = torch.ones_like(q.b, dtype=torch.bool)
-        u_init = _reduced_solve(q, all_free, torch.zeros_like(q.b), q.s, q.f, dense)[0]
+        u_init = _reduced_solve(q, all_free, None, q.s, q.f, dense)[0]
     u_all = _clip(u_init, q)
     tol_w = effective_tolerance(tol, q.lo, q.hi)
     work = torch.arange(B, device=q.A.device)
@@ -270,6 +279,7 @@ def _iterate(q: _Centred, u_init: Tensor | None, tol: float, max_iter: int) -> t
                 t.index_select(0, keep) for t in (h_diag, tol_w, u, grad, res)
             )
             done = torch.zeros_like(res, dtype=torch.bool)
+            n_done = 0
         iterations += 1
 
         # Bertsekas' ε-active set: near a bound with the gradient pushing outwards. Those
@@ -278,9 +288,11 @@ def _iterate(q: _Centred, u_init: Tensor | None, tol: float, max_iter: int) -> t
         clamped = ((u <= sub.lo + eps) & (grad > 0)) | ((u >= sub.hi - eps) & (grad < 0))
         # The Newton step solves the QP in the step itself (linear term g, no drive), so the
         # solve's rounding shrinks with g: iterative refinement for free.
-        newton = _reduced_solve(sub, ~clamped, torch.zeros_like(u), grad, None, dense)[0]
+        newton = _reduced_solve(sub, ~clamped, None, grad, None, dense)[0]
         diag_step = _clip(u - grad / h_diag, sub) - u
-        direction = torch.where(clamped, diag_step, newton) * (~done)[:, None, None]
+        direction = torch.where(clamped, diag_step, newton)
+        if n_done:
+            direction = torch.where(done[:, None, None], 0.0, direction)
 
         alpha = torch.ones_like(res)
         pending = ~done
