@@ -32,13 +32,13 @@ from typing import Any
 from controller.house import load_house
 from controller.kpis import CostWeights, Kpis
 from controller.oracle import OracleController
-from controller.weather import day_start_h, load_weather
+from controller.weather import load_weather
 from service.api.app import create_app
 from service.clock import ManualClock
 from service.db.migrate import upgrade_url
 from service.demo.counterfactual import Twin
 from service.demo.gateway_loop import VirtualGateway
-from service.demo.house import HOUR_S, SimulatedHouse
+from service.demo.house import HOUR_S, SimulatedHouse, day_start_ts
 from service.demo.replay import CycleRecord, run_hourly_loop
 from service.demo.setup import create_demo_building, create_demo_keys, post_thermostat_history
 from service.demo.transport import in_process_client
@@ -84,8 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     house_file, weather = load_house(args.house), load_weather(args.weather)
-    probe = SimulatedHouse(house_file, weather, 0)
-    loop_start = probe.epoch_ts + int(day_start_h(args.start_day) * HOUR_S)
+    loop_start = day_start_ts(weather, args.start_day)
     loop_end = loop_start + args.days * 24 * HOUR_S
     house = SimulatedHouse(house_file, weather, loop_start - args.history_days * 24 * HOUR_S)
 

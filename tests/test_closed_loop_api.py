@@ -21,12 +21,12 @@ from controller.closed_loop import run_closed_loop
 from controller.house import House, load_house
 from controller.kpis import CostWeights, compute_kpis
 from controller.thermostat import ThermostatController
-from controller.weather import WeatherYear, day_start_h, load_weather
+from controller.weather import WeatherYear, load_weather
 from service.api.app import create_app
 from service.clock import ManualClock
 from service.demo.counterfactual import Twin
 from service.demo.gateway_loop import GatewayError, VirtualGateway
-from service.demo.house import HOUR_S, SimulatedHouse
+from service.demo.house import HOUR_S, SimulatedHouse, day_start_ts
 from service.demo.replay import run_cycle_request, run_hourly_loop
 from service.demo.setup import create_demo_building, create_demo_keys, post_thermostat_history
 from service.demo.transport import in_process_client
@@ -53,16 +53,13 @@ def _quiet(house: House) -> House:
     return dataclasses.replace(house, simulator=options)
 
 
-def _day_ts(sim: SimulatedHouse, day: int) -> int:
-    return sim.epoch_ts + int(day_start_h(day) * HOUR_S)
-
-
 def _house_at(house: House, weather: WeatherYear, day: int, **kw: Any) -> SimulatedHouse:
-    probe = SimulatedHouse(house, weather, 0)
-    return SimulatedHouse(house, weather, _day_ts(probe, day), **kw)
+    return SimulatedHouse(house, weather, day_start_ts(weather, day), **kw)
 
 
 def test_chunked_house_matches_the_closed_loop_runner(house: House, weather: WeatherYear) -> None:
+    # Greensboro's TMY3 is in UTC−5: 00:00 local on 11 January is 05:00 UTC.
+    assert iso(day_start_ts(weather, 11)) == "2023-01-11T05:00:00Z"
     quiet = _quiet(house)
     sim = _house_at(quiet, weather, 20, chunk_steps=100)  # chunks end mid-day on purpose
     twin = Twin(sim, ThermostatController(sim.u_max_kw))

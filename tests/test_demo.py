@@ -110,6 +110,8 @@ def test_serve_demo_plans_with_mpc_and_stops_on_ctrl_c(tmp_path: Path) -> None:
         assert action.get("source") == "mpc", action
         assert isinstance(action["p_hp_kw"], float) and len(action["plan"]) == 24  # type: ignore[arg-type]
         assert httpx.get(f"{base}/healthz", timeout=5).status_code == 200
+        assert httpx.get(f"{base}/docs", timeout=5).status_code == 200
+        assert "/v1/buildings/{building_id}/cycle" in httpx.get(f"{base}/openapi.json").text
         # The homeowner reads the price (and only the operator may read the building).
         owner = {"Authorization": f"Bearer {homeowner}"}
         price = httpx.get(f"{base}/v1/buildings/demo/discomfort-price", headers=owner, timeout=5)

@@ -30,7 +30,7 @@ from controller.closed_loop import Environment, Observation
 from controller.house import House
 from controller.kpis import CostWeights, Kpis, kpis_from_series
 from controller.simulator import SIM_DT_H, HouseSimulator, Telemetry, TrueHouse
-from controller.weather import NOMINAL_YEAR, WeatherYear
+from controller.weather import NOMINAL_YEAR, WeatherYear, day_start_h
 from service.timeutil import iso
 
 STEP_S = 300
@@ -56,6 +56,17 @@ class HouseRecord:
     @property
     def n_steps(self) -> int:
         return len(self.p_hp_kw)
+
+
+def weather_epoch_ts(weather: WeatherYear, year: int = NOMINAL_YEAR) -> int:
+    """Epoch seconds of the weather clock's ``t_h = 0``: 00:00 on 1 January of ``year`` in
+    the weather file's standard time."""
+    return int(weather.timestamps([0.0], year=year)[0].timestamp())
+
+
+def day_start_ts(weather: WeatherYear, day: int, year: int = NOMINAL_YEAR) -> int:
+    """Epoch seconds of 00:00 on day-of-year ``day`` (1 = 1 January) of the weather clock."""
+    return weather_epoch_ts(weather, year) + int(day_start_h(day) * HOUR_S)
 
 
 class SimulatedHouse:
@@ -95,7 +106,7 @@ class SimulatedHouse:
         self.house, self.weather = house, weather
         self.truth = TrueHouse.from_houses([house])
         self.env = Environment(weather, house.schedule)
-        self.epoch_ts = int(weather.timestamps([0.0], year=year)[0].timestamp())
+        self.epoch_ts = weather_epoch_ts(weather, year)
         self.start_ts, self.chunk_steps = int(start_ts), chunk_steps
         self.k = 0  # steps taken since start_ts
         self._chunk = 0

@@ -20,6 +20,7 @@ from __future__ import annotations
 import copy
 import logging
 import threading
+import time
 from collections import Counter
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -34,7 +35,7 @@ from fastapi import FastAPI
 from controller.house import load_house
 from controller.kpis import CostWeights
 from controller.thermostat import ThermostatController
-from controller.weather import day_start_h, load_weather
+from controller.weather import load_weather
 from service.api.app import create_app
 from service.clock import AcceleratedClock, Clock, ManualClock
 from service.cycle.runner import run_cycle
@@ -45,7 +46,7 @@ from service.db.models import Building
 from service.db.session import make_sessionmaker
 from service.demo.counterfactual import Twin
 from service.demo.gateway_loop import Decision, GatewayError, VirtualGateway, run_with_clock
-from service.demo.house import HOUR_S, STEP_S, SimulatedHouse
+from service.demo.house import HOUR_S, STEP_S, SimulatedHouse, day_start_ts
 from service.demo.setup import (
     DEMO_BUILDING_ID,
     DemoKeys,
@@ -137,8 +138,7 @@ def prepare_demo(settings: Settings, options: DemoOptions, echo: Echo) -> DemoSt
         engine.dispose()
     if existed:
         echo(f"demo: reset the existing building {options.building_id!r} (its data was deleted)")
-    probe = SimulatedHouse(house_file, weather, 0)
-    loop_start = probe.epoch_ts + int(day_start_h(options.start_day) * HOUR_S)
+    loop_start = day_start_ts(weather, options.start_day)
     history_start = loop_start - round(steps) * STEP_S
     house = SimulatedHouse(house_file, weather, history_start)
     echo(
@@ -154,6 +154,7 @@ def prepare_demo(settings: Settings, options: DemoOptions, echo: Echo) -> DemoSt
             thermostat = post_thermostat_history(gateway, loop_start)
             gateway.prepare_hour()  # the forecast the first plan needs
         echo(f"demo: posted {gateway.stats.accepted} samples; initial fit (the first cycle) ...")
+        started = time.perf_counter()
         outcome = run_cycle(
             app.state.sessionmaker,
             building_id=options.building_id,
@@ -163,7 +164,7 @@ def prepare_demo(settings: Settings, options: DemoOptions, echo: Echo) -> DemoSt
         )
     finally:
         app.state.engine.dispose()
-    took = sum(outcome.phases_s.values())
+    took = time.perf_counter() - started
     echo(
         f"demo: first plan for {iso(loop_start)}: source {outcome.source}, "
         f"parameter version {outcome.param_version} ({took:.1f} s; {outcome.reason})"
