@@ -5,11 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from controller.closed_loop import ClosedLoopResult
 from controller.experiments.calibration import CalibrationExperiment, Run
+from controller.experiments.figures import save_figure
 from controller.kpis import ppd_percent
 
 _DPI = 100
@@ -92,9 +92,7 @@ def plot_behaviour(experiment: CalibrationExperiment, form: str, path: Path) -> 
     for ax in axes:
         ax.grid(True, alpha=0.3)
     fig.suptitle(f"Imitation vs initial vs online calibration, perfect model ({form} θ_cost)")
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=_DPI)
-    return path
+    return save_figure(fig, path, _DPI)
 
 
 def plot_daily_cost(experiment: CalibrationExperiment, path: Path) -> Path:
@@ -112,9 +110,7 @@ def plot_daily_cost(experiment: CalibrationExperiment, path: Path) -> Path:
     ax.set_title("Daily cost of Eq. 7, closed loop")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize="small", ncols=2)
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=_DPI)
-    return path
+    return save_figure(fig, path, _DPI)
 
 
 def plot_sweep(experiment: CalibrationExperiment, path: Path) -> Path:
@@ -133,9 +129,7 @@ def plot_sweep(experiment: CalibrationExperiment, path: Path) -> Path:
     ax.set_title("The discomfort price sets the trade-off (initial calibration)")
     ax.grid(True, alpha=0.3)
     ax.legend()
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=_DPI)
-    return path
+    return save_figure(fig, path, _DPI)
 
 
 def kpi_table_markdown(experiment: CalibrationExperiment) -> str:

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from controller.experiments.figures import save_figure
 from controller.params import COST_NAMES, STATE_NAMES, STATE_UNITS
 
 _DPI = 100
@@ -60,6 +60,4 @@ def plot_parameters(frame: pd.DataFrame, path: Path, title: str = "") -> Path:
     fig.legend(handles, labels, loc="outside lower center", ncols=3, frameon=False)
     if title:
         fig.suptitle(title)
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=_DPI)
-    return path
+    return save_figure(fig, path, _DPI)

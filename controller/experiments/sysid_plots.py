@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from controller.experiments.figures import save_figure
 from controller.experiments.sysid import SysIdExperiment, SysIdRun
 from controller.params import STATE_NAMES, STATE_UNITS
 
@@ -73,9 +73,7 @@ def plot_sysid_run(experiment: SysIdExperiment, kind: str, path: Path) -> Path:
         f"Online system identification, {kind} parameterisation "
         f"(simulated 2R1C, true parameters dashed)"
     )
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=_DPI)
-    return path
+    return save_figure(fig, path, _DPI)
 
 
 def write_sysid_plots(experiment: SysIdExperiment, out_dir: Path) -> list[Path]:

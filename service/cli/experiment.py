@@ -308,6 +308,13 @@ def _run_calibration(cfg: Any, year: WeatherYear, house: House, out: Path) -> No
     table = kpi_table_markdown(result)
     (out / "kpis.md").write_text(table, encoding="utf-8")
     write_calibration_plots(result, out)
+    import pandas as pd
+
+    for label, run in result.runs.items():
+        if run.parameters:
+            slug = "".join(c if c.isalnum() or c == "-" else "_" for c in label).strip("_")
+            frame = pd.DataFrame(run.parameters)
+            frame.to_csv(out / f"params_{slug}.csv", index=False, float_format="%.10g")
     typer.echo(table)
     typer.echo(json.dumps(summary["findings"], indent=2))
     typer.echo(f"wrote {out}/")
