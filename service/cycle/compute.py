@@ -16,7 +16,7 @@ import torch
 from numpy.typing import NDArray
 
 from controller import agent
-from controller.learning import RewardWeights
+from controller.learning import PlanningProblems, RewardWeights
 from controller.resample import HOUR_S
 from service.cycle import learn
 from service.cycle.decision import Decision, finish_version
@@ -105,6 +105,25 @@ def _learn_and_plan(
         "fallback"
     ):
         raise LearningRejectedError(d.learning["online_update"]["fallback"])
+    check_plannable(inputs)
+    problem = plan_problem(inputs)
+    # Learning (and its watermark) starts with the first fit; an operator's θ only plans.
+    if inputs.calibration_mode == "online" and inputs.fitted and inputs.new_hours:
+        with timer.phase("calibrate"):
+            learn.online_calibration(inputs, cfg, d, weights, problem)
+    u_init = warm_start_u(inputs)
+    with timer.phase("solve"):
+        try:
+            result = agent.plan(d.model, problem, cfg, u_init=u_init)
+        except agent.AgentError as exc:
+            raise SolverError(str(exc)) from exc
+    d.x_c = result.x_c[0].numpy().copy()
+    d.u_kw = result.u_kw[0].numpy().copy()
+
+
+def check_plannable(inputs: CycleInputs) -> None:
+    """Raise the fallback's reason when the hour cannot be planned: no fresh indoor
+    temperature to start from, or weather missing for some hour of the horizon."""
     if inputs.x0_c is None:
         newest = "none" if inputs.newest_sample_ts is None else iso(inputs.newest_sample_ts)
         raise StaleTemperatureError(
@@ -119,26 +138,29 @@ def _learn_and_plan(
             f"{iso(inputs.hour_ts)}"
         )
 
+
+def plan_problem(inputs: CycleInputs) -> PlanningProblems:
+    """This hour's planning problem of one building (a batch of one); the fleet's batched
+    cycle (:mod:`service.cycle.batch`) stacks these, so every per-building rule of the
+    problem (targets, bounds, forecast) lives here or in :func:`controller.agent.hour_problem`.
+    Call :func:`check_plannable` first."""
+    assert inputs.x0_c is not None
+    fc = inputs.forecast
+
     def row(values: NDArray[np.float64]) -> torch.Tensor:
         return torch.as_tensor(values, dtype=torch.float64)[None]
 
     u_max = torch.tensor([inputs.u_max_kw], dtype=torch.float64)
-    problem = agent.hour_problem(
+    return agent.hour_problem(
         torch.tensor([inputs.x0_c], dtype=torch.float64), row(fc.t_out_c), row(fc.q_sol_wm2),
         row(inputs.plan_target_c), u_max,
     )  # fmt: skip
-    # Learning (and its watermark) starts with the first fit; an operator's θ only plans.
-    if inputs.calibration_mode == "online" and inputs.fitted and inputs.new_hours:
-        with timer.phase("calibrate"):
-            learn.online_calibration(inputs, cfg, d, weights, problem)
-    u_init = None
-    if inputs.previous_u_kw is not None:
-        u_init = torch.as_tensor(inputs.previous_u_kw)[None].clamp(min=0.0)
-        u_init = torch.minimum(u_init, u_max[:, None, :])
-    with timer.phase("solve"):
-        try:
-            result = agent.plan(d.model, problem, cfg, u_init=u_init)
-        except agent.AgentError as exc:
-            raise SolverError(str(exc)) from exc
-    d.x_c = result.x_c[0].numpy().copy()
-    d.u_kw = result.u_kw[0].numpy().copy()
+
+
+def warm_start_u(inputs: CycleInputs) -> torch.Tensor | None:
+    """(1, T, 2) last hour's plan shifted by an hour and clipped to the limits, or None."""
+    if inputs.previous_u_kw is None:
+        return None
+    u_max = torch.tensor([inputs.u_max_kw], dtype=torch.float64)
+    u_init = torch.as_tensor(inputs.previous_u_kw)[None].clamp(min=0.0)
+    return torch.minimum(u_init, u_max[:, None, :])

@@ -73,40 +73,67 @@ def initial_fit(
     d.learning["initial_fit"] = {**fit.losses[0], "identifiability": fit.summaries[0]}
 
 
+def online_window(inputs: CycleInputs, window_h: int) -> HourlyData:
+    """The newest ``window_h`` hours of the history, as learning data (a batch of one)."""
+    data, _, _ = history(inputs)
+    return data.take_hours(max(0, data.hours - window_h), None)
+
+
 def online_update(
     inputs: CycleInputs, cfg: agent.AgentConfig, d: Decision, window_h: int, last_hour: int
 ) -> None:
     assert d.model is not None
-    data, _, _ = history(inputs)
-    window = data.take_hours(max(0, data.hours - window_h), None)
+    window = online_window(inputs, window_h)
     d.watermark_ts = last_hour
     try:
         upd = agent.update_state(d.model.params, window, torch.tensor([inputs.rejections]), cfg)
     except LearningError as exc:
-        log.warning("%s: online update skipped: %s", inputs.building_id, exc)
-        d.learning["online_update"] = {"status": "skipped", "reason": str(exc)}
+        update_skipped(inputs, d, exc)
         return
+    ident = None
+    if bool(upd.result.accepted[0]):
+        found = identifiability(upd.params, window, bounds=cfg.bounds)
+        ident = {**found.to_json()[0], "summary": found.summary()}
+    record_update(cfg, d, upd, 0, ident)
+
+
+def update_skipped(inputs: CycleInputs, d: Decision, exc: LearningError) -> None:
+    """Record an online update that could not run at all (the watermark still moves)."""
+    log.warning("%s: online update skipped: %s", inputs.building_id, exc)
+    d.learning["online_update"] = {"status": "skipped", "reason": str(exc)}
+
+
+def record_update(
+    cfg: agent.AgentConfig,
+    d: Decision,
+    upd: agent.StateUpdate,
+    b: int,
+    ident: dict[str, Any] | None,
+) -> None:
+    """Apply building ``b`` of a (possibly batched) update to its decision; ``ident`` is
+    the identifiability of the accepted parameters (None when not accepted)."""
+    assert d.model is not None
     res = upd.result
-    accepted = bool(res.accepted[0])
-    status = "accepted" if accepted else "skipped" if bool(upd.skipped[0]) else "rejected"
+    accepted = bool(res.accepted[b])
+    status = "accepted" if accepted else "skipped" if bool(upd.skipped[b]) else "rejected"
     info: dict[str, Any] = {
         "status": status,
-        "reason": res.reasons[0],
-        "loss_before_c2": _finite(res.loss_before[0]),
-        "loss_after_c2": _finite(res.loss_after[0]),
-        "rejections_in_a_row": int(upd.rejections[0]),
+        "reason": res.reasons[b],
+        "loss_before_c2": _finite(res.loss_before[b]),
+        "loss_after_c2": _finite(res.loss_after[b]),
+        "rejections_in_a_row": int(upd.rejections[b]),
     }
-    d.rejections = int(upd.rejections[0])
+    d.rejections = int(upd.rejections[b])
     if accepted:
-        d.model = agent.AgentModel(upd.params, d.model.calibration)
+        params = ThermalParams.from_tensor(upd.params.stack()[b : b + 1])
+        d.model = agent.AgentModel(params, d.model.calibration)
         d.changed.append("online-update")
-        ident = identifiability(upd.params, window, bounds=cfg.bounds)
-        d.new_identifiability = {**ident.to_json()[0], "summary": ident.summary()}
-    if bool(upd.fallback[0]):
+        d.new_identifiability = ident
+    if bool(upd.fallback[b]):
         info["fallback"] = (
             f"learning rejected {d.rejections} times in a row while the model predicts the "
-            f"last day poorly ({_fmt(res.loss_before[0])} °C² over "
-            f"{cfg.rejection_max_mse_c2:g}): {res.reasons[0]}"
+            f"last day poorly ({_fmt(res.loss_before[b])} °C² over "
+            f"{cfg.rejection_max_mse_c2:g}): {res.reasons[b]}"
         )
     d.learning["online_update"] = info
 
@@ -136,16 +163,29 @@ def online_calibration(
 ) -> None:
     assert d.model is not None
     try:
-        d.model, reward = agent.calibrate_online(d.model, problem, weights, cfg)
+        model, reward = agent.calibrate_online(d.model, problem, weights, cfg)
     except LearningError as exc:
-        log.warning("%s: calibration step skipped: %s", inputs.building_id, exc)
-        d.learning["calibration"] = {"status": "skipped", "reason": str(exc)}
+        calibration_skipped(inputs, d, exc)
         return
+    record_calibration(inputs, d, model, float(reward[0]))
+
+
+def calibration_skipped(inputs: CycleInputs, d: Decision, exc: LearningError) -> None:
+    """Record an online calibration step that could not run."""
+    log.warning("%s: calibration step skipped: %s", inputs.building_id, exc)
+    d.learning["calibration"] = {"status": "skipped", "reason": str(exc)}
+
+
+def record_calibration(
+    inputs: CycleInputs, d: Decision, model: agent.AgentModel, reward_before_usd: float
+) -> None:
+    """Apply one building's stepped model (a batch of one) to its decision."""
+    d.model = model
     d.calibrated = d.calibrated or inputs.needs_calibration
     d.changed.append("online-calibration")
     d.learning["calibration"] = {
         "status": "stepped",
-        "reward_before_usd": float(reward[0]),
+        "reward_before_usd": reward_before_usd,
         "theta_cost": d.model.cost.to_dicts()[0],
     }
 
