@@ -26,14 +26,17 @@ from service.timeutil import EARLIEST_TS, TimestampError, parse_aware
 
 NUMERIC = ("t_in_c", "t_out_c", "q_sol_wm2", "p_hp_kw", "p_bh_kw")
 REQUIRED = ("ts", *NUMERIC)
-# Physical plausibility of each channel: closed range (°C, °C, W/m², kW, kW).
+# Physical plausibility of each channel: closed range (°C, °C, W/m², kW, kW). A heated
+# room above 45 °C is not a reading but a mistake, most often °F sent as °C.
 RANGES: dict[str, tuple[float, float]] = {
-    "t_in_c": (-30.0, 60.0),
+    "t_in_c": (-30.0, 45.0),
     "t_out_c": (-60.0, 60.0),
     "q_sol_wm2": (0.0, 1500.0),
     "p_hp_kw": (0.0, math.inf),
     "p_bh_kw": (0.0, math.inf),
 }
+# Indoor readings above the range up to this are room temperatures (≤ 35 °C) in °F.
+FAHRENHEIT_INDOOR_MAX_F = 95.0
 _TRUE = {"1", "true", "yes"}
 _FALSE = {"", "0", "false", "no"}
 
@@ -214,6 +217,12 @@ def _first_problem(
         if not math.isfinite(value):
             return name, "must be finite"
         low, high = RANGES[name]
+        if name == "t_in_c" and high < value <= FAHRENHEIT_INDOOR_MAX_F:
+            celsius = (value - 32.0) * 5.0 / 9.0
+            return name, (
+                f"{value:g} is above {high:g} °C: it looks like °F ({value:g} °F = "
+                f"{celsius:.1f} °C); send °C"
+            )
         if not low <= value <= high:
             return name, f"must lie in [{low:g}, {high:g}]"
         limit = limits.get(name)

@@ -125,6 +125,17 @@ def _validation_errors(exc: RequestValidationError) -> list[FieldError]:
     return out
 
 
+def _wrong_media_type(request: Request, exc: RequestValidationError) -> bool:
+    """A body sent as anything but JSON to a JSON endpoint: FastAPI does not parse it, and
+    the whole body fails validation. That is the client's media type, not its data."""
+    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if media == "application/json" or media.endswith("+json"):
+        return False
+    return any(
+        tuple(e.get("loc", ())) == ("body",) and e.get("type") != "missing" for e in exc.errors()
+    )
+
+
 def install_problem_handlers(app: FastAPI) -> None:
     """Make every error response of ``app`` a problem document."""
 
@@ -134,8 +145,12 @@ def install_problem_handlers(app: FastAPI) -> None:
             exc.status, exc.detail, slug=exc.slug, errors=exc.errors, headers=exc.headers
         )
 
-    async def on_validation(_request: Request, exc: Exception) -> JSONResponse:
+    async def on_validation(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, RequestValidationError)
+        if _wrong_media_type(request, exc):
+            return problem_response(
+                415, "send the body as application/json", slug="unsupported-media-type"
+            )
         errors = _validation_errors(exc)
         detail = f"{len(errors)} invalid field(s)"
         return problem_response(422, detail, slug="validation", errors=errors)
@@ -143,7 +158,8 @@ def install_problem_handlers(app: FastAPI) -> None:
     async def on_http(_request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, StarletteHTTPException)
         headers = dict(exc.headers) if exc.headers else None
-        return problem_response(exc.status_code, str(exc.detail), headers=headers)
+        slug = "too-large" if exc.status_code == 413 else None
+        return problem_response(exc.status_code, str(exc.detail), slug=slug, headers=headers)
 
     async def on_invalid(_request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, InvalidError)

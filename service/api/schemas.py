@@ -44,8 +44,8 @@ def _within_range(value: datetime) -> datetime:
 #: An aware datetime given as an ISO 8601 string (JSON body or query parameter), within
 #: the years the API accepts (:data:`service.timeutil.LATEST_TS`).
 IsoDatetime = Annotated[AwareDatetime, BeforeValidator(_iso_string), AfterValidator(_within_range)]
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Setpoint = Annotated[float, Field(ge=5.0, le=35.0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+Setpoint = Annotated[float, Field(ge=5.0, le=35.0, allow_inf_nan=False, strict=True)]
 
 
 @lru_cache(maxsize=1)
@@ -54,6 +54,9 @@ def _zones() -> frozenset[str]:
 
 
 class _Strict(BaseModel):
+    """Request bodies: no unknown fields, and numbers must be JSON numbers (strict=True
+    on each): lax mode would read "0.5" and true as numbers."""
+
     model_config = ConfigDict(extra="forbid")
 
 
@@ -69,17 +72,17 @@ class ThetaStateIn(_Strict):
 
 
 class ThetaCostIn(_Strict):
-    O: Annotated[float, Field(gt=0, allow_inf_nan=False)]  # noqa: E741 (the paper's name)
-    R1: Annotated[float, Field(gt=0, allow_inf_nan=False)]
-    R2: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    O: Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]  # noqa: E741 (the paper's name)
+    R1: Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
+    R2: Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
 
 
 class BuildingCreate(_Strict):
     id: str = Field(pattern=BUILDING_ID_PATTERN, examples=["house-1"])
     name: str = Field(min_length=1, max_length=200)
     timezone: str = Field(description="IANA time zone, e.g. Europe/Berlin.")
-    p_hp_max_kw: float = Field(gt=0, le=1000, allow_inf_nan=False)
-    p_bh_max_kw: float = Field(ge=0, le=1000, allow_inf_nan=False)
+    p_hp_max_kw: float = Field(gt=0, le=1000, allow_inf_nan=False, strict=True)
+    p_bh_max_kw: float = Field(ge=0, le=1000, allow_inf_nan=False, strict=True)
     comfort_schedule_c: list[Setpoint] = Field(
         default_factory=default_comfort_schedule,
         min_length=24,
@@ -87,13 +90,13 @@ class BuildingCreate(_Strict):
         description="Setpoint (°C) per local hour 0–23; default 21 °C 06–22 h, else 18 °C.",
     )
     calibration_mode: Literal["online", "initial"] = "online"
-    w_c_usd_per_degc_h: float = Field(0.2, gt=0, le=100, allow_inf_nan=False)
-    w_e_usd_per_kwh: float = Field(0.15, ge=0, le=100, allow_inf_nan=False)
-    w_d_usd_per_kw: float = Field(0.8, ge=0, le=100, allow_inf_nan=False)
+    w_c_usd_per_degc_h: float = Field(0.2, gt=0, le=100, allow_inf_nan=False, strict=True)
+    w_e_usd_per_kwh: float = Field(0.15, ge=0, le=100, allow_inf_nan=False, strict=True)
+    w_d_usd_per_kw: float = Field(0.8, ge=0, le=100, allow_inf_nan=False, strict=True)
     theta_state: ThetaStateIn | None = None
     theta_cost: ThetaCostIn | None = None
-    latitude: float | None = Field(None, ge=-90, le=90)
-    longitude: float | None = Field(None, ge=-180, le=180)
+    latitude: float | None = Field(None, ge=-90, le=90, strict=True)
+    longitude: float | None = Field(None, ge=-180, le=180, strict=True)
     forecast_provider: Literal["open-meteo"] | None = None
 
     @field_validator("timezone")
@@ -145,7 +148,7 @@ class BuildingOut(BaseModel):
 
 class DiscomfortPrice(_Strict):
     w_c_usd_per_degc_h: float = Field(
-        gt=0, le=100, allow_inf_nan=False, description="Price of discomfort, $/°C/h."
+        gt=0, le=100, allow_inf_nan=False, strict=True, description="Price of discomfort, $/°C/h."
     )
 
 
@@ -157,8 +160,8 @@ class DiscomfortPriceOut(BaseModel):
 
 class ForecastHourIn(_Strict):
     ts: IsoDatetime = Field(description="Start of the hour, with an offset.")
-    t_out_c: float = Field(ge=-60, le=60, allow_inf_nan=False)
-    q_sol_wm2: float = Field(ge=0, le=1500, allow_inf_nan=False)
+    t_out_c: float = Field(ge=-60, le=60, allow_inf_nan=False, strict=True)
+    q_sol_wm2: float = Field(ge=0, le=1500, allow_inf_nan=False, strict=True)
 
     @field_validator("ts")
     @classmethod
@@ -173,6 +176,17 @@ class ForecastIn(_Strict):
         None, description="When the forecast was issued (default: now); newest issue wins."
     )
     hours: list[ForecastHourIn] = Field(min_length=1, max_length=24 * 16)
+
+    @field_validator("hours")
+    @classmethod
+    def _each_hour_once(cls, hours: list[ForecastHourIn]) -> list[ForecastHourIn]:
+        # Two values for one hour of one issue contradict each other: neither is stored.
+        first: dict[int, int] = {}
+        for i, hour in enumerate(hours):
+            j = first.setdefault(to_epoch(hour.ts), i)
+            if j != i:
+                raise ValueError(f"hours[{i}].ts is the same hour as hours[{j}].ts")
+        return hours
 
 
 class ForecastStored(BaseModel):

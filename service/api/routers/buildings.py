@@ -18,7 +18,9 @@ router = APIRouter(prefix="/v1/buildings", tags=["buildings"])
 OperatorDep = Annotated[Principal, Depends(role_access(OPERATOR_ONLY))]
 
 
-@router.post("", status_code=201, response_model=BuildingOut, responses=problem_responses(400, 409))
+@router.post(
+    "", status_code=201, response_model=BuildingOut, responses=problem_responses(400, 415, 409)
+)
 def create(
     body: BuildingCreate, principal: OperatorDep, session: SessionDep, response: Response
 ) -> BuildingOut:

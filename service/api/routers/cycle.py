@@ -47,7 +47,7 @@ def make_router(*, single: bool) -> APIRouter:
     router = APIRouter(tags=["short paths" if single else "cycle"])
     access_dep = Annotated[Access, Depends(building_access(OPERATOR_ONLY, single=single))]
 
-    @router.post("/cycle", responses=problem_responses(400))
+    @router.post("/cycle", responses=problem_responses(400, 415))
     async def post_cycle(
         request: Request, access: access_dep, settings: SettingsDep, clock: ClockDep,
         metrics: MetricsDep,

@@ -29,7 +29,9 @@ def make_router(*, single: bool) -> APIRouter:
         return _out(access)
 
     @router.put(
-        "/discomfort-price", response_model=DiscomfortPriceOut, responses=problem_responses(400)
+        "/discomfort-price",
+        response_model=DiscomfortPriceOut,
+        responses=problem_responses(400, 415),
     )
     def set_price(
         body: DiscomfortPrice, access: access_dep, session: SessionDep

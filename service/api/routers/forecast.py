@@ -16,7 +16,7 @@ def make_router(*, single: bool) -> APIRouter:
     router = APIRouter(tags=["short paths" if single else "forecast"])
     access_dep = Annotated[Access, Depends(building_access(POST_DATA, single=single))]
 
-    @router.post("/forecast", response_model=ForecastStored, responses=problem_responses(400))
+    @router.post("/forecast", response_model=ForecastStored, responses=problem_responses(400, 415))
     def post_forecast(
         body: ForecastIn, access: access_dep, session: SessionDep, clock: ClockDep
     ) -> ForecastStored:
