@@ -92,6 +92,11 @@ class Settings(BaseSettings):
     cycle_max_rejections: int = Field(
         default=2, ge=1, description="Run of counted rejections after which the cycle falls back."
     )
+    cycle_batch_size: int = Field(
+        default=1000,
+        ge=1,
+        description="Buildings learned and planned together as one tensor batch (a chunk).",
+    )
     cycle_torch_threads: int = Field(
         default=1,
         ge=0,

@@ -16,7 +16,7 @@ from fastapi import FastAPI
 from starlette.testclient import TestClient
 from test_cycle import FIT_H, H, fast_settings, fitted_template, new_building
 
-import service.cycle.runner as runner
+import service.cycle.batch as batch
 from service.api.app import create_app
 from service.clock import ManualClock
 from service.repo.keys import create_key
@@ -140,14 +140,14 @@ def test_action_answers_while_a_cycle_computes(
     client: TestClient, keys: dict[str, str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     started, release = threading.Event(), threading.Event()
-    compute = runner.compute
+    compute = batch.compute_many
 
     def slow_compute(*args: Any, **kwargs: Any) -> Any:
         started.set()
         assert release.wait(30), "the test never released the cycle"
         return compute(*args, **kwargs)
 
-    monkeypatch.setattr(runner, "compute", slow_compute)
+    monkeypatch.setattr(batch, "compute_many", slow_compute)
     result: dict[str, Any] = {}
 
     def post() -> None:
