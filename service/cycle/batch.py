@@ -15,7 +15,7 @@ Per chunk of ``settings.cycle_batch_size`` buildings:
 
 Writes are keyed by (building, hour): a repeated run of an hour replaces the plan and
 the run record, and learning never repeats (the watermark). Each outcome's ``phases_s``
-is its chunk's phase times divided by the chunk's size (exact for a batch of one);
+is its chunk's phase times divided by the buildings written (exact for a batch of one);
 :class:`BatchReport` holds the totals.
 """
 
@@ -127,10 +127,10 @@ def _run_chunk(
             todo, cfg, timer, min_history_h=settings.cycle_min_history_h,
             online_window_h=settings.cycle_online_window_h,
         )  # fmt: skip
-        share = {k: v / max(1, len(chunk)) for k, v in timer.seconds.items()}
+        share = {k: v / max(1, len(todo)) for k, v in timer.seconds.items()}
         with timer.phase("write"):
             written = _write(factory, todo, decisions, started, clock, share, report)
-    share = {k: v / max(1, len(chunk)) for k, v in timer.seconds.items()}
+    share = {k: v / max(1, len(written)) for k, v in timer.seconds.items()}
     report.outcomes.extend(replace(o, phases_s=dict(share)) for o in written)
     return timer
 
