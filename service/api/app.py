@@ -22,16 +22,20 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from controller import __version__
+from service.api.logs import redact_keys_in_logs
 from service.api.metrics import Metrics, RequestMetricsMiddleware
 from service.api.problem import install_problem_handlers, problem_response, problem_responses
 from service.api.routers import (
     action,
+    away,
     buildings,
     cycle,
     discomfort,
     forecast,
     health,
+    hold,
     params,
+    prices,
     telemetry,
 )
 from service.api.routers.dashboard import install as install_dashboard
@@ -43,7 +47,7 @@ from service.settings import Settings
 
 log = logging.getLogger("bldgctl.app")
 LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
-_PER_BUILDING = (telemetry, forecast, action, discomfort, params, cycle)
+_PER_BUILDING = (telemetry, forecast, action, discomfort, params, cycle, hold, away, prices)
 # Documented errors (problem+json) of each group of routes; a route adds its own (415, 409).
 # Any request may be 413 (BodyLimitMiddleware), any authenticated one 401/403/422.
 _ANY = problem_responses(413)
@@ -151,7 +155,7 @@ def create_app(
     app.state.metrics = Metrics()
     app.state.clock = clock or SystemClock()
     app.state.scheduler = None
-    app.state.lifespan_hooks = [bootstrap_operator_key, *lifespan_hooks]
+    app.state.lifespan_hooks = [bootstrap_operator_key, redact_keys_in_logs, *lifespan_hooks]
 
     install_problem_handlers(app)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
