@@ -41,6 +41,14 @@ from torch import Tensor
 
 from controller.agent_base import AgentConfig, AgentError, AgentModel
 from controller.agent_fit import InitialFit, calibration_problems, initial_fit, recalibrate
+from controller.agent_home import (
+    HourProblem,
+    band_target,
+    choose_kappa,
+    enforce_equipment,
+    equipment_bounds,
+    stack_problems,
+)
 from controller.learning import (
     CalibrationState,
     HourlyData,
@@ -126,19 +134,66 @@ def update_state(
 
 
 def hour_problem(
-    x0_c: Tensor, t_out_c: Tensor, q_sol_wm2: Tensor, x_target_c: Tensor, u_max_kw: Tensor
-) -> PlanningProblems:
-    """This hour's planning problem per building: x0 (B,), forecast and target (B, T)
-    (target for the temperature at the end of each step), limits (B, 2)."""
-    B = int(x0_c.shape[0])
-    return PlanningProblems(
+    x0_c: Tensor,
+    t_out_c: Tensor,
+    q_sol_wm2: Tensor,
+    x_target_c: Tensor,
+    u_max_kw: Tensor,
+    *,
+    price_usd_per_kwh: Tensor | None = None,
+    w_c: Tensor | None = None,
+    w_d: Tensor | None = None,
+    band_c: Tensor | None = None,
+    hp_lockout_below_c: Tensor | None = None,
+    bh_lockout_above_c: Tensor | None = None,
+    power_cap_kw: Tensor | None = None,
+    hp_min_kw: Tensor | None = None,
+) -> HourProblem:
+    """This hour's planning problem per building, with the home's rules
+    (:mod:`controller.agent_home`).
+
+    x0 (B,), forecast and target (B, T) (target for the temperature at the end of each
+    step: hold, away or comfort schedule), limits (B, 2); optional per building:
+    ``price_usd_per_kwh`` (B, T) hourly tariff (default: flat ``0.15``), Eq. 7 prices
+    ``w_c``, ``w_d`` (B,), comfort ``band_c`` (B,) °C, lockout temperatures (B,) °C (NaN:
+    none), ``power_cap_kw`` (B,) (inf: none), ``hp_min_kw`` (B,) (0: none).
+    """
+    B, T = t_out_c.shape
+    dtype = t_out_c.dtype
+
+    def per_building(value: Tensor | None, default: float) -> Tensor:
+        if value is None:
+            return torch.full((B,), default, dtype=dtype)
+        return torch.as_tensor(value, dtype=dtype).reshape(B)
+
+    band = per_building(band_c, 0.0)
+    cap = per_building(power_cap_kw, float("inf"))
+    lo, hi = equipment_bounds(
+        t_out_c, torch.as_tensor(u_max_kw, dtype=dtype),
+        hp_lockout_below_c=per_building(hp_lockout_below_c, float("nan")),
+        bh_lockout_above_c=per_building(bh_lockout_above_c, float("nan")),
+        power_cap_kw=cap,
+    )  # fmt: skip
+    price = (
+        torch.full((B, T), 0.15, dtype=dtype)
+        if price_usd_per_kwh is None
+        else torch.as_tensor(price_usd_per_kwh, dtype=dtype)
+    )
+    return HourProblem(
         building=torch.arange(B),
         x0_c=x0_c,
         t_out_c=t_out_c,
         q_sol_wm2=q_sol_wm2,
-        x_target_c=x_target_c,
-        u_min_kw=torch.zeros_like(u_max_kw),
-        u_max_kw=u_max_kw,
+        x_target_c=band_target(x_target_c, band),
+        u_min_kw=lo,
+        u_max_kw=hi,
+        comfort_target_c=x_target_c,
+        band_c=band,
+        price_usd_per_kwh=price,
+        w_c=per_building(w_c, 0.2),
+        w_d=per_building(w_d, 0.8),
+        hp_min_kw=per_building(hp_min_kw, 0.0),
+        power_cap_kw=cap,
     )
 
 
@@ -164,16 +219,18 @@ def calibrate_online(
 
 @dataclass(frozen=True)
 class HourPlan:
-    """A 24-hour plan: x (B, T) °C at the end of each step, u (B, T, 2) kW."""
+    """A 24-hour plan: x (B, T) °C at the end of each step, u (B, T, 2) kW; ``kappa``
+    (B,) the tariff weight κ used (:mod:`controller.agent_home`; 0 for a flat price)."""
 
     x_c: Tensor
     u_kw: Tensor
     iterations: int
+    kappa: Tensor | None = None
 
 
 def plan(
     model: AgentModel,
-    problem: PlanningProblems,
+    problem: PlanningProblems | HourProblem,
     config: AgentConfig | None = None,
     *,
     u_init: Tensor | None = None,
@@ -181,24 +238,40 @@ def plan(
 ) -> HourPlan:
     """Solve the MPC (Eq. 2) for this hour's problem, warm-started from ``u_init``.
 
+    For an :class:`HourProblem` the home's rules apply: κ is chosen against Eq. 7 when the
+    price varies, and the power cap and minimum modulation hold in every planned hour.
+
     Raises
     ------
     AgentError
         When the solver rejects an input, does not converge, or returns non-finite values.
     """
     cfg = config or AgentConfig()
+    kappa = None
     try:
         with torch.no_grad():
-            sol = mpc_plan(
-                model.params, model.cost, problem.x0_c, problem.t_out_c, problem.q_sol_wm2,
-                problem.x_target_c, problem.u_min_kw, problem.u_max_kw, cfg.dt_h, cop=cop,
-                u_init=u_init,
-            )  # fmt: skip
+            if isinstance(problem, HourProblem):
+                u_lin = None
+                if bool(problem.has_tariff.any()):
+                    kappa, u_lin = choose_kappa(
+                        model.params, model.cost, problem, u_init=u_init, dt_h=cfg.dt_h, cop=cop
+                    )
+                x, u, iterations = enforce_equipment(
+                    model.params, model.cost, problem, u_lin, u_init=u_init, dt_h=cfg.dt_h,
+                    cop=cop,
+                )  # fmt: skip
+            else:
+                sol = mpc_plan(
+                    model.params, model.cost, problem.x0_c, problem.t_out_c, problem.q_sol_wm2,
+                    problem.x_target_c, problem.u_min_kw, problem.u_max_kw, cfg.dt_h, cop=cop,
+                    u_init=u_init,
+                )  # fmt: skip
+                x, u, iterations = sol.x, sol.u, sol.iterations
     except (MpcConvergenceError, ValueError) as exc:
         raise AgentError(f"the MPC failed: {exc}") from exc
-    if not (bool(torch.isfinite(sol.x).all()) and bool(torch.isfinite(sol.u).all())):
+    if not (bool(torch.isfinite(x).all()) and bool(torch.isfinite(u).all())):
         raise AgentError("the MPC returned non-finite values")
-    return HourPlan(sol.x, sol.u, sol.iterations)
+    return HourPlan(x, u, iterations, kappa)
 
 
 __all__ = [
@@ -207,6 +280,7 @@ __all__ = [
     "AgentModel",
     "CalibrationState",
     "HourPlan",
+    "HourProblem",
     "InitialFit",
     "LearningError",
     "StateUpdate",
@@ -217,5 +291,6 @@ __all__ = [
     "initial_fit",
     "plan",
     "recalibrate",
+    "stack_problems",
     "update_state",
 ]

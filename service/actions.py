@@ -6,7 +6,7 @@ MPC cannot run) build actions here, so a fallback looks the same wherever it com
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from typing import Any
 from zoneinfo import ZoneInfo
@@ -15,12 +15,27 @@ from sqlalchemy.orm import Session
 
 from controller.resample import HOUR_S
 from service.db.models import Building, Plan
+from service.repo.forecasts import forecast_window
+from service.repo.home import Overrides, active_hold, overrides
 from service.repo.params import latest_param_version
 from service.repo.plans import PlanStep, get_plan
 from service.timeutil import iso
 
 PLAN_HOURS = 24
 _ON_KW = 1e-6  # below this a planned power counts as off
+
+
+@dataclass(frozen=True)
+class FallbackStep:
+    """One hour of the fail-safe schedule: a thermostat setpoint for [ts, ts + 1 h)."""
+
+    ts: int
+    setpoint_c: float
+    backup_allowed: bool
+
+    def as_json(self) -> dict[str, Any]:
+        return {"ts": iso(self.ts), "setpoint_c": self.setpoint_c,
+                "backup_allowed": self.backup_allowed}  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -35,10 +50,12 @@ class Action:
     valid_from: int
     valid_until: int
     generated_at: int
-    source: str  # mpc | fallback
+    source: str  # mpc | fallback | hold
     reason: str
     plan: tuple[PlanStep, ...]
     param_version: int | None = None
+    # What the gateway applies on its own once valid_until passes without a new action.
+    fallback_schedule: tuple[FallbackStep, ...] = field(default=())
 
     def as_json(self) -> dict[str, Any]:
         return {
@@ -57,6 +74,7 @@ class Action:
                 {"ts": iso(s.ts), "p_hp_kw": s.p_hp_kw, "p_bh_kw": s.p_bh_kw, "t_in_c": s.t_in_c}
                 for s in self.plan
             ],
+            "fallback_schedule": [s.as_json() for s in self.fallback_schedule],
         }
 
 
@@ -66,16 +84,52 @@ def comfort_setpoint_c(building: Building, ts: int) -> float:
     return float(building.comfort_schedule_c[local.hour])
 
 
-def fallback_action(building: Building, *, at_ts: int, reason: str) -> Action:
+def _setpoint(building: Building, ov: Overrides | None, ts: int) -> float:
+    schedule = comfort_setpoint_c(building, ts)
+    return schedule if ov is None else ov.target_at(ts, schedule)[0]
+
+
+def fallback_schedule(
+    session: Session, *, building: Building, at_ts: int
+) -> tuple[FallbackStep, ...]:
+    """The next 24 hourly setpoints from the hour holding ``at_ts`` (hold, away, comfort
+    schedule) and whether backup heat is allowed (not above the balance point in the
+    stored forecast or its persistence): what the gateway runs without bldgctl. The first
+    hour's setpoint is the one in force at ``at_ts`` (a hold set mid-hour counts)."""
+    hour = int(at_ts) // HOUR_S * HOUR_S
+    end = hour + PLAN_HOURS * HOUR_S
+    ov = overrides(session, building_id=building.id, start_ts=hour, end_ts=end)
+    lockout = building.bh_lockout_above_c
+    warm = [False] * PLAN_HOURS
+    if lockout is not None:
+        fc = forecast_window(session, building_id=building.id, at_ts=hour, hours=PLAN_HOURS)
+        warm = [bool(t > lockout) for t in fc.t_out_c]  # NaN (no weather): allowed
+    return tuple(
+        FallbackStep(
+            ts=t, setpoint_c=_setpoint(building, ov, max(t, at_ts)), backup_allowed=not warm[k]
+        )
+        for k, t in enumerate(range(hour, end, HOUR_S))
+    )
+
+
+def fallback_action(
+    building: Building, *, at_ts: int, reason: str, session: Session | None = None
+) -> Action:
     """A reactive thermostat following the comfort schedule, for the hour holding ``at_ts``.
 
     Powers are left to the thermostat (None) and backup heat is allowed, as without any
-    controller; the plan lists the schedule's setpoints for the next 24 hours. Its
-    ``generated_at`` is the start of its validity, so its ETag is stable within the hour.
+    controller; the plan lists the schedule's setpoints for the next 24 hours (with a
+    ``session``, holds and away periods applied). Its ``generated_at`` is the start of its
+    validity, so its ETag is stable within the hour.
     """
     hour = int(at_ts) // HOUR_S * HOUR_S
+    ov = None
+    if session is not None:
+        ov = overrides(
+            session, building_id=building.id, start_ts=hour, end_ts=hour + PLAN_HOURS * HOUR_S
+        )
     steps = tuple(
-        PlanStep(ts=t, p_hp_kw=None, p_bh_kw=None, t_in_c=comfort_setpoint_c(building, t))
+        PlanStep(ts=t, p_hp_kw=None, p_bh_kw=None, t_in_c=_setpoint(building, ov, max(t, at_ts)))
         for t in range(hour, hour + PLAN_HOURS * HOUR_S, HOUR_S)
     )
     return Action(
@@ -118,12 +172,30 @@ def action_from_plan(plan: Plan) -> Action:
 
 
 def current_action(session: Session, *, building: Building, at_ts: int) -> Action:
-    """The stored plan's action for the hour holding ``at_ts``, else the fallback."""
+    """The stored plan's action for the hour holding ``at_ts``, else the fallback; either
+    way with the 24-hour :func:`fallback_schedule`.
+
+    A hold set after the hour's plan was made applies at once (source ``hold``: the
+    thermostat at the hold's setpoint) until the next cycle plans around it.
+    """
     plan = get_plan(session, building_id=building.id, hour_ts=at_ts)
+    schedule = fallback_schedule(session, building=building, at_ts=at_ts)
+    hold = active_hold(session, building_id=building.id, at_ts=at_ts)
+    if hold is not None and (plan is None or hold.start_ts > plan.generated_ts):
+        base = fallback_action(
+            building, at_ts=at_ts, session=session,
+            reason=f"hold at {hold.setpoint_c:g} °C until {iso(hold.end_ts)}: the thermostat "
+            "holds it until the next hourly plan optimises around it",
+        )  # fmt: skip
+        return replace(
+            base, source="hold", generated_at=max(base.generated_at, int(hold.start_ts)),
+            fallback_schedule=schedule,
+        )  # fmt: skip
     if plan is not None:
-        return action_from_plan(plan)
+        return replace(action_from_plan(plan), fallback_schedule=schedule)
     if latest_param_version(session, building_id=building.id) is None:
         reason = "no plan: no parameters have been learned for this building yet"
     else:
         reason = f"no plan stored for the hour starting {iso(at_ts // HOUR_S * HOUR_S)}"
-    return fallback_action(building, at_ts=at_ts, reason=reason)
+    action = fallback_action(building, at_ts=at_ts, reason=reason, session=session)
+    return replace(action, fallback_schedule=schedule)

@@ -25,6 +25,9 @@ TABLES = {
     "api_keys",
     "audit_log",
     "cycle_runs",
+    "holds",
+    "away_periods",
+    "energy_prices",
 }
 
 
@@ -33,13 +36,13 @@ def test_upgrade_from_empty_creates_every_table_and_matches_the_models(empty_db_
     try:
         assert current_revision(engine) is None
         upgrade(engine)
-        assert current_revision(engine) == head_revision() == "0003"
+        assert current_revision(engine) == head_revision() == "0004"
         assert set(inspect(engine).get_table_names()) >= TABLES
         with engine.connect() as conn:
             ctx = MigrationContext.configure(conn, opts={"compare_type": True})
             assert compare_metadata(ctx, Base.metadata) == []
         upgrade(engine)  # idempotent at head
-        assert current_revision(engine) == "0003"
+        assert current_revision(engine) == "0004"
     finally:
         engine.dispose()
 
@@ -84,7 +87,7 @@ def test_upgrade_from_previous_revision_keeps_data_and_downgrade_round_trips(
         downgrade(engine, "base")
         assert not TABLES & set(inspect(engine).get_table_names())
         upgrade(engine)
-        assert current_revision(engine) == "0003"
+        assert current_revision(engine) == "0004"
     finally:
         engine.dispose()
 
@@ -99,9 +102,9 @@ def test_cli_db_upgrade_in_a_fresh_directory(
     monkeypatch.setenv("BLDGCTL_DATABASE_URL", "sqlite:///./fresh.db")
     result = CliRunner().invoke(app, ["db", "upgrade"])
     assert result.exit_code == 0, result.output
-    assert "0003" in result.output
+    assert "0004" in result.output
     engine = make_engine(f"sqlite:///{tmp_path / 'fresh.db'}")
-    assert current_revision(engine) == "0003"
+    assert current_revision(engine) == "0004"
     engine.dispose()
 
 

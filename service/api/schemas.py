@@ -77,7 +77,32 @@ class ThetaCostIn(_Strict):
     R2: Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
 
 
-class BuildingCreate(_Strict):
+class HomeSettingsFields(_Strict):
+    """Equipment and comfort settings of a building (None: no such limit)."""
+
+    power_cap_kw: float | None = Field(
+        None, gt=0, le=1000, allow_inf_nan=False,
+        description="Household cap on heat pump + backup power, kW; every planned hour obeys it.",
+    )  # fmt: skip
+    bh_lockout_above_c: float | None = Field(
+        None, ge=-30, le=30, allow_inf_nan=False,
+        description="Balance point: no backup heat when it is warmer outside than this, °C.",
+    )  # fmt: skip
+    hp_lockout_below_c: float | None = Field(
+        None, ge=-40, le=15, allow_inf_nan=False,
+        description="Heat pump minimum operating outdoor temperature, °C.",
+    )  # fmt: skip
+    hp_min_kw: float | None = Field(
+        None, ge=0, le=1000, allow_inf_nan=False,
+        description="Minimum heat-pump modulation, kW: smaller commands become 0 or this.",
+    )  # fmt: skip
+    comfort_band_c: float = Field(
+        0.0, ge=0, le=3, allow_inf_nan=False,
+        description="Half-width of the band around the target with no discomfort, °C.",
+    )  # fmt: skip
+
+
+class BuildingCreate(HomeSettingsFields):
     id: str = Field(pattern=BUILDING_ID_PATTERN, examples=["house-1"])
     name: str = Field(min_length=1, max_length=200)
     timezone: str = Field(description="IANA time zone, e.g. Europe/Berlin.")
@@ -131,6 +156,11 @@ class BuildingOut(BaseModel):
     updated_at: str
     learned_until: str | None
     calibration_needed: bool
+    power_cap_kw: float | None = None
+    bh_lockout_above_c: float | None = None
+    hp_lockout_below_c: float | None = None
+    hp_min_kw: float | None = None
+    comfort_band_c: float = 0.0
 
     @classmethod
     def of(cls, b: Building) -> BuildingOut:
@@ -142,7 +172,9 @@ class BuildingOut(BaseModel):
             longitude=b.longitude, forecast_provider=b.forecast_provider,
             created_at=iso(b.created_ts), updated_at=iso(b.updated_ts),
             learned_until=None if b.learned_until_ts is None else iso(b.learned_until_ts),
-            calibration_needed=bool(b.calibration_needed),
+            calibration_needed=bool(b.calibration_needed), power_cap_kw=b.power_cap_kw,
+            bh_lockout_above_c=b.bh_lockout_above_c, hp_lockout_below_c=b.hp_lockout_below_c,
+            hp_min_kw=b.hp_min_kw, comfort_band_c=float(b.comfort_band_c or 0.0),
         )  # fmt: skip
 
 

@@ -30,7 +30,8 @@ from service.cycle.errors import (
     StaleTemperatureError,
     UnexpectedError,
 )
-from service.cycle.inputs import CycleInputs
+from service.cycle.inputs import CycleInputs, home_problem_options
+from service.cycle.readings import ImplausibleReadingError
 from service.cycle.timing import PhaseTimer
 from service.timeutil import iso
 
@@ -119,17 +120,22 @@ def _learn_and_plan(
             raise SolverError(str(exc)) from exc
     d.x_c = result.x_c[0].numpy().copy()
     d.u_kw = result.u_kw[0].numpy().copy()
+    if result.kappa is not None:
+        d.learning["tariff_kappa"] = float(result.kappa[0])
 
 
 def check_plannable(inputs: CycleInputs) -> None:
     """Raise the fallback's reason when the hour cannot be planned: no fresh indoor
-    temperature to start from, or weather missing for some hour of the horizon."""
+    temperature to start from, indoor readings that are stuck or jump (readings.py), or
+    weather missing for some hour of the horizon."""
     if inputs.x0_c is None:
         newest = "none" if inputs.newest_sample_ts is None else iso(inputs.newest_sample_ts)
         raise StaleTemperatureError(
             f"no fresh indoor temperature: none in the {inputs.x0_max_age_s // 60} minutes "
             f"before {iso(inputs.hour_ts)} (newest sample: {newest})"
         )
+    if inputs.reading_problem is not None:
+        raise ImplausibleReadingError(f"indoor readings not trusted: {inputs.reading_problem}")
     fc = inputs.forecast
     if not fc.complete:
         gaps = sum(1 for s in fc.source if s == "missing")
@@ -153,7 +159,7 @@ def plan_problem(inputs: CycleInputs) -> PlanningProblems:
     u_max = torch.tensor([inputs.u_max_kw], dtype=torch.float64)
     return agent.hour_problem(
         torch.tensor([inputs.x0_c], dtype=torch.float64), row(fc.t_out_c), row(fc.q_sol_wm2),
-        row(inputs.plan_target_c), u_max,
+        row(inputs.plan_target_c), u_max, **home_problem_options(inputs),
     )  # fmt: skip
 
 

@@ -7,21 +7,24 @@ before the hour (an operator's version counts as learned before any hour).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 from zoneinfo import ZoneInfo
 
 import numpy as np
+import torch
 from numpy.typing import NDArray
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from controller.resample import HOUR_S, HourlySeries
+from service.cycle.readings import WINDOW_S, reading_problem
 from service.cycle.timing import PhaseTimer
 from service.db.models import Building, ParamVersion, Telemetry
 from service.repo.buildings import get_building
 from service.repo.forecasts import ForecastWindow, forecast_window
+from service.repo.home import Overrides, hourly_prices, overrides
 from service.repo.plans import get_plan
 from service.repo.telemetry import get_hourly, get_samples
 from service.settings import Settings
@@ -40,6 +43,25 @@ class VersionState:
     calibration_state: dict[str, Any] | None
     learned_until_ts: int | None
     identifiability: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class HomeSettings:
+    """A building's equipment and comfort settings (None: no such limit)."""
+
+    power_cap_kw: float | None = None
+    bh_lockout_above_c: float | None = None
+    hp_lockout_below_c: float | None = None
+    hp_min_kw: float | None = None
+    comfort_band_c: float = 0.0
+
+    @classmethod
+    def of(cls, b: Building) -> HomeSettings:
+        return cls(
+            power_cap_kw=b.power_cap_kw, bh_lockout_above_c=b.bh_lockout_above_c,
+            hp_lockout_below_c=b.hp_lockout_below_c, hp_min_kw=b.hp_min_kw,
+            comfort_band_c=float(b.comfort_band_c or 0.0),
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -66,6 +88,13 @@ class CycleInputs:
     rejections: int
     needs_calibration: bool
     previous_u_kw: NDArray[np.float64] | None  # (24, 2) last hour's MPC plan, shifted
+    # Home rules (service.repo.home, controller.agent_home).
+    home: HomeSettings = field(default_factory=HomeSettings)
+    plan_target_source: tuple[str, ...] = ()  # per step: hold | away | schedule
+    schedule_target_c: NDArray[np.float64] | None = None  # the comfort schedule alone
+    plan_price_usd_per_kwh: NDArray[np.float64] | None = None  # (24,) $/kWh per step
+    prices_posted: bool = False  # some step's price was posted (else the flat w_e)
+    reading_problem: str | None = None  # why the indoor readings cannot be trusted
 
     @property
     def covered_hours(self) -> int:
@@ -78,12 +107,55 @@ class CycleInputs:
         return self.learned_until_ts is None or last > self.learned_until_ts
 
 
+def home_problem_options(inputs: CycleInputs) -> dict[str, Any]:
+    """The home's keyword arguments of :func:`controller.agent.hour_problem` (a batch of
+    one): hourly price, Eq. 7 prices, comfort band, lockouts, cap, minimum modulation."""
+    h = inputs.home
+
+    def one(value: float | None, default: float) -> torch.Tensor:
+        return torch.tensor([default if value is None else float(value)], dtype=torch.float64)
+
+    price = inputs.plan_price_usd_per_kwh
+    if price is None:
+        price = np.full(PLAN_HOURS, inputs.weights[1])
+    return {
+        "price_usd_per_kwh": torch.as_tensor(price, dtype=torch.float64)[None],
+        "w_c": one(inputs.weights[0], 0.2),
+        "w_d": one(inputs.weights[2], 0.8),
+        "band_c": one(h.comfort_band_c, 0.0),
+        "hp_lockout_below_c": one(h.hp_lockout_below_c, float("nan")),
+        "bh_lockout_above_c": one(h.bh_lockout_above_c, float("nan")),
+        "power_cap_kw": one(h.power_cap_kw, float("inf")),
+        "hp_min_kw": one(h.hp_min_kw, 0.0),
+    }
+
+
+def lockouts(inputs: CycleInputs) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """(heat pump locked, backup locked) per step (24,), from the forecast."""
+    t_out = np.asarray(inputs.forecast.t_out_c, dtype=float)
+    h = inputs.home
+    hp = t_out < h.hp_lockout_below_c if h.hp_lockout_below_c is not None else t_out != t_out
+    bh = t_out > h.bh_lockout_above_c if h.bh_lockout_above_c is not None else t_out != t_out
+    return np.asarray(hp, dtype=bool), np.asarray(bh, dtype=bool)
+
+
 def comfort_targets(building: Building, hour_ts: NDArray[np.int64]) -> NDArray[np.float64]:
     """The comfort-schedule setpoint (°C) of each hour, by the building's local clock."""
     zone = ZoneInfo(building.timezone)
     schedule = building.comfort_schedule_c
     hours = [datetime.fromtimestamp(int(t), UTC).astimezone(zone).hour for t in hour_ts]
     return np.asarray([float(schedule[h]) for h in hours], dtype=np.float64)
+
+
+def effective_targets(
+    building: Building, ts: NDArray[np.int64], ov: Overrides
+) -> tuple[NDArray[np.float64], NDArray[np.float64], tuple[str, ...]]:
+    """(targets, schedule targets, sources) at ``ts``: a hold wins over an away period,
+    which wins over the comfort schedule; after both end, the schedule applies again."""
+    schedule = comfort_targets(building, ts)
+    pairs = [ov.target_at(int(t), float(c)) for t, c in zip(ts, schedule, strict=True)]
+    targets = np.asarray([p[0] for p in pairs], dtype=np.float64)
+    return targets, schedule, tuple(p[1] for p in pairs)
 
 
 def usable_version(session: Session, *, building_id: str, hour_ts: int) -> VersionState | None:
@@ -142,6 +214,16 @@ def load_inputs(
         )
     )
     weights = (float(b.w_c), float(b.w_e), float(b.w_d))
+    ends = forecast.hour_ts + HOUR_S
+    ov = overrides(
+        session, building_id=building_id, start_ts=min(start, hour_ts), end_ts=int(ends[-1]) + 1
+    )
+    plan_target, schedule_target, target_source = effective_targets(b, ends, ov)
+    history_target, _, _ = effective_targets(b, history.hour_ts, ov)
+    price, posted = hourly_prices(session, building=b, start_ts=hour_ts, hours=PLAN_HOURS)
+    window = get_samples(
+        session, building_id=building_id, start_ts=hour_ts - WINDOW_S, end_ts=hour_ts
+    )
     calibrated = (b.calibrated_w_c, b.calibrated_w_e, b.calibrated_w_d)
     inputs = CycleInputs(
         building_id=b.id,
@@ -151,7 +233,7 @@ def load_inputs(
         u_max_kw=(float(b.p_hp_max_kw), float(b.p_bh_max_kw)),
         hour_ts=hour_ts,
         history=history,
-        history_target_c=comfort_targets(b, history.hour_ts),
+        history_target_c=history_target,
         x0_c=None if last is None else float(last[1]),
         x0_ts=None if last is None else int(last[0]),
         newest_sample_ts=session.scalar(
@@ -161,12 +243,18 @@ def load_inputs(
         ),
         x0_max_age_s=settings.cycle_x0_max_age_s,
         forecast=forecast,
-        plan_target_c=comfort_targets(b, forecast.hour_ts + HOUR_S),
+        plan_target_c=plan_target,
         version=usable_version(session, building_id=building_id, hour_ts=hour_ts),
         fitted=bool(fitted),
         learned_until_ts=b.learned_until_ts,
         rejections=int(b.online_rejections or 0),
         needs_calibration=bool(b.calibration_needed) or calibrated != weights,
         previous_u_kw=_previous_u(session, building_id, hour_ts),
+        home=HomeSettings.of(b),
+        plan_target_source=target_source,
+        schedule_target_c=schedule_target,
+        plan_price_usd_per_kwh=price,
+        prices_posted=bool(posted.any()),
+        reading_problem=reading_problem(window),
     )
     return inputs

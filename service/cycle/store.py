@@ -7,6 +7,7 @@ readers of ``/action`` (WAL mode on SQLite) are never held up by the solver.
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from typing import Any, cast
 
 import numpy as np
@@ -14,10 +15,10 @@ from sqlalchemy import Table, update
 from sqlalchemy.orm import Session
 
 from controller.resample import HOUR_S
-from service.actions import Action, action_from_plan, fallback_action
+from service.actions import Action, action_from_plan, fallback_action, fallback_schedule
 from service.cycle.compute import Decision
 from service.cycle.errors import FitError
-from service.cycle.explain import explain_plan
+from service.cycle.explain import explain_context, explain_plan
 from service.cycle.inputs import CycleInputs
 from service.db.models import CycleRun, Plan
 from service.errors import InvalidError
@@ -65,6 +66,7 @@ def _mpc_plan(inputs: CycleInputs, d: Decision, version: int | None, now_ts: int
     reason = explain_plan(
         hour_ts=hour, x_c=x, u_kw=u, target_c=inputs.plan_target_c, x0_c=inputs.x0_c,
         p_hp_max_kw=inputs.u_max_kw[0], timezone=inputs.timezone, persistence_hours=persistence,
+        **explain_context(inputs),
     )  # fmt: skip
     return {
         "source": "mpc", "setpoint_c": float(x[0]), "p_hp_kw": float(u[0, 0]),
@@ -107,7 +109,7 @@ def write_cycle(
         sources: list[str] | None = list(inputs.forecast.source)
         d.learning["param_version_used"] = used
     else:
-        fb = fallback_action(b, at_ts=hour, reason=str(d.error)[:500])
+        fb = fallback_action(b, at_ts=hour, reason=str(d.error)[:500], session=session)
         plan = {
             "source": "fallback", "setpoint_c": fb.setpoint_c, "p_hp_kw": None, "p_bh_kw": None,
             "steps": list(fb.plan), "reason": fb.reason, "generated_ts": now_ts,
@@ -133,7 +135,8 @@ def write_cycle(
     session.flush()
     row = get_plan(session, building_id=b.id, hour_ts=hour)
     assert row is not None
-    return action_from_plan(row), plan["param_version"]
+    schedule = fallback_schedule(session, building=b, at_ts=hour)
+    return replace(action_from_plan(row), fallback_schedule=schedule), plan["param_version"]
 
 
 def _jsonable(value: Any) -> Any:

@@ -68,6 +68,12 @@ class Building(Base):
     calibrated_w_d: Mapped[float | None] = mapped_column(Float, nullable=True)
     # Run of counted online-update rejections (revision 0003); see controller.agent.
     online_rejections: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    # Equipment and comfort settings (revision 0004); None: no such limit.
+    power_cap_kw: Mapped[float | None] = mapped_column(Float, nullable=True)  # HP + backup
+    bh_lockout_above_c: Mapped[float | None] = mapped_column(Float, nullable=True)  # balance pt
+    hp_lockout_below_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    hp_min_kw: Mapped[float | None] = mapped_column(Float, nullable=True)  # minimum modulation
+    comfort_band_c: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
 
 
 class Telemetry(Base):
@@ -183,6 +189,48 @@ class CycleRun(Base):
     param_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
     phases: Mapped[dict[str, float]] = mapped_column(JSON)  # seconds per phase
     learning: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+
+
+class Hold(Base):
+    """A homeowner's temporary setpoint over [start_ts, end_ts); ``ended_ts`` ends it early."""
+
+    __tablename__ = "holds"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    building_id: Mapped[str] = mapped_column(ForeignKey(_FK_BUILDING, ondelete="CASCADE"))
+    setpoint_c: Mapped[float] = mapped_column(Float)
+    start_ts: Mapped[int] = mapped_column(Epoch)
+    end_ts: Mapped[int] = mapped_column(Epoch)
+    ended_ts: Mapped[int | None] = mapped_column(Epoch, nullable=True)
+    created_by: Mapped[str] = mapped_column(String(64))
+
+
+class AwayPeriod(Base):
+    """An away period over [start_ts, end_ts) with a lower target; ``cancelled_ts`` drops it."""
+
+    __tablename__ = "away_periods"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    building_id: Mapped[str] = mapped_column(ForeignKey(_FK_BUILDING, ondelete="CASCADE"))
+    setpoint_c: Mapped[float] = mapped_column(Float)
+    start_ts: Mapped[int] = mapped_column(Epoch)
+    end_ts: Mapped[int] = mapped_column(Epoch)
+    cancelled_ts: Mapped[int | None] = mapped_column(Epoch, nullable=True)
+    created_by: Mapped[str] = mapped_column(String(64))
+    created_ts: Mapped[int] = mapped_column(Epoch)
+
+
+class EnergyPrice(Base):
+    """Hourly electricity price ($/kWh) of a time-of-use or dynamic tariff; newest wins."""
+
+    __tablename__ = "energy_prices"
+
+    building_id: Mapped[str] = mapped_column(
+        ForeignKey(_FK_BUILDING, ondelete="CASCADE"), primary_key=True
+    )
+    hour_ts: Mapped[int] = mapped_column(Epoch, primary_key=True)
+    usd_per_kwh: Mapped[float] = mapped_column(Float)
+    received_ts: Mapped[int] = mapped_column(Epoch)
 
 
 class ApiKey(Base):

@@ -1,4 +1,5 @@
-"""``/v1/buildings``: create, list and read buildings (operators)."""
+"""``/v1/buildings``: create, list and read buildings (operators); change their equipment
+and comfort settings (PATCH: operators, and homeowners for the comfort band)."""
 
 from __future__ import annotations
 
@@ -6,12 +7,14 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Response
 
-from service.api.auth import OPERATOR_ONLY, Principal
-from service.api.deps import Access, SessionDep, building_access, role_access
+from service.api.auth import OPERATOR_ONLY, PRICE, Principal
+from service.api.deps import Access, ClockDep, SessionDep, building_access, role_access
+from service.api.home_schemas import HOMEOWNER_SETTINGS, BuildingPatch, settings_errors
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import BuildingCreate, BuildingOut
 from service.errors import InvalidError
 from service.repo.buildings import create_building, list_buildings
+from service.repo.home import SETTING_COLUMNS, update_settings
 from service.repo.params import add_param_version, check_theta_state
 
 router = APIRouter(prefix="/v1/buildings", tags=["buildings"])
@@ -31,6 +34,10 @@ def create(
         errors = check_theta_state(body.theta_state.model_dump(), prefix="theta_state.")
         if errors:
             raise InvalidError("physically implausible theta_state", errors)
+    settings = {n: getattr(body, n) for n in SETTING_COLUMNS}
+    errors = settings_errors(settings, body.p_hp_max_kw)
+    if errors:
+        raise InvalidError("inconsistent equipment settings", errors)
     building = create_building(
         session, building_id=body.id, name=body.name, timezone=body.timezone,
         p_hp_max_kw=body.p_hp_max_kw, p_bh_max_kw=body.p_bh_max_kw,
@@ -39,6 +46,8 @@ def create(
         latitude=body.latitude, longitude=body.longitude,
         forecast_provider=body.forecast_provider,
     )  # fmt: skip
+    for name, value in settings.items():
+        setattr(building, name, value)
     if body.theta_state is not None:
         add_param_version(
             session,
@@ -57,6 +66,38 @@ def list_all(principal: OperatorDep, session: SessionDep) -> list[BuildingOut]:
     """Every building the operator key may see."""
     only = None if principal.building_id is None else [principal.building_id]
     return [BuildingOut.of(b) for b in list_buildings(session, only_ids=only)]
+
+
+@router.patch("/{building_id}", response_model=BuildingOut, responses=problem_responses(400, 415))
+def patch(
+    body: BuildingPatch,
+    access: Annotated[Access, Depends(building_access(PRICE, single=False))],
+    session: SessionDep,
+    clock: ClockDep,
+) -> BuildingOut:
+    """Change equipment and comfort settings (operators: all; homeowners: the comfort
+    band). Every change is audited; a field sent as null clears that limit."""
+    b = access.building
+    sent = {n: getattr(body, n) for n in body.model_fields_set}
+    if access.principal.role != "operator":
+        denied = sorted(set(sent) - HOMEOWNER_SETTINGS)
+        if denied:
+            raise ProblemError(
+                403, f"a {access.principal.role} key may change only "
+                f"{', '.join(sorted(HOMEOWNER_SETTINGS))}; not {', '.join(denied)}",
+                slug="forbidden",
+            )  # fmt: skip
+    if "comfort_band_c" in sent and sent["comfort_band_c"] is None:
+        sent["comfort_band_c"] = 0.0
+    merged = {n: getattr(b, n) for n in SETTING_COLUMNS} | sent
+    errors = settings_errors(merged, float(b.p_hp_max_kw))
+    if errors:
+        raise InvalidError("inconsistent equipment settings", errors)
+    update_settings(
+        session, building=b, changes=sent, actor=access.principal.key_id, now_ts=clock.now_ts()
+    )
+    session.commit()
+    return BuildingOut.of(b)
 
 
 @router.get("/{building_id}", response_model=BuildingOut)

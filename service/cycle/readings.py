@@ -1,0 +1,63 @@
+"""Plausibility of the indoor readings a plan starts from.
+
+A thermostat that stopped updating (the same value to the last digit for hours) or a
+sensor that jumps faster than any house can heat or cool would start the MPC from a
+temperature that is not the room's. Such an hour falls back to the comfort schedule
+with the reason, rather than trusting the reading.
+
+Rules, on the samples of the last :data:`WINDOW_S` before the hour:
+
+* *stuck*: at least :data:`STUCK_S` of samples, spanning that long, all with exactly
+  the same ``t_in_c`` while the heating or the weather changed (real rooms move by a
+  resolution step within hours when anything drives them);
+* *jump*: in the last two hours, two consecutive samples at most 30 minutes apart
+  whose indoor temperatures differ by more than ``max(JUMP_C, RATE_C_PER_H · Δt)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from itertools import pairwise
+
+from service.cycle.errors import CycleError
+from service.repo.telemetry import Sample
+from service.timeutil import iso
+
+WINDOW_S = 6 * 3600
+STUCK_S = 6 * 3600 - 15 * 60  # six hours of samples, allowing for a late first one
+JUMP_C = 3.0
+RATE_C_PER_H = 8.0
+JUMP_WINDOW_S = 2 * 3600  # a jump older than this no longer affects the start state
+_GAP_S = 30 * 60
+
+
+class ImplausibleReadingError(CycleError):
+    """The indoor readings are stale (stuck) or jump in a way no house can."""
+
+    kind = "implausible-temperature"
+
+
+def reading_problem(samples: Sequence[Sample]) -> str | None:
+    """Why the recent samples (oldest first) cannot be trusted, or None."""
+    if len(samples) >= 2:
+        span = int(samples[-1][0]) - int(samples[0][0])
+        values = {float(s[1]) for s in samples}
+        drivers = {(round(float(s[2]), 1), round(float(s[4]) + float(s[5]), 2)) for s in samples}
+        if span >= STUCK_S and len(values) == 1 and len(drivers) > 1:
+            return (
+                f"the indoor temperature has not changed from {float(samples[0][1]):g} °C "
+                f"for {span / 3600:.1f} h while heating and weather changed: the "
+                "thermostat looks stuck"
+            )
+    recent = [s for s in samples if int(s[0]) >= int(samples[-1][0]) - JUMP_WINDOW_S]
+    for prev, cur in pairwise(recent):
+        dt_s = int(cur[0]) - int(prev[0])
+        if dt_s <= 0 or dt_s > _GAP_S:
+            continue
+        jump = abs(float(cur[1]) - float(prev[1]))
+        if jump > max(JUMP_C, RATE_C_PER_H * dt_s / 3600):
+            return (
+                f"the indoor temperature jumped from {float(prev[1]):g} to {float(cur[1]):g} °C "
+                f"in {dt_s // 60} min at {iso(int(cur[0]))}, faster than a house can change"
+            )
+    return None
