@@ -143,6 +143,17 @@ def reward_weights(weights: CostWeights) -> RewardWeights:
     return RewardWeights(w_c=weights.w_c, w_e=w_e, w_d=weights.w_d)
 
 
+def tariff_options(weights: CostWeights, t_h: float, horizon_h: int) -> dict[str, torch.Tensor]:
+    """Hourly prices and Eq. 7 prices of the plan (:func:`controller.agent.hour_problem`)
+    for ``horizon_h`` hours from clock time ``t_h``."""
+    price = weights.energy_price(t_h + np.arange(horizon_h, dtype=float))
+    return {
+        "price_usd_per_kwh": torch.as_tensor(price, dtype=torch.float64)[None],
+        "w_c": torch.tensor([weights.w_c], dtype=torch.float64),
+        "w_d": torch.tensor([weights.w_d], dtype=torch.float64),
+    }
+
+
 def hourly_series(
     t_h: NDArray[np.floating[Any]], telemetry: Telemetry, t0_h: float, t1_h: float
 ) -> HourlySeries:
@@ -193,6 +204,7 @@ class LearnedMpcController:
         self.name, self.house, self.truth, self.env = name, house, truth, env
         self.options = options or LearnedOptions(calibration=LEARNED.get(name, "initial"))
         self.weights = reward_weights(weights)
+        self.cost_weights = weights  # the hourly tariff, for the plan's price term
         cfg = self.options.agent
         if self.options.perfect_model:
             # Imitation must not move the true θ_state; it still learns θ_cost.
@@ -333,6 +345,7 @@ class LearnedMpcController:
             rows(forecast.q_sol_wm2),
             rows(forecast.x_target_c),
             self.u_max,
+            **tariff_options(self.cost_weights, obs.t_h, cfg.horizon_h),
         )
         u_init = None
         if self._u_prev is not None:  # warm start: the last plan shifted by one hour

@@ -6,7 +6,8 @@ learned controller (imitation, mpc-initial, mpc-online) registers a factory with
 
 The MPC plans 24 hours every hour with :func:`controller.mpc.mpc_plan` on the house's
 θ_state (its one-node model: constant T_m, no internal gains) from the *measured* indoor
-temperature and a perfect hourly weather forecast, and applies the first hour.
+temperature and a perfect hourly weather forecast, and applies the first hour. Under an
+hourly tariff it plans with the agent's price term (:mod:`controller.agent_home`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from controller.closed_loop import (
     ClosedLoopResult,
     Controller,
     Environment,
+    HourlyForecast,
     Observation,
     run_closed_loop,
 )
@@ -71,10 +73,12 @@ class MpcController:
         u_max_kw: FloatArray,
         cop: CopModel,
         horizon_h: int = 24,
+        weights: CostWeights | None = None,
     ) -> None:
         if params.batch_size != cost.batch_size or params.batch_size != len(u_max_kw):
             raise ValueError("mpc: θ_state, θ_cost and limits need one row per house")
         self.params, self.cost, self.cop, self.horizon_h = params, cost, cop, horizon_h
+        self.weights = weights
         self.u_max = torch.as_tensor(np.asarray(u_max_kw, dtype=float))
         self._u_prev: torch.Tensor | None = None
 
@@ -89,6 +93,10 @@ class MpcController:
         u_init = None
         if self._u_prev is not None:  # warm start: last plan shifted by one hour
             u_init = torch.cat([self._u_prev[:, 1:], self._u_prev[:, -1:]], dim=1)
+        hourly = self.weights is not None and np.size(self.weights.w_e) > 1
+        if hourly:
+            assert self.weights is not None
+            return self._act_with_tariff(obs, forecast, rows, u_init, self.weights)
         with torch.no_grad():
             solution = mpc_plan(
                 self.params,
@@ -105,6 +113,32 @@ class MpcController:
             )
         self._u_prev = solution.u
         u0 = solution.u[:, 0].numpy()
+        return u0[:, 0].copy(), u0[:, 1].copy()
+
+    def _act_with_tariff(
+        self,
+        obs: Observation,
+        forecast: HourlyForecast,
+        rows: Callable[[FloatArray], torch.Tensor],
+        u_init: torch.Tensor | None,
+        weights: CostWeights,
+    ) -> tuple[FloatArray, FloatArray]:
+        """The agent's plan with the hourly price term (κ calibrated against Eq. 7)."""
+        from controller import agent
+        from controller.learning import CalibrationState
+
+        B, H = self.params.batch_size, self.horizon_h
+        price = weights.energy_price(obs.t_h + np.arange(H, dtype=float))
+        problem = agent.hour_problem(
+            torch.as_tensor(np.asarray(obs.t_in_c, dtype=float)), rows(forecast.t_out_c),
+            rows(forecast.q_sol_wm2), rows(forecast.x_target_c), self.u_max,
+            price_usd_per_kwh=rows(price), w_c=torch.full((B,), weights.w_c, dtype=torch.float64),
+            w_d=torch.full((B,), weights.w_d, dtype=torch.float64),
+        )  # fmt: skip
+        model = agent.AgentModel(self.params, CalibrationState.start(self.cost))
+        plan = agent.plan(model, problem, u_init=u_init, cop=self.cop)
+        self._u_prev = plan.u_kw
+        u0 = plan.u_kw[:, 0].numpy()
         return u0[:, 0].copy(), u0[:, 1].copy()
 
 
@@ -135,7 +169,7 @@ def _mpc(
     costs = [h.cost_params() or default_cost_params(h, weights) for h in houses]
     cost = CostParams(*(torch.cat([getattr(c, n) for c in costs]) for n in ("O", "R1", "R2")))
     params = ThermalParams.from_dicts([h.theta_state for h in houses])
-    return MpcController(params, cost, truth.u_max_kw, houses[0].cop())
+    return MpcController(params, cost, truth.u_max_kw, houses[0].cop(), weights=weights)
 
 
 _REGISTRY: dict[str, _Entry] = {

@@ -196,6 +196,30 @@ def _write_parameters(out: Path, ctrl: LearnedMpcController) -> None:
     plot_parameters(frame, out / "params.png", f"{ctrl.name}: {model}, θ_cost per hour")
 
 
+def _tariff_lines(
+    results: dict[str, ClosedLoopResult], kpis: dict[str, Kpis], weights: CostWeights
+) -> list[str]:
+    """Under an hourly tariff: each controller's energy share in the cheap hours, and its
+    cost gap to the oracle when the oracle ran."""
+    import numpy as np
+
+    from controller.tariffs import cheap_hour_share
+
+    if np.size(weights.w_e) < 2:
+        return []
+    lines = []
+    oracle = kpis.get("oracle")
+    for name, result in results.items():
+        power = (result.p_hp_kw[0] + result.p_bh_kw[0]).astype(float)
+        share = cheap_hour_share(np.asarray(result.t_h[:-1], dtype=float), power, weights.w_e)
+        text = f"{name}: {100 * share:.1f} % of the energy in the cheap hours"
+        if oracle is not None and name != "oracle":
+            gap = kpis[name].cost_usd - oracle.cost_usd
+            text += f"; cost gap to the oracle {gap:+.2f} $"
+        lines.append(text)
+    return lines
+
+
 def _table(kpis: dict[str, Kpis], wall_s: dict[str, float]) -> Table:
     from rich.table import Table
 
@@ -265,6 +289,12 @@ def simulate(
     w_c: str = typer.Option("0.2", "--w-c", metavar="X", help="Discomfort price, $/(°C·h)."),
     w_e: str = typer.Option("0.15", "--w-e", metavar="X", help="Energy price, $/kWh."),
     w_d: str = typer.Option("0.8", "--w-d", metavar="X", help="Daily peak-power price, $/kW."),
+    tariff: str = typer.Option(
+        "flat",
+        "--tariff",
+        help="Energy price over time: flat (--w-e), day-night (same mean: nights 23–07 h at "
+        "half, days at 1.25×) or a file of 24/8760 hourly $/kWh.",
+    ),
     theta_cost: str | None = typer.Option(
         None, "--theta-cost", help="MPC θ_cost as O,R1,R2 (default: the house file's, or derived)."
     ),
@@ -313,7 +343,14 @@ def simulate(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
 
-    weights = CostWeights(w_e=prices["--w-e"], w_c=prices["--w-c"], w_d=prices["--w-d"])
+    from controller.tariffs import TariffError, load_tariff
+
+    try:
+        w_e_tariff = load_tariff(tariff, prices["--w-e"])
+    except TariffError as exc:
+        typer.echo(f"error: --tariff: {exc}", err=True)
+        raise typer.Exit(2) from None
+    weights = CostWeights(w_e=w_e_tariff, w_c=prices["--w-c"], w_d=prices["--w-d"])
     try:
         learned = {
             "perfect_model": perfect_model,
@@ -427,4 +464,6 @@ def _run(
         }
         (out / "comparison.json").write_text(json.dumps(comparison, indent=2) + "\n", "utf-8")
     console.print(_table(kpis, wall))
+    for line in _tariff_lines(results, kpis, weights):
+        console.print(line)
     console.print(f"wrote {out}/")
