@@ -2,7 +2,10 @@
 #
 # - a RESTful sensor polls /action every minute (the setpoint and mode bldgctl wants now);
 # - an automation applies setpoint_c and hvac_mode to the heat pump's climate entity;
-# - a rest_command and an automation post the 5-minute telemetry to bldgctl.
+# - a rest_command and an automation post the 5-minute telemetry to bldgctl;
+# - fail-safe (docs/gateway.md): a trigger-based template sensor keeps the last
+#   fallback_schedule, and once valid_until has passed without a new action (bldgctl, the
+#   network or its database down) an automation applies that schedule's hourly setpoint.
 #
 # Copy to <config>/packages/bldgctl.yaml (see README.md), put the URLs and the gateway key
 # in secrets.yaml (secrets.example.yaml), and replace the entity ids below with yours:
@@ -36,6 +39,23 @@ rest:
           - valid_from
           - valid_until
           - generated_at
+          - fallback_schedule
+
+template:
+  # Survives bldgctl being unreachable: only updated while /action answers.
+  - triggers:
+      - trigger: state
+        entity_id: sensor.bldgctl_setpoint
+        attribute: fallback_schedule
+    conditions:
+      - condition: template
+        value_template: "{{ state_attr('sensor.bldgctl_setpoint', 'fallback_schedule') is list }}"
+    sensor:
+      - name: bldgctl fail-safe schedule
+        unique_id: bldgctl_fail_safe_schedule
+        state: "{{ state_attr('sensor.bldgctl_setpoint', 'valid_until') }}"
+        attributes:
+          schedule: "{{ state_attr('sensor.bldgctl_setpoint', 'fallback_schedule') }}"
 
 rest_command:
   bldgctl_telemetry:
@@ -105,3 +125,32 @@ automation:
              and states('sensor.outdoor_temperature') | is_number }}
     actions:
       - action: rest_command.bldgctl_telemetry
+
+  - id: bldgctl_fail_safe
+    alias: "bldgctl: fail-safe schedule after valid_until"
+    description: "No fresh action: apply the hour's setpoint of the last fallback_schedule."
+    mode: single
+    triggers:
+      - trigger: time_pattern
+        minutes: "/5"
+    conditions:
+      - condition: template
+        value_template: >-
+          {% set until = states('sensor.bldgctl_fail_safe_schedule') | as_datetime %}
+          {{ until is not none and now() >= until }}
+    actions:
+      - variables:
+          step: >-
+            {% set ns = namespace(step=none) %}
+            {% for s in state_attr('sensor.bldgctl_fail_safe_schedule', 'schedule') or [] %}
+              {% if (s.ts | as_datetime) <= now() %}{% set ns.step = s %}{% endif %}
+            {% endfor %}
+            {{ ns.step }}
+      - condition: template
+        value_template: "{{ step is mapping }}"
+      - action: climate.set_temperature
+        target:
+          entity_id: climate.heat_pump
+        data:
+          hvac_mode: heat
+          temperature: "{{ step.setpoint_c | float }}"
