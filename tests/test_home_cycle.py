@@ -128,3 +128,21 @@ def test_stuck_indoor_readings_fall_back(fitted: sessionmaker[Session]) -> None:
     out = cycle(fitted)
     assert out.source == "fallback" and out.learning["fallback_kind"] == "implausible-temperature"
     assert "stuck" in out.reason
+
+
+def test_params_in_words_after_learning(fitted: sessionmaker[Session]) -> None:
+    from service.api.routers.params import params_in_words
+    from service.repo.params import latest_param_version
+
+    cycle(fitted)
+    with fitted() as s:
+        v = latest_param_version(s, building_id="h1")
+        assert v is not None
+        words = params_in_words(s, v)
+    assert words["learning"].startswith("learning: first fit on 95 hours of history")
+    assert words["confidence"] is not None and set(words["confidence"]) == set(
+        v.identifiability or {}
+    ) - {"summary"}
+    assert all(("±" in c) or ("bound" in c) or ("not determined" in c)
+               for c in words["confidence"].values())  # fmt: skip
+    assert words["summary"] == (v.identifiability or {})["summary"]

@@ -1,8 +1,11 @@
-"""``…/params``: what the controller learned, with units, bounds and identifiability."""
+"""``…/params``: what the controller learned, with units, bounds and identifiability, and
+(``in_words``) how long it has learned, how confident it is and what is poorly identified."""
 
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query, Request
+from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from controller.params import STATE_NAMES, STATE_UNITS, ParamBounds
 from service.api.auth import OPERATOR_ONLY
@@ -34,6 +37,47 @@ def version_json(v: ParamVersion) -> dict[str, Any]:
     }
 
 
+def _confidence(entry: dict[str, Any]) -> str:
+    rel = entry.get("rel_se")
+    if entry.get("at_bound"):
+        return "at a physical bound: a limit, not an estimate"
+    if rel is None:
+        return "not determined by the data yet"
+    level = "high" if rel <= 0.1 else "fair" if entry.get("identified") else "low"
+    return f"{level} (±{100 * rel:.0f} %)"
+
+
+def params_in_words(session: Session, v: ParamVersion) -> dict[str, Any]:
+    """How long the model has learned, how confident it is per θ_state parameter, and what
+    is still poorly identified, in words (from the version's identifiability)."""
+    first = session.scalar(
+        select(ParamVersion)
+        .where(ParamVersion.building_id == v.building_id, ParamVersion.reason == "initial-fit")
+        .order_by(ParamVersion.version)
+        .limit(1)
+    )
+    if first is None or v.learned_until_ts is None:
+        learning = "not learning yet: these parameters were set by an operator"
+    else:
+        hours = (first.losses or {}).get("hours")
+        fit_until = first.learned_until_ts or v.learned_until_ts
+        since = (v.learned_until_ts - fit_until) / 3600
+        span = f"{since:.0f} hours" if since < 48 else f"{since / 24:.1f} days"
+        learning = (
+            f"learning: first fit on {hours or 'the'} hours of history up to {iso(fit_until)}, "
+            f"then {span} of hourly updates (data until {iso(v.learned_until_ts)})"
+        )
+    ident = v.identifiability or {}
+    confidence = {n: _confidence(ident[n]) for n in STATE_NAMES if isinstance(ident.get(n), dict)}
+    poor = [n for n in STATE_NAMES if isinstance(ident.get(n), dict) and not ident[n]["identified"]]
+    return {
+        "learning": learning,
+        "confidence": confidence or None,
+        "poorly_identified": poor,
+        "summary": ident.get("summary") or "no identifiability analysis yet",
+    }
+
+
 def make_router(*, single: bool) -> APIRouter:
     router = APIRouter(tags=["short paths" if single else "params"])
     access_dep = Annotated[Access, Depends(building_access(OPERATOR_ONLY, single=single))]
@@ -44,7 +88,7 @@ def make_router(*, single: bool) -> APIRouter:
         v = latest_param_version(session, building_id=access.building.id)
         if v is None:
             raise ProblemError(404, "no parameters have been learned for this building yet")
-        return version_json(v)
+        return {**version_json(v), "in_words": params_in_words(session, v)}
 
     @router.get("/params/history")
     def read_history(
