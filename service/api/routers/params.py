@@ -69,7 +69,9 @@ def params_in_words(session: Session, v: ParamVersion) -> dict[str, Any]:
         )
     ident = v.identifiability or {}
     confidence = {n: _confidence(ident[n]) for n in STATE_NAMES if isinstance(ident.get(n), dict)}
-    poor = [n for n in STATE_NAMES if isinstance(ident.get(n), dict) and not ident[n]["identified"]]
+    poor = [
+        n for n in STATE_NAMES if isinstance(ident.get(n), dict) and not ident[n].get("identified")
+    ]
     return {
         "learning": learning,
         "confidence": confidence or None,
