@@ -118,6 +118,9 @@ def solve_reference(p: Problems, leaves: list[Tensor]) -> tuple[Tensor, Tensor]:
 Solver = Callable[[Problems, list[Tensor]], tuple[Tensor, Tensor]]
 
 
+CLOCK: Callable[[], float] = time.perf_counter
+
+
 def timed(
     solver: Solver, problems: list[Problems], backward: bool, warm_up: bool = True
 ) -> tuple[float, list[Tensor]]:
@@ -127,7 +130,7 @@ def timed(
     plans = []
     for i, p in enumerate([problems[0], *problems] if warm_up else problems):
         leaves = _leaves(p)
-        start = time.perf_counter()
+        start = CLOCK()
         if backward:
             x, u = solver(p, leaves)
             loss = 0.5 * ((x - p.target) ** 2).sum() + u.sum()
@@ -136,7 +139,7 @@ def timed(
             with torch.no_grad():
                 x, u = solver(p, leaves)
         if i > 0 or not warm_up:
-            times.append(time.perf_counter() - start)
+            times.append(CLOCK() - start)
             plans.append(u.detach())
     return statistics.median(times), plans
 
@@ -145,13 +148,25 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 100, 1000, 10000])
     parser.add_argument("--no-reference", action="store_true", help="time bldgctl only")
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
+    parser.add_argument(
+        "--cpu-time",
+        action="store_true",
+        help="time process CPU seconds instead of wall seconds (with --threads 1, robust to "
+        "other load on the machine)",
+    )
     args = parser.parse_args()
+    global CLOCK
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.cpu_time:
+        CLOCK = time.process_time
     warnings.filterwarnings("ignore", module=r"mpc\.")
     warnings.filterwarnings("ignore", message=r"torch\.lu is deprecated")
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), {os.cpu_count()} CPU(s),"
-        f" load average {load}; T = {T}; median seconds"
+        f" load average {load}; T = {T}; median {'CPU' if args.cpu_time else 'wall'} seconds"
     )
     header = (
         f"{'dtype':8} {'B':>6} | {'ours fwd':>9} {'ours f+b':>9} | {'ref fwd':>8} {'ref f+b':>8}"

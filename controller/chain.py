@@ -145,5 +145,10 @@ def tridiag_solve(diag: Tensor, off: Tensor, rhs: Tensor, dense: bool) -> Tensor
     dense:
         Use one batched LAPACK Cholesky (small B) rather than the O(T) recursion.
     """
+    if not (
+        torch.is_grad_enabled() and (diag.requires_grad or off.requires_grad or rhs.requires_grad)
+    ):
+        # The solver's iterations: skip the autograd.Function machinery.
+        return _apply_inverse(_factor(diag, off, dense), rhs)
     out: Tensor = _TridiagSolve.apply(diag, off, rhs, dense)
     return out
