@@ -131,6 +131,7 @@ LIGHT = LearnedOptions(
 )
 
 
+@pytest.mark.slow
 def test_calibration_experiment_runs_compares_and_sweeps(tmp_path: Path) -> None:
     config = CalibrationExperimentConfig(
         days=1,
