@@ -21,13 +21,13 @@ and true indoor temperatures :math:`T_k` at the step boundaries,
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from pythermalcomfort.models import pmv_ppd_ashrae
 
-from controller.closed_loop import ClosedLoopResult
+if TYPE_CHECKING:  # the simulator (pandas, pvlib) is no import of the daemon's KPIs
+    from controller.closed_loop import ClosedLoopResult
 
 FloatArray = NDArray[np.float64]
 
@@ -128,6 +128,10 @@ def daily_peaks(t_h: FloatArray, p_kw: FloatArray) -> FloatArray:
 
 def ppd_percent(t_in_c: ArrayLike) -> FloatArray:
     """PPD (%) of indoor air temperatures under :data:`COMFORT_ASSUMPTIONS`, vectorised."""
+    # Imported here: it takes seconds, and the daemon must answer /action soon after a
+    # restart; only KPI requests need it.
+    from pythermalcomfort.models import pmv_ppd_ashrae
+
     t = np.asarray(t_in_c, dtype=float)
     result = pmv_ppd_ashrae(
         tdb=t,

@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session
 from controller.resample import CHANNELS, HOUR_S, resample_hourly
 from service.db.models import Telemetry, TelemetryHourly
 from service.repo._sql import upsert_rows
-from service.repo.telemetry import get_samples
+from service.repo.telemetry import get_samples, lock_building
 
 _T = cast(Table, Telemetry.__table__)
 _H = cast(Table, TelemetryHourly.__table__)
@@ -66,6 +66,7 @@ def refresh_stale_hours(
     Each refreshed row is stamped with the later of ``now_ts`` and its newest receipt, so
     that it is not stale again until a newer sample arrives. The caller commits.
     """
+    lock_building(session, building_id=building_id)  # no ingest between read and write
     stale = stale_hours(session, building_id=building_id, start_ts=start_ts, end_ts=end_ts)
     if not stale:
         return []

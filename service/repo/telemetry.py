@@ -12,12 +12,12 @@ from dataclasses import dataclass, field
 from typing import cast
 
 import numpy as np
-from sqlalchemy import Table, func, select
+from sqlalchemy import Table, func, select, update
 from sqlalchemy.orm import Session
 
 from controller.resample import CHANNELS, DEFAULT_MIN_COVERAGE, HOUR_S, HourlySeries
 from controller.resample import resample_hourly as _resample
-from service.db.models import Telemetry, TelemetryHourly
+from service.db.models import Building, Telemetry, TelemetryHourly
 from service.db.session import now_ts
 from service.repo._sql import upsert_rows
 
@@ -50,6 +50,23 @@ def _select_samples(
     return [(int(r[0]), r[1], r[2], r[3], r[4], r[5], bool(r[6])) for r in session.execute(stmt)]
 
 
+def lock_building(session: Session, *, building_id: str) -> None:
+    """Make this transaction the only writer of the building's telemetry until it ends.
+
+    The hourly rows are computed from the samples a transaction reads; a concurrent
+    writer's samples, committed after that read, would be missing from them for good.
+    A no-op update of the building row is the write lock both back-ends offer: a row
+    lock on PostgreSQL (whose later statements then see the previous holder's rows) and
+    the database write lock on SQLite (taken before the read, not after it).
+    """
+    session.execute(
+        update(Building)
+        .where(Building.id == building_id)
+        .values(updated_ts=Building.updated_ts)
+        .execution_options(synchronize_session=False)
+    )
+
+
 def add_samples(
     session: Session,
     *,
@@ -67,6 +84,7 @@ def add_samples(
     result = AddResult()
     if not samples:
         return result
+    lock_building(session, building_id=building_id)
     received = now_ts() if received_ts is None else received_ts
     lo = min(s[0] for s in samples) // HOUR_S * HOUR_S
     hi = max(s[0] for s in samples) // HOUR_S * HOUR_S + HOUR_S
