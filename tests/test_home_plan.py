@@ -84,6 +84,7 @@ def test_a_day_night_tariff_moves_energy_into_cheap_hours() -> None:
     # than ignoring the tariff (κ = 0).
     problem = agent.hour_problem(X0, T_OUT, Q_SOL, TARGET, U_MAX, price_usd_per_kwh=NIGHT_DAY)
     rewards = []
+    assert problem.w_d is not None
     for k in KAPPA_GRID:
         kappa, _ = choose_kappa(PARAMS, MODEL.cost, problem, grid=(k,))
         base = price_linear_cost(NIGHT_DAY, MODEL.cost, U_MAX, problem.w_d)

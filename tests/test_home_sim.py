@@ -22,7 +22,8 @@ def test_day_night_keeps_the_mean_price_and_files_are_checked(tmp_path: Path) ->
     assert prices[3] < prices[12]
     good = tmp_path / "p.txt"
     good.write_text("\n".join(str(0.1 + 0.01 * h) for h in range(24)))
-    assert load_tariff(str(good), 0.15)[5] == pytest.approx(0.15)
+    loaded = load_tariff(str(good), 0.15)
+    assert isinstance(loaded, tuple) and loaded[5] == pytest.approx(0.15)
     bad = tmp_path / "bad.json"
     bad.write_text("[0.1, 0.2]")
     with pytest.raises(TariffError, match="24 or 8760"):
@@ -49,7 +50,8 @@ def test_cli_reports_the_shift_and_the_gap_to_the_oracle(tmp_path: Path) -> None
 
     _register()
     args = ["simulate", "--compare", "mpc,oracle", "--tariff", "day-night", "--days", "1",
-            "--warmup-hours", "0", "--start-day", "20", "--w-d", "0", "--out", str(tmp_path)]  # fmt: skip
+            "--warmup-hours", "0", "--start-day", "20", "--w-d", "0",
+            "--out", str(tmp_path)]  # fmt: skip
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "% of the energy in the cheap hours; cost gap to the oracle" in result.output
