@@ -443,3 +443,41 @@ def test_kill_9_under_load_loses_no_acknowledged_sample(tmp_path: Path) -> None:
     }  # fmt: skip
     print("crash-recovery figures:", json.dumps(summary))
     assert stats.server_errors == 0, summary
+
+
+def test_concurrent_writers_of_one_hour_leave_a_complete_hourly_row(engine: Any) -> None:
+    """The race the crash test found, made deterministic: writer B reads the hour while
+    writer A's samples are not yet committed. B must wait for A (the building lock) and
+    then resample all 12 samples, on both back-ends."""
+    from service.repo.telemetry import add_samples, get_hourly
+
+    factory = make_sessionmaker(engine)
+    hour = 1_700_000_000 // H * H
+    rows = [(hour + 300 * k, 20.0 + k, 1.0, 0.0, 1.0, 0.0, False) for k in range(12)]
+    with factory() as s:
+        create_building(s, building_id="b", name="b", timezone="UTC", p_hp_max_kw=3.0,
+                        p_bh_max_kw=6.0)  # fmt: skip
+        s.commit()
+    a = factory()
+    add_samples(a, building_id="b", samples=rows[0::2], received_ts=hour + H)
+    errors: list[BaseException] = []
+
+    def writer_b() -> None:
+        try:
+            with factory() as b:
+                add_samples(b, building_id="b", samples=rows[1::2], received_ts=hour + H)
+                b.commit()
+        except BaseException as exc:  # reported below
+            errors.append(exc)
+
+    thread = threading.Thread(target=writer_b)
+    thread.start()
+    time.sleep(0.5)  # B is now waiting for A's lock (before the fix: B read the hour here)
+    a.commit()
+    a.close()
+    thread.join(timeout=30)
+    assert not thread.is_alive() and not errors, errors
+    with factory() as s:
+        hourly = get_hourly(s, building_id="b", start_ts=hour, end_ts=hour + H)
+    assert int(hourly.n_samples[0]) == 12
+    assert_allclose(hourly.values[0, 0], np.mean([r[1] for r in rows]))
