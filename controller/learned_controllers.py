@@ -63,6 +63,7 @@ from controller.learning.shaping import (
     shaped_initial_calibration,
     shaped_online_step,
 )
+from controller.overrides import Equipment
 from controller.params import COST_NAMES, STATE_NAMES, CostParams, ThermalParams
 from controller.resample import CHANNELS, HourlySeries, resample_hourly
 from controller.sim_controllers import MpcController, register_controller
@@ -198,6 +199,7 @@ class LearnedMpcController:
         env: Environment,
         weights: CostWeights,
         options: LearnedOptions | None = None,
+        equipment: Equipment | None = None,
     ) -> None:
         if truth.batch_size != 1:
             raise ValueError(f"{name}: learned controllers run one house at a time")
@@ -205,6 +207,7 @@ class LearnedMpcController:
         self.options = options or LearnedOptions(calibration=LEARNED.get(name, "initial"))
         self.weights = reward_weights(weights)
         self.cost_weights = weights  # the hourly tariff, for the plan's price term
+        self.equipment = equipment or Equipment()  # cap, lockouts, minimum modulation
         cfg = self.options.agent
         if self.options.perfect_model:
             # Imitation must not move the true θ_state; it still learns θ_cost.
@@ -346,6 +349,7 @@ class LearnedMpcController:
             rows(forecast.x_target_c),
             self.u_max,
             **tariff_options(self.cost_weights, obs.t_h, cfg.horizon_h),
+            **self.equipment.hour_problem_options(1),
         )
         u_init = None
         if self._u_prev is not None:  # warm start: the last plan shifted by one hour
@@ -490,21 +494,27 @@ def build_learned_controller(
     env: Environment,
     weights: CostWeights,
     options: LearnedOptions | None = None,
+    equipment: Equipment | None = None,
 ) -> LearnedMpcController:
-    """A learned controller by ``name`` (one of :data:`LEARNED`) with ``options``."""
+    """A learned controller by ``name`` (one of :data:`LEARNED`) with ``options``, planning
+    within ``equipment``'s limits."""
     if name not in LEARNED:
         raise KeyError(f"unknown learned controller {name!r}; expected one of {list(LEARNED)}")
     if len(houses) != 1:
         raise ValueError(f"{name}: learned controllers run one house at a time")
     options = replace(options or LearnedOptions(), calibration=LEARNED[name])
-    return LearnedMpcController(name, houses[0], truth, env, weights, options)
+    return LearnedMpcController(name, houses[0], truth, env, weights, options, equipment)
 
 
 def _factory(name: str) -> Any:
     def make(
-        houses: Sequence[House], truth: TrueHouse, env: Environment, weights: CostWeights
+        houses: Sequence[House],
+        truth: TrueHouse,
+        env: Environment,
+        weights: CostWeights,
+        equipment: Equipment | None = None,
     ) -> Controller:
-        return build_learned_controller(name, houses, truth, env, weights)
+        return build_learned_controller(name, houses, truth, env, weights, equipment=equipment)
 
     return make
 

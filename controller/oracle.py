@@ -11,7 +11,7 @@ Every hour it solves, for each house, over the next H = 24 hours with hourly dec
     \text{s.t.}\quad z_{j+1} = A_d z_j + G_j u_{k(j)} + h_j, \quad
     e_j \ge \pm (T_{j+1} - x_{target,j+1}), \quad
     p_{d(k)} \ge P_{HP,k} + P_{BH,k}, \quad p_{today} \ge \hat p_{today},
-    \quad 0 \le u_k \le u^{max},
+    \quad 0 \le u_k \le \bar u_k, \quad P_{HP,k} + P_{BH,k} \le P_{cap},
 
 where :math:`z` is the simulator's true state (air, and the mass node if the house has
 one), :math:`A_d, G_j, h_j` its exact 5-minute dynamics including the internal gains, and
@@ -21,6 +21,14 @@ so far :math:`\hat p_{today}` is sunk, so only raising it costs anything. The fi
 is applied and the problem is solved again an hour later. With a perfect model and
 forecast, this is the best any hourly controller can do, up to the receding horizon.
 
+The home's equipment limits (:class:`controller.overrides.Equipment`) enter as the
+per-hour bounds :math:`\bar u_k` (the limits, zeroed by a lockout where the hour's mean
+outdoor temperature is below the heat pump's minimum or above the backup's balance point,
+and at most the cap) and, with a finite cap :math:`P_{cap}`, one cap row per hour. The
+minimum heat-pump modulation (0 or at least :math:`P_{min}`) is not convex and is not
+modelled: the LP may plan heat-pump powers below it. The target is the environment's
+effective one (holds and away periods applied, :mod:`controller.overrides`).
+
 Decisions are clock hours when the oracle acts on whole hours, as it does in runs that
 start at midnight with whole-hour warm-ups. The LP is sparse and solved with HiGHS
 (``scipy.optimize.linprog(method="highs")``).
@@ -28,6 +36,7 @@ start at midnight with whole-hour warm-ups. The LP is sparse and solved with HiG
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +46,7 @@ from scipy.optimize import linprog
 
 from controller.closed_loop import Environment, Observation
 from controller.kpis import CostWeights
+from controller.overrides import Equipment
 from controller.simulator import TrueHouse
 
 FloatArray = NDArray[np.float64]
@@ -72,11 +82,17 @@ class OracleController:
     period_h = 1.0
 
     def __init__(
-        self, truth: TrueHouse, env: Environment, weights: CostWeights, horizon_h: int = 24
+        self,
+        truth: TrueHouse,
+        env: Environment,
+        weights: CostWeights,
+        horizon_h: int = 24,
+        equipment: Equipment | None = None,
     ) -> None:
         if horizon_h < 1:
             raise ValueError(f"horizon_h: must be ≥ 1, got {horizon_h}")
         self.truth, self.env, self.weights, self.horizon_h = truth, env, weights, horizon_h
+        self.equipment = equipment or Equipment()
         self.sub_steps = round(1.0 / env.dt_h)
         # (house, day) -> largest hourly-mean power applied so far that day, kW
         self._day_peak: dict[tuple[int, int], float] = {}
@@ -92,6 +108,7 @@ class OracleController:
             self.env.weather.t_out_at(t), self.env.weather.ghi_at(t), self.truth.gains_at(t), dt
         )
         target = self.env.schedule.at_hours(t + dt)
+        t_out_hourly = self.env.weather.t_out_at(t).reshape(H, S).mean(axis=1)
         hours = t0_h + np.arange(H, dtype=float)
         price = self.weights.energy_price(hours)
         day = np.floor(hours / 24.0 + 1e-9)
@@ -107,7 +124,7 @@ class OracleController:
                     target,
                     price,
                     day_of_hour,
-                    self.truth.u_max_kw[b],
+                    self.equipment.upper_bounds(t_out_hourly, self.truth.u_max_kw[b]),
                     float(sunk_peak_kw[b]),
                 )
             )
@@ -122,9 +139,10 @@ class OracleController:
         target: FloatArray,
         price: FloatArray,
         day_of_hour: NDArray[np.intp],
-        u_max: FloatArray,
+        u_hi: FloatArray,
         sunk_peak_kw: float,
     ) -> OraclePlan:
+        """One house's LP; ``u_hi`` (H, 2) per-hour power bounds (lockouts, cap), kW."""
         H, S, dt = self.horizon_h, self.sub_steps, self.env.dt_h
         M, n = G.shape[0], Ad.shape[0]
         D = int(day_of_hour.max()) + 1
@@ -170,11 +188,18 @@ class OracleController:
         ub_cols = [iz[:, 0], ie, iz[:, 0], ie, iu_hp, iu_bh, ip[day_of_hour]]
         ub_vals = [np.ones(M), -np.ones(M), -np.ones(M), -np.ones(M)]
         ub_vals += [np.ones(H), np.ones(H), -np.ones(H)]
+        n_ub, b_cap = 2 * M + H, np.zeros(0)
+        cap = self.equipment.power_cap_kw
+        if math.isfinite(cap):  # household cap: P_HP,k + P_BH,k ≤ cap
+            ub_rows += [n_ub + np.arange(H), n_ub + np.arange(H)]
+            ub_cols += [iu_hp, iu_bh]
+            ub_vals += [np.ones(H), np.ones(H)]
+            n_ub, b_cap = n_ub + H, np.full(H, cap)
         a_ub = sp.csr_array(
             (np.concatenate(ub_vals), (np.concatenate(ub_rows), np.concatenate(ub_cols))),
-            shape=(2 * M + H, n_var),
+            shape=(n_ub, n_var),
         )
-        b_ub = np.concatenate([target, -target, np.zeros(H)])
+        b_ub = np.concatenate([target, -target, np.zeros(H), b_cap])
 
         cost = np.zeros(n_var)
         cost[iu_hp] = cost[iu_bh] = price * (S * dt)
@@ -182,7 +207,7 @@ class OracleController:
         cost[ip] = self.weights.w_d
         bounds = np.zeros((n_var, 2))
         bounds[:, 1] = np.inf
-        bounds[iu_hp, 1], bounds[iu_bh, 1] = u_max[0], u_max[1]
+        bounds[iu_hp, 1], bounds[iu_bh, 1] = u_hi[:, 0], u_hi[:, 1]
         bounds[iz.ravel(), 0] = -np.inf
         bounds[ip[0], 0] = sunk_peak_kw
         res = linprog(
@@ -191,7 +216,7 @@ class OracleController:
         if res.status != 0 or res.x is None:
             raise OracleError(f"oracle: HiGHS did not solve the LP ({res.message})")
         x = res.x
-        u = np.clip(np.stack([x[iu_hp], x[iu_bh]], axis=1), 0.0, u_max)
+        u = np.clip(np.stack([x[iu_hp], x[iu_bh]], axis=1), 0.0, u_hi)
         return OraclePlan(u_kw=u, z=x[iz], objective_usd=float(res.fun))
 
     def act(self, obs: Observation) -> tuple[FloatArray, FloatArray]:

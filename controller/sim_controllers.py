@@ -7,13 +7,18 @@ learned controller (imitation, mpc-initial, mpc-online) registers a factory with
 The MPC plans 24 hours every hour with :func:`controller.mpc.mpc_plan` on the house's
 θ_state (its one-node model: constant T_m, no internal gains) from the *measured* indoor
 temperature and a perfect hourly weather forecast, and applies the first hour. Under an
-hourly tariff it plans with the agent's price term (:mod:`controller.agent_home`).
+hourly tariff, or with equipment limits (:class:`controller.overrides.Equipment`: power
+cap, lockouts, minimum modulation), it plans with the agent's hourly problem
+(:func:`controller.agent.hour_problem`, :mod:`controller.agent_home`), as the service does.
+Holds and away periods reach every controller through the environment's schedule
+(:class:`controller.overrides.OverrideSchedule`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -32,6 +37,7 @@ from controller.kpis import CostWeights
 from controller.model import CopModel
 from controller.mpc import mpc_plan
 from controller.oracle import OracleController
+from controller.overrides import Equipment
 from controller.params import CostParams, ThermalParams
 from controller.simulator import TrueHouse
 from controller.thermostat import ThermostatController
@@ -74,11 +80,13 @@ class MpcController:
         cop: CopModel,
         horizon_h: int = 24,
         weights: CostWeights | None = None,
+        equipment: Equipment | None = None,
     ) -> None:
         if params.batch_size != cost.batch_size or params.batch_size != len(u_max_kw):
             raise ValueError("mpc: θ_state, θ_cost and limits need one row per house")
         self.params, self.cost, self.cop, self.horizon_h = params, cost, cop, horizon_h
         self.weights = weights
+        self.equipment = equipment or Equipment()
         self.u_max = torch.as_tensor(np.asarray(u_max_kw, dtype=float))
         self._u_prev: torch.Tensor | None = None
 
@@ -94,9 +102,8 @@ class MpcController:
         if self._u_prev is not None:  # warm start: last plan shifted by one hour
             u_init = torch.cat([self._u_prev[:, 1:], self._u_prev[:, -1:]], dim=1)
         hourly = self.weights is not None and np.size(self.weights.w_e) > 1
-        if hourly:
-            assert self.weights is not None
-            return self._act_with_tariff(obs, forecast, rows, u_init, self.weights)
+        if hourly or self.equipment.active:
+            return self._act_with_tariff(obs, forecast, rows, u_init, self.weights or CostWeights())
         with torch.no_grad():
             solution = mpc_plan(
                 self.params,
@@ -123,7 +130,8 @@ class MpcController:
         u_init: torch.Tensor | None,
         weights: CostWeights,
     ) -> tuple[FloatArray, FloatArray]:
-        """The agent's plan with the hourly price term (κ calibrated against Eq. 7)."""
+        """The agent's plan with the hourly price term (κ calibrated against Eq. 7) and the
+        equipment limits."""
         from controller import agent
         from controller.learning import CalibrationState
 
@@ -134,6 +142,7 @@ class MpcController:
             rows(forecast.q_sol_wm2), rows(forecast.x_target_c), self.u_max,
             price_usd_per_kwh=rows(price), w_c=torch.full((B,), weights.w_c, dtype=torch.float64),
             w_d=torch.full((B,), weights.w_d, dtype=torch.float64),
+            **self.equipment.hour_problem_options(B),
         )  # fmt: skip
         model = agent.AgentModel(self.params, CalibrationState.start(self.cost))
         plan = agent.plan(model, problem, u_init=u_init, cop=self.cop)
@@ -142,7 +151,17 @@ class MpcController:
         return u0[:, 0].copy(), u0[:, 1].copy()
 
 
-ControllerFactory = Callable[[Sequence[House], TrueHouse, Environment, CostWeights], Controller]
+class ControllerFactory(Protocol):
+    """Makes a controller for houses, their truth, the environment, prices and limits."""
+
+    def __call__(
+        self,
+        houses: Sequence[House],
+        truth: TrueHouse,
+        env: Environment,
+        weights: CostWeights,
+        equipment: Equipment | None = None,
+    ) -> Controller: ...
 
 
 @dataclass(frozen=True)
@@ -152,24 +171,39 @@ class _Entry:
 
 
 def _thermostat(
-    houses: Sequence[House], truth: TrueHouse, env: Environment, weights: CostWeights
+    houses: Sequence[House],
+    truth: TrueHouse,
+    env: Environment,
+    weights: CostWeights,
+    equipment: Equipment | None = None,
 ) -> Controller:
+    # The baseline's own staging knows nothing of the limits; it sees the effective target.
     return ThermostatController(truth.u_max_kw)
 
 
 def _oracle(
-    houses: Sequence[House], truth: TrueHouse, env: Environment, weights: CostWeights
+    houses: Sequence[House],
+    truth: TrueHouse,
+    env: Environment,
+    weights: CostWeights,
+    equipment: Equipment | None = None,
 ) -> Controller:
-    return OracleController(truth, env, weights)
+    return OracleController(truth, env, weights, equipment=equipment)
 
 
 def _mpc(
-    houses: Sequence[House], truth: TrueHouse, env: Environment, weights: CostWeights
+    houses: Sequence[House],
+    truth: TrueHouse,
+    env: Environment,
+    weights: CostWeights,
+    equipment: Equipment | None = None,
 ) -> Controller:
     costs = [h.cost_params() or default_cost_params(h, weights) for h in houses]
     cost = CostParams(*(torch.cat([getattr(c, n) for c in costs]) for n in ("O", "R1", "R2")))
     params = ThermalParams.from_dicts([h.theta_state for h in houses])
-    return MpcController(params, cost, truth.u_max_kw, houses[0].cop(), weights=weights)
+    return MpcController(
+        params, cost, truth.u_max_kw, houses[0].cop(), weights=weights, equipment=equipment
+    )
 
 
 _REGISTRY: dict[str, _Entry] = {
@@ -199,11 +233,13 @@ def build_controller(
     truth: TrueHouse,
     env: Environment,
     weights: CostWeights,
+    equipment: Equipment | None = None,
 ) -> Controller:
-    """The controller registered as ``name`` for the houses; ``KeyError`` if unknown."""
+    """The controller registered as ``name`` for the houses, planning within
+    ``equipment``'s limits where it plans (mpc, oracle, learned); ``KeyError`` if unknown."""
     if name not in _REGISTRY:
         raise KeyError(f"unknown controller {name!r}; expected one of {controller_names()}")
-    return _REGISTRY[name].factory(houses, truth, env, weights)
+    return _REGISTRY[name].factory(houses, truth, env, weights, equipment)
 
 
 def simulate_controller(

@@ -14,6 +14,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -29,6 +30,7 @@ if TYPE_CHECKING:  # the heavy imports (torch, matplotlib, pvlib) wait for the c
     from controller.house import House
     from controller.kpis import CostWeights, Kpis
     from controller.learned_controllers import LearnedMpcController
+    from controller.overrides import Equipment, Override
     from controller.weather import WeatherYear
 
 _TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
@@ -268,6 +270,121 @@ def _number(
     return value
 
 
+@dataclass(frozen=True)
+class _Home:
+    """The home features of a run: equipment limits and target overrides (clock hours)."""
+
+    equipment: Equipment
+    holds: list[Override]
+    away: list[Override]
+
+
+def _parse_span(
+    option: str, text: str | None, unit_h: float, run_h: float, t0_h: float
+) -> Override | None:
+    """``START:END@TARGET_C`` in units of ``unit_h`` hours from the run start, as clock
+    hours; within the run and a target in [5, 35] °C."""
+    from controller.overrides import Override
+
+    if text is None:
+        return None
+    unit = "DAY" if unit_h == 24.0 else "H"
+    form = f"expected START_{unit}:END_{unit}@TARGET_C, got {text!r}"
+    span, at, target = text.partition("@")
+    start, colon, end = span.partition(":")
+    if not (at and colon):
+        raise _OptionError(option, form)
+    try:
+        a, e, c = float(start), float(end), float(target)
+    except ValueError:
+        raise _OptionError(option, form) from None
+    if not all(math.isfinite(v) for v in (a, e, c)):
+        raise _OptionError(option, form)
+    if not 0 <= a * unit_h < e * unit_h <= run_h + 1e-9:
+        raise _OptionError(
+            option, f"need 0 ≤ start < end ≤ the run's {run_h / unit_h:g}, got {text}"
+        )
+    if not 5.0 <= c <= 35.0:
+        raise _OptionError(option, f"target must lie in [5, 35] °C, got {target}")
+    return Override(t0_h + a * unit_h, t0_h + e * unit_h, c)
+
+
+def _parse_equipment(
+    house: House, cap: str | None, hp_below: str | None, bh_above: str | None, hp_min: str | None
+) -> Equipment:
+    from controller.overrides import Equipment
+
+    values: dict[str, float] = {}
+    if cap is not None:
+        values["power_cap_kw"] = _number("--power-cap-kw", cap, 0, 1e3, open_low=True)
+    if hp_below is not None:
+        values["hp_lockout_below_c"] = _number("--hp-lockout-below-c", hp_below, -60, 40)
+    if bh_above is not None:
+        values["bh_lockout_above_c"] = _number("--bh-lockout-above-c", bh_above, -60, 40)
+    if hp_min is not None:
+        values["hp_min_kw"] = _number("--hp-min-kw", hp_min, 0, house.p_hp_max_kw)
+    if values.get("hp_lockout_below_c", -math.inf) > values.get("bh_lockout_above_c", math.inf):
+        raise _OptionError(
+            "--bh-lockout-above-c", "must be ≥ --hp-lockout-below-c (neither could heat between)"
+        )
+    return Equipment(**values)
+
+
+def _feature_lines(
+    results: dict[str, ClosedLoopResult],
+    equipment: Equipment,
+    house: House,
+    holds: list[Override],
+    away: list[Override],
+) -> list[str]:
+    """One line per active home feature and controller: what the feature did."""
+    from controller.overrides import home_feature_effects
+
+    lines = []
+    for name, result in results.items():
+        fx = home_feature_effects(result, equipment, house.schedule, holds, away)
+        if "max_power_kw" in fx:
+            lines.append(
+                f"{name}: power cap — max total power {fx['max_power_kw']:.2f} kW "
+                f"(cap {fx['power_cap_kw']:.2f} kW)"
+            )
+        if "backup_kwh_in_lockout" in fx:
+            lines.append(
+                f"{name}: backup lockout above {equipment.bh_lockout_above_c:g} °C — "
+                f"{fx['backup_kwh_in_lockout']:.2f} kWh backup in {fx['bh_lockout_hours']:.0f} "
+                "locked-out hours"
+            )
+        if "hp_kwh_in_lockout" in fx:
+            lines.append(
+                f"{name}: heat-pump lockout below {equipment.hp_lockout_below_c:g} °C — "
+                f"{fx['hp_kwh_in_lockout']:.2f} kWh heat pump in {fx['hp_lockout_hours']:.0f} "
+                "locked-out hours"
+            )
+        if "hp_below_min_hours" in fx:
+            lines.append(
+                f"{name}: minimum modulation {equipment.hp_min_kw:g} kW — "
+                f"{fx['hp_below_min_hours']:.0f} hours with a heat-pump power below it"
+            )
+        for i, period in enumerate(away):
+            if f"away{i}_mean_c" in fx:
+                text = (
+                    f"{name}: away at {period.target_c:g} °C — mean {fx[f'away{i}_mean_c']:.2f} °C"
+                )
+                if f"away{i}_return_c" in fx:
+                    text += (
+                        f"; at the return {fx[f'away{i}_return_c']:.2f} °C "
+                        f"(comfort target {fx[f'away{i}_comfort_c']:.2f} °C)"
+                    )
+                lines.append(text)
+        for i, hold in enumerate(holds):
+            if f"hold{i}_mean_c" in fx:
+                lines.append(
+                    f"{name}: hold — mean {fx[f'hold{i}_mean_c']:.2f} °C "
+                    f"(setpoint {hold.target_c:g} °C)"
+                )
+    return lines
+
+
 @app.command("simulate")
 def simulate(
     controller: str = typer.Option(
@@ -315,6 +432,30 @@ def simulate(
         "--cost-form",
         help="Learned mpc-*: paper (θ_cost = O, R1, R2) or shaped (hourly offsets + linear).",
     ),
+    power_cap_kw: str | None = typer.Option(
+        None, "--power-cap-kw", metavar="X", help="Household cap on heat pump + backup, kW."
+    ),
+    bh_lockout_above_c: str | None = typer.Option(
+        None, "--bh-lockout-above-c", metavar="X", help="No backup heat above this outdoor °C."
+    ),
+    hp_lockout_below_c: str | None = typer.Option(
+        None, "--hp-lockout-below-c", metavar="X", help="No heat pump below this outdoor °C."
+    ),
+    hp_min_kw: str | None = typer.Option(
+        None, "--hp-min-kw", metavar="X", help="Minimum heat-pump modulation, kW (0 or ≥ X)."
+    ),
+    away: str | None = typer.Option(
+        None,
+        "--away",
+        metavar="START_DAY:END_DAY@TARGET_C",
+        help="Away period, days from the run start, at a lower target; comfort schedule after.",
+    ),
+    hold: str | None = typer.Option(
+        None,
+        "--hold",
+        metavar="START_H:END_H@SETPOINT_C",
+        help="Temporary hold, hours from the run start.",
+    ),
     out: Path = typer.Option(Path("simulation"), "--out", help="Output directory."),
 ) -> None:
     """Simulate controllers on a house and weather; write KPIs, time series and plots."""
@@ -335,6 +476,17 @@ def simulate(
         if cost_form == "shaped" and "imitation" in names:
             raise _OptionError("--cost-form", "imitation learns the paper's θ_cost only")
         year, house = _load_inputs(weather, house_file, theta_cost)
+        equipment = _parse_equipment(
+            house, power_cap_kw, hp_lockout_below_c, bh_lockout_above_c, hp_min_kw
+        )
+        t0_h, run_h = 24.0 * (first_day - 1), 24.0 * n_days
+        away_period = _parse_span("--away", away, 24.0, run_h, t0_h)
+        hold_period = _parse_span("--hold", hold, 1.0, run_h, t0_h)
+        if away_period is not None:
+            hours = [away_period.start_h + k for k in range(int(24 * n_days) + 1)]
+            normal = house.schedule.at_hours([h for h in hours if h < away_period.end_h])
+            if not away_period.target_c < float(normal.max()):
+                raise _OptionError("--away", "target must be lower than the comfort schedule then")
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -358,7 +510,12 @@ def simulate(
             "cost_form": cost_form,
             "history_days": n_history,
         }
-        _run(names, year, house, weights, int(first_day), n_days, warmup_h, out, learned)
+        home = _Home(
+            equipment,
+            [] if hold_period is None else [hold_period],
+            [] if away_period is None else [away_period],
+        )
+        _run(names, year, house, weights, int(first_day), n_days, warmup_h, out, learned, home)
     except (RuntimeError, ValueError, OSError) as exc:
         # A solver that fails (OracleError, MpcConvergenceError) or an unwritable output.
         text = str(exc).strip()
@@ -376,6 +533,7 @@ def _run(
     warmup_h: float,
     out: Path,
     learned: dict[str, Any] | None = None,
+    home: _Home | None = None,
 ) -> None:
     from rich.console import Console
     from rich.progress import (
@@ -394,6 +552,7 @@ def _run(
         LearnedOptions,
         build_learned_controller,
     )
+    from controller.overrides import Equipment, OverrideSchedule, home_feature_effects
     from controller.plots import write_plots
     from controller.sim_controllers import MpcController, build_controller
     from controller.simulator import TrueHouse
@@ -401,7 +560,11 @@ def _run(
     # A pipe or a file gets a wide table rather than rich's 80-column default.
     console = Console() if sys.stdout.isatty() else Console(width=160)
     status = Console(stderr=True)
-    env = Environment(year, house.schedule)
+    home = home or _Home(Equipment(), [], [])
+    schedule = house.schedule
+    if home.holds or home.away:  # every controller and the KPIs see the effective target
+        schedule = OverrideSchedule.wrap(house.schedule, home.holds, home.away)
+    env = Environment(year, schedule)
     truth = TrueHouse.from_houses([house])
     meta = {
         "house": house.name,
@@ -419,9 +582,11 @@ def _run(
         ctrl: Controller
         if name in LEARNED:
             options = LearnedOptions(**(learned or {}))
-            ctrl = build_learned_controller(name, [house], truth, env, weights, options)
+            ctrl = build_learned_controller(
+                name, [house], truth, env, weights, options, equipment=home.equipment
+            )
         else:
-            ctrl = build_controller(name, [house], truth, env, weights)
+            ctrl = build_controller(name, [house], truth, env, weights, home.equipment)
         with Progress(
             TextColumn(f"[bold]{name:>10}"),
             BarColumn(),
@@ -443,6 +608,10 @@ def _run(
         results[name], kpis[name] = result, compute_kpis(result, weights)
         wall[name] = time.perf_counter() - started
         run_meta = dict(meta)
+        if home.equipment.active or home.holds or home.away:
+            run_meta["home_features"] = home_feature_effects(
+                result, home.equipment, house.schedule, home.holds, home.away
+            )
         if isinstance(ctrl, MpcController):
             run_meta["theta_cost"] = ctrl.cost.to_dicts()[0]
         run_dir = out / name if len(names) > 1 else out
@@ -466,4 +635,6 @@ def _run(
     console.print(_table(kpis, wall))
     for line in _tariff_lines(results, kpis, weights):
         console.print(line)
+    for line in _feature_lines(results, home.equipment, house, home.holds, home.away):
+        console.print(line, markup=False)
     console.print(f"wrote {out}/")
