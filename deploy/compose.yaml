@@ -4,9 +4,9 @@
 #   POSTGRES_PASSWORD=... docker compose -f deploy/compose.yaml up -d --build
 #   docker compose -f deploy/compose.yaml exec api bldgctl keys create --role operator
 #
-# `bldgctl serve --no-scheduler` (an API replica that leaves the cycles to the worker) and
-# `bldgctl worker` come with the fleet issue; until they land, run one `bldgctl serve`
-# instead of the replicas and the worker.
+# `bldgctl serve --no-scheduler` is an API replica that leaves the cycles to the worker;
+# `bldgctl worker` runs them (add workers, and BLDGCTL_CYCLE_SHARDS, to spread an hour:
+# advisory locks elect one leader per hour and shard). See docs/scaling.md.
 name: bldgctl
 
 x-bldgctl: &bldgctl
@@ -72,9 +72,10 @@ services:
     <<: *bldgctl
     command: ["worker"]
     healthcheck:
-      # The worker serves no HTTP: check that it can still reach its database.
-      test: ["CMD", "python", "-c", "import os, sqlalchemy; sqlalchemy.create_engine(os.environ['BLDGCTL_DATABASE_URL']).connect().close()"]
-      interval: 60s
+      # The worker serves no HTTP: it writes a heartbeat file every 15 s while its
+      # scheduler runs and its database answers; --check fails once it is 45 s old.
+      test: ["CMD", "bldgctl", "worker", "--check"]
+      interval: 30s
       timeout: 10s
       retries: 3
       start_period: 60s

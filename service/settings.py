@@ -97,6 +97,20 @@ class Settings(BaseSettings):
         ge=1,
         description="Buildings learned and planned together as one tensor batch (a chunk).",
     )
+    cycle_shards: int = Field(
+        default=1,
+        ge=1,
+        le=4096,
+        description=(
+            "Shards of buildings whose hourly cycle replicas lead separately (PostgreSQL "
+            "advisory locks); more shards spread one hour over more workers."
+        ),
+    )
+    cycle_leader_retry_s: float = Field(
+        default=30.0,
+        gt=0,
+        description="How often a replica on PostgreSQL looks for hours no leader finished.",
+    )
     cycle_torch_threads: int = Field(
         default=1,
         ge=0,

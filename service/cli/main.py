@@ -45,7 +45,8 @@ def _register() -> None:
     import service.cli.keys
     import service.cli.serve
     import service.cli.simulate
-    import service.cli.train  # noqa: F401
+    import service.cli.train
+    import service.cli.worker  # noqa: F401
 
 
 def main() -> None:

@@ -50,6 +50,11 @@ def serve_command(
     speed: float = typer.Option(
         2.0, "--speed", min=0.001, help="With --demo: wall-clock seconds per simulated hour."
     ),
+    no_scheduler: bool = typer.Option(
+        False,
+        "--no-scheduler",
+        help="API only: leave the hourly cycles to `bldgctl worker` (or another replica).",
+    ),
     history_days: float = typer.Option(
         14.0, "--history-days", min=0.25, hidden=True, help="With --demo: days of history."
     ),
@@ -66,6 +71,15 @@ def serve_command(
         except DemoError as exc:
             raise fail(str(exc)) from None
         return
+    if no_scheduler or not settings.cycle_scheduler_enabled:
+        run_server(settings.model_copy(update={"cycle_scheduler_enabled": False}))
+        return
+    from service.cycle.leader import SchedulerLockedError, single_scheduler
     from service.cycle.scheduler import scheduler_hook
 
-    run_server(settings, hooks=[scheduler_hook()])
+    try:
+        # SQLite: one scheduler per database file, held for the life of the process.
+        with single_scheduler(settings.database_url):
+            run_server(settings, hooks=[scheduler_hook()])
+    except SchedulerLockedError as exc:
+        raise fail(str(exc)) from None

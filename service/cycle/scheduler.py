@@ -31,6 +31,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from controller.resample import HOUR_S
 from service.api.metrics import Metrics
 from service.clock import Clock, SystemClock, hour_floor
+from service.cycle.leader import lead, shard_of
 from service.cycle.metrics import observe
 from service.cycle.runner import CycleOutcome, building_ids, run_due_cycles
 from service.db.models import CycleRun
@@ -40,6 +41,7 @@ from service.timeutil import iso
 log = logging.getLogger("bldgctl.scheduler")
 LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
 JOB_ID = "hourly-cycle"
+RETRY_JOB_ID = "hourly-cycle-retry"
 
 
 class HourlyScheduler:
@@ -99,18 +101,55 @@ class HourlyScheduler:
         return out
 
     def run_pending(self) -> list[CycleOutcome]:
-        """Run every due hour without a recorded run, oldest first; none twice."""
+        """Run every due hour without a recorded run, oldest first; none twice.
+
+        With several replicas on PostgreSQL each (hour, shard) runs in the replica that
+        holds its advisory lock (:mod:`service.cycle.leader`); the others skip it and
+        look again at their next poll, so a leader that dies is replaced.
+        """
         outcomes: list[CycleOutcome] = []
         with self._lock:  # the start-up catch-up and the trigger never overlap
             for hour, todo in self.pending():
-                log.info("cycle for %s: %d building(s)", iso(hour), len(todo))
+                done, _ = self.run_hour(hour, todo)
+                outcomes.extend(done)
+        return outcomes
+
+    def run_hour(self, hour: int, todo: list[str]) -> tuple[list[CycleOutcome], int]:
+        """Run the buildings of ``todo`` still without a run for ``hour``, shard by shard,
+        in each shard this process leads. Returns (outcomes, shards led by another
+        process, whose buildings are left to it)."""
+        shards = self.settings.cycle_shards
+        groups: dict[int, list[str]] = {}
+        for b in todo:
+            groups.setdefault(shard_of(b, shards), []).append(b)
+        outcomes: list[CycleOutcome] = []
+        elsewhere = 0
+        engine = self.factory.kw["bind"]
+        for shard in sorted(groups):
+            with lead(engine, hour, shard, shards) as leading:
+                if not leading:
+                    log.debug("%s shard %d: led by another replica", iso(hour), shard)
+                    elsewhere += 1
+                    continue
+                left = self._without_run(hour, groups[shard])  # others may have run some
+                if not left:
+                    continue
+                log.info("cycle for %s (shard %d/%d): %d building(s)", iso(hour), shard,
+                         shards, len(left))  # fmt: skip
                 done = run_due_cycles(
-                    self.factory, at_ts=hour, settings=self.settings, clock=self.clock, only=todo
+                    self.factory, at_ts=hour, settings=self.settings, clock=self.clock, only=left
                 )
                 for outcome in done:
                     observe(self.metrics, outcome, self.factory)
+                    log.info("ran %s %s: %s", outcome.building_id, iso(hour), outcome.source)
                 outcomes.extend(done)
-        return outcomes
+        return outcomes, elsewhere
+
+    def _without_run(self, hour: int, ids: list[str]) -> list[str]:
+        with self.factory() as session:
+            stmt = select(CycleRun.building_id).where(CycleRun.hour_ts == hour)
+            done = {str(b) for b in session.scalars(stmt)}
+        return [b for b in ids if b not in done]
 
     def start(self) -> None:
         """Start the background thread; the first run (the catch-up) starts at once."""
@@ -126,7 +165,17 @@ class HourlyScheduler:
             misfire_grace_time=self.settings.cycle_misfire_grace_s,
             next_run_time=datetime.now(UTC),
         )
+        if isinstance(self.trigger, CronTrigger) and self._shared_database():
+            # Replicas: a replica that did not lead an hour looks again soon, so that the
+            # hour is finished even if its leader dies.
+            self._scheduler.add_job(
+                self.run_pending, IntervalTrigger(seconds=self.settings.cycle_leader_retry_s),
+                id=RETRY_JOB_ID, coalesce=True, max_instances=1,
+            )  # fmt: skip
         self._scheduler.start()
+
+    def _shared_database(self) -> bool:
+        return bool(self.factory.kw["bind"].dialect.name == "postgresql")
 
     def shutdown(self, wait: bool = True) -> None:
         """Stop scheduling; with ``wait``, let a running cycle finish first."""
