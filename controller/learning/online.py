@@ -68,6 +68,9 @@ class OnlineConfig:
         Tolerated worsening of the held-out loss (relative; absolute in °C²).
     min_train_transitions:
         Fewer valid training transitions than this: no update (reason ``"too little data"``).
+    recent_h:
+        The newest hours of the held-out part, rolled out on their own: the candidate must
+        not predict them worse either (0: no such check).
     """
 
     steps: int = 5
@@ -78,6 +81,7 @@ class OnlineConfig:
     rel_tol: float = 0.0
     abs_tol_c2: float = 1e-6
     min_train_transitions: int = 24
+    recent_h: int = 6
     bounds: ParamBounds = field(default_factory=ParamBounds)
     dt_h: float = 1.0
 
@@ -91,6 +95,7 @@ class OnlineConfig:
             "rel_tol": self.rel_tol >= 0,
             "abs_tol_c2": self.abs_tol_c2 >= 0,
             "min_train_transitions": self.min_train_transitions >= 1,
+            "recent_h": 0 <= self.recent_h <= self.holdout_h,
         }
         for name, ok in checks.items():
             if not ok:
@@ -188,6 +193,12 @@ def online_update(
     def held_loss(p: ThermalParams) -> Tensor:
         return state_loss(p, held, cfg.holdout_h, dt_h=cfg.dt_h, cop=cop)
 
+    recent = window.take_hours(window.hours - cfg.recent_h - 1, None) if cfg.recent_h else None
+
+    def recent_loss(p: ThermalParams) -> Tensor:
+        assert recent is not None
+        return state_loss(p, recent, cfg.recent_h, dt_h=cfg.dt_h, cop=cop)
+
     with torch.no_grad():
         loss_before = held_loss(last)
     raw_last = param.to_raw(last).detach()
@@ -216,7 +227,15 @@ def online_update(
         limit = loss_before * (1 + cfg.rel_tol) + cfg.abs_tol_c2
         # A last state that predicts nothing (non-finite) is beaten by any finite candidate.
         no_worse = (loss_after <= limit) | ~torch.isfinite(loss_before)
-        accepted = has_train & has_held & finite & inside & no_worse
+        recent_ok = torch.ones_like(no_worse)
+        r0 = r1 = loss_before
+        if recent is not None:
+            # A transient anomaly (a window left open) inside the held-out day can make a
+            # candidate bent toward it look better over the day; the newest hours, normal
+            # again, show it is not. A lasting change shows in them too.
+            r0, r1 = recent_loss(last), recent_loss(candidate)
+            recent_ok = (r1 <= r0 * (1 + cfg.rel_tol) + cfg.abs_tol_c2) | ~torch.isfinite(r0)
+        accepted = has_train & has_held & finite & inside & no_worse & recent_ok
         params = ThermalParams.from_tensor(torch.where(accepted[:, None], values, last.stack()))
     violations = cfg.bounds.violations(candidate)
     reasons = []
@@ -236,6 +255,11 @@ def online_update(
             reasons.append(
                 f"held-out loss worse: {float(loss_before[b]):.4g} -> "
                 f"{float(loss_after[b]):.4g} °C²"
+            )
+        elif not bool(recent_ok[b]):
+            reasons.append(
+                f"newest {cfg.recent_h} h predicted worse: {float(r0[b]):.4g} -> "
+                f"{float(r1[b]):.4g} °C²"
             )
         else:
             reasons.append("accepted")

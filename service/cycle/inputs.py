@@ -19,7 +19,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from controller.resample import HOUR_S, HourlySeries
-from service.cycle.readings import WINDOW_S, reading_problem
+from service.cycle.readings import WINDOW_S, reading_problem, without_stuck_hours
 from service.cycle.timing import PhaseTimer
 from service.db.models import Building, ParamVersion, Telemetry
 from service.repo.buildings import get_building
@@ -198,7 +198,9 @@ def load_inputs(
     share of the time goes to the ``forecast`` phase, the rest to ``load``."""
     b = get_building(session, building_id=building_id)
     start = hour_ts - settings.cycle_history_days * 24 * HOUR_S
-    history = get_hourly(session, building_id=building_id, start_ts=start, end_ts=hour_ts)
+    history = without_stuck_hours(
+        get_hourly(session, building_id=building_id, start_ts=start, end_ts=hour_ts)
+    )
     recent = get_samples(
         session, building_id=building_id, start_ts=hour_ts - settings.cycle_x0_max_age_s,
         end_ts=hour_ts,

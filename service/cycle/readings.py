@@ -17,8 +17,13 @@ Rules, on the samples of the last :data:`WINDOW_S` before the hour:
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from itertools import pairwise
 
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.resample import HourlySeries
 from service.cycle.errors import CycleError
 from service.repo.telemetry import Sample
 from service.timeutil import iso
@@ -35,6 +40,39 @@ class ImplausibleReadingError(CycleError):
     """The indoor readings are stale (stuck) or jump in a way no house can."""
 
     kind = "implausible-temperature"
+
+
+def stuck_hours(series: HourlySeries) -> NDArray[np.bool_]:
+    """(H,) hours inside a stuck run: the *stuck* rule on hourly means. At least
+    ``STUCK_S`` of consecutive covered hours with exactly the same mean ``t_in_c`` while
+    the weather or the heating changed (a frozen reading gives the same mean every hour).
+    """
+    t_in, t_out = series.channel("t_in_c"), series.channel("t_out_c")
+    power = series.channel("p_hp_kw") + series.channel("p_bh_kw")
+    out = np.zeros(len(series), dtype=bool)
+    start = 0
+    for k in range(1, len(series) + 1):
+        same = (
+            k < len(series)
+            and not series.missing[k]
+            and not series.missing[start]
+            and t_in[k] == t_in[start]
+        )
+        if same:
+            continue
+        run = slice(start, k)
+        drivers = set(zip(np.round(t_out[run], 1), np.round(power[run], 2), strict=True))
+        if not series.missing[start] and (k - start) * 3600 >= STUCK_S and len(drivers) > 1:
+            out[run] = True
+        start = k
+    return out
+
+
+def without_stuck_hours(series: HourlySeries) -> HourlySeries:
+    """The series with stuck hours marked missing: learning never fits a frozen reading
+    (nor judges a model by one)."""
+    stuck = stuck_hours(series)
+    return replace(series, missing=series.missing | stuck) if stuck.any() else series
 
 
 def reading_problem(samples: Sequence[Sample]) -> str | None:
