@@ -64,6 +64,23 @@ def _price() -> dict[str, Any]:
     return {"w_c_usd_per_degc_h": 0.3}
 
 
+def _prices() -> dict[str, Any]:
+    return {"hours": [{"ts": _iso(T + 5 * H), "usd_per_kwh": 0.21}]}
+
+
+def _hold() -> dict[str, Any]:
+    return {"setpoint_c": 19.5, "end": _iso(int(time.time()) + 2 * H)}
+
+
+def _away() -> dict[str, Any]:
+    start = (int(time.time()) // H + 48 * (1 + next(_ids))) * H  # never overlapping
+    return {"start": _iso(start), "end": _iso(start + 24 * H), "setpoint_c": 16.0}
+
+
+def _settings() -> dict[str, Any]:
+    return {"comfort_band_c": 0.5}  # the one setting a homeowner may change too
+
+
 PUBLIC = frozenset(KINDS)
 ANY_KEY = frozenset({"gateway", "homeowner", "operator"})
 GW_OP = frozenset({"gateway", "operator"})
@@ -81,6 +98,22 @@ class Rule:
     body: Callable[[], Any] | None = None
     global_only: bool = False
     url: str | None = None  # what to request for a mount
+    # State the route acts on, made with the operator key first: (env, building id) →
+    # values of the path's other parameters.
+    prepare: Callable[[Env, str], dict[str, str]] | None = None
+
+
+def _a_hold(env: Env, bid: str) -> dict[str, str]:
+    path = "/hold" if env.single else f"/v1/buildings/{bid}/hold"
+    assert env.call("POST", path, _hold(), "operator").status_code == 201
+    return {}
+
+
+def _an_away(env: Env, bid: str) -> dict[str, str]:
+    path = "/away" if env.single else f"/v1/buildings/{bid}/away"
+    response = env.call("POST", path, _away(), "operator")
+    assert response.status_code == 201, response.text
+    return {"away_id": str(response.json()["id"])}
 
 
 BLD = "/v1/buildings/{building_id}"
@@ -96,6 +129,14 @@ PER_BUILDING: dict[tuple[str, str], Rule] = {
     ("GET", "/params"): Rule(OP),
     ("GET", "/params/history"): Rule(OP),
     ("POST", "/cycle"): Rule(OP),
+    ("GET", "/prices"): Rule(ANY_KEY),
+    ("POST", "/prices"): Rule(ANY_KEY, body=_prices),
+    ("GET", "/hold"): Rule(HO_OP, prepare=_a_hold),
+    ("POST", "/hold"): Rule(HO_OP, ok=201, body=_hold),
+    ("DELETE", "/hold"): Rule(HO_OP, ok=204, prepare=_a_hold),
+    ("GET", "/away"): Rule(HO_OP),
+    ("POST", "/away"): Rule(HO_OP, ok=201, body=_away),
+    ("DELETE", "/away/{away_id}"): Rule(HO_OP, ok=204, prepare=_an_away),
 }
 RULES: dict[tuple[str, str], Rule] = {
     ("GET", "/openapi.json"): Rule(PUBLIC),
@@ -111,6 +152,7 @@ RULES: dict[tuple[str, str], Rule] = {
     ("POST", "/v1/buildings"): Rule(OP, ok=201, body=_new_building, global_only=True),
     ("GET", "/v1/buildings"): Rule(OP),
     ("GET", BLD): Rule(OP),
+    ("PATCH", BLD): Rule(HO_OP, body=_settings),
     **{(m, BLD + p): r for (m, p), r in PER_BUILDING.items()},
     **PER_BUILDING,  # the short paths: the daemon's only building
     ("GET", "/v1/dashboard/whoami"): Rule(ANY_KEY),
@@ -247,6 +289,8 @@ def _check(env: Env, method: str, path: str, target: str, kind: str) -> None:
     assert rule is not None, f"{method} {path} has no entry in RULES"
     bid = "house-1" if target == "own" else "other"
     url = rule.url or path.replace("{building_id}", bid)
+    for name, value in (rule.prepare(env, bid) if rule.prepare else {}).items():
+        url = url.replace(f"{{{name}}}", value)
     response = env.call(method, url, rule.body() if rule.body else None, kind)
     want = expected(rule, kind, other=target == "other")
     assert response.status_code == want, (kind, url, response.text[:300])
@@ -263,7 +307,8 @@ def test_cell(env: Env, method: str, path: str, target: str, kind: str) -> None:
         # Short paths serve a daemon with exactly one building: here (two) they answer
         # 404 to every key that got through authentication and the role check.
         rule = RULES[(method, path)]
-        response = env.call(method, path, rule.body() if rule.body else None, kind)
+        url = path.replace("{away_id}", "1")  # never reached: 404 before any look-up
+        response = env.call(method, url, rule.body() if rule.body else None, kind)
         want = expected(rule, kind, other=False)
         assert response.status_code == (404 if want == rule.ok else want), response.text
         return
@@ -308,7 +353,7 @@ def test_revoked_keys_stop_working_at_once(env: Env) -> None:
         }
         s.commit()
     cells = [
-        (m, p.replace("{building_id}", "house-1"), r)
+        (m, p.replace("{building_id}", "house-1").replace("{away_id}", "1"), r)
         for (m, p), r in RULES.items()
         if r.roles != PUBLIC and p not in SHORT
     ]
