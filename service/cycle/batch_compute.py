@@ -36,7 +36,13 @@ from controller import agent
 from controller.learning import LearningError, PlanningProblems, RewardWeights, identifiability
 from controller.resample import HOUR_S
 from service.cycle import learn
-from service.cycle.compute import check_plannable, compute, plan_problem, warm_start_u
+from service.cycle.compute import (
+    check_plannable,
+    compute,
+    plan_problem,
+    record_plan,
+    warm_start_u,
+)
 from service.cycle.decision import Decision, finish_version
 from service.cycle.errors import CycleError, LearningRejectedError, SolverError, UnexpectedError
 from service.cycle.inputs import CycleInputs
@@ -261,8 +267,7 @@ def _solve(group: list[_Work], cfg: agent.AgentConfig) -> None:
         _solve(group[half:], cfg)
         return
     for j, w in enumerate(group):
-        w.d.x_c = result.x_c[j].numpy().copy()
-        w.d.u_kw = result.u_kw[j].numpy().copy()
+        record_plan(w.d, result, j)
 
 
 __all__ = ["compute_many", "steady"]

@@ -118,10 +118,16 @@ def _learn_and_plan(
             result = agent.plan(d.model, problem, cfg, u_init=u_init)
         except agent.AgentError as exc:
             raise SolverError(str(exc)) from exc
-    d.x_c = result.x_c[0].numpy().copy()
-    d.u_kw = result.u_kw[0].numpy().copy()
+    record_plan(d, result, 0)
+
+
+def record_plan(d: Decision, result: agent.HourPlan, b: int) -> None:
+    """Building ``b`` of a (possibly batched) plan into its decision; the batched cycle
+    calls this too, so whatever a plan records is recorded there as well."""
+    d.x_c = result.x_c[b].numpy().copy()
+    d.u_kw = result.u_kw[b].numpy().copy()
     if result.kappa is not None:
-        d.learning["tariff_kappa"] = float(result.kappa[0])
+        d.learning["tariff_kappa"] = float(result.kappa[b])
 
 
 def check_plannable(inputs: CycleInputs) -> None:

@@ -1,0 +1,236 @@
+"""``GET /action`` under load: one uvicorn worker, 64 connections, a fixed duration, while
+the hourly cycle of a fleet runs in a thread of the same process.
+
+    .venv/bin/python bench/api_load.py [--duration 10] [--connections 64] [--fleet 200]
+        [--no-cycle] [--client auto|wrk|httpx]
+
+The server is a child process (``create_app`` under uvicorn, one worker, access log off)
+on a fresh SQLite database with ``--fleet`` synthetic buildings (``bench/fleet_cycle.py``),
+whose cycle a lifespan thread re-runs back to back for the whole measurement (re-running
+an hour is safe: plans are replaced, learning does not repeat). Each request is a gateway
+key's ``GET /v1/buildings/{id}/action`` without ``If-None-Match`` (a full 200 body).
+
+The load generator is ``wrk`` (C; ``apt-get install -y wrk``) when it is installed: it
+produces this rate from one thread; the fallback, asyncio + httpx with 64 connections,
+is itself CPU-bound below ~1000 requests/s on 2 cores, and the report says which ran.
+Prints requests/s, p50 and p99 latency, and the cycles completed during the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def serve(url: str, port: int, cycle: bool, stats: Path) -> None:
+    """The server process: the app, and (with ``cycle``) a thread re-running the cycle."""
+    import uvicorn
+    from fastapi import FastAPI
+    from fleet_cycle import HOUR
+
+    from service.api.app import create_app
+    from service.clock import ManualClock
+    from service.cycle.runner import run_due_report
+    from service.settings import Settings
+
+    settings = Settings(database_url=url, cycle_history_days=5, cycle_scheduler_enabled=False)
+    stop = threading.Event()
+    done: list[float] = []
+
+    def loop(app: FastAPI) -> None:
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            run_due_report(
+                app.state.sessionmaker, at_ts=HOUR + 120, settings=settings,
+                clock=ManualClock(HOUR + 120),
+            )  # fmt: skip
+            done.append(time.perf_counter() - t0)
+            stats.write_text(json.dumps(done))
+
+    @asynccontextmanager
+    async def cycles(app: FastAPI) -> AsyncIterator[None]:
+        thread = threading.Thread(target=loop, args=(app,), daemon=True)
+        if cycle:
+            thread.start()
+        yield
+        stop.set()
+
+    app = create_app(settings, clock=ManualClock(HOUR + 600), lifespan_hooks=[cycles])
+    uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning", access_log=False)
+
+
+def _prepare(tmp: Path, fleet: int) -> tuple[str, str, str]:
+    from fleet_cycle import HOUR, populate
+
+    from service.clock import ManualClock
+    from service.cycle.runner import run_due_report
+    from service.db.engine import make_engine
+    from service.db.migrate import upgrade_url
+    from service.db.session import make_sessionmaker
+    from service.repo.keys import create_key
+    from service.settings import Settings
+
+    url = f"sqlite:///{tmp / 'api.db'}"
+    upgrade_url(url)
+    populate(url, fleet, 120)
+    engine = make_engine(url)
+    factory = make_sessionmaker(engine)
+    settings = Settings(database_url=url, cycle_history_days=5)
+    run_due_report(factory, at_ts=HOUR + 120, settings=settings, clock=ManualClock(HOUR + 120))
+    with factory() as s:
+        _, token = create_key(s, role="gateway", building_id="b00000")
+        s.commit()
+    engine.dispose()
+    return url, token, "b00000"
+
+
+def _wait_ready(port: int, token: str, path: str) -> None:
+    import httpx
+
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            r = httpx.get(
+                f"http://127.0.0.1:{port}{path}", headers={"Authorization": f"Bearer {token}"}
+            )
+            if r.status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    raise RuntimeError("the server did not answer in 60 s")
+
+
+_UNITS = {"us": 1e-3, "ms": 1.0, "s": 1e3}
+
+
+def _ms(text: str) -> float:
+    m = re.fullmatch(r"([0-9.]+)(us|ms|s)", text)
+    assert m, text
+    return float(m.group(1)) * _UNITS[m.group(2)]
+
+
+def run_wrk(url: str, token: str, duration: int, connections: int) -> dict[str, Any]:
+    out = subprocess.run(
+        ["wrk", "-t1", f"-c{connections}", f"-d{duration}s", "--latency",
+         "-H", f"Authorization: Bearer {token}", url],
+        check=True, capture_output=True, text=True,
+    ).stdout  # fmt: skip
+    rps = float(re.search(r"Requests/sec:\s+([0-9.]+)", out).group(1))  # type: ignore[union-attr]
+    lat = dict(re.findall(r"^\s*(50|99)(?:\.0+)?%\s+(\S+)\s*$", out, flags=re.M))
+    if not {"50", "99"} <= set(lat):
+        raise RuntimeError(f"could not read wrk's latency distribution:\n{out}")
+    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    return {"client": "wrk (1 thread)", "rps": rps, "p50_ms": _ms(lat["50"]),
+            "p99_ms": _ms(lat["99"]), "non_2xx": int(errors.group(1)) if errors else 0}  # fmt: skip
+
+
+def run_httpx(url: str, token: str, duration: int, connections: int) -> dict[str, Any]:
+    import httpx
+
+    async def go() -> dict[str, Any]:
+        lat: list[float] = []
+        bad = 0
+        limits = httpx.Limits(max_connections=connections, max_keepalive_connections=connections)
+        headers = {"Authorization": f"Bearer {token}"}
+        async with httpx.AsyncClient(limits=limits, headers=headers) as client:
+            end = time.perf_counter() + duration
+
+            async def worker() -> None:
+                nonlocal bad
+                while time.perf_counter() < end:
+                    t0 = time.perf_counter()
+                    r = await client.get(url)
+                    lat.append(time.perf_counter() - t0)
+                    bad += r.status_code != 200
+
+            t0 = time.perf_counter()
+            await asyncio.gather(*(worker() for _ in range(connections)))
+            wall = time.perf_counter() - t0
+        lat.sort()
+        return {"client": "asyncio+httpx (client-bound: a lower bound)", "rps": len(lat) / wall,
+                "p50_ms": 1e3 * lat[len(lat) // 2], "p99_ms": 1e3 * lat[int(len(lat) * 0.99)],
+                "non_2xx": bad}  # fmt: skip
+
+    return asyncio.run(go())
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--duration", type=int, default=10)
+    p.add_argument("--connections", type=int, default=64)
+    p.add_argument("--fleet", type=int, default=200, help="buildings whose cycle runs meanwhile")
+    p.add_argument("--no-cycle", action="store_true", help="no cycle in the server process")
+    p.add_argument("--client", choices=["auto", "wrk", "httpx"], default="auto")
+    p.add_argument("--_serve", nargs=4, help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a._serve:
+        serve(a._serve[0], int(a._serve[1]), a._serve[2] == "1", Path(a._serve[3]))
+        return
+    client = a.client
+    if client == "auto":
+        client = "wrk" if shutil.which("wrk") else "httpx"
+        if client == "httpx":
+            print("wrk is not installed (apt-get install -y wrk): falling back to asyncio+httpx")
+    with tempfile.TemporaryDirectory(prefix="bldgctl-api-") as tmp:
+        db, token, building = _prepare(Path(tmp), a.fleet)
+        port = _free_port()
+        stats = Path(tmp) / "cycles.json"
+        server = subprocess.Popen(
+            [sys.executable, __file__, "--_serve", db, str(port),
+             "0" if a.no_cycle else "1", str(stats)],
+            env={**os.environ, "PYTHONPATH": str(ROOT)},
+        )  # fmt: skip
+        try:
+            path = f"/v1/buildings/{building}/action"
+            _wait_ready(port, token, path)
+            time.sleep(2.0)  # let the cycle thread get going
+            before = len(json.loads(stats.read_text())) if stats.exists() else 0
+            target = f"http://127.0.0.1:{port}{path}"
+            runner = run_wrk if client == "wrk" else run_httpx
+            res = runner(target, token, a.duration, a.connections)
+            cycles = json.loads(stats.read_text()) if stats.exists() else []
+        finally:
+            server.terminate()
+            server.wait(30)
+    res.update(
+        duration_s=a.duration, connections=a.connections, cycle_in_process=not a.no_cycle,
+        fleet=a.fleet, cycles_completed_during=len(cycles) - before,
+        cycle_s_median=sorted(cycles)[len(cycles) // 2] if cycles else None, cpus=os.cpu_count(),
+    )  # fmt: skip
+    print(json.dumps(res, indent=2))
+    print(
+        f"{res['client']}: {res['rps']:.0f} requests/s, p50 {res['p50_ms']:.1f} ms, "
+        f"p99 {res['p99_ms']:.1f} ms, {res['non_2xx']} non-2xx; cycle in process: "
+        f"{res['cycle_in_process']} ({res['cycles_completed_during']} fleet cycles of "
+        f"{a.fleet} buildings meanwhile)"
+    )
+
+
+if __name__ == "__main__":
+    main()
