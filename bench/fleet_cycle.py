@@ -344,17 +344,10 @@ def main() -> None:
                 url, drop = _database(backend, Path(tmp))
                 try:
                     pop = _child(["--history-h", str(a.history_h), "--_populate", url, str(n)])
-                    res = _child(
-                        [
-                            "--history-h",
-                            str(a.history_h),
-                            "--batch-size",
-                            str(a.batch_size),
-                            "--_measure",
-                            url,
-                            str(n),
-                        ]
-                    )
+                    common = ["--history-h", str(a.history_h), "--batch-size", str(a.batch_size)]
+                    res = _child([*common, "--_measure", url, str(n)])
+                    if backend == "postgres" and a.workers > 1:
+                        res["parallel"] = _parallel(common, url, n, a.workers)
                 finally:
                     if drop:
                         drop()
