@@ -18,7 +18,7 @@ from service.db.models import Building, Plan
 from service.repo.forecasts import forecast_window
 from service.repo.home import Overrides, active_hold, overrides
 from service.repo.params import latest_param_version
-from service.repo.plans import PlanStep, get_plan
+from service.repo.plans import PlanStep, get_plan, latest_plan_covering
 from service.timeutil import iso
 
 PLAN_HOURS = 24
@@ -171,9 +171,45 @@ def action_from_plan(plan: Plan) -> Action:
     )
 
 
-def current_action(session: Session, *, building: Building, at_ts: int) -> Action:
+def carried_over_action(plan: Plan, *, hour_ts: int) -> Action | None:
+    """The action for ``hour_ts`` taken from an earlier MPC plan's later step, if it has one.
+
+    The setpoint is the planned indoor temperature at the end of that hour, as for the
+    plan's own first hour.
+    """
+    base = action_from_plan(plan)
+    remaining = tuple(s for s in base.plan if s.ts >= hour_ts)
+    if not remaining or remaining[0].ts != hour_ts:
+        return None
+    step = remaining[0]
+    p_hp, p_bh = step.p_hp_kw, step.p_bh_kw
+    total = (p_hp or 0.0) + (p_bh or 0.0)
+    return replace(
+        base,
+        setpoint_c=step.t_in_c,
+        hvac_mode="heat" if total > _ON_KW else "off",
+        p_hp_kw=p_hp,
+        p_bh_kw=p_bh,
+        backup_allowed=(p_bh or 0.0) > _ON_KW,
+        valid_from=hour_ts,
+        valid_until=hour_ts + HOUR_S,
+        reason=(
+            f"from the plan made for {iso(plan.hour_ts)}: this hour's cycle has not run yet. "
+            + plan.reason
+        ),
+        plan=remaining,
+    )
+
+
+def current_action(
+    session: Session, *, building: Building, at_ts: int, carry_over_h: int = 3
+) -> Action:
     """The stored plan's action for the hour holding ``at_ts``, else the fallback; either
     way with the 24-hour :func:`fallback_schedule`.
+
+    Before the hour's own cycle has run (it runs a few minutes into the hour), the newest
+    MPC plan made within ``carry_over_h`` hours serves the hour from its later step, so a
+    gateway does not drop to the thermostat for those minutes of every hour.
 
     A hold set after the hour's plan was made applies at once (source ``hold``: the
     thermostat at the hold's setpoint) until the next cycle plans around it.
@@ -193,6 +229,13 @@ def current_action(session: Session, *, building: Building, at_ts: int) -> Actio
         )  # fmt: skip
     if plan is not None:
         return replace(action_from_plan(plan), fallback_schedule=schedule)
+    hour = at_ts // HOUR_S * HOUR_S
+    earlier = latest_plan_covering(
+        session, building_id=building.id, hour_ts=hour, max_age_h=carry_over_h
+    )
+    carried = None if earlier is None else carried_over_action(earlier, hour_ts=hour)
+    if carried is not None:
+        return replace(carried, fallback_schedule=schedule)
     if latest_param_version(session, building_id=building.id) is None:
         reason = "no plan: no parameters have been learned for this building yet"
     else:

@@ -42,6 +42,15 @@ class Settings(BaseSettings):
         ge=0,
         description="Cache-Control max-age of /action; clients revalidate by ETag.",
     )
+    action_carry_over_h: int = Field(
+        default=3,
+        ge=0,
+        le=23,
+        description=(
+            "While an hour's cycle has not run yet, /action serves that hour from the newest "
+            "MPC plan made at most this many hours before; 0 serves the fallback instead."
+        ),
+    )
     page_limit_default: int = Field(default=2016, ge=1, description="Default page size of exports.")
     page_limit_max: int = Field(default=50_000, ge=1, description="Largest page size of exports.")
     bootstrap_key_file: Path | None = Field(

@@ -78,8 +78,38 @@ def test_stored_plan_is_served_and_replaced(
         theta = {"C": 5.0, "R_m": 1.0, "R_out": 8.0, "T_m": 20.0, "eta": 0.95, "alpha": 3.0}
         add_param_version(s, building_id="house-1", theta_state=theta, reason="t")
         s.commit()
-    nxt = client.get(URL, headers=gw, params={"at": iso(NOW_H + H)}).json()
-    assert nxt["source"] == "fallback" and iso(NOW_H + H) in nxt["reason"]
+    # Beyond the carry-over window (3 h by default) no earlier plan serves: fallback, and
+    # the reason says which hour.
+    late = NOW_H + 4 * H
+    nxt = client.get(URL, headers=gw, params={"at": iso(late)}).json()
+    assert nxt["source"] == "fallback" and iso(late) in nxt["reason"]
+
+
+def test_hour_without_its_own_plan_is_carried_over_from_the_last_plan(
+    client: TestClient, app: FastAPI, gw: dict[str, str]
+) -> None:
+    # The cycle for an hour runs a few minutes into it; until then the previous plan's
+    # step for that hour serves, with the planned end-of-hour temperature as setpoint.
+    with app.state.sessionmaker() as s:
+        steps = [PlanStep(NOW_H + k * H, 1.0 + 0.1 * k, 0.0, 20.0 + 0.1 * k) for k in range(24)]
+        save_plan(
+            s, building_id="house-1", hour_ts=NOW_H, source="mpc", setpoint_c=20.0,
+            p_hp_kw=1.0, p_bh_kw=0.0, steps=steps, reason="pre-heating", generated_ts=NOW_H,
+        )  # fmt: skip
+        s.commit()
+    body = client.get(URL, headers=gw, params={"at": iso(NOW_H + 2 * H + 60)}).json()
+    assert body["source"] == "mpc"
+    assert body["valid_from"] == iso(NOW_H + 2 * H) and body["valid_until"] == iso(NOW_H + 3 * H)
+    assert body["setpoint_c"] == pytest.approx(20.2) and body["p_hp_kw"] == pytest.approx(1.2)
+    assert body["plan"][0]["ts"] == iso(NOW_H + 2 * H) and len(body["plan"]) == 22
+    assert body["reason"].startswith(f"from the plan made for {iso(NOW_H)}")
+    assert len(body["fallback_schedule"]) == 24
+    # Three hours on is the last one carried over; four hours on falls back.
+    assert client.get(URL, headers=gw, params={"at": iso(NOW_H + 3 * H)}).json()["source"] == "mpc"
+    assert (
+        client.get(URL, headers=gw, params={"at": iso(NOW_H + 4 * H)}).json()["source"]
+        == "fallback"
+    )
 
 
 def test_etag_and_cache_control(client: TestClient, app: FastAPI, gw: dict[str, str]) -> None:

@@ -131,6 +131,8 @@ def _save_mpc_plan(app: FastAPI, building_id: str, hour: int, powers: list[float
 def test_gateway_applies_plans_holds_them_then_falls_back(
     app: FastAPI, api: httpx.Client, house: House, weather: WeatherYear
 ) -> None:
+    # The gateway's own holding is what is tested: the server must not carry plans over.
+    app.state.settings = app.state.settings.model_copy(update={"action_carry_over_h": 0})
     create_demo_building(app.state.sessionmaker, house, building_id="b2")
     keys = create_demo_keys(app.state.sessionmaker, "b2")
     sim = _house_at(house, weather, 15)

@@ -74,7 +74,7 @@ def test_serve_demo_plans_with_mpc_and_stops_on_ctrl_c(tmp_path: Path) -> None:
         "BLDGCTL_PORT": str(port),
         "BLDGCTL_LOG_LEVEL": "warning",
     }
-    args = ["serve", "--demo", "--speed", "0.25", "--history-days", "4"]
+    args = ["serve", "--demo", "--speed", "1", "--history-days", "4"]
     server = subprocess.Popen(
         [sys.executable, "-c", BLDGCTL, *args], cwd=tmp_path, env=env, text=True,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

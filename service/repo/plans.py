@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import cast
 
-from sqlalchemy import Table
+from sqlalchemy import Table, select
 from sqlalchemy.orm import Session
 
 from controller.resample import HOUR_S
@@ -73,3 +73,28 @@ def get_plan(session: Session, *, building_id: str, hour_ts: int) -> Plan | None
         # An upsert bypasses the identity map; make sure a replaced row is read fresh.
         session.refresh(plan)
     return plan
+
+
+def latest_plan_covering(
+    session: Session, *, building_id: str, hour_ts: int, max_age_h: int
+) -> Plan | None:
+    """The newest MPC plan made for one of the ``max_age_h`` hours before ``hour_ts``.
+
+    Its 24-hour horizon covers ``hour_ts``; /action carries it over while the cycle for
+    ``hour_ts`` itself has not run yet (it runs a few minutes into the hour).
+    """
+    hour = int(hour_ts) // HOUR_S * HOUR_S
+    if max_age_h <= 0:
+        return None
+    stmt = (
+        select(Plan)
+        .where(
+            Plan.building_id == building_id,
+            Plan.source == "mpc",
+            Plan.hour_ts < hour,
+            Plan.hour_ts >= hour - max_age_h * HOUR_S,
+        )
+        .order_by(Plan.hour_ts.desc())
+        .limit(1)
+    )
+    return session.scalar(stmt)

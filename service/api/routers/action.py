@@ -42,7 +42,10 @@ def make_router(*, single: bool) -> APIRouter:
         Carries an ETag; send it back in If-None-Match to get 304 while nothing changed.
         """
         at_ts = to_epoch(at) if at else clock.now_ts()
-        action = current_action(session, building=access.building, at_ts=at_ts)
+        action = current_action(
+            session, building=access.building, at_ts=at_ts,
+            carry_over_h=settings.action_carry_over_h,
+        )  # fmt: skip
         body = json.dumps(action.as_json(), separators=(",", ":"), sort_keys=True).encode()
         etag = '"' + hashlib.sha256(body).hexdigest()[:32] + '"'
         headers = {
