@@ -321,11 +321,13 @@ def test_kpis_match_eq7_on_the_stored_hours(
     body = _get(
         client, f"/v1/dashboard/buildings/{seeded.building_id}/kpis?days=2", keys["operator"]
     )
+    # The window ends with the current hour but never past the newest sample (in the first
+    # minutes of an hour that sample still lies in the previous one).
     end = now_ts() // HOUR_S * HOUR_S + HOUR_S
+    start = max(end - 2 * DAY_S, seeded.first_ts)
+    end = min(end, seeded.last_ts + 1)
     with app.state.sessionmaker() as session:
-        window = get_hourly(
-            session, building_id=seeded.building_id, start_ts=end - 2 * DAY_S, end_ts=end
-        )
+        window = get_hourly(session, building_id=seeded.building_id, start_ts=start, end_ts=end)
         everything = get_hourly(
             session,
             building_id=seeded.building_id,
