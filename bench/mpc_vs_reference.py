@@ -26,7 +26,14 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from controller import CostParams, ParamBounds, ThermalParams, discretise, solve_tracking_qp
+from controller import (
+    CostParams,
+    ParamBounds,
+    StaffellCop,
+    ThermalParams,
+    discretise,
+    solve_tracking_qp,
+)
 
 T = 24
 REFERENCE_MAX_B = 1000
@@ -45,7 +52,9 @@ class Problems:
 
 
 def random_problems(B: int, dtype: torch.dtype, seed: int = 0) -> Problems:
-    """Random feasible houses (θ_state within the physical bounds), costs and weather."""
+    """Random houses in plausible operation: θ_state within the physical bounds, a day of
+    weather, a comfort target with a night setback, and a heat pump sized between 0.6 and
+    2.5 times the power that holds the target, so that its limit binds at some hours."""
     g = torch.Generator().manual_seed(seed)
 
     def uniform(lo: float, hi: float, *shape: int) -> Tensor:
@@ -55,15 +64,26 @@ def random_problems(B: int, dtype: torch.dtype, seed: int = 0) -> Problems:
     frac = torch.rand(B, 6, generator=g, dtype=torch.float64)
     state = low + (high - low) * frac
     state[:, :3] = torch.exp(low[:3].log() + (high[:3].log() - low[:3].log()) * frac[:, :3])
-    cost = torch.exp(torch.stack([uniform(-1, 4, B), uniform(-4, 1, B), uniform(-4, 1, B)], 1))
-    hi = torch.stack([uniform(0.5, 6, B), uniform(0.0, 8, B)], 1)[:, None, :].repeat(1, T, 1)
+    params = ThermalParams.from_tensor(state)
+    cost = torch.exp(torch.stack([uniform(0, 4, B), uniform(-3, 1, B), uniform(-2, 2, B)], 1))
+    hour = torch.arange(T, dtype=torch.float64)
+    day = torch.sin(2 * torch.pi * (hour - 9) / 24)
+    t_out = uniform(-10, 12, B, 1) + uniform(0, 5, B, 1) * day + uniform(-1, 1, B, T)
+    q_sol = uniform(0, 700, B, 1) * torch.clamp(day, min=0) ** 2
+    start = torch.randint(0, T, (B, 1), generator=g)
+    night = ((hour - start) % T) < torch.randint(0, 10, (B, 1), generator=g)
+    target = uniform(20, 22, B, 1) - uniform(0, 3, B, 1) * night
+    hold_kw = (target.mean(1) - t_out.mean(1)) / params.R_out
+    hold_kw = (hold_kw + (target.mean(1) - params.T_m) / params.R_m).clamp(min=0.2)
+    hp_kw = (hold_kw / StaffellCop()(t_out.mean(1)) * uniform(0.6, 2.5, B)).clamp(0.3, 10)
+    hi = torch.stack([hp_kw, uniform(0, 6, B)], 1)[:, None, :].repeat(1, T, 1)
     p = Problems(
         state=state,
         cost=cost,
-        x0=uniform(14, 24, B),
-        t_out=uniform(-15, 15, B, 1) + uniform(-5, 5, B, T),
-        q_sol=uniform(0, 600, B, T),
-        target=uniform(18, 23, B, 1) + uniform(-1, 1, B, T),
+        x0=target[:, 0] + uniform(-2, 1, B),
+        t_out=t_out,
+        q_sol=q_sol,
+        target=target,
         lo=torch.zeros(B, T, 2, dtype=torch.float64),
         hi=hi,
     )

@@ -10,8 +10,6 @@ the horizon of (B,)-vector operations for large ones (O(T) work per building).
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 from torch import Tensor
 
@@ -74,7 +72,7 @@ def adjoint_recursion(A: Tensor, w: Tensor) -> Tensor:
     return _adjoint_rows(A.T.contiguous(), w.T.contiguous())
 
 
-def _factor(diag: Tensor, off: Tensor, dense: bool) -> tuple[Tensor, ...]:
+def factor_tridiag(diag: Tensor, off: Tensor, dense: bool) -> tuple[Tensor, ...]:
     """Cholesky factor of K = tridiag(off, diag, off): dense L, or time-major rows
     (1/l_k, e_k) of the bidiagonal factor (l_k on the diagonal, e_k below it)."""
     if dense:
@@ -90,7 +88,8 @@ def _factor(diag: Tensor, off: Tensor, dense: bool) -> tuple[Tensor, ...]:
     return (torch.stack(inv_l), torch.stack(e) if e else o_rows)
 
 
-def _apply_inverse(factor: tuple[Tensor, ...], rhs: Tensor) -> Tensor:
+def solve_factored(factor: tuple[Tensor, ...], rhs: Tensor) -> Tensor:
+    """(B, T) K⁻¹ rhs from the factor of :func:`factor_tridiag`."""
     if len(factor) == 1:
         return torch.cholesky_solve(rhs[:, :, None], factor[0])[:, :, 0]
     inv_l, e = factor
@@ -110,29 +109,8 @@ def _apply_inverse(factor: tuple[Tensor, ...], rhs: Tensor) -> Tensor:
     return torch.stack(mus, dim=1)
 
 
-class _TridiagSolve(torch.autograd.Function):
-    """μ = K⁻¹y for the SPD tridiagonal K(diag, off); the adjoint reuses the factor."""
-
-    @staticmethod
-    def forward(ctx: Any, diag: Tensor, off: Tensor, rhs: Tensor, dense: bool) -> Tensor:
-        factor = _factor(diag, off, dense)
-        mu = _apply_inverse(factor, rhs)
-        ctx.save_for_backward(mu, *factor)
-        return mu
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx: Any, grad_mu: Tensor) -> tuple[Tensor | None, ...]:
-        mu, *factor = ctx.saved_tensors
-        # K symmetric: ȳ = K⁻¹ μ̄, K̄ = −ȳ μᵀ restricted to the three bands.
-        y_bar = _apply_inverse(tuple(factor), grad_mu)
-        grad_diag = -y_bar * mu
-        grad_off = -(y_bar[:, 1:] * mu[:, :-1] + y_bar[:, :-1] * mu[:, 1:])
-        return grad_diag, grad_off, y_bar, None
-
-
 def tridiag_solve(diag: Tensor, off: Tensor, rhs: Tensor, dense: bool) -> Tensor:
-    """Solve K μ = rhs for the SPD tridiagonal K, batched; differentiable in all inputs.
+    """Solve K μ = rhs for the SPD tridiagonal K, batched (no autograd of its own).
 
     Parameters
     ----------
@@ -145,10 +123,4 @@ def tridiag_solve(diag: Tensor, off: Tensor, rhs: Tensor, dense: bool) -> Tensor
     dense:
         Use one batched LAPACK Cholesky (small B) rather than the O(T) recursion.
     """
-    if not (
-        torch.is_grad_enabled() and (diag.requires_grad or off.requires_grad or rhs.requires_grad)
-    ):
-        # The solver's iterations: skip the autograd.Function machinery.
-        return _apply_inverse(_factor(diag, off, dense), rhs)
-    out: Tensor = _TridiagSolve.apply(diag, off, rhs, dense)
-    return out
+    return solve_factored(factor_tridiag(diag, off, dense), rhs)

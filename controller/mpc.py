@@ -65,10 +65,9 @@ def _check(name: str, value: Tensor, shape: tuple[int, ...], like: Tensor) -> No
 
 def _check_finite(named: dict[str, Tensor]) -> None:
     """ValueError naming the first argument with a NaN or ±inf."""
-    # One reduction for the common case: any NaN/inf makes its tensor's sum non-finite;
-    # a finite overflow only sends us to the exact per-tensor check.
-    sums = torch.stack([value.sum() for value in named.values()])
-    if bool(torch.isfinite(sums).all()):
+    # One check over everything in the common case; the per-argument pass names the culprit.
+    flat = torch.cat([value.reshape(-1) for value in named.values()])
+    if bool(torch.isfinite(flat).all()):
         return
     for name, value in named.items():
         if not bool(torch.isfinite(value).all()):

@@ -29,8 +29,8 @@ of the fixed controls plus f'. The free controls are
 method (Bertsekas 1982) therefore costs O(T) per building.
 
 Differentiation is implicit: the iterations run without autograd; with the final active
-set fixed, the same reduced solve is replayed under autograd — the KKT conditions of that
-active set — with the tridiagonal solve's own adjoint (:func:`controller.chain.tridiag_solve`).
+set fixed, the KKT system of that active set is differentiated as one autograd node
+(:func:`controller.kkt.kkt_replay`).
 """
 
 from __future__ import annotations
@@ -41,7 +41,9 @@ import torch
 from torch import Tensor
 
 from controller import chain as chain_module
-from controller.chain import Chain, adjoint_recursion, tridiag_solve
+from controller.chain import Chain
+from controller.kkt import kkt_replay
+from controller.newton import Backend, Centred, backend_for, dot2
 
 # Armijo sufficient-decrease fraction and backtracking of the projected line search.
 _ARMIJO = 1e-4
@@ -108,117 +110,9 @@ class QpResult:
     iterations: int
 
 
-@dataclass(frozen=True)
-class _Centred:
-    """The QP in the tracking error, with the per-building constants the solves reuse."""
-
-    A: Tensor
-    b: Tensor
-    f: Tensor  # drive f' of the error, (B, T)
-    O: Tensor  # noqa: E741
-    R: Tensor  # (B, 1, 2)
-    s: Tensor
-    lo: Tensor
-    hi: Tensor
-    b_over_r: Tensor  # (B, T, 2)
-    base_diag: Tensor  # (B, T) diagonal of L Lᵀ
-    off: Tensor  # (B, T-1) off-diagonal of L Lᵀ
-
-    @classmethod
-    def of(cls, p: TrackingQp) -> _Centred:
-        previous = torch.cat([p.x0[:, None], p.r[:, :-1]], dim=1)
-        a_next = p.A[:, 1:]
-        R = p.R[:, None, :]
-        return cls(
-            A=p.A,
-            b=p.b,
-            f=p.f + p.A * previous - p.r,
-            O=p.O,
-            R=R,
-            s=p.s,
-            lo=p.lo,
-            hi=p.hi,
-            b_over_r=p.b / R,
-            base_diag=torch.cat([torch.ones_like(p.A[:, :1]), 1.0 + a_next * a_next], dim=1),
-            off=-a_next,
-        )
-
-    def select(self, idx: Tensor) -> _Centred:
-        return _Centred(*(getattr(self, f.name).index_select(0, idx) for f in fields(self)))
-
-    def detach(self) -> _Centred:
-        return _Centred(*(getattr(self, f.name).detach() for f in fields(self)))
-
-
-def _dot2(a: Tensor, b: Tensor) -> Tensor:
-    """Σ_c a[..., c]·b[..., c] over the two controls (cheaper than a size-2 reduction)."""
-    return torch.addcmul(a[..., 0] * b[..., 0], a[..., 1], b[..., 1])
-
-
-def _clip(u: Tensor, q: _Centred) -> Tensor:
-    return torch.clamp(u, min=q.lo, max=q.hi)
-
-
-def _reduced_solve(
-    q: _Centred,
-    free: Tensor,
-    u_fixed: Tensor | None,
-    s: Tensor,
-    drive: Tensor | None,
-    dense: bool,
-) -> tuple[Tensor, Tensor]:
-    """Minimiser u over the free controls (B,T,2 bool), the others held at ``u_fixed``,
-    and μ (B, T), with which the tracking error is e = Lᵀμ (and λ = O·μ).
-
-    ``s`` is the linear cost and ``drive`` the affine error drive; None means zero for
-    ``u_fixed`` and ``drive``.
-    """
-    b_over_r = torch.where(free, q.b_over_r, 0.0)
-    beta = _dot2(b_over_r, q.b)
-    rhs = -_dot2(b_over_r, s)
-    if u_fixed is not None:
-        fixed = torch.where(free, 0.0, u_fixed)
-        rhs = rhs + _dot2(q.b, fixed)
-    if drive is not None:
-        rhs = rhs + drive
-    mu = tridiag_solve(torch.addcmul(q.base_diag, q.O[:, None], beta), q.off, rhs, dense)
-    u_free = -torch.addcmul(s, q.b, (q.O[:, None] * mu)[:, :, None]) / q.R
-    if u_fixed is None:
-        return torch.where(free, u_free, 0.0), mu
-    return torch.where(free, u_free, fixed), mu
-
-
-def _error_from_mu(q: _Centred, mu: Tensor) -> Tensor:
-    """(B, T) e = Lᵀμ: e_k = μ_k − A_{k+1} μ_{k+1} (the last without a successor)."""
-    return mu - torch.cat([q.A[:, 1:] * mu[:, 1:], torch.zeros_like(mu[:, :1])], dim=1)
-
-
-def _gradient(q: _Centred, chain: Chain, u: Tensor) -> Tensor:
-    """(B,T,2) gradient R u + s + b λ of the objective at u (λ the costate)."""
-    err = chain.propagate(_dot2(q.b, u) + q.f)
-    lam = q.O[:, None] * chain.adjoint(err)
-    return torch.addcmul(torch.addcmul(q.s, q.R, u), q.b, lam[:, :, None])
-
-
-def _decrease(q: _Centred, chain: Chain, grad: Tensor, step: Tensor) -> Tensor:
-    """(B,) J(u) − J(u + Δ) = −gᵀΔ − ½ΔᵀHΔ, free of the cancellation in J(u) − J(u + Δ)."""
-    dx = chain.propagate(_dot2(q.b, step))
-    quad = q.O * (dx * dx).sum(1) + (q.R * step * step).sum((1, 2))
-    return -(grad * step).sum((1, 2)) - 0.5 * quad
-
-
-def _hessian_diagonal(q: _Centred, chain: Chain) -> Tensor:
-    """(B,T,2) diagonal of the condensed Hessian: R_c + O b_kc² Σ_{j≥k} M[j,k]²."""
-    if chain.M is not None:
-        col_sq = (chain.M * chain.M).sum(1)
-    else:
-        col_sq = adjoint_recursion(q.A * q.A, torch.ones_like(q.A))
-    return torch.addcmul(q.R, q.O[:, None, None] * q.b * q.b, col_sq[:, :, None])
-
-
-def _natural_residual(u: Tensor, grad: Tensor, h_diag: Tensor, q: _Centred) -> Tensor:
+def _natural_residual(u: Tensor, grad: Tensor, h_diag: Tensor, q: Centred) -> Tensor:
     """(B,) max |u − Π(u − g/diag H)| in kW; zero exactly at the KKT point."""
-    return (u - _clip(u - grad / h_diag, q)).abs().amax(dim=(1, 2))
+    return (u - q.clip(u - grad / h_diag)).abs().amax(dim=(1, 2))
 
 
 def effective_tolerance(tol: float, lo: Tensor, hi: Tensor) -> Tensor:
@@ -228,27 +122,26 @@ def effective_tolerance(tol: float, lo: Tensor, hi: Tensor) -> Tensor:
     return max(tol, _RESOLVABLE * torch.finfo(lo.dtype).eps) * scale
 
 
-def _iterate(q: _Centred, u_init: Tensor | None, tol: float, max_iter: int) -> tuple[Tensor, int]:
+def _iterate(
+    backend: Backend, u_init: Tensor | None, tol: float, max_iter: int
+) -> tuple[Tensor, int]:
     """Projected Newton on the box QP; returns the converged u and the iteration count."""
+    q = backend.q
     B = q.A.shape[0]
-    dense = B <= chain_module.DENSE_MAX_BATCH
-    if u_init is None:
-        all_free = torch.ones_like(q.b, dtype=torch.bool)
-        u_init = _reduced_solve(q, all_free, None, q.s, q.f, dense)[0]
-    u_all = _clip(u_init, q)
+    u_all = q.clip(backend.unconstrained() if u_init is None else u_init)
     tol_w = effective_tolerance(tol, q.lo, q.hi)
     work = torch.arange(B, device=q.A.device)
-    sub, u = q, u_all
-    chain = Chain(sub.A, dense)
-    h_diag = _hessian_diagonal(sub, chain)
+    u = u_all
+    h_diag = backend.hessian_diagonal()
     iterations = 0
     while True:
-        grad = _gradient(sub, chain, u)
+        sub = backend.q
+        grad = backend.gradient(u)
         res = _natural_residual(u, grad, h_diag, sub)
         done = res <= tol_w
         n_done = int(done.sum())
         if n_done == len(work):
-            return u_all.index_copy(0, work, u), iterations
+            return (u if len(work) == B else u_all.index_copy(0, work, u)), iterations
         finite = torch.isfinite(res)
         if not bool(finite.all()):
             raise MpcConvergenceError(
@@ -272,9 +165,8 @@ def _iterate(q: _Centred, u_init: Tensor | None, tol: float, max_iter: int) -> t
             u_all = u_all.index_copy(0, work, u)
             keep = (~done).nonzero()[:, 0]
             work = work.index_select(0, keep)
-            sub = sub.select(keep)
-            dense = len(work) <= chain_module.DENSE_MAX_BATCH
-            chain = Chain(sub.A, dense)
+            backend = backend.select(keep)
+            sub = backend.q
             h_diag, tol_w, u, grad, res = (
                 t.index_select(0, keep) for t in (h_diag, tol_w, u, grad, res)
             )
@@ -286,10 +178,8 @@ def _iterate(q: _Centred, u_init: Tensor | None, tol: float, max_iter: int) -> t
         # controls take a diagonally scaled projected-gradient step, the rest a Newton step.
         eps = res.clamp(max=_EPS_ACTIVE)[:, None, None]
         clamped = ((u <= sub.lo + eps) & (grad > 0)) | ((u >= sub.hi - eps) & (grad < 0))
-        # The Newton step solves the QP in the step itself (linear term g, no drive), so the
-        # solve's rounding shrinks with g: iterative refinement for free.
-        newton = _reduced_solve(sub, ~clamped, None, grad, None, dense)[0]
-        diag_step = _clip(u - grad / h_diag, sub) - u
+        newton = backend.newton(~clamped, grad)
+        diag_step = sub.clip(u - grad / h_diag) - u
         direction = torch.where(clamped, diag_step, newton)
         if n_done:
             direction = torch.where(done[:, None, None], 0.0, direction)
@@ -298,11 +188,11 @@ def _iterate(q: _Centred, u_init: Tensor | None, tol: float, max_iter: int) -> t
         pending = ~done
         u_next = u
         for _ in range(_MAX_BACKTRACKS):
-            # The trial point itself (not u + step) so a clipped control sits exactly on its bound.
-            trial = _clip(torch.addcmul(u, alpha[:, None, None], direction), sub)
-            step = trial - u
-            predicted = -(grad * step).sum((1, 2))
-            ok = pending & (_decrease(sub, chain, grad, step) >= _ARMIJO * predicted)
+            # The trial point itself (not u + step) so a clipped control sits exactly on
+            # its bound.
+            trial = sub.clip(torch.addcmul(u, alpha[:, None, None], direction))
+            decrease, predicted = backend.decrease(grad, trial - u)
+            ok = pending & (decrease >= _ARMIJO * predicted)
             u_next = torch.where(ok[:, None, None], trial, u_next)
             pending = pending & ~ok
             if not bool(pending.any()):
@@ -338,26 +228,43 @@ def solve_box_qp(
     MpcConvergenceError
         When some building is above tolerance after ``max_iter`` iterations.
     """
-    q = _Centred.of(p)
     with torch.no_grad():
+        q = _centred(p)
+        chain = Chain(q.A, p.A.shape[0] <= chain_module.DENSE_MAX_BATCH)
         start = None if u_init is None else u_init.detach()
-        u_star, iterations = _iterate(q.detach(), start, tol, max_iter)
-    dense = p.A.shape[0] <= chain_module.DENSE_MAX_BATCH
-    with torch.no_grad():
-        x_star = Chain(p.A, dense).propagate(_dot2(p.b, u_star) + q.f) + p.r
+        u_star, iterations = _iterate(backend_for(q, chain), start, tol, max_iter)
+        e_star = chain.propagate(dot2(q.b, u_star) + q.f)
     differentiable = torch.is_grad_enabled() and any(
         getattr(p, f.name).requires_grad for f in fields(p)
     )
     if not differentiable:
-        return QpResult(u=u_star, x=x_star, iterations=iterations)
+        return QpResult(u=u_star, x=e_star + p.r, iterations=iterations)
     at_lo = u_star <= p.lo.detach()
     at_hi = u_star >= p.hi.detach()
-    u_bound = torch.where(at_lo, p.lo, p.hi)
-    u_replay, mu = _reduced_solve(q, ~(at_lo | at_hi), u_bound, q.s, q.f, dense)
-    x_replay = p.r + _error_from_mu(q, mu)
-    # The values are the refined iterate and its rollout (the one-shot replay is less
-    # accurate in float32); the derivatives are the replay's, i.e. those of the KKT system
-    # of the final active set.
-    u = u_star + (u_replay - u_replay.detach())
-    x = x_star + (x_replay - x_replay.detach())
-    return QpResult(u=u, x=x, iterations=iterations)
+    # Values: the refined iterate and its rollout (a one-shot solve is less accurate in
+    # float32); derivatives: those of the KKT system of the final active set.
+    u, e = kkt_replay(
+        p.A,
+        p.b,
+        _error_drive(p),
+        p.O,
+        p.R[:, None, :],
+        p.s,
+        torch.where(at_lo, p.lo, p.hi),
+        ~(at_lo | at_hi),
+        chain.M is not None,
+        u_star,
+        e_star,
+        chain.adjoint(e_star),
+    )
+    return QpResult(u=u, x=e + p.r, iterations=iterations)
+
+
+def _error_drive(p: TrackingQp) -> Tensor:
+    """f'_k = f_k + A_k r_{k-1} − r_k (r_{-1} = x0), the drive of e_k = X_k − r_k."""
+    previous = torch.cat([p.x0[:, None], p.r[:, :-1]], dim=1)
+    return p.f + p.A * previous - p.r
+
+
+def _centred(p: TrackingQp) -> Centred:
+    return Centred.build(p.A, p.b, _error_drive(p), p.O, p.R[:, None, :], p.s, p.lo, p.hi)

@@ -28,6 +28,7 @@ from controller import (
     solve_tracking_qp,
 )
 from controller import chain as chain_module
+from controller import newton as newton_module
 from controller import qp as qp_module
 
 DT = torch.float64
@@ -257,23 +258,29 @@ def test_too_few_iterations_raise_typed_error() -> None:
     assert info.value.residual > 0
 
 
-def test_batched_fast_path_matches_dense_path(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Large fleets use horizon recursions and drop converged buildings; same answer."""
-    case = random_case(80, seed=8)
+@pytest.mark.parametrize("B", [12, 80])
+def test_all_linear_algebra_paths_agree(B: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Tiny batches use the condensed Hessian, small ones dense recursions, large ones
+    loops over the horizon and drop converged buildings: the same answer throughout."""
+    case = random_case(B, seed=8)
     cost: CostParams = case.cost
 
-    def solve_with_grad() -> tuple[Tensor, Tensor, Tensor]:
+    def solve_with_grad() -> tuple[Tensor, ...]:
         o_w = cost.O.clone().requires_grad_()
-        sol = solve_case(replace(case, cost=CostParams(o_w, cost.R1, cost.R2)))
-        (grad,) = torch.autograd.grad((sol.x**2).sum() + sol.u.sum(), o_w)
-        return sol.x.detach(), sol.u.detach(), grad
+        params = replace(case.params, C=case.params.C.clone().requires_grad_())
+        sol = solve_case(replace(case, params=params, cost=CostParams(o_w, cost.R1, cost.R2)))
+        loss = (sol.x**2).sum() + (sol.u * torch.arange(2.0, dtype=DT)).sum()
+        return (sol.x.detach(), sol.u.detach(), *torch.autograd.grad(loss, (o_w, params.C)))
 
-    dense = solve_with_grad()
+    default = solve_with_grad()
+    monkeypatch.setattr(newton_module, "SMALL_BATCH", 0)
+    structured = solve_with_grad()
     monkeypatch.setattr(chain_module, "DENSE_MAX_BATCH", 0)
     monkeypatch.setattr(qp_module, "_SHRINK_MIN_BATCH", 1)
     recursive = solve_with_grad()
-    for a, b in zip(dense, recursive, strict=True):
-        assert_allclose(a.numpy(), b.numpy(), rtol=1e-9, atol=1e-9)
+    for other in (structured, recursive):
+        for a, b in zip(default, other, strict=True):
+            assert_allclose(a.numpy(), b.numpy(), rtol=1e-9, atol=1e-9)
 
 
 def test_float32_close_to_float64() -> None:
