@@ -10,6 +10,8 @@ the horizon of (B,)-vector operations for large ones (O(T) work per building).
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor
 
@@ -17,12 +19,18 @@ from torch import Tensor
 DENSE_MAX_BATCH = 128
 
 
+@functools.lru_cache(maxsize=32)
+def _lower_masks(T: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """(T, T) bool masks of the strictly lower and the lower triangle."""
+    lower = torch.ones(T, T, dtype=torch.bool, device=device).tril()
+    return lower.tril(-1), lower
+
+
 def transition_matrix(A: Tensor) -> Tensor:
     """(B, T, T) lower-triangular M with M[k, j] = Π_{i=j+1..k} A_i."""
-    T = A.shape[1]
-    strict = torch.ones(T, T, dtype=torch.bool, device=A.device).tril(-1)
-    W = torch.where(strict, A[:, :, None], torch.ones_like(A)[:, :, None])
-    return torch.cumprod(W, dim=1).tril()
+    strict, lower = _lower_masks(A.shape[1], A.device)
+    W = torch.where(strict, A[:, :, None], 1.0)
+    return torch.where(lower, torch.cumprod(W, dim=1), 0.0)
 
 
 class Chain:
