@@ -216,6 +216,11 @@ def main() -> None:
                 row += f"{'—':>8} {'—':>8} | {'—':>6} {'—':>6} | {'—':>10}"
             fb[(name, B)] = (ours_fb, ref_fb)
             print(row, flush=True)
+    print(
+        "max|Δu| above ~1e-6 kW is the reference's own error: it stops early (its"
+        " best_cost_eps /\nnot_improved_lim rule; in float32 its pnqp does not converge),"
+        " while bldgctl's plans meet\nthe KKT conditions to tol (checked in tests/test_mpc.py)."
+    )
     print()
     for name in ("float64", "float32"):
         for B in (1, 1000):
