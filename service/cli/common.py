@@ -29,6 +29,12 @@ def engine_or_exit(settings: Settings) -> Engine:
         raise fail(f"bad database URL: {exc}") from None
 
 
+def migrate_or_exit(settings: Settings) -> None:
+    """Bring the database to the newest revision, or exit with a one-line error."""
+    with migrated_engine(settings):
+        return
+
+
 @contextmanager
 def migrated_engine(settings: Settings | None = None) -> Iterator[Engine]:
     """An engine on a database brought to the newest revision; one-line errors on failure."""

@@ -13,7 +13,7 @@ import typer
 import uvicorn
 
 from service.api.app import LifespanHook, create_app
-from service.cli.common import fail, migrated_engine
+from service.cli.common import fail, migrate_or_exit
 from service.cli.main import app
 from service.settings import Settings
 
@@ -25,8 +25,7 @@ def run_server(settings: Settings, *, hooks: Sequence[LifespanHook] = ()) -> Non
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    with migrated_engine(settings):
-        pass
+    migrate_or_exit(settings)
     application = create_app(settings, lifespan_hooks=hooks)
     log.info("serving on http://%s:%d (database %s)", settings.host, settings.port,
              settings.database_url.split("@")[-1])  # fmt: skip

@@ -9,6 +9,10 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 
 
+class UnsupportedDialectError(ValueError):
+    """The database URL names a dialect other than SQLite or PostgreSQL."""
+
+
 def dialect_insert(session: Session, table: Table) -> Any:
     """An INSERT for ``table`` that supports ``on_conflict_do_*`` on SQLite and PostgreSQL."""
     name = session.get_bind().dialect.name
@@ -16,7 +20,9 @@ def dialect_insert(session: Session, table: Table) -> Any:
         return sqlite.insert(table)
     if name == "postgresql":
         return postgresql.insert(table)
-    raise NotImplementedError(f"unsupported database dialect {name!r}")
+    raise UnsupportedDialectError(
+        f"database dialect {name!r} is not supported: use SQLite or PostgreSQL"
+    )
 
 
 def upsert_rows(
