@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from controller.chain import factor_tridiag, solve_factored
+from controller.threads import single_thread_if_small
 
 
 def _lagrange_diag(A: Tensor, o_w: Tensor, beta: Tensor) -> Tensor:
@@ -62,40 +63,46 @@ class _KktReplay(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, g_u: Tensor, g_e: Tensor) -> tuple[Tensor | None, ...]:
-        A, b, o_w, R, s, free, u, mu = ctx.saved_tensors
-        m = free.to(A.dtype)
-        fixed = 1.0 - m
-        a_next = A[:, 1:]
-        beta = (m * b * b / R).sum(-1)
-        factor = factor_tridiag(_lagrange_diag(A, o_w, beta), -a_next, ctx.dense)
-        # e_k = μ_k − A_{k+1} μ_{k+1}
-        g_mu = g_e.clone()
-        g_mu[:, 1:] -= a_next * g_e[:, :-1]
-        g_A = torch.zeros_like(A)
-        g_A[:, 1:] = -g_e[:, :-1] * mu[:, 1:]
-        # u_F = −(s + O b μ)/R
-        w = m * g_u / R
-        g_s = -w
-        g_b = -w * (o_w[:, None] * mu)[:, :, None]
-        g_mu -= o_w[:, None] * (w * b).sum(-1)
-        g_O = -(w * b * mu[:, :, None]).sum((1, 2))
-        g_R = -(w * u).sum(1, keepdim=True)
-        # μ = K⁻¹ y with K symmetric: ȳ = K⁻¹ μ̄, K̄ = −ȳ μᵀ on the three bands.
-        g_y = solve_factored(factor, g_mu)
-        g_diag = -g_y * mu
-        g_off = -(g_y[:, 1:] * mu[:, :-1] + g_y[:, :-1] * mu[:, 1:])
-        g_O = g_O + (g_diag * beta).sum(1)
-        g_beta = o_w[:, None] * g_diag
-        g_A[:, 1:] += 2.0 * a_next * g_diag[:, 1:] - g_off
-        # y = Σ_fixed b ū + f − σ, σ = Σ_free b s / R, β = Σ_free b² / R
-        g_y3 = g_y[:, :, None]
-        g_u_fixed = fixed * (g_u + b * g_y3)
-        g_b = g_b + fixed * u * g_y3
-        m_over_r = m / R
-        g_b = g_b + m_over_r * (2.0 * b * g_beta[:, :, None] - s * g_y3)
-        g_s = g_s - m_over_r * b * g_y3
-        g_R = g_R + (m_over_r / R * b * (s * g_y3 - b * g_beta[:, :, None])).sum(1, keepdim=True)
-        return g_A, g_b, g_y, g_O, g_R, g_s, g_u_fixed, None, None, None, None, None
+        with single_thread_if_small(g_u.shape[0]):
+            return _backward(ctx, g_u, g_e)
+
+
+def _backward(ctx: Any, g_u: Tensor, g_e: Tensor) -> tuple[Tensor | None, ...]:
+    """Gradients of (u, e) through the KKT system of the active set (module docstring)."""
+    A, b, o_w, R, s, free, u, mu = ctx.saved_tensors
+    m = free.to(A.dtype)
+    fixed = 1.0 - m
+    a_next = A[:, 1:]
+    beta = (m * b * b / R).sum(-1)
+    factor = factor_tridiag(_lagrange_diag(A, o_w, beta), -a_next, ctx.dense)
+    # e_k = μ_k − A_{k+1} μ_{k+1}
+    g_mu = g_e.clone()
+    g_mu[:, 1:] -= a_next * g_e[:, :-1]
+    g_A = torch.zeros_like(A)
+    g_A[:, 1:] = -g_e[:, :-1] * mu[:, 1:]
+    # u_F = −(s + O b μ)/R
+    w = m * g_u / R
+    g_s = -w
+    g_b = -w * (o_w[:, None] * mu)[:, :, None]
+    g_mu -= o_w[:, None] * (w * b).sum(-1)
+    g_O = -(w * b * mu[:, :, None]).sum((1, 2))
+    g_R = -(w * u).sum(1, keepdim=True)
+    # μ = K⁻¹ y with K symmetric: ȳ = K⁻¹ μ̄, K̄ = −ȳ μᵀ on the three bands.
+    g_y = solve_factored(factor, g_mu)
+    g_diag = -g_y * mu
+    g_off = -(g_y[:, 1:] * mu[:, :-1] + g_y[:, :-1] * mu[:, 1:])
+    g_O = g_O + (g_diag * beta).sum(1)
+    g_beta = o_w[:, None] * g_diag
+    g_A[:, 1:] += 2.0 * a_next * g_diag[:, 1:] - g_off
+    # y = Σ_fixed b ū + f − σ, σ = Σ_free b s / R, β = Σ_free b² / R
+    g_y3 = g_y[:, :, None]
+    g_u_fixed = fixed * (g_u + b * g_y3)
+    g_b = g_b + fixed * u * g_y3
+    m_over_r = m / R
+    g_b = g_b + m_over_r * (2.0 * b * g_beta[:, :, None] - s * g_y3)
+    g_s = g_s - m_over_r * b * g_y3
+    g_R = g_R + (m_over_r / R * b * (s * g_y3 - b * g_beta[:, :, None])).sum(1, keepdim=True)
+    return g_A, g_b, g_y, g_O, g_R, g_s, g_u_fixed, None, None, None, None, None
 
 
 def kkt_replay(

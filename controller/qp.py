@@ -44,6 +44,7 @@ from controller import chain as chain_module
 from controller.chain import Chain
 from controller.kkt import kkt_replay
 from controller.newton import Backend, Centred, backend_for, dot2
+from controller.threads import single_thread_if_small
 
 # Armijo sufficient-decrease fraction and backtracking of the projected line search.
 _ARMIJO = 1e-4
@@ -228,6 +229,11 @@ def solve_box_qp(
     MpcConvergenceError
         When some building is above tolerance after ``max_iter`` iterations.
     """
+    with single_thread_if_small(p.A.shape[0]):
+        return _solve(p, u_init, tol, max_iter)
+
+
+def _solve(p: TrackingQp, u_init: Tensor | None, tol: float, max_iter: int) -> QpResult:
     with torch.no_grad():
         q = _centred(p)
         chain = Chain(q.A, p.A.shape[0] <= chain_module.DENSE_MAX_BATCH)
