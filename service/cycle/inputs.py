@@ -7,30 +7,44 @@ before the hour (an operator's version counts as learned before any hour).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
+from functools import lru_cache
 from typing import Any
 from zoneinfo import ZoneInfo
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from controller.resample import HOUR_S, HourlySeries
-from service.cycle.readings import WINDOW_S, reading_problem, without_stuck_hours
+from service.cycle.readings import WINDOW_S, reading_problem, stuck_hours_many
 from service.cycle.timing import PhaseTimer
-from service.db.models import Building, ParamVersion, Telemetry
-from service.repo.buildings import get_building
-from service.repo.forecasts import ForecastWindow, forecast_window
-from service.repo.home import Overrides, hourly_prices, overrides
-from service.repo.plans import get_plan
-from service.repo.telemetry import get_hourly, get_samples
+from service.db.models import Building, ParamVersion, Plan
+from service.errors import NotFoundError
+from service.repo.buildings import get_buildings
+from service.repo.forecasts import (
+    ForecastWindow,
+    forecast_windows,
+    past_weather_of,
+    persistence_span,
+)
+from service.repo.home import Overrides, hourly_prices_many, overrides_many
+from service.repo.params import buildings_with_reason, usable_versions
+from service.repo.plans import get_plans
+from service.repo.telemetry import (
+    Sample,
+    get_hourly_many,
+    get_samples_many,
+    newest_sample_ts_many,
+)
 from service.settings import Settings
 
 PLAN_HOURS = 24
 INITIAL_FIT = "initial-fit"
+_DAYS_BACK = 7  # persistence looks back this many days (forecast_window's default)
 
 
 @dataclass(frozen=True)
@@ -109,7 +123,8 @@ class CycleInputs:
 
 def home_problem_options(inputs: CycleInputs) -> dict[str, Any]:
     """The home's keyword arguments of :func:`controller.agent.hour_problem` (a batch of
-    one): hourly price, Eq. 7 prices, comfort band, lockouts, cap, minimum modulation."""
+    one): hourly price, Eq. 7 prices, comfort band, lockouts, cap, minimum modulation,
+    away steps."""
     h = inputs.home
 
     def one(value: float | None, default: float) -> torch.Tensor:
@@ -127,6 +142,10 @@ def home_problem_options(inputs: CycleInputs) -> dict[str, Any]:
         "bh_lockout_above_c": one(h.bh_lockout_above_c, float("nan")),
         "power_cap_kw": one(h.power_cap_kw, float("inf")),
         "hp_min_kw": one(h.hp_min_kw, 0.0),
+        # Away steps get one-sided discomfort: the plan pre-heats for the return.
+        "away_steps": torch.tensor([[src == "away" for src in inputs.plan_target_source]])
+        if len(inputs.plan_target_source) == PLAN_HOURS
+        else None,
     }
 
 
@@ -139,40 +158,35 @@ def lockouts(inputs: CycleInputs) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]
     return np.asarray(hp, dtype=bool), np.asarray(bh, dtype=bool)
 
 
+@lru_cache(maxsize=128)
+def _local_hours(timezone: str, ts: bytes) -> NDArray[np.int64]:
+    # A chunk's buildings share the hour grids: one conversion per zone and grid.
+    zone = ZoneInfo(timezone)
+    stamps = np.frombuffer(ts, dtype=np.int64).tolist()
+    hours = [datetime.fromtimestamp(t, UTC).astimezone(zone).hour for t in stamps]
+    return np.asarray(hours, dtype=np.int64)
+
+
 def comfort_targets(building: Building, hour_ts: NDArray[np.int64]) -> NDArray[np.float64]:
     """The comfort-schedule setpoint (°C) of each hour, by the building's local clock."""
-    zone = ZoneInfo(building.timezone)
-    schedule = building.comfort_schedule_c
-    hours = [datetime.fromtimestamp(int(t), UTC).astimezone(zone).hour for t in hour_ts]
-    return np.asarray([float(schedule[h]) for h in hours], dtype=np.float64)
+    ts = np.ascontiguousarray(hour_ts, dtype=np.int64)
+    hours = _local_hours(building.timezone, ts.tobytes())
+    return np.asarray(building.comfort_schedule_c, dtype=np.float64)[hours]
 
 
 def effective_targets(
     building: Building, ts: NDArray[np.int64], ov: Overrides
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], tuple[str, ...]]:
     """(targets, schedule targets, sources) at ``ts``: a hold wins over an away period,
-    which wins over the comfort schedule; after both end, the schedule applies again."""
+    which wins over the comfort schedule; after both end, the schedule applies again
+    (:meth:`~service.repo.home.Overrides.targets`)."""
     schedule = comfort_targets(building, ts)
-    pairs = [ov.target_at(int(t), float(c)) for t, c in zip(ts, schedule, strict=True)]
-    targets = np.asarray([p[0] for p in pairs], dtype=np.float64)
-    return targets, schedule, tuple(p[1] for p in pairs)
+    targets, sources = ov.targets(np.asarray(ts, dtype=np.int64), schedule)
+    return targets, schedule, sources
 
 
-def usable_version(session: Session, *, building_id: str, hour_ts: int) -> VersionState | None:
-    """The newest version learned from data before ``hour_ts`` (operator versions first
-    in line only when nothing was learned), None when there is none."""
-    learned = func.coalesce(ParamVersion.learned_until_ts, -1)
-    row = session.scalar(
-        select(ParamVersion)
-        .where(
-            ParamVersion.building_id == building_id,
-            (ParamVersion.learned_until_ts.is_(None)) | (ParamVersion.learned_until_ts < hour_ts),
-        )
-        .order_by(learned.desc(), ParamVersion.version.desc())
-        .limit(1)
-    )
-    if row is None:
-        return None
+def version_state(row: ParamVersion) -> VersionState:
+    """The :class:`VersionState` of a stored version."""
     return VersionState(
         version=row.version,
         theta_state=dict(row.theta_state),
@@ -183,8 +197,14 @@ def usable_version(session: Session, *, building_id: str, hour_ts: int) -> Versi
     )
 
 
-def _previous_u(session: Session, building_id: str, hour_ts: int) -> NDArray[np.float64] | None:
-    prev = get_plan(session, building_id=building_id, hour_ts=hour_ts - HOUR_S)
+def usable_version(session: Session, *, building_id: str, hour_ts: int) -> VersionState | None:
+    """The newest version learned from data before ``hour_ts`` (operator versions first
+    in line only when nothing was learned), None when there is none."""
+    row = usable_versions(session, building_ids=[building_id], hour_ts=hour_ts).get(building_id)
+    return None if row is None else version_state(row)
+
+
+def _previous_u(prev: Plan | None) -> NDArray[np.float64] | None:
     if prev is None or prev.source != "mpc" or len(prev.steps) != PLAN_HOURS:
         return None
     u = np.array([[s["p_hp_kw"] or 0.0, s["p_bh_kw"] or 0.0] for s in prev.steps], dtype=float)
@@ -195,39 +215,142 @@ def load_inputs(
     session: Session, *, building_id: str, hour_ts: int, settings: Settings, timer: PhaseTimer
 ) -> CycleInputs:
     """Read the cycle's inputs (NotFoundError for an unknown building); the forecast's
-    share of the time goes to the ``forecast`` phase, the rest to ``load``."""
-    b = get_building(session, building_id=building_id)
+    share of the time goes to the ``forecast`` phase, the rest to ``load``.
+    :func:`load_inputs_many` of one building."""
+    inputs, errors = load_inputs_many(
+        session, building_ids=[building_id], hour_ts=hour_ts, settings=settings, timer=timer
+    )
+    if building_id in errors:
+        raise errors[building_id]
+    return inputs[building_id]
+
+
+def load_inputs_many(
+    session: Session,
+    *,
+    building_ids: Sequence[str],
+    hour_ts: int,
+    settings: Settings,
+    timer: PhaseTimer,
+) -> tuple[dict[str, CycleInputs], dict[str, Exception]]:
+    """Every building's inputs for the hour, with a fixed number of statements (one per
+    table, :mod:`service.repo`'s ``*_many`` readers) whatever the number of buildings.
+
+    Returns (inputs by id, the error by id of each building whose inputs could not be
+    assembled: NotFoundError for an unknown id, or a bug in its data). A statement that
+    fails raises (the caller retries building by building).
+    """
+    ids = list(dict.fromkeys(building_ids))
+    buildings = get_buildings(session, building_ids=ids)
+    errors: dict[str, Exception] = {
+        b: NotFoundError(f"building {b!r} does not exist") for b in ids if b not in buildings
+    }
+    ids = [b for b in ids if b in buildings]
+    if not ids:
+        return {}, errors
     start = hour_ts - settings.cycle_history_days * 24 * HOUR_S
-    history = without_stuck_hours(
-        get_hourly(session, building_id=building_id, start_ts=start, end_ts=hour_ts)
+    past_lo, past_hi = persistence_span(hour_ts, PLAN_HOURS, _DAYS_BACK)
+    lo = min(start, past_lo)
+    # One read of the hourly rows serves the history and the forecast's persistence.
+    dense = get_hourly_many(session, building_ids=ids, start_ts=lo, end_ts=max(hour_ts, past_hi))
+    histories = _histories(dense, ids, start - lo, hour_ts - start)
+    k0, k1 = (past_lo - lo) // HOUR_S, (past_hi - lo) // HOUR_S
+    past = past_weather_of(
+        past_lo,
+        np.stack([dense[b].channel("t_out_c")[k0:k1] for b in ids]),
+        np.stack([dense[b].channel("q_sol_wm2")[k0:k1] for b in ids]),
+        np.stack([dense[b].missing[k0:k1] for b in ids]),
     )
-    recent = get_samples(
-        session, building_id=building_id, start_ts=hour_ts - settings.cycle_x0_max_age_s,
-        end_ts=hour_ts,
-    )  # fmt: skip
-    last = recent[-1] if recent else None
+    span = max(WINDOW_S, settings.cycle_x0_max_age_s)
+    samples = get_samples_many(session, building_ids=ids, start_ts=hour_ts - span, end_ts=hour_ts)
+    without = [b for b in ids if not samples[b]]
+    newest = (
+        newest_sample_ts_many(session, building_ids=without, before_ts=hour_ts) if without else {}
+    )
     with timer.phase("forecast"):
-        forecast = forecast_window(
-            session, building_id=building_id, at_ts=hour_ts, hours=PLAN_HOURS
+        forecasts = forecast_windows(
+            session, building_ids=ids, at_ts=hour_ts, hours=PLAN_HOURS, past=past
         )
-    fitted = session.scalar(
-        select(func.count()).where(
-            ParamVersion.building_id == building_id, ParamVersion.reason == INITIAL_FIT
-        )
+    fitted = buildings_with_reason(session, building_ids=ids, reason=INITIAL_FIT)
+    ends = hour_ts + HOUR_S * np.arange(1, PLAN_HOURS + 1, dtype=np.int64)
+    ov = overrides_many(
+        session, building_ids=ids, start_ts=min(start, hour_ts), end_ts=int(ends[-1]) + 1
     )
+    prices = hourly_prices_many(
+        session, buildings=[buildings[b] for b in ids], start_ts=hour_ts, hours=PLAN_HOURS
+    )
+    versions = usable_versions(session, building_ids=ids, hour_ts=hour_ts)
+    previous = get_plans(session, building_ids=ids, hour_ts=hour_ts - HOUR_S)
+    out: dict[str, CycleInputs] = {}
+    for b in ids:
+        try:
+            recent = [x for x in samples[b] if x[0] >= hour_ts - settings.cycle_x0_max_age_s]
+            out[b] = _assemble(
+                buildings[b], hour_ts=hour_ts, settings=settings, history=histories[b],
+                recent=recent, window=[x for x in samples[b] if x[0] >= hour_ts - WINDOW_S],
+                newest_ts=samples[b][-1][0] if samples[b] else newest.get(b),
+                forecast=forecasts[b], fitted=b in fitted, ov=ov[b], price=prices[b],
+                version=versions.get(b), previous=previous.get(b),
+            )  # fmt: skip
+        except Exception as exc:  # isolated per building, reported by the caller
+            errors[b] = exc
+    return out, errors
+
+
+def _histories(
+    dense: dict[str, HourlySeries], ids: list[str], offset_s: int, span_s: int
+) -> dict[str, HourlySeries]:
+    """The history window of each dense series, stuck hours marked missing (vectorised
+    over the buildings)."""
+    k0, k1 = offset_s // HOUR_S, (offset_s + span_s) // HOUR_S
+    cut = {
+        b: HourlySeries(
+            hour_ts=s.hour_ts[k0:k1],
+            values=s.values[k0:k1],
+            coverage=s.coverage[k0:k1],
+            n_samples=s.n_samples[k0:k1],
+            missing=s.missing[k0:k1],
+            defrost=s.defrost[k0:k1],
+        )
+        for b, s in ((b, dense[b]) for b in ids)
+    }
+    series = [cut[b] for b in ids]
+    stuck = stuck_hours_many(
+        np.stack([s.channel("t_in_c") for s in series]),
+        np.stack([s.channel("t_out_c") for s in series]),
+        np.stack([s.channel("p_hp_kw") + s.channel("p_bh_kw") for s in series]),
+        np.stack([s.missing for s in series]),
+    )
+    return {
+        b: replace(cut[b], missing=cut[b].missing | stuck[k]) if stuck[k].any() else cut[b]
+        for k, b in enumerate(ids)
+    }
+
+
+def _assemble(
+    b: Building,
+    *,
+    hour_ts: int,
+    settings: Settings,
+    history: HourlySeries,
+    recent: list[Sample],
+    window: list[Sample],
+    newest_ts: int | None,
+    forecast: ForecastWindow,
+    fitted: bool,
+    ov: Overrides,
+    price: tuple[NDArray[np.float64], NDArray[np.bool_]],
+    version: ParamVersion | None,
+    previous: Plan | None,
+) -> CycleInputs:
+    """One building's :class:`CycleInputs` from what was read for the chunk."""
     weights = (float(b.w_c), float(b.w_e), float(b.w_d))
     ends = forecast.hour_ts + HOUR_S
-    ov = overrides(
-        session, building_id=building_id, start_ts=min(start, hour_ts), end_ts=int(ends[-1]) + 1
-    )
     plan_target, schedule_target, target_source = effective_targets(b, ends, ov)
     history_target, _, _ = effective_targets(b, history.hour_ts, ov)
-    price, posted = hourly_prices(session, building=b, start_ts=hour_ts, hours=PLAN_HOURS)
-    window = get_samples(
-        session, building_id=building_id, start_ts=hour_ts - WINDOW_S, end_ts=hour_ts
-    )
+    last = recent[-1] if recent else None
     calibrated = (b.calibrated_w_c, b.calibrated_w_e, b.calibrated_w_d)
-    inputs = CycleInputs(
+    return CycleInputs(
         building_id=b.id,
         timezone=b.timezone,
         calibration_mode=b.calibration_mode,
@@ -238,25 +361,20 @@ def load_inputs(
         history_target_c=history_target,
         x0_c=None if last is None else float(last[1]),
         x0_ts=None if last is None else int(last[0]),
-        newest_sample_ts=session.scalar(
-            select(func.max(Telemetry.ts)).where(
-                Telemetry.building_id == building_id, Telemetry.ts < hour_ts
-            )
-        ),
+        newest_sample_ts=newest_ts,
         x0_max_age_s=settings.cycle_x0_max_age_s,
         forecast=forecast,
         plan_target_c=plan_target,
-        version=usable_version(session, building_id=building_id, hour_ts=hour_ts),
-        fitted=bool(fitted),
+        version=None if version is None else version_state(version),
+        fitted=fitted,
         learned_until_ts=b.learned_until_ts,
         rejections=int(b.online_rejections or 0),
         needs_calibration=bool(b.calibration_needed) or calibrated != weights,
-        previous_u_kw=_previous_u(session, building_id, hour_ts),
+        previous_u_kw=_previous_u(previous),
         home=HomeSettings.of(b),
         plan_target_source=target_source,
         schedule_target_c=schedule_target,
-        plan_price_usd_per_kwh=price,
-        prices_posted=bool(posted.any()),
+        plan_price_usd_per_kwh=price[0],
+        prices_posted=bool(price[1].any()),
         reading_problem=reading_problem(window),
     )
-    return inputs

@@ -47,25 +47,47 @@ def stuck_hours(series: HourlySeries) -> NDArray[np.bool_]:
     ``STUCK_S`` of consecutive covered hours with exactly the same mean ``t_in_c`` while
     the weather or the heating changed (a frozen reading gives the same mean every hour).
     """
-    t_in, t_out = series.channel("t_in_c"), series.channel("t_out_c")
     power = series.channel("p_hp_kw") + series.channel("p_bh_kw")
-    out = np.zeros(len(series), dtype=bool)
-    start = 0
-    for k in range(1, len(series) + 1):
-        same = (
-            k < len(series)
-            and not series.missing[k]
-            and not series.missing[start]
-            and t_in[k] == t_in[start]
-        )
-        if same:
-            continue
-        run = slice(start, k)
-        drivers = set(zip(np.round(t_out[run], 1), np.round(power[run], 2), strict=True))
-        if not series.missing[start] and (k - start) * 3600 >= STUCK_S and len(drivers) > 1:
-            out[run] = True
-        start = k
-    return out
+    return stuck_hours_many(
+        series.channel("t_in_c")[None], series.channel("t_out_c")[None], power[None],
+        series.missing[None],
+    )[0]  # fmt: skip
+
+
+def stuck_hours_many(
+    t_in_c: NDArray[np.float64],
+    t_out_c: NDArray[np.float64],
+    power_kw: NDArray[np.float64],
+    missing: NDArray[np.bool_],
+) -> NDArray[np.bool_]:
+    """:func:`stuck_hours` of B series at once, arrays (B, H); vectorised over both.
+
+    A run is a maximal stretch of covered hours whose mean ``t_in_c`` equals the previous
+    hour's exactly (equality is transitive, so every hour equals the run's first). It is
+    stuck when it spans at least ``STUCK_S`` and its drivers, (outdoor °C to 0.1, power
+    kW to 0.01), are not all the same: some hour's drivers differ from the previous
+    hour's (NaN differs from everything).
+    """
+    nb, nh = missing.shape
+    out = np.zeros((nb, nh), dtype=bool)
+    if nh == 0:
+        return out
+    covered = ~missing
+    same = np.zeros((nb, nh), dtype=bool)  # hour k continues the run of hour k − 1
+    same[:, 1:] = covered[:, 1:] & covered[:, :-1] & (t_in_c[:, 1:] == t_in_c[:, :-1])
+    out_r, power_r = np.round(t_out_c, 1), np.round(power_kw, 2)
+    changed = np.zeros((nb, nh), dtype=bool)  # drivers differ from the previous hour
+    changed[:, 1:] = (out_r[:, 1:] != out_r[:, :-1]) | (power_r[:, 1:] != power_r[:, :-1])
+    # Run id per hour: a new run starts wherever ``same`` is False.
+    run = np.cumsum(~same, axis=1) + (np.arange(nb) * (nh + 1))[:, None]
+    flat = run.ravel()
+    length = np.bincount(flat)
+    drivers = np.bincount(flat, weights=(changed & same).ravel()) > 0
+    starts = ~same  # the first hour of each run
+    first_covered = np.zeros(length.shape[0], dtype=bool)
+    first_covered[flat[starts.ravel()]] = covered.ravel()[starts.ravel()]
+    stuck = first_covered & (length * 3600 >= STUCK_S) & drivers
+    return stuck[run]
 
 
 def without_stuck_hours(series: HourlySeries) -> HourlySeries:

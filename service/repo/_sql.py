@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 from sqlalchemy import Table
@@ -47,3 +48,14 @@ def upsert_rows(
         where = stmt.excluded[where_newer] >= table.c[where_newer]
     stmt = stmt.on_conflict_do_update(index_elements=list(keys), set_=update, where=where)
     session.execute(stmt, rows)
+
+
+#: Most ids bound into one ``IN (...)``: within SQLite's variable limit (32 766 since
+#: 3.32) and psycopg's 65 535 parameters, with room for a statement's other parameters.
+IN_MAX = 5000
+
+
+def id_slices(ids: Sequence[str]) -> list[Sequence[str]]:
+    """``ids`` in slices of at most :data:`IN_MAX` (one statement each; a chunk of the
+    fleet cycle is normally a single slice)."""
+    return [ids[i : i + IN_MAX] for i in range(0, len(ids), IN_MAX)]

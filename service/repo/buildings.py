@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 from service.db.models import Building
 from service.db.session import now_ts
 from service.errors import ConflictError, NotFoundError
+from service.repo._sql import id_slices
 from service.repo.audit import add_audit
 
 COMFORT_DAY_C = 21.0
@@ -76,6 +77,16 @@ def get_building(session: Session, *, building_id: str) -> Building:
     if building is None:
         raise NotFoundError(f"building {building_id!r} does not exist")
     return building
+
+
+def get_buildings(session: Session, *, building_ids: Sequence[str]) -> dict[str, Building]:
+    """The buildings of ``building_ids`` that exist, by id, in one statement (per
+    ``IN_MAX`` ids); later look-ups of them hit the session's identity map."""
+    out: dict[str, Building] = {}
+    for part in id_slices(list(dict.fromkeys(building_ids))):
+        for b in session.scalars(select(Building).where(Building.id.in_(part))):
+            out[b.id] = b
+    return out
 
 
 def list_buildings(session: Session, *, only_ids: Collection[str] | None = None) -> list[Building]:

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from controller.resample import HOUR_S
 from service.db.models import Forecast, TelemetryHourly
 from service.db.session import now_ts
-from service.repo._sql import upsert_rows
+from service.repo._sql import id_slices, upsert_rows
 
 DAY_S = 24 * HOUR_S
 _F = cast(Table, Forecast.__table__)
@@ -91,44 +91,120 @@ def forecast_window(
     previous day from hourly telemetry, or of the nearest earlier day (up to
     ``max_days_back``) when that hour is missing.
     """
+    return forecast_windows(
+        session, building_ids=[building_id], at_ts=at_ts, hours=hours,
+        max_days_back=max_days_back,
+    )[building_id]  # fmt: skip
+
+
+@dataclass(frozen=True)
+class PastWeather:
+    """Covered hours' weather of B buildings on one hour grid (the source of persistence).
+
+    ``t_out_c``, ``q_sol_wm2``: (B, P) from hour ``start_ts`` on; ``ok`` (B, P): the hour
+    has a stored, covered row with both values.
+    """
+
+    start_ts: int
+    t_out_c: NDArray[np.float64]
+    q_sol_wm2: NDArray[np.float64]
+    ok: NDArray[np.bool_]
+
+
+def persistence_span(at_ts: int, hours: int, max_days_back: int) -> tuple[int, int]:
+    """[start, end) of the hourly rows the persistence of a window reads."""
     start = int(at_ts) // HOUR_S * HOUR_S
-    grid = start + HOUR_S * np.arange(hours, dtype=np.int64)
-    stored = {
-        int(h): (t, q)
-        for h, t, q in session.execute(
-            select(_F.c.hour_ts, _F.c.t_out_c, _F.c.q_sol_wm2).where(
-                _F.c.building_id == building_id,
+    return start - max_days_back * DAY_S, start + hours * HOUR_S - DAY_S
+
+
+def forecast_windows(
+    session: Session,
+    *,
+    building_ids: Sequence[str],
+    at_ts: int,
+    hours: int = 24,
+    max_days_back: int = 7,
+    past: PastWeather | None = None,
+) -> dict[str, ForecastWindow]:
+    """:func:`forecast_window` of many buildings: one statement for the stored forecasts
+    and (unless the caller passes the buildings' ``past`` weather, rows in the order of
+    ``building_ids``, covering :func:`persistence_span`) one for the hourly rows."""
+    ids = list(dict.fromkeys(building_ids))
+    index = {b: k for k, b in enumerate(ids)}
+    start = int(at_ts) // HOUR_S * HOUR_S
+    nb = len(ids)
+    t_out = np.full((nb, hours), np.nan)
+    q_sol = np.full((nb, hours), np.nan)
+    stored = np.zeros((nb, hours), dtype=bool)
+    for part in id_slices(ids):
+        rows = session.execute(
+            select(_F.c.building_id, _F.c.hour_ts, _F.c.t_out_c, _F.c.q_sol_wm2).where(
+                _F.c.building_id.in_(part),
                 _F.c.hour_ts >= start,
                 _F.c.hour_ts < start + hours * HOUR_S,
             )
+        ).all()
+        for b, h, t, q in rows:
+            k, i = index[b], (int(h) - start) // HOUR_S
+            t_out[k, i], q_sol[k, i], stored[k, i] = t, q, True
+    if past is None:
+        past = past_weather(
+            session, building_ids=ids, span=persistence_span(at_ts, hours, max_days_back)
         )
+    source = np.where(stored, 1, 0)  # 0 missing, 1 forecast, 2 persistence
+    grid = start + HOUR_S * np.arange(hours, dtype=np.int64)
+    for days in range(1, max_days_back + 1):
+        j = (grid - days * DAY_S - past.start_ts) // HOUR_S
+        inside = (j >= 0) & (j < past.ok.shape[1])
+        jj = np.where(inside, j, 0)
+        found = inside[None, :] & past.ok[:, jj] & (source == 0)
+        t_out = np.where(found, past.t_out_c[:, jj], t_out)
+        q_sol = np.where(found, past.q_sol_wm2[:, jj], q_sol)
+        source = np.where(found, 2, source)
+    names = ("missing", "forecast", "persistence")
+    return {
+        b: ForecastWindow(
+            hour_ts=grid.copy(),
+            t_out_c=t_out[k],
+            q_sol_wm2=q_sol[k],
+            source=tuple(names[c] for c in source[k].tolist()),
+        )
+        for k, b in enumerate(ids)
     }
-    past = {
-        int(h): (t, q)
-        for h, t, q in session.execute(
-            select(_H.c.hour_ts, _H.c.t_out_c, _H.c.q_sol_wm2).where(
-                _H.c.building_id == building_id,
-                _H.c.hour_ts >= start - max_days_back * DAY_S,
-                _H.c.hour_ts < start + hours * HOUR_S - DAY_S,
+
+
+def past_weather(
+    session: Session, *, building_ids: Sequence[str], span: tuple[int, int]
+) -> PastWeather:
+    """The covered hourly rows' weather of ``building_ids`` over ``span`` (hour starts)."""
+    lo, hi = span
+    n = max(0, (hi - lo) // HOUR_S)
+    index = {b: k for k, b in enumerate(building_ids)}
+    t_out = np.full((len(index), n), np.nan)
+    q_sol = np.full((len(index), n), np.nan)
+    for part in id_slices(list(index)):
+        rows = session.execute(
+            select(_H.c.building_id, _H.c.hour_ts, _H.c.t_out_c, _H.c.q_sol_wm2).where(
+                _H.c.building_id.in_(part),
+                _H.c.hour_ts >= lo,
+                _H.c.hour_ts < hi,
                 _H.c.missing.is_(False),
             )
-        )
-        if t is not None and q is not None
-    }
-    t_out = np.full(hours, np.nan)
-    q_sol = np.full(hours, np.nan)
-    source: list[str] = []
-    for i, hour in enumerate(grid.tolist()):
-        if hour in stored:
-            t_out[i], q_sol[i] = stored[hour]
-            source.append("forecast")
-            continue
-        for days in range(1, max_days_back + 1):
-            earlier = past.get(hour - days * DAY_S)
-            if earlier is not None:
-                t_out[i], q_sol[i] = earlier
-                source.append("persistence")
-                break
-        else:
-            source.append("missing")
-    return ForecastWindow(hour_ts=grid, t_out_c=t_out, q_sol_wm2=q_sol, source=tuple(source))
+        ).all()
+        for b, h, t, q in rows:
+            k, i = index[b], (int(h) - lo) // HOUR_S
+            t_out[k, i] = np.nan if t is None else t
+            q_sol[k, i] = np.nan if q is None else q
+    return past_weather_of(lo, t_out, q_sol, np.zeros_like(t_out, dtype=bool))
+
+
+def past_weather_of(
+    start_ts: int,
+    t_out_c: NDArray[np.float64],
+    q_sol_wm2: NDArray[np.float64],
+    missing: NDArray[np.bool_],
+) -> PastWeather:
+    """:class:`PastWeather` from dense hourly arrays (B, P) from ``start_ts``: an hour
+    counts when it is not missing and both values are stored (not NaN)."""
+    ok = ~missing & ~np.isnan(t_out_c) & ~np.isnan(q_sol_wm2)
+    return PastWeather(start_ts=int(start_ts), t_out_c=t_out_c, q_sol_wm2=q_sol_wm2, ok=ok)

@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from controller.resample import HOUR_S
 from service.db.models import AwayPeriod, Building, EnergyPrice, Hold
-from service.repo._sql import upsert_rows
+from service.repo._sql import id_slices, upsert_rows
 from service.repo.audit import add_audit
 
 #: Building columns of the home settings (PATCH /v1/buildings/{id}).
@@ -46,6 +46,22 @@ class Overrides:
             if start <= ts < end:
                 return value, "away"
         return schedule_c, "schedule"
+
+    def targets(
+        self, ts: NDArray[np.int64], schedule_c: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], tuple[str, ...]]:
+        """:meth:`target_at` of every time in ``ts`` (N,) with its schedule (N,), vectorised:
+        the periods are applied last-to-first, so the first in order wins, as there."""
+        targets = np.array(schedule_c, dtype=np.float64, copy=True)
+        if not self.holds and not self.away:
+            return targets, ("schedule",) * len(targets)
+        source = np.full(len(targets), "schedule", dtype=object)
+        for kind, periods in (("away", self.away), ("hold", self.holds)):
+            for start, end, value in reversed(periods):
+                inside = (ts >= start) & (ts < end)
+                targets[inside] = value
+                source[inside] = kind
+        return targets, tuple(source.tolist())
 
 
 def active_hold(session: Session, *, building_id: str, at_ts: int) -> Hold | None:
@@ -163,22 +179,40 @@ def away_json(row: AwayPeriod) -> dict[str, Any]:
 
 def overrides(session: Session, *, building_id: str, start_ts: int, end_ts: int) -> Overrides:
     """Holds (cut at their ``ended_ts``) and live away periods overlapping [start, end)."""
-    holds = session.scalars(
-        select(Hold)
-        .where(Hold.building_id == building_id, Hold.start_ts < end_ts, Hold.end_ts > start_ts)
-        .order_by(Hold.id.desc())
-    )
-    hold_rows = []
-    for h in holds:
-        end = h.end_ts if h.ended_ts is None else min(h.end_ts, h.ended_ts)
-        if end > h.start_ts:
-            hold_rows.append((int(h.start_ts), int(end), float(h.setpoint_c)))
-    away_rows = [
-        (int(a.start_ts), int(a.end_ts), float(a.setpoint_c))
-        for a in list_away(session, building_id=building_id, after_ts=start_ts)
-        if a.start_ts < end_ts
+    return overrides_many(session, building_ids=[building_id], start_ts=start_ts, end_ts=end_ts)[
+        building_id
     ]
-    return Overrides(tuple(hold_rows), tuple(away_rows))
+
+
+def overrides_many(
+    session: Session, *, building_ids: Sequence[str], start_ts: int, end_ts: int
+) -> dict[str, Overrides]:
+    """:func:`overrides` of many buildings: one statement for the holds and one for the
+    away periods (per :data:`~service.repo._sql.IN_MAX` ids)."""
+    holds: dict[str, list[tuple[int, int, float]]] = {b: [] for b in building_ids}
+    away: dict[str, list[tuple[int, int, float]]] = {b: [] for b in building_ids}
+    for part in id_slices(list(holds)):
+        hold_rows = session.execute(
+            select(Hold.building_id, Hold.start_ts, Hold.end_ts, Hold.ended_ts, Hold.setpoint_c)
+            .where(Hold.building_id.in_(part), Hold.start_ts < end_ts, Hold.end_ts > start_ts)
+            .order_by(Hold.building_id, Hold.id.desc())
+        )
+        for b, start, stop, ended, value in hold_rows:
+            end = stop if ended is None else min(stop, ended)
+            if end > start:
+                holds[b].append((int(start), int(end), float(value)))
+        away_rows = session.execute(
+            select(AwayPeriod.building_id, AwayPeriod.start_ts, AwayPeriod.end_ts,
+                   AwayPeriod.setpoint_c)
+            .where(
+                AwayPeriod.building_id.in_(part), AwayPeriod.cancelled_ts.is_(None),
+                AwayPeriod.end_ts > start_ts, AwayPeriod.start_ts < end_ts,
+            )
+            .order_by(AwayPeriod.building_id, AwayPeriod.start_ts, AwayPeriod.id)
+        )  # fmt: skip
+        for b, start, stop, value in away_rows:
+            away[b].append((int(start), int(stop), float(value)))
+    return {b: Overrides(tuple(holds[b]), tuple(away[b])) for b in holds}
 
 
 def store_prices(
@@ -213,17 +247,27 @@ def hourly_prices(
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """($/kWh per hour, posted?) for ``hours`` hours from ``start_ts``; hours without a
     posted price get the building's flat w_e."""
-    stmt = select(EnergyPrice.hour_ts, EnergyPrice.usd_per_kwh).where(
-        EnergyPrice.building_id == building.id,
-        EnergyPrice.hour_ts >= start_ts,
-        EnergyPrice.hour_ts < start_ts + hours * HOUR_S,
-    )
-    price = np.full(hours, float(building.w_e))
-    posted = np.zeros(hours, dtype=bool)
-    for ts, value in session.execute(stmt):
-        k = (int(ts) - start_ts) // HOUR_S
-        price[k], posted[k] = float(value), True
-    return price, posted
+    return hourly_prices_many(session, buildings=[building], start_ts=start_ts, hours=hours)[
+        building.id
+    ]
+
+
+def hourly_prices_many(
+    session: Session, *, buildings: Sequence[Building], start_ts: int, hours: int
+) -> dict[str, tuple[NDArray[np.float64], NDArray[np.bool_]]]:
+    """:func:`hourly_prices` of many buildings in one statement (per ``IN_MAX`` ids)."""
+    out = {b.id: (np.full(hours, float(b.w_e)), np.zeros(hours, dtype=bool)) for b in buildings}
+    for part in id_slices(list(out)):
+        stmt = select(EnergyPrice.building_id, EnergyPrice.hour_ts, EnergyPrice.usd_per_kwh).where(
+            EnergyPrice.building_id.in_(part),
+            EnergyPrice.hour_ts >= start_ts,
+            EnergyPrice.hour_ts < start_ts + hours * HOUR_S,
+        )
+        for b, ts, value in session.execute(stmt):
+            price, posted = out[b]
+            k = (int(ts) - start_ts) // HOUR_S
+            price[k], posted[k] = float(value), True
+    return out
 
 
 def update_settings(

@@ -19,7 +19,7 @@ from controller.resample import CHANNELS, DEFAULT_MIN_COVERAGE, HOUR_S, HourlySe
 from controller.resample import resample_hourly as _resample
 from service.db.models import Building, Telemetry, TelemetryHourly
 from service.db.session import now_ts
-from service.repo._sql import upsert_rows
+from service.repo._sql import id_slices, upsert_rows
 
 Sample = tuple[int, float, float, float, float, float, bool]
 SAMPLE_COLUMNS: tuple[str, ...] = ("ts", *CHANNELS, "defrost")
@@ -51,20 +51,40 @@ def _select_samples(
 
 
 def lock_building(session: Session, *, building_id: str) -> None:
-    """Make this transaction the only writer of the building's telemetry until it ends.
+    """Make this transaction the only writer of the building's telemetry until it ends
+    (:func:`lock_buildings` of one)."""
+    lock_buildings(session, building_ids=[building_id])
+
+
+def lock_buildings(session: Session, *, building_ids: Sequence[str]) -> None:
+    """Make this transaction the only writer of these buildings' telemetry until it ends.
 
     The hourly rows are computed from the samples a transaction reads; a concurrent
     writer's samples, committed after that read, would be missing from them for good.
-    A no-op update of the building row is the write lock both back-ends offer: a row
-    lock on PostgreSQL (whose later statements then see the previous holder's rows) and
-    the database write lock on SQLite (taken before the read, not after it).
+    PostgreSQL: a row lock on each building row (``FOR NO KEY UPDATE``, the lock an
+    update takes), taken in id order so that two multi-building lockers never deadlock;
+    the transaction's later statements then see the previous holder's rows. SQLite: a
+    no-op update of the rows, which takes the database write lock before the read, not
+    after it.
     """
-    session.execute(
-        update(Building)
-        .where(Building.id == building_id)
-        .values(updated_ts=Building.updated_ts)
-        .execution_options(synchronize_session=False)
-    )
+    ids = sorted(set(building_ids))
+    if not ids:
+        return
+    for part in id_slices(ids):
+        if session.get_bind().dialect.name == "postgresql":
+            session.execute(
+                select(Building.id)
+                .where(Building.id.in_(part))
+                .order_by(Building.id)
+                .with_for_update(key_share=True)
+            ).all()
+        else:
+            session.execute(
+                update(Building)
+                .where(Building.id.in_(part))
+                .values(updated_ts=Building.updated_ts)
+                .execution_options(synchronize_session=False)
+            )
 
 
 def add_samples(
@@ -166,6 +186,41 @@ def get_samples(
     return _select_samples(session, building_id, start_ts, end_ts, limit)
 
 
+def get_samples_many(
+    session: Session, *, building_ids: Sequence[str], start_ts: int, end_ts: int
+) -> dict[str, list[Sample]]:
+    """:func:`get_samples` of many buildings in one statement per :data:`IN_MAX` ids:
+    every id of ``building_ids`` maps to its samples (possibly none), oldest first."""
+    out: dict[str, list[Sample]] = {b: [] for b in building_ids}
+    cols = [_T.c.building_id, *(_T.c[name] for name in SAMPLE_COLUMNS)]
+    for part in id_slices(list(out)):
+        stmt = (
+            select(*cols)
+            .where(_T.c.building_id.in_(part), _T.c.ts >= start_ts, _T.c.ts < end_ts)
+            .order_by(_T.c.building_id, _T.c.ts)
+        )
+        for r in session.execute(stmt):
+            out[r[0]].append((int(r[1]), r[2], r[3], r[4], r[5], r[6], bool(r[7])))
+    return out
+
+
+def newest_sample_ts_many(
+    session: Session, *, building_ids: Sequence[str], before_ts: int
+) -> dict[str, int | None]:
+    """The newest sample time before ``before_ts`` of each building (None: no sample);
+    one index look-up per building, in one statement."""
+    out: dict[str, int | None] = dict.fromkeys(building_ids)
+    newest = (
+        select(func.max(_T.c.ts))
+        .where(_T.c.building_id == Building.id, _T.c.ts < before_ts)
+        .scalar_subquery()
+    )
+    for part in id_slices(list(out)):
+        for b, ts in session.execute(select(Building.id, newest).where(Building.id.in_(part))):
+            out[b] = None if ts is None else int(ts)
+    return out
+
+
 def sample_span(session: Session, *, building_id: str) -> tuple[int, int] | None:
     """(first ts, last ts) of the building's samples, None when it has none."""
     lo, hi = session.execute(
@@ -179,27 +234,56 @@ def get_hourly(session: Session, *, building_id: str, start_ts: int, end_ts: int
 
     Hours with no stored row have no samples: coverage 0, missing, NaN values.
     """
+    return get_hourly_many(session, building_ids=[building_id], start_ts=start_ts, end_ts=end_ts)[
+        building_id
+    ]
+
+
+def get_hourly_many(
+    session: Session, *, building_ids: Sequence[str], start_ts: int, end_ts: int
+) -> dict[str, HourlySeries]:
+    """:func:`get_hourly` of many buildings, one statement per :data:`IN_MAX` ids.
+
+    The rows are scattered into (B, H) arrays with numpy; each building's series is a
+    view of its row of those arrays, all on the same hour grid.
+    """
     start = start_ts // HOUR_S * HOUR_S
     end = -(-end_ts // HOUR_S) * HOUR_S
     n = max(0, (end - start) // HOUR_S)
-    values = np.full((n, len(CHANNELS)), np.nan)
-    coverage = np.zeros(n)
-    n_samples = np.zeros(n, dtype=np.int64)
-    missing = np.ones(n, dtype=bool)
-    defrost = np.zeros(n, dtype=bool)
-    cols = [_H.c.hour_ts, *(_H.c[c] for c in CHANNELS), _H.c.coverage, _H.c.n_samples]
-    stmt = select(*cols, _H.c.missing, _H.c.defrost).where(
-        _H.c.building_id == building_id, _H.c.hour_ts >= start, _H.c.hour_ts < end
-    )
-    for r in session.execute(stmt):
-        i = (int(r[0]) - start) // HOUR_S
-        values[i] = [np.nan if v is None else v for v in r[1:6]]
-        coverage[i], n_samples[i], missing[i], defrost[i] = r[6], r[7], bool(r[8]), bool(r[9])
-    return HourlySeries(
-        hour_ts=start + HOUR_S * np.arange(n, dtype=np.int64),
-        values=values,
-        coverage=coverage,
-        n_samples=n_samples,
-        missing=missing,
-        defrost=defrost,
-    )
+    ids = list(dict.fromkeys(building_ids))
+    index = {b: k for k, b in enumerate(ids)}
+    nb = len(ids)
+    values = np.full((nb, n, len(CHANNELS)), np.nan)
+    coverage = np.zeros((nb, n))
+    n_samples = np.zeros((nb, n), dtype=np.int64)
+    missing = np.ones((nb, n), dtype=bool)
+    defrost = np.zeros((nb, n), dtype=bool)
+    cols = [_H.c.building_id, _H.c.hour_ts, *(_H.c[c] for c in CHANNELS), _H.c.coverage]
+    for part in id_slices(ids):
+        stmt = select(*cols, _H.c.n_samples, _H.c.missing, _H.c.defrost).where(
+            _H.c.building_id.in_(part), _H.c.hour_ts >= start, _H.c.hour_ts < end
+        )
+        rows = session.execute(stmt).all()
+        if not rows:
+            continue
+        c = list(zip(*rows, strict=True))
+        b = np.fromiter((index[x] for x in c[0]), dtype=np.int64, count=len(rows))
+        h = (np.asarray(c[1], dtype=np.int64) - start) // HOUR_S
+        # None (a missing hour's NULL) becomes NaN in a float array.
+        values[b, h] = np.array(c[2:7], dtype=np.float64).T
+        coverage[b, h] = np.asarray(c[7], dtype=np.float64)
+        n_samples[b, h] = np.asarray(c[8], dtype=np.int64)
+        missing[b, h] = np.asarray(c[9], dtype=bool)
+        defrost[b, h] = np.asarray(c[10], dtype=bool)
+    grid = start + HOUR_S * np.arange(n, dtype=np.int64)
+    return {
+        bid: HourlySeries(
+            hour_ts=grid,
+            values=values[k],
+            coverage=coverage[k],
+            n_samples=n_samples[k],
+            missing=missing[k],
+            defrost=defrost[k],
+        )
+        for k, bid in enumerate(ids)
+    }
