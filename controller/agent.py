@@ -148,6 +148,7 @@ def hour_problem(
     bh_lockout_above_c: Tensor | None = None,
     power_cap_kw: Tensor | None = None,
     hp_min_kw: Tensor | None = None,
+    away_steps: Tensor | None = None,
 ) -> HourProblem:
     """This hour's planning problem per building, with the home's rules
     (:mod:`controller.agent_home`).
@@ -156,7 +157,9 @@ def hour_problem(
     step: hold, away or comfort schedule), limits (B, 2); optional per building:
     ``price_usd_per_kwh`` (B, T) hourly tariff (default: flat ``0.15``), Eq. 7 prices
     ``w_c``, ``w_d`` (B,), comfort ``band_c`` (B,) °C, lockout temperatures (B,) °C (NaN:
-    none), ``power_cap_kw`` (B,) (inf: none), ``hp_min_kw`` (B,) (0: none).
+    none), ``power_cap_kw`` (B,) (inf: none), ``hp_min_kw`` (B,) (0: none),
+    ``away_steps`` (B, T) bool: steps ending in an away period, where only being colder
+    than the target costs, so the plan pre-heats for the return (default: none).
     """
     B, T = t_out_c.shape
     dtype = t_out_c.dtype
@@ -194,6 +197,11 @@ def hour_problem(
         w_d=per_building(w_d, 0.8),
         hp_min_kw=per_building(hp_min_kw, 0.0),
         power_cap_kw=cap,
+        away_steps=(
+            torch.zeros((B, T), dtype=torch.bool)
+            if away_steps is None
+            else torch.as_tensor(away_steps, dtype=torch.bool).reshape(B, T)
+        ),
     )
 
 

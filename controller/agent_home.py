@@ -39,6 +39,14 @@ and heat-pump powers in :math:`(0, P_{min})` are fixed to 0 or :math:`P_{min}` (
 is nearer); the plan is solved again with those bounds, a few times, and a final
 projection (heat pump rounded, backup cut to cap − P_HP) followed by a roll-out of the
 model makes both rules hold exactly in every planned hour.
+
+Away hours (``away_steps``). While the homeowner is away only being colder than the away
+target costs, in Eq. 7 (``below_only`` of :func:`~controller.reward.reward_eq7`) and in
+the MPC's tracking cost, which every solve here minimises one-sidedly on those steps by
+majorize–minimize over the tracking QP (:mod:`controller.one_sided`). The comfort target
+of the hour ending at the return is no away hour, so the plan pre-heats to reach it: the
+house may coast freely above the away target, and the heating needed for the return
+target is bought when it is cheapest within the horizon.
 """
 
 from __future__ import annotations
@@ -51,7 +59,8 @@ from torch import Tensor
 
 from controller.learning import PlanningProblems
 from controller.model import DEFAULT_COP, CopModel, simulate_hours
-from controller.mpc import MpcSolution, mpc_plan
+from controller.mpc import mpc_plan
+from controller.one_sided import one_sided_objective, solve_one_sided
 from controller.params import CostParams, ThermalParams
 from controller.reward import reward_eq7
 
@@ -84,6 +93,8 @@ class HourProblem(PlanningProblems):
         (B,) minimum heat-pump modulation, kW (0: none).
     power_cap_kw:
         (B,) household cap on P_HP + P_BH, kW (inf: none).
+    away_steps:
+        (B, T) bool: steps ending in an away period (one-sided discomfort).
     """
 
     comfort_target_c: Tensor | None = None
@@ -93,6 +104,7 @@ class HourProblem(PlanningProblems):
     w_d: Tensor | None = None
     hp_min_kw: Tensor | None = None
     power_cap_kw: Tensor | None = None
+    away_steps: Tensor | None = None
 
     @property
     def has_tariff(self) -> Tensor:
@@ -151,7 +163,14 @@ def plan_reward(problem: HourProblem, x_c: Tensor, u_kw: Tensor, dt_h: float = 1
         w_e=problem.price_usd_per_kwh if problem.price_usd_per_kwh is not None else zeros + 0.15,
         w_d=problem.w_d if problem.w_d is not None else zeros + 0.8,
         band_c=problem.band_c if problem.band_c is not None else zeros, dt_h=dt_h,
+        below_only=_away(problem),
     )  # fmt: skip
+
+
+def _away(problem: PlanningProblems) -> Tensor | None:
+    """(B, T) away steps of a home problem, None when there are none."""
+    steps = getattr(problem, "away_steps", None)
+    return steps if steps is not None and bool(steps.any()) else None
 
 
 def _solve(
@@ -164,13 +183,28 @@ def _solve(
     u_init: Tensor | None,
     dt_h: float,
     cop: CopModel,
-) -> MpcSolution:
-    if u_init is not None:
-        u_init = torch.minimum(torch.maximum(u_init, lo), hi)
-    return mpc_plan(
-        params, cost, problem.x0_c, problem.t_out_c, problem.q_sol_wm2, problem.x_target_c,
-        lo, hi, dt_h, cop=cop, u_lin=u_lin, u_init=u_init,
-    )  # fmt: skip
+) -> tuple[Tensor, Tensor, int]:
+    """x (B, T), u (B, T, 2) and QP iterations of the plan, one-sided on away steps."""
+
+    def tracking(target_c: Tensor, start: Tensor | None) -> tuple[Tensor, Tensor, int]:
+        if start is not None:
+            start = torch.minimum(torch.maximum(start, lo), hi)
+        sol = mpc_plan(
+            params, cost, problem.x0_c, problem.t_out_c, problem.q_sol_wm2, target_c,
+            lo, hi, dt_h, cop=cop, u_lin=u_lin, u_init=start,
+        )  # fmt: skip
+        return sol.x, sol.u, sol.iterations
+
+    away = _away(problem)
+    if away is None:
+        return tracking(problem.x_target_c, u_init)
+    weights = torch.stack([cost.R1, cost.R2], dim=1)
+
+    def objective(x_c: Tensor, u_kw: Tensor) -> Tensor:
+        return one_sided_objective(x_c, u_kw, problem.x_target_c, away, cost.O, weights, u_lin)
+
+    res = solve_one_sided(tracking, problem.x_target_c, away, objective=objective, u_init=u_init)
+    return res.x, res.u, res.iterations
 
 
 def _bounds3(problem: PlanningProblems) -> tuple[Tensor, Tensor]:
@@ -206,11 +240,11 @@ def choose_kappa(
     kap = torch.as_tensor(list(grid), dtype=base.dtype).repeat_interleave(B)
     rep = HourProblem(*(_take(getattr(problem, f.name), idx) for f in fields(HourProblem)))  # type: ignore[arg-type]
     with torch.no_grad():
-        sol = _solve(
+        x, u, _ = _solve(
             params.select(idx), cost.select(idx), rep, lo[idx], hi[idx],
             base[idx] * kap[:, None, None], None if u_init is None else u_init[idx], dt_h, cop,
         )  # fmt: skip
-        reward = plan_reward(rep, sol.x, sol.u, dt_h).reshape(K, B)
+        reward = plan_reward(rep, x, u, dt_h).reshape(K, B)
     best = torch.as_tensor(list(grid), dtype=base.dtype)[reward.argmax(0)]
     best = torch.where(problem.has_tariff, best, torch.zeros_like(best))
     return best, base * best[:, None, None]
@@ -253,29 +287,28 @@ def enforce_equipment(
         if problem.power_cap_kw is not None
         else torch.full((B,), float("inf"), dtype=dtype)
     )
-    sol = _solve(params, cost, problem, lo, hi, u_lin, u_init, dt_h, cop)
+    x, u, iterations = _solve(params, cost, problem, lo, hi, u_lin, u_init, dt_h, cop)
     for _ in range(_PASSES):
-        u = sol.u
         tiny = _tiny_hp(u[..., 0], hp_min)
         over = u.sum(-1) > cap[:, None] + 1e-6
         if not bool(tiny.any() or over.any()):
-            return sol.x, sol.u, sol.iterations
+            return x, u, iterations
         fixed = _rounded_hp(u[..., 0], hp_min, hi[..., 0])
         lo[..., 0] = torch.where(tiny, fixed, lo[..., 0])
         hi[..., 0] = torch.where(tiny, fixed, hi[..., 0])
         room = torch.clamp(cap[:, None] - torch.maximum(u[..., 0], lo[..., 0]), min=0.0)
         hi[..., 1] = torch.where(over, torch.minimum(hi[..., 1], room), hi[..., 1])
         lo = torch.minimum(lo, hi)
-        sol = _solve(params, cost, problem, lo, hi, u_lin, sol.u, dt_h, cop)
+        x, u, iterations = _solve(params, cost, problem, lo, hi, u_lin, u, dt_h, cop)
     # Last resort: project, then roll the model out under the projected powers.
-    u = sol.u.clone()
+    u = u.clone()
     hp = u[..., 0]
     hp = torch.where(_tiny_hp(hp, hp_min), _rounded_hp(hp, hp_min, hi[..., 0]), hp)
     hp = torch.minimum(hp, cap[:, None])
     bh = torch.minimum(u[..., 1], torch.clamp(cap[:, None] - hp, min=0.0))
     u = torch.stack([hp, bh], dim=-1)
     x = simulate_hours(params, problem.x0_c, u, problem.t_out_c, problem.q_sol_wm2, dt_h, cop)
-    return x, u, sol.iterations
+    return x, u, iterations
 
 
 def stack_problems(problems: Sequence[PlanningProblems]) -> PlanningProblems:

@@ -63,7 +63,7 @@ from controller.learning.shaping import (
     shaped_initial_calibration,
     shaped_online_step,
 )
-from controller.overrides import Equipment
+from controller.overrides import Equipment, away_steps
 from controller.params import COST_NAMES, STATE_NAMES, CostParams, ThermalParams
 from controller.resample import CHANNELS, HourlySeries, resample_hourly
 from controller.sim_controllers import MpcController, register_controller
@@ -350,6 +350,7 @@ class LearnedMpcController:
             self.u_max,
             **tariff_options(self.cost_weights, obs.t_h, cfg.horizon_h),
             **self.equipment.hour_problem_options(1),
+            away_steps=torch.as_tensor(away_steps(obs.env.schedule, obs.t_h, cfg.horizon_h))[None],
         )
         u_init = None
         if self._u_prev is not None:  # warm start: the last plan shifted by one hour

@@ -14,7 +14,10 @@ time t,
 so after a hold or an away period ends the comfort schedule applies again. Times are
 clock hours (hours since 00:00 on 1 January of the weather year). Like the service, the
 target of a step is the target at its *end*: a plan's hour ending at the return time
-already tracks the comfort schedule, which is what makes the MPC pre-heat.
+already tracks the comfort schedule, which is what makes the MPC pre-heat. Steps ending
+in an away period (:func:`away_steps`) have one-sided discomfort in the plan: being
+warmer than the away target costs nothing (:mod:`controller.one_sided`), so the house
+coasts down from comfort and is heated back up in time for the return.
 
 :class:`OverrideSchedule` is a :class:`~controller.schedule.ComfortSchedule` whose
 ``at_hours`` applies the overrides, so every consumer of the environment's schedule (the
@@ -118,6 +121,20 @@ class OverrideSchedule(ComfortSchedule):
         """The effective target (°C) at clock times ``t_h``, any shape."""
         return effective_target(t_h, self.schedule_at_hours(t_h), self.holds, self.away)
 
+    def away_at_hours(self, t_h: ArrayLike) -> NDArray[np.bool_]:
+        """Whether the effective target at each time is an away period's (no hold)."""
+        return override_source(t_h, self.holds, self.away) == "away"
+
+
+def away_steps(schedule: ComfortSchedule, t0_h: float, hours: int) -> NDArray[np.bool_]:
+    """(hours,) whether each hourly step from clock time ``t0_h`` *ends* in an away period
+    (the plan's targets are those at the end of a step; all False without overrides).
+    Those steps get one-sided discomfort in the plan (:mod:`controller.one_sided`)."""
+    ends = t0_h + np.arange(1, hours + 1, dtype=np.float64)
+    if isinstance(schedule, OverrideSchedule):
+        return schedule.away_at_hours(ends)
+    return np.zeros(hours, dtype=bool)
+
 
 @dataclass(frozen=True)
 class Equipment:
@@ -194,7 +211,8 @@ def home_feature_effects(
     outdoor temperature is above the balance point); ``hp_kwh_in_lockout`` (heat-pump energy
     in hours below its minimum operating temperature); ``hp_below_min_hours`` (hours with a
     heat-pump power in (0, P_min)); per away period i: ``away{i}_mean_c`` (mean indoor
-    temperature over steps ending in it), ``away{i}_return_c`` (the temperature at its end)
+    temperature over steps ending in it), ``away{i}_kwh`` (P_HP + P_BH energy of the steps
+    starting in it), ``away{i}_return_c`` (the temperature at its end)
     and ``away{i}_comfort_c`` (the comfort schedule there); per hold i: ``hold{i}_mean_c``
     and ``hold{i}_setpoint_c``. ``schedule`` is the comfort schedule without overrides.
     """
@@ -225,6 +243,9 @@ def home_feature_effects(
         inside = period.covers(ends)
         if inside.any():
             out[f"away{i}_mean_c"] = float(t_in[1:][inside].mean())
+        during = period.covers(t_h[:-1])
+        if during.any():
+            out[f"away{i}_kwh"] = float((hp + bh)[during].sum() * dt)
         k = int(np.argmin(np.abs(t_h - period.end_h)))
         if abs(t_h[k] - period.end_h) < dt:
             out[f"away{i}_return_c"] = float(t_in[k])

@@ -11,6 +11,9 @@ For a planned trajectory over L steps,
 with w_d the peak-demand price ($/kW), w_e the energy price ($/kWh), w_c the discomfort
 price ($/°C/h), Δt the step in hours and b an optional comfort band half-width (°C,
 0 in the paper). It is differentiable almost everywhere (max and |·| have kinks).
+
+On steps marked ``below_only`` (a home's away hours) discomfort is one-sided: being
+warmer than the target costs nothing, the term is :math:`w_c \max(x_{target} - x - b,\ 0)`.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ def reward_eq7(
     w_d: float | Tensor = 0.8,
     dt_h: float = 1.0,
     band_c: float | Tensor = 0.0,
+    below_only: Tensor | None = None,
 ) -> Tensor:
     """Eq. 7 reward ($, higher is better) of B planned trajectories.
 
@@ -68,6 +72,8 @@ def reward_eq7(
         Step length in hours.
     band_c:
         Comfort band half-width in °C (float or (B,)) inside which no discomfort is charged.
+    below_only:
+        Optional (B, T) bool: steps where only being colder than the target is discomfort.
 
     Returns
     -------
@@ -91,7 +97,12 @@ def reward_eq7(
     if bool((band < 0).any()):
         raise ValueError("band_c: must be ≥ 0")
     power_kw = u_kw.sum(-1)
-    discomfort_c = torch.clamp((x_c - x_target_c).abs() - band, min=0.0)
+    deviation_c = (x_c - x_target_c).abs()
+    if below_only is not None:
+        if tuple(below_only.shape) != (B, T) or below_only.dtype != torch.bool:
+            raise ValueError(f"below_only: expected a bool tensor of shape {(B, T)}")
+        deviation_c = torch.where(below_only, torch.clamp(x_target_c - x_c, min=0.0), deviation_c)
+    discomfort_c = torch.clamp(deviation_c - band, min=0.0)
     running = (we * power_kw + wc * discomfort_c).sum(1)
     peak_kw = power_kw.amax(1)
     wd_b = wd[:, 0] if wd.ndim == 2 else wd

@@ -11,7 +11,9 @@ hourly tariff, or with equipment limits (:class:`controller.overrides.Equipment`
 cap, lockouts, minimum modulation), it plans with the agent's hourly problem
 (:func:`controller.agent.hour_problem`, :mod:`controller.agent_home`), as the service does.
 Holds and away periods reach every controller through the environment's schedule
-(:class:`controller.overrides.OverrideSchedule`).
+(:class:`controller.overrides.OverrideSchedule`); with away hours in the horizon the MPC
+plans with the agent's problem too, whose discomfort is one-sided on those hours
+(:func:`controller.overrides.away_steps`, :mod:`controller.one_sided`).
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from controller.kpis import CostWeights
 from controller.model import CopModel
 from controller.mpc import mpc_plan
 from controller.oracle import OracleController
-from controller.overrides import Equipment
+from controller.overrides import Equipment, away_steps
 from controller.params import CostParams, ThermalParams
 from controller.simulator import TrueHouse
 from controller.thermostat import ThermostatController
@@ -102,8 +104,11 @@ class MpcController:
         if self._u_prev is not None:  # warm start: last plan shifted by one hour
             u_init = torch.cat([self._u_prev[:, 1:], self._u_prev[:, -1:]], dim=1)
         hourly = self.weights is not None and np.size(self.weights.w_e) > 1
-        if hourly or self.equipment.active:
-            return self._act_with_tariff(obs, forecast, rows, u_init, self.weights or CostWeights())
+        away = away_steps(obs.env.schedule, obs.t_h, H)
+        if hourly or self.equipment.active or bool(away.any()):
+            return self._act_with_tariff(
+                obs, forecast, rows, u_init, self.weights or CostWeights(), away
+            )
         with torch.no_grad():
             solution = mpc_plan(
                 self.params,
@@ -129,9 +134,10 @@ class MpcController:
         rows: Callable[[FloatArray], torch.Tensor],
         u_init: torch.Tensor | None,
         weights: CostWeights,
+        away: NDArray[np.bool_],
     ) -> tuple[FloatArray, FloatArray]:
-        """The agent's plan with the hourly price term (κ calibrated against Eq. 7) and the
-        equipment limits."""
+        """The agent's plan with the hourly price term (κ calibrated against Eq. 7), the
+        equipment limits and one-sided discomfort on the ``away`` steps (H,)."""
         from controller import agent
         from controller.learning import CalibrationState
 
@@ -142,6 +148,7 @@ class MpcController:
             rows(forecast.q_sol_wm2), rows(forecast.x_target_c), self.u_max,
             price_usd_per_kwh=rows(price), w_c=torch.full((B,), weights.w_c, dtype=torch.float64),
             w_d=torch.full((B,), weights.w_d, dtype=torch.float64),
+            away_steps=torch.as_tensor(np.tile(away, (B, 1))),
             **self.equipment.hour_problem_options(B),
         )  # fmt: skip
         model = agent.AgentModel(self.params, CalibrationState.start(self.cost))

@@ -73,8 +73,11 @@ def test_away_ends_with_the_house_back_at_the_comfort_target(
     assert out.source == "mpc" and out.reason.startswith("Away until"), out.reason
     x, u = steps(fitted)
     k_back = 13  # step 13 ends at the return
-    assert x[:k_back].max() < 18.0  # the house is left to cool while away
-    assert x[k_back] > 20.0 and u[k_back].sum() > 0  # heated before, warm on return
+    assert x[:10].max() < 18.0  # the house is left to cool while away
+    # Warmer than the away target costs nothing, so it is pre-heated over the last away
+    # hours (one-sided discomfort, controller.one_sided) and near 21 °C on return.
+    assert x[k_back - 3 : k_back].min() > x[:10].min() + 0.5
+    assert x[k_back] > 20.5 and u[k_back - 3 : k_back + 1].sum() > 0
 
 
 def test_a_day_night_tariff_shifts_heating_into_cheap_hours(

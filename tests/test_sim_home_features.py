@@ -153,3 +153,30 @@ def test_cli_prints_a_line_per_feature(runner: CliRunner, tmp_path: Path) -> Non
     assert "mpc: power cap — max total power" in result.output
     assert f"mpc: backup lockout above {float(bal):g} °C — 0.00 kWh" in result.output
     assert "mpc: hold — mean" in result.output
+
+
+def test_away_is_one_sided_the_house_coasts_and_is_warm_again_at_the_return() -> None:
+    """15 °C away from 08:00 to the 06:00 comfort step (18 → 21 °C) next morning, w_c = 2.
+
+    Measured: the true indoor temperature at the return instant (``away0_return_c``) and
+    the energy of the steps inside the away period (``away0_kwh``), against the same MPC
+    never away (the schedule's own 06:00 step) and against the away target tracked
+    symmetrically (the same period given as a hold, which the plan tracks both ways)."""
+    weights = CostWeights(w_c=2.0)
+    period = Override(T0_H + 8.0, T0_H + 30.0, 15.0)
+    assert HOUSE.schedule.at_hours([period.end_h])[0] == 21.0
+    away = _run("mpc", 2.0, away=(period,), weights=weights)
+    plain = _run("mpc", 2.0, weights=weights)
+    symmetric = _run("mpc", 2.0, holds=(period,), weights=weights)
+    fx = home_feature_effects(away, Equipment(), HOUSE.schedule, (), (period,))
+    base = home_feature_effects(plain, Equipment(), HOUSE.schedule, (), (period,))
+    sym = home_feature_effects(symmetric, Equipment(), HOUSE.schedule, (), (period,))
+    # Back at the comfort target as well as a house that was never away (the rest of the
+    # gap to 21 °C is the MPC's tracking offset and its one-node model of a two-node house).
+    assert fx["away0_return_c"] >= base["away0_return_c"] - 0.1
+    assert abs(fx["away0_return_c"] - 21.0) <= 0.8
+    assert fx["away0_return_c"] > sym["away0_return_c"] + 0.1
+    # ... for much less energy than not being away, while never colder than the away target.
+    assert fx["away0_kwh"] < 0.85 * base["away0_kwh"]
+    inside = period.covers(away.t_h[1:])
+    assert float(away.t_in_c[0][1:][inside].min()) >= 15.0 - 0.5
