@@ -2,16 +2,18 @@
 
 Per chunk of ``settings.cycle_batch_size`` buildings:
 
-1. ``resample``: one grouped scan finds the buildings with stale hourly rows; only those
-   are resampled (:func:`service.cycle.bulk.refresh_chunk`), in one write transaction;
-2. ``load`` (and ``forecast``): each building's inputs, in one read transaction
-   (:func:`service.cycle.bulk.load_chunk`);
+1. ``resample``: a few grouped statements find the buildings that may have stale hourly
+   rows; only those are locked and resampled together
+   (:func:`service.cycle.bulk.refresh_chunk`), in one write transaction;
+2. ``load`` (and ``forecast``): every building's inputs, one statement per table for the
+   chunk, in one read transaction (:func:`service.cycle.bulk.load_chunk`);
 3. ``learn``, ``calibrate``, ``solve`` (and ``fit`` for first fits): batched over the chunk
    (:func:`service.cycle.batch_compute.compute_many`);
-4. ``write``: every building's outcome in one write transaction
-   (:func:`service.cycle.store.write_cycle` per building). Should that transaction fail,
-   the chunk's buildings are written one transaction each, so one building's failure
-   loses only its own hour.
+4. ``write``: every building's outcome in one write transaction, with bulk statements
+   (:func:`service.cycle.store.write_cycles`). Should that transaction fail, the chunk's
+   buildings are written one transaction each, so one building's failure loses only its
+   own hour. After each commit, :func:`service.plan_events.notify_plans_changed` tells
+   this process's listeners (the API's action cache) which buildings' plans changed.
 
 Writes are keyed by (building, hour): a repeated run of an hour replaces the plan and
 the run record, and learning never repeats (the watermark). Each outcome's ``phases_s``
@@ -29,17 +31,19 @@ from dataclasses import dataclass, field, replace
 
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.actions import Action
 from service.clock import Clock, SystemClock, hour_floor
 from service.cycle.batch_compute import compute_many
-from service.cycle.bulk import load_chunk, prefetch_buildings, refresh_chunk
+from service.cycle.bulk import load_chunk, refresh_chunk
 from service.cycle.config import agent_config
 from service.cycle.decision import Decision
 from service.cycle.inputs import CycleInputs
 from service.cycle.outcome import CycleOutcome
-from service.cycle.store import write_cycle
+from service.cycle.store import write_cycles
 from service.cycle.timing import PHASES, PhaseTimer
 from service.db.session import session_scope
 from service.errors import NotFoundError
+from service.plan_events import notify_plans_changed
 from service.settings import Settings
 from service.timeutil import iso
 
@@ -145,35 +149,42 @@ def _write(
     report: BatchReport,
 ) -> list[CycleOutcome]:
     pairs = list(zip(todo, decisions, strict=True))
+    if not pairs:
+        return []
     try:
         with session_scope(factory) as session:
-            prefetch_buildings(session, [i.building_id for i in todo])
-            return [_write_one(session, i, d, started, clock, phases) for i, d in pairs]
+            stored = write_cycles(
+                session, items=pairs, started_ts=started, now_ts=clock.now_ts(), phases=phases
+            )
     except Exception:
         log.exception("writing %d cycle outcomes in one transaction failed: one by one", len(pairs))
+    else:
+        notify_plans_changed(i.building_id for i in todo)  # after the commit
+        return [_outcome(i, d, *s, phases) for (i, d), s in zip(pairs, stored, strict=True)]
     outcomes = []
     for inputs, d in pairs:
         try:
             with session_scope(factory) as session:
-                outcomes.append(_write_one(session, inputs, d, started, clock, phases))
+                (one,) = write_cycles(
+                    session, items=[(inputs, d)], started_ts=started, now_ts=clock.now_ts(),
+                    phases=phases,
+                )  # fmt: skip
         except Exception as exc:
             log.exception("writing the cycle of %s failed", inputs.building_id)
             report.skipped[inputs.building_id] = exc
+            continue
+        notify_plans_changed([inputs.building_id])
+        outcomes.append(_outcome(inputs, d, *one, phases))
     return outcomes
 
 
-def _write_one(
-    session: Session,
+def _outcome(
     inputs: CycleInputs,
     d: Decision,
-    started: int,
-    clock: Clock,
+    action: Action,
+    version: int | None,
     phases: dict[str, float],
 ) -> CycleOutcome:
-    action, version = write_cycle(
-        session, inputs=inputs, decision=d, started_ts=started, now_ts=clock.now_ts(),
-        phases=phases,
-    )  # fmt: skip
     return CycleOutcome(
         building_id=inputs.building_id,
         hour_ts=inputs.hour_ts,

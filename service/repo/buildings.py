@@ -148,9 +148,14 @@ def set_learned_until(session: Session, *, building_id: str, hour_ts: int) -> No
 
 def mark_calibrated(session: Session, *, building_id: str) -> None:
     """Record that θ_cost now reflects the building's current w_c, w_e and w_d."""
-    building = get_building(session, building_id=building_id)
+    set_calibrated(get_building(session, building_id=building_id))
+    session.flush()
+
+
+def set_calibrated(building: Building) -> None:
+    """:func:`mark_calibrated` on a loaded building, left for the session's next flush
+    (which writes many such buildings in one executemany)."""
     building.calibration_needed = False
     building.calibrated_w_c = building.w_c
     building.calibrated_w_e = building.w_e
     building.calibrated_w_d = building.w_d
-    session.flush()
