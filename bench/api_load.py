@@ -52,6 +52,7 @@ def serve(url: str, port: int, cycle: bool, stats: Path) -> None:
     from fleet_cycle import HOUR
 
     from service.api.app import create_app
+    from service.api.runtime import freeze_after_startup, uvicorn_options
     from service.clock import ManualClock
     from service.cycle.runner import run_due_report
     from service.settings import Settings
@@ -78,8 +79,11 @@ def serve(url: str, port: int, cycle: bool, stats: Path) -> None:
         yield
         stop.set()
 
-    app = create_app(settings, clock=ManualClock(HOUR + 600), lifespan_hooks=[cycles])
-    uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning", access_log=False)
+    # As `bldgctl serve`: uvloop + httptools when installed, start-up objects frozen.
+    hooks = [cycles, freeze_after_startup]
+    app = create_app(settings, clock=ManualClock(HOUR + 600), lifespan_hooks=hooks)
+    uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning", access_log=False,
+                **uvicorn_options())  # fmt: skip
 
 
 def _prepare(tmp: Path, fleet: int) -> tuple[str, str, str]:

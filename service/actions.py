@@ -89,16 +89,26 @@ def _setpoint(building: Building, ov: Overrides | None, ts: int) -> float:
     return schedule if ov is None else ov.target_at(ts, schedule)[0]
 
 
+def _hour_overrides(session: Session, building: Building, at_ts: int) -> Overrides:
+    hour = int(at_ts) // HOUR_S * HOUR_S
+    return overrides(
+        session, building_id=building.id, start_ts=hour, end_ts=hour + PLAN_HOURS * HOUR_S
+    )
+
+
 def fallback_schedule(
-    session: Session, *, building: Building, at_ts: int
+    session: Session, *, building: Building, at_ts: int, ov: Overrides | None = None
 ) -> tuple[FallbackStep, ...]:
     """The next 24 hourly setpoints from the hour holding ``at_ts`` (hold, away, comfort
     schedule) and whether backup heat is allowed (not above the balance point in the
     stored forecast or its persistence): what the gateway runs without bldgctl. The first
-    hour's setpoint is the one in force at ``at_ts`` (a hold set mid-hour counts)."""
+    hour's setpoint is the one in force at ``at_ts`` (a hold set mid-hour counts).
+
+    ``ov``: the building's overrides from that hour on, when the caller has read them."""
     hour = int(at_ts) // HOUR_S * HOUR_S
     end = hour + PLAN_HOURS * HOUR_S
-    ov = overrides(session, building_id=building.id, start_ts=hour, end_ts=end)
+    if ov is None:
+        ov = _hour_overrides(session, building, at_ts)
     lockout = building.bh_lockout_above_c
     warm = [False] * PLAN_HOURS
     if lockout is not None:
@@ -113,21 +123,23 @@ def fallback_schedule(
 
 
 def fallback_action(
-    building: Building, *, at_ts: int, reason: str, session: Session | None = None
+    building: Building,
+    *,
+    at_ts: int,
+    reason: str,
+    session: Session | None = None,
+    ov: Overrides | None = None,
 ) -> Action:
     """A reactive thermostat following the comfort schedule, for the hour holding ``at_ts``.
 
     Powers are left to the thermostat (None) and backup heat is allowed, as without any
     controller; the plan lists the schedule's setpoints for the next 24 hours (with a
-    ``session``, holds and away periods applied). Its ``generated_at`` is the start of its
-    validity, so its ETag is stable within the hour.
+    ``session``, holds and away periods applied; ``ov``: those already read). Its
+    ``generated_at`` is the start of its validity, so its ETag is stable within the hour.
     """
     hour = int(at_ts) // HOUR_S * HOUR_S
-    ov = None
-    if session is not None:
-        ov = overrides(
-            session, building_id=building.id, start_ts=hour, end_ts=hour + PLAN_HOURS * HOUR_S
-        )
+    if ov is None and session is not None:
+        ov = _hour_overrides(session, building, at_ts)
     steps = tuple(
         PlanStep(ts=t, p_hp_kw=None, p_bh_kw=None, t_in_c=_setpoint(building, ov, max(t, at_ts)))
         for t in range(hour, hour + PLAN_HOURS * HOUR_S, HOUR_S)
@@ -214,31 +226,90 @@ def current_action(
     A hold set after the hour's plan was made applies at once (source ``hold``: the
     thermostat at the hold's setpoint) until the next cycle plans around it.
     """
+    action, _ = current_action_span(
+        session, building=building, at_ts=at_ts, carry_over_h=carry_over_h
+    )
+    return action
+
+
+def current_action_span(
+    session: Session, *, building: Building, at_ts: int, carry_over_h: int = 3
+) -> tuple[Action, tuple[int, int]]:
+    """:func:`current_action` and the span ``[lo, hi)`` (epoch s) holding ``at_ts`` over
+    which, with the stored data unchanged, it returns exactly this action.
+
+    The span lies within the hour of ``at_ts``; see :func:`constant_span` for why the
+    answer can change inside an hour at all.
+    """
+    ov = _hour_overrides(session, building, at_ts)
+    span = constant_span(building, ov, at_ts)
     plan = get_plan(session, building_id=building.id, hour_ts=at_ts)
-    schedule = fallback_schedule(session, building=building, at_ts=at_ts)
+    schedule = fallback_schedule(session, building=building, at_ts=at_ts, ov=ov)
     hold = active_hold(session, building_id=building.id, at_ts=at_ts)
     if hold is not None and (plan is None or hold.start_ts > plan.generated_ts):
         base = fallback_action(
-            building, at_ts=at_ts, session=session,
+            building, at_ts=at_ts, ov=ov,
             reason=f"hold at {hold.setpoint_c:g} °C until {iso(hold.end_ts)}: the thermostat "
             "holds it until the next hourly plan optimises around it",
         )  # fmt: skip
-        return replace(
+        held = replace(
             base, source="hold", generated_at=max(base.generated_at, int(hold.start_ts)),
             fallback_schedule=schedule,
         )  # fmt: skip
+        return held, span
     if plan is not None:
-        return replace(action_from_plan(plan), fallback_schedule=schedule)
+        return replace(action_from_plan(plan), fallback_schedule=schedule), span
     hour = at_ts // HOUR_S * HOUR_S
     earlier = latest_plan_covering(
         session, building_id=building.id, hour_ts=hour, max_age_h=carry_over_h
     )
     carried = None if earlier is None else carried_over_action(earlier, hour_ts=hour)
     if carried is not None:
-        return replace(carried, fallback_schedule=schedule)
+        return replace(carried, fallback_schedule=schedule), span
     if latest_param_version(session, building_id=building.id) is None:
         reason = "no plan: no parameters have been learned for this building yet"
     else:
         reason = f"no plan stored for the hour starting {iso(at_ts // HOUR_S * HOUR_S)}"
-    action = fallback_action(building, at_ts=at_ts, reason=reason, session=session)
-    return replace(action, fallback_schedule=schedule)
+    action = fallback_action(building, at_ts=at_ts, reason=reason, ov=ov)
+    return replace(action, fallback_schedule=schedule), span
+
+
+def constant_span(building: Building, ov: Overrides, at_ts: int) -> tuple[int, int]:
+    """The span ``[lo, hi)`` holding ``at_ts``, within its UTC hour, in which nothing that
+    :func:`current_action_span` reads at the exact time ``at_ts`` changes.
+
+    Everything else it reads is a function of the hour. Within the hour, the answer reads
+    ``at_ts`` itself only through the first hour's setpoint and the hold in force: the
+    hold or away period covering ``at_ts`` (which changes at each override's start and
+    end) and the comfort schedule's local hour (which changes inside a UTC hour in zones
+    whose offset is not a whole hour, e.g. Asia/Kolkata at :30, and at an offset
+    transition). Those instants are the span's possible ends.
+    """
+    hour = int(at_ts) // HOUR_S * HOUR_S
+    end = hour + HOUR_S
+    cuts = {hour, end}
+    for start, stop, _ in (*ov.holds, *ov.away):
+        cuts.update((int(start), int(stop)))
+    zone = ZoneInfo(building.timezone)
+    cuts.update(_local_hour_changes(zone, hour))
+    inside = [c for c in cuts if hour <= c <= end]
+    return max(c for c in inside if c <= at_ts), min(c for c in inside if c > at_ts)
+
+
+def _offset_s(zone: ZoneInfo, ts: int) -> int:
+    off = datetime.fromtimestamp(ts, UTC).astimezone(zone).utcoffset()
+    return 0 if off is None else int(off.total_seconds())
+
+
+def _local_hour_changes(zone: ZoneInfo, hour: int) -> list[int]:
+    """Instants in ``(hour, hour + 1 h)`` at which the local hour in ``zone`` changes (a
+    superset: the offset transition, if any, and where each offset's local hour turns)."""
+    first, last = _offset_s(zone, hour), _offset_s(zone, hour + HOUR_S - 1)
+    out = [hour + (-first) % HOUR_S, hour + (-last) % HOUR_S]
+    if first != last:
+        lo, hi = hour, hour + HOUR_S - 1  # offset(lo) == first, offset(hi) == last
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            lo, hi = (mid, hi) if _offset_s(zone, mid) == first else (lo, mid)
+        out.append(hi)
+    return [t for t in out if hour < t < hour + HOUR_S]

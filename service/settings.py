@@ -51,6 +51,28 @@ class Settings(BaseSettings):
             "MPC plan made at most this many hours before; 0 serves the fallback instead."
         ),
     )
+    action_cache_ttl_s: float = Field(
+        default=5.0,
+        ge=0,
+        le=3600,
+        description=(
+            "How long /action answers stay in the in-process cache (0: off). A change made "
+            "in this process applies at once; one made by another replica or CLI process "
+            "within this many seconds."
+        ),
+    )
+    action_cache_max_entries: int = Field(
+        default=100_000, ge=1, description="Most /action answers the in-process cache holds."
+    )
+    auth_cache_ttl_s: float = Field(
+        default=10.0,
+        ge=0,
+        le=3600,
+        description=(
+            "How long an API key's check is cached in-process (0: off). A key revoked in "
+            "this process is refused at once; by `bldgctl keys revoke` within this time."
+        ),
+    )
     page_limit_default: int = Field(default=2016, ge=1, description="Default page size of exports.")
     page_limit_max: int = Field(default=50_000, ge=1, description="Largest page size of exports.")
     bootstrap_key_file: Path | None = Field(

@@ -14,6 +14,7 @@ from starlette.testclient import TestClient
 
 from service.actions import comfort_setpoint_c, fallback_action
 from service.db.models import Building
+from service.plan_events import notify_plans_changed
 from service.repo.params import add_param_version
 from service.repo.plans import PlanStep, save_plan
 
@@ -40,6 +41,7 @@ def _store_plan(app: FastAPI, hour: int, setpoint: float, p_bh: float = 0.0) -> 
             reason="mpc plan", generated_ts=hour + 5, param_version=1,
         )  # fmt: skip
         s.commit()
+    notify_plans_changed(["house-1"])  # as every plan writer does after its commit
 
 
 def test_fallback_follows_the_local_comfort_schedule(

@@ -1,8 +1,9 @@
 """The FastAPI application: ``create_app(settings)``.
 
 Application state (``app.state``): ``settings``, ``engine``, ``sessionmaker``, ``metrics``,
-``clock`` (every "now" of the API, :mod:`service.clock`), ``scheduler`` (None until the
-hourly cycle sets one; ``/readyz`` reports it) and ``lifespan_hooks``: async context
+``clock`` (every "now" of the API, :mod:`service.clock`), ``action_cache`` and
+``principal_cache`` (in-process caches of ``/action`` and of key checks), ``scheduler``
+(None until the hourly cycle sets one; ``/readyz`` reports it) and ``lifespan_hooks``: async context
 managers ``hook(app)`` entered at start-up in order and exited at shutdown, so later
 issues extend the daemon without editing this module.
 """
@@ -22,6 +23,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from controller import __version__
+from service.api.action_cache import ActionCache
+from service.api.auth_cache import PrincipalCache
 from service.api.logs import redact_keys_in_logs
 from service.api.metrics import Metrics, RequestMetricsMiddleware
 from service.api.problem import install_problem_handlers, problem_response, problem_responses
@@ -53,6 +56,7 @@ _PER_BUILDING = (telemetry, forecast, action, discomfort, params, cycle, hold, a
 _ANY = problem_responses(413)
 _AUTHENTICATED = problem_responses(401, 403, 413, 422)
 _SCOPED = problem_responses(401, 403, 404, 413, 422)
+_SCOPED_PREFIX = "/v1/buildings/{building_id}"
 
 
 class BodyLimitMiddleware:
@@ -154,22 +158,33 @@ def create_app(
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.metrics = Metrics()
     app.state.clock = clock or SystemClock()
+    # Served from memory for up to the TTLs; this process's writes invalidate at once.
+    app.state.action_cache = ActionCache(
+        ttl_s=settings.action_cache_ttl_s, max_entries=settings.action_cache_max_entries
+    )
+    app.state.action_cache.listen()
+    app.state.principal_cache = PrincipalCache(ttl_s=settings.auth_cache_ttl_s)
+    app.state.principal_cache.listen()
     app.state.scheduler = None
     app.state.lifespan_hooks = [bootstrap_operator_key, redact_keys_in_logs, *lifespan_hooks]
 
     install_problem_handlers(app)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestMetricsMiddleware, metrics=app.state.metrics)
+    # Routes match in order of inclusion, one by one: the gateways' poll of /action,
+    # by far the most frequent request, comes first (no other path overlaps it).
+    per_building = (action, *(m for m in _PER_BUILDING if m is not action))
+    app.include_router(action.make_router(single=False), prefix=_SCOPED_PREFIX, responses=_SCOPED)
+    app.include_router(action.make_router(single=True), responses=_SCOPED)
     app.include_router(health.router)
     app.include_router(buildings.router, responses=_SCOPED)
-    for module in _PER_BUILDING:
+    for module in per_building[1:]:
         app.include_router(
-            module.make_router(single=False), prefix="/v1/buildings/{building_id}",
-            responses=_SCOPED,
-        )  # fmt: skip
+            module.make_router(single=False), prefix=_SCOPED_PREFIX, responses=_SCOPED
+        )
     # With exactly one building, /action, /params, /discomfort-price, /telemetry (and
     # /forecast) serve it.
-    for module in _PER_BUILDING:
+    for module in per_building[1:]:
         app.include_router(module.make_router(single=True), responses=_SCOPED)
     install_dashboard(app)  # /dashboard and its read-only /v1/dashboard JSON
     return app

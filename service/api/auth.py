@@ -12,8 +12,9 @@ import re
 from collections.abc import Collection
 from dataclasses import dataclass
 
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 
+from service.api.auth_cache import UNKNOWN, PrincipalCache
 from service.api.problem import ProblemError
 from service.repo.keys import split_token, verify_key
 
@@ -49,8 +50,8 @@ def _unauthorized(detail: str, error: str) -> ProblemError:
     )
 
 
-def authenticate(session: Session, authorization: str | None) -> Principal:
-    """The principal of an ``Authorization: Bearer <key>`` header; 401 otherwise."""
+def bearer_token(authorization: str | None) -> str:
+    """The key of an ``Authorization: Bearer <key>`` header; 401 when there is none."""
     if not authorization:
         raise ProblemError(
             401,
@@ -62,14 +63,62 @@ def authenticate(session: Session, authorization: str | None) -> Principal:
     token = token.strip()
     if scheme.lower() != "bearer" or not token:
         raise _unauthorized("the Authorization header must be 'Bearer <key>'", "invalid_request")
+    return token
+
+
+def _refused(token: str) -> ProblemError:
+    parts = split_token(token)
+    # Only a well-formed public id is logged, never anything that might be a secret.
+    key_id = parts[0] if parts and _PUBLIC_ID.fullmatch(parts[0]) else "<malformed>"
+    log.info("rejected API key id=%s", key_id)
+    return _unauthorized("unknown or revoked API key", "invalid_token")
+
+
+def _verify(session: Session, token: str) -> tuple[Principal | None, str | None]:
     row = verify_key(session, token=token)
     if row is None:
-        parts = split_token(token)
-        # Only a well-formed public id is logged, never anything that might be a secret.
-        key_id = parts[0] if parts and _PUBLIC_ID.fullmatch(parts[0]) else "<malformed>"
-        log.info("rejected API key id=%s", key_id)
-        raise _unauthorized("unknown or revoked API key", "invalid_token")
-    return Principal(key_id=row.id, role=row.role, building_id=row.building_id)
+        return None, None
+    return Principal(key_id=row.id, role=row.role, building_id=row.building_id), row.key_hash
+
+
+def authenticate(
+    session: Session, authorization: str | None, cache: PrincipalCache | None = None
+) -> Principal:
+    """The principal of an ``Authorization: Bearer <key>`` header; 401 otherwise.
+
+    With a ``cache``, a key it knows needs no database read.
+    """
+    token = bearer_token(authorization)
+    found = UNKNOWN if cache is None else cache.lookup(token)
+    if found is UNKNOWN:
+        generation = 0 if cache is None else cache.generation()
+        principal, stored_hash = _verify(session, token)
+        if cache is not None:
+            cache.store(token, principal, stored_hash, generation)
+        found = principal
+    if not isinstance(found, Principal):
+        raise _refused(token)
+    return found
+
+
+async def authenticate_async(
+    factory: sessionmaker[Session], authorization: str | None, cache: PrincipalCache
+) -> Principal:
+    """:func:`authenticate` from the event loop: a key the cache knows costs no I/O; any
+    other is verified against the database in the threadpool (once for concurrent
+    requests with the same key)."""
+    token = bearer_token(authorization)
+    found = cache.lookup(token)
+    if found is UNKNOWN:
+
+        def verify() -> tuple[Principal | None, str | None]:
+            with factory() as session:
+                return _verify(session, token)
+
+        found = await cache.verify(token, verify)
+    if not isinstance(found, Principal):
+        raise _refused(token)
+    return found
 
 
 def require_role(principal: Principal, roles: Collection[str]) -> None:

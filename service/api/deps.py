@@ -8,14 +8,20 @@ endpoint runs: order matters, so an unauthenticated caller learns nothing.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Collection, Iterator
+from collections.abc import Awaitable, Callable, Collection, Iterator
 from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, Path, Request
 from sqlalchemy.orm import Session
 
-from service.api.auth import Principal, authenticate, require_building, require_role
+from service.api.auth import (
+    Principal,
+    authenticate,
+    authenticate_async,
+    require_building,
+    require_role,
+)
 from service.api.metrics import Metrics
 from service.api.problem import ProblemError
 from service.clock import Clock
@@ -57,7 +63,9 @@ ClockDep = Annotated[Clock, Depends(get_clock)]
 
 
 def get_principal(request: Request, session: SessionDep) -> Principal:
-    return authenticate(session, request.headers.get("authorization"))
+    # The session opens a connection only if the key cache misses.
+    cache = request.app.state.principal_cache
+    return authenticate(session, request.headers.get("authorization"), cache)
 
 
 PrincipalDep = Annotated[Principal, Depends(get_principal)]
@@ -109,6 +117,62 @@ def building_access(roles: Collection[str], *, single: bool) -> Callable[..., Ac
         return _load(session, principal, building_id)
 
     return path_dep
+
+
+@dataclass(frozen=True)
+class ScopedAccess:
+    """An authorised caller and the id of the building it acts on (not yet loaded: a
+    cached answer needs no row; whoever loads it answers 404 if it is gone)."""
+
+    principal: Principal
+    building_id: str
+
+
+def scoped_access(
+    roles: Collection[str], *, single: bool
+) -> Callable[..., Awaitable[ScopedAccess]]:
+    """:func:`building_access` without blocking the event loop: async, and free of
+    database reads when the key and (short paths) the only building are cached. The
+    checks run in the same order: 401, 403 role, 404 no single building, 403 scope."""
+    if single:
+
+        async def single_dep(request: Request) -> ScopedAccess:
+            principal = await _principal_async(request)
+            require_role(principal, roles)
+            factory = request.app.state.sessionmaker
+
+            def count() -> tuple[str | None, int]:
+                with factory() as session:
+                    return single_building_id(session)
+
+            building_id, n = await request.app.state.action_cache.single_building(count)
+            if building_id is None:
+                raise ProblemError(
+                    404,
+                    f"short paths serve a daemon with exactly one building; it has {n}: "
+                    "use /v1/buildings/{id}/…",
+                )
+            require_building(principal, building_id)
+            return ScopedAccess(principal, building_id)
+
+        return single_dep
+
+    async def path_dep(
+        request: Request,
+        building_id: Annotated[str, Path(pattern=BUILDING_ID_PATTERN, description="Building id.")],
+    ) -> ScopedAccess:
+        principal = await _principal_async(request)
+        require_role(principal, roles)
+        require_building(principal, building_id)
+        return ScopedAccess(principal, building_id)
+
+    return path_dep
+
+
+async def _principal_async(request: Request) -> Principal:
+    state = request.app.state
+    header = request.headers.get("authorization")
+    return await authenticate_async(state.sessionmaker, header, state.principal_cache)
 
 
 def role_access(roles: Collection[str]) -> Callable[..., Principal]:

@@ -13,6 +13,7 @@ import typer
 import uvicorn
 
 from service.api.app import LifespanHook, create_app
+from service.api.runtime import freeze_after_startup, uvicorn_options
 from service.cli.common import fail, migrate_or_exit
 from service.cli.main import app
 from service.settings import Settings
@@ -26,12 +27,14 @@ def run_server(settings: Settings, *, hooks: Sequence[LifespanHook] = ()) -> Non
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     migrate_or_exit(settings)
-    application = create_app(settings, lifespan_hooks=hooks)
-    log.info("serving on http://%s:%d (database %s)", settings.host, settings.port,
-             settings.database_url.split("@")[-1])  # fmt: skip
+    application = create_app(settings, lifespan_hooks=[*hooks, freeze_after_startup])
+    options = uvicorn_options()
+    log.info("serving on http://%s:%d (database %s; loop %s, http %s)", settings.host,
+             settings.port, settings.database_url.split("@")[-1], options["loop"],
+             options["http"])  # fmt: skip
     try:
         uvicorn.run(application, host=settings.host, port=settings.port,
-                    log_level=settings.log_level.lower())  # fmt: skip
+                    log_level=settings.log_level.lower(), **options)  # fmt: skip
     finally:
         application.state.engine.dispose()
 

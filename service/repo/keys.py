@@ -2,15 +2,22 @@
 
 The key id is public (logs, audit entries, ``keys list``); the secret never leaves the
 process that created it except once, to whoever asked for it.
+
+Processes that cache authentication (the API) register :func:`add_key_listener`: once a
+session that created or revoked keys commits, each listener hears the key ids, so a
+revocation takes effect in this process at once (other processes: see their caches).
 """
 
 from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
 import secrets
+import threading
+from collections.abc import Callable
 
-from sqlalchemy import select
+from sqlalchemy import event, select
 from sqlalchemy.orm import Session
 
 from service.db.models import ApiKey
@@ -20,9 +27,52 @@ from service.repo.buildings import get_building
 
 ROLES: tuple[str, ...] = ("gateway", "homeowner", "operator")
 PREFIX = "bldg"
+log = logging.getLogger("bldgctl.keys")
+
+KeyListener = Callable[[frozenset[str]], None]
+_PENDING = "bldgctl_key_changes"  # Session.info: key ids created or revoked, uncommitted
+_lock = threading.Lock()
+_listeners: list[KeyListener] = []
 
 
-def _hash(token: str) -> str:
+def add_key_listener(fn: KeyListener) -> None:
+    """Call ``fn(key_ids)`` after each commit that created or revoked keys (idempotent)."""
+    with _lock:
+        if fn not in _listeners:
+            _listeners.append(fn)
+
+
+def remove_key_listener(fn: KeyListener) -> None:
+    with _lock:
+        if fn in _listeners:
+            _listeners.remove(fn)
+
+
+def _changed(session: Session, key_id: str) -> None:
+    session.info.setdefault(_PENDING, set()).add(key_id)
+
+
+@event.listens_for(Session, "after_commit")
+def _after_commit(session: Session) -> None:
+    ids = session.info.pop(_PENDING, None)
+    if not ids:
+        return
+    with _lock:
+        listeners = tuple(_listeners)
+    for fn in listeners:
+        try:
+            fn(frozenset(ids))
+        except Exception:  # the commit has happened; a cache still expires on its own
+            log.exception("key-change listener %r failed", fn)
+
+
+@event.listens_for(Session, "after_rollback")
+def _after_rollback(session: Session) -> None:
+    session.info.pop(_PENDING, None)
+
+
+def key_hash(token: str) -> str:
+    """The stored form of a key: SHA-256 hex of the whole token."""
     return hashlib.sha256(token.encode("utf-8")).hexdigest()
 
 
@@ -57,7 +107,7 @@ def create_key(
     token = f"{PREFIX}_{key_id}_{secrets.token_urlsafe(32)}"
     row = ApiKey(
         id=key_id,
-        key_hash=_hash(token),
+        key_hash=key_hash(token),
         role=role,
         building_id=building_id,
         label=label,
@@ -66,6 +116,7 @@ def create_key(
     )
     session.add(row)
     session.flush()
+    _changed(session, key_id)
     return row, token
 
 
@@ -77,7 +128,7 @@ def verify_key(session: Session, *, token: str) -> ApiKey | None:
     row = session.get(ApiKey, parts[0])
     # Compare in constant time even for unknown ids, so timing says nothing.
     expected = row.key_hash if row is not None else "0" * 64
-    if not hmac.compare_digest(expected, _hash(token)) or row is None:
+    if not hmac.compare_digest(expected, key_hash(token)) or row is None:
         return None
     return None if row.revoked_ts is not None else row
 
@@ -90,6 +141,7 @@ def revoke_key(session: Session, *, key_id: str, revoked_ts: int | None = None) 
     if row.revoked_ts is None:
         row.revoked_ts = now_ts() if revoked_ts is None else revoked_ts
         session.flush()
+        _changed(session, key_id)
     return row
 
 

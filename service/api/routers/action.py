@@ -1,22 +1,30 @@
-"""``…/action``: what the gateway applies now, from stored plans only (never the solver)."""
+"""``…/action``: what the gateway applies now, from stored plans only (never the solver).
+
+The hottest route: every gateway polls it. It is async; an answer for "now" comes from
+the in-process :class:`~service.api.action_cache.ActionCache` (no database read), and a
+miss, or an explicit ``?at=``, reads the database in the threadpool, so the event loop
+never waits for the database.
+"""
 
 import hashlib
 import json
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request, Response
+from sqlalchemy.orm import Session, sessionmaker
+from starlette.concurrency import run_in_threadpool
 
-from service.actions import current_action
+from service.actions import current_action_span
+from service.api.action_cache import ActionCache, CachedAction
 from service.api.auth import READ_ACTION
-from service.api.deps import (
-    Access,
-    ClockDep,
-    MetricsDep,
-    SessionDep,
-    SettingsDep,
-    building_access,
-)
+from service.api.deps import ScopedAccess, scoped_access
+from service.api.metrics import Metrics
+from service.api.problem import ProblemError
 from service.api.schemas import IsoDatetime
+from service.clock import Clock
+from service.errors import NotFoundError
+from service.repo.buildings import get_building
+from service.settings import Settings
 from service.timeutil import to_epoch
 
 
@@ -27,36 +35,62 @@ def _etag_matches(header: str | None, etag: str) -> bool:
     return "*" in tags or any(t.removeprefix("W/") == etag for t in tags)
 
 
+def load_action(
+    factory: sessionmaker[Session], building_id: str, at_ts: int, carry_over_h: int
+) -> CachedAction:
+    """The serialized action at ``at_ts`` and the span it is exact for (database; 404)."""
+    with factory() as session:
+        try:
+            building = get_building(session, building_id=building_id)
+        except NotFoundError as exc:
+            raise ProblemError(404, str(exc)) from None
+        action, (lo, hi) = current_action_span(
+            session, building=building, at_ts=at_ts, carry_over_h=carry_over_h
+        )
+    body = json.dumps(action.as_json(), separators=(",", ":"), sort_keys=True).encode()
+    etag = '"' + hashlib.sha256(body).hexdigest()[:32] + '"'
+    return CachedAction(body=body, etag=etag, source=action.source, lo_ts=lo, hi_ts=hi)
+
+
 def make_router(*, single: bool) -> APIRouter:
     router = APIRouter(tags=["short paths" if single else "action"])
-    access_dep = Annotated[Access, Depends(building_access(READ_ACTION, single=single))]
+    access_dep = Annotated[ScopedAccess, Depends(scoped_access(READ_ACTION, single=single))]
 
     @router.get("/action", responses={304: {"description": "Not modified (If-None-Match)."}})
-    def read_action(
-        request: Request, access: access_dep, session: SessionDep, settings: SettingsDep,
-        metrics: MetricsDep, clock: ClockDep,
+    async def read_action(
+        request: Request,
+        access: access_dep,
         at: Annotated[IsoDatetime | None, Query(description="Default: now.")] = None,
-    ) -> Response:  # fmt: skip
+    ) -> Response:
         """The action valid at ``at``: the stored plan's, or the comfort-schedule fallback.
 
         Carries an ETag; send it back in If-None-Match to get 304 while nothing changed.
         """
-        at_ts = to_epoch(at) if at else clock.now_ts()
-        action = current_action(
-            session, building=access.building, at_ts=at_ts,
-            carry_over_h=settings.action_carry_over_h,
-        )  # fmt: skip
-        body = json.dumps(action.as_json(), separators=(",", ":"), sort_keys=True).encode()
-        etag = '"' + hashlib.sha256(body).hexdigest()[:32] + '"'
+        state = request.app.state
+        settings: Settings = state.settings
+        clock: Clock = state.clock
+        carry = settings.action_carry_over_h
+        factory = state.sessionmaker
+        bid = access.building_id
+        if at is not None:  # a chosen time: always from the database
+            at_ts = to_epoch(at)
+            found = await run_in_threadpool(load_action, factory, bid, at_ts, carry)
+        else:
+            now = clock.now_ts()
+            cache: ActionCache = state.action_cache
+            found = await cache.get_or_load(
+                bid, carry, now, lambda: load_action(factory, bid, now, carry)
+            )
         headers = {
-            "ETag": etag,
+            "ETag": found.etag,
             "Cache-Control": f"private, max-age={settings.action_max_age_s}, must-revalidate",
             "Vary": "Authorization",
         }
-        if action.source == "fallback":
+        if found.source == "fallback":
+            metrics: Metrics = state.metrics
             metrics.fallback_actions.inc()
-        if _etag_matches(request.headers.get("if-none-match"), etag):
+        if _etag_matches(request.headers.get("if-none-match"), found.etag):
             return Response(status_code=304, headers=headers)
-        return Response(body, media_type="application/json", headers=headers)
+        return Response(found.body, media_type="application/json", headers=headers)
 
     return router

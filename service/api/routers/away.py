@@ -11,6 +11,7 @@ from service.api.home_schemas import AWAY_MAX_DAYS, AwayIn, AwayOut
 from service.api.problem import ProblemError, problem_responses
 from service.db.models import AwayPeriod
 from service.errors import FieldError, InvalidError
+from service.plan_events import notify_plans_changed
 from service.repo.home import add_away, cancel_away, list_away
 from service.timeutil import iso, to_epoch
 
@@ -56,6 +57,7 @@ def make_router(*, single: bool) -> APIRouter:
             start_ts=start, end_ts=end, actor=access.principal.key_id, now_ts=now,
         )  # fmt: skip
         session.commit()
+        notify_plans_changed([access.building.id])
         return _out(row)
 
     @router.delete("/away/{away_id}", status_code=204, responses=problem_responses(404))
@@ -71,6 +73,7 @@ def make_router(*, single: bool) -> APIRouter:
         if row is None:
             raise ProblemError(404, f"no away period {away_id}")
         session.commit()
+        notify_plans_changed([access.building.id])
         return Response(status_code=204)
 
     return router

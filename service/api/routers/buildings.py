@@ -13,6 +13,7 @@ from service.api.home_schemas import HOMEOWNER_SETTINGS, BuildingPatch, settings
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import BuildingCreate, BuildingOut
 from service.errors import InvalidError
+from service.plan_events import notify_plans_changed
 from service.repo.buildings import create_building, list_buildings
 from service.repo.home import SETTING_COLUMNS, update_settings
 from service.repo.params import add_param_version, check_theta_state
@@ -57,6 +58,7 @@ def create(
             reason=f"initial, set by operator key {principal.key_id}",
         )
     session.commit()
+    notify_plans_changed([building.id])  # the short paths' only building may change
     response.headers["Location"] = f"/v1/buildings/{building.id}"
     return BuildingOut.of(building)
 
@@ -97,6 +99,7 @@ def patch(
         session, building=b, changes=sent, actor=access.principal.key_id, now_ts=clock.now_ts()
     )
     session.commit()
+    notify_plans_changed([b.id])
     return BuildingOut.of(b)
 
 

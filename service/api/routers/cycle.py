@@ -17,6 +17,7 @@ from service.api.schemas import IsoDatetime
 from service.clock import hour_floor
 from service.cycle.metrics import observe
 from service.cycle.runner import CycleOutcome, run_cycle
+from service.plan_events import notify_plans_changed
 from service.timeutil import iso, to_epoch
 
 
@@ -65,6 +66,7 @@ def make_router(*, single: bool) -> APIRouter:
             run_cycle, request.app.state.sessionmaker, building_id=access.building.id,
             at_ts=at_ts, settings=settings, clock=clock,
         )  # fmt: skip
+        notify_plans_changed([access.building.id])  # idempotent with the cycle's own notice
         observe(metrics, outcome, request.app.state.sessionmaker)
         return outcome_json(outcome)
 

@@ -8,6 +8,7 @@ from service.api.auth import PRICE
 from service.api.deps import Access, SessionDep, building_access
 from service.api.problem import problem_responses
 from service.api.schemas import DiscomfortPrice, DiscomfortPriceOut
+from service.plan_events import notify_plans_changed
 from service.repo.buildings import set_discomfort_price
 
 
@@ -44,6 +45,7 @@ def make_router(*, single: bool) -> APIRouter:
             actor=access.principal.key_id,
         )
         session.commit()
+        notify_plans_changed([access.building.id])
         return _out(access)
 
     return router

@@ -8,6 +8,7 @@ from service.api.auth import POST_DATA
 from service.api.deps import Access, ClockDep, SessionDep, building_access
 from service.api.problem import problem_responses
 from service.api.schemas import ForecastIn, ForecastStored, IsoDatetime
+from service.plan_events import notify_plans_changed
 from service.repo.forecasts import forecast_window, store_forecast
 from service.timeutil import iso, to_epoch
 
@@ -27,6 +28,7 @@ def make_router(*, single: bool) -> APIRouter:
             session, building_id=access.building.id, hours=hours, issued_ts=issued
         )
         session.commit()
+        notify_plans_changed([access.building.id])  # backup heat follows the forecast
         starts = [h[0] for h in hours]
         return ForecastStored(
             stored=stored, first_hour=iso(min(starts)), last_hour=iso(max(starts)),

@@ -12,6 +12,7 @@ from service.api.home_schemas import HOLD_MAX_DAYS, HoldIn, HoldOut
 from service.api.problem import ProblemError, problem_responses
 from service.db.models import Building, Hold
 from service.errors import FieldError, InvalidError
+from service.plan_events import notify_plans_changed
 from service.repo.home import active_hold, end_hold, start_hold
 from service.timeutil import iso, to_epoch
 
@@ -80,6 +81,7 @@ def make_router(*, single: bool) -> APIRouter:
             actor=access.principal.key_id,
         )  # fmt: skip
         session.commit()
+        notify_plans_changed([b.id])
         return _out(row, now)
 
     @router.delete("/hold", status_code=204, responses=problem_responses(404))
@@ -92,6 +94,7 @@ def make_router(*, single: bool) -> APIRouter:
         if row is None:
             raise ProblemError(404, "no hold is active")
         session.commit()
+        notify_plans_changed([access.building.id])
         return Response(status_code=204)
 
     return router

@@ -10,6 +10,7 @@ from service.api.deps import Access, ClockDep, SessionDep, building_access
 from service.api.home_schemas import PriceHourOut, PricesIn, PricesOut
 from service.api.problem import problem_responses
 from service.api.schemas import IsoDatetime
+from service.plan_events import notify_plans_changed
 from service.repo.home import hourly_prices, store_prices
 from service.timeutil import iso, to_epoch
 
@@ -48,6 +49,7 @@ def make_router(*, single: bool) -> APIRouter:
             actor=access.principal.key_id, now_ts=clock.now_ts(),
         )  # fmt: skip
         session.commit()
+        notify_plans_changed([access.building.id])
         first = min(ts for ts, _ in rows)
         last = max(ts for ts, _ in rows)
         return PricesOut(

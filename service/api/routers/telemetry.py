@@ -21,6 +21,7 @@ from service.api.deps import (
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import IsoDatetime
 from service.ingest import REQUIRED, ingest, parse_body
+from service.plan_events import notify_plans_changed
 from service.repo.telemetry import get_hourly, get_samples, sample_span
 from service.timeutil import iso, to_epoch
 
@@ -121,6 +122,8 @@ def make_router(*, single: bool) -> APIRouter:
                 min_coverage=settings.min_hourly_coverage,
             )  # fmt: skip
             session.commit()
+            # Hourly rows feed the persistence forecast of the fallback's backup heat.
+            notify_plans_changed([access.building.id])
             return report.as_dict()
 
         out = await run_in_threadpool(store)

@@ -1,0 +1,190 @@
+"""In-process cache of ``/action`` responses: the serialized body and its ETag.
+
+An entry is the answer of :func:`service.actions.current_action_span` for one building,
+UTC hour and carry-over setting, kept with the span ``[lo, hi)`` of request times over
+which that answer is exact (it can change inside an hour: a hold ending at :30). It is
+served only while the request's "now" lies in that span and for at most ``ttl_s``
+seconds of wall time, and dropped at once when this process changes anything the
+action reads (:mod:`service.plan_events`). Another process's change (a replica, a CLI)
+is seen when the entry expires, after at most ``ttl_s``.
+
+Races: a miss reads the database while a writer may commit. Each miss takes a
+*generation* before reading; a change notice bumps it, and an answer read before the
+notice is never stored (it still goes to the requests that were waiting for it, which
+were concurrent with the write). Concurrent misses of one key share one load
+(single flight), so a change notice under load costs one database read, not one per
+connection.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import weakref
+from collections import OrderedDict
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+from starlette.concurrency import run_in_threadpool
+
+from service import plan_events
+from service.api.single_flight import SingleFlight
+from service.clock import hour_floor
+
+Key = tuple[str, int, int]  # (building id, UTC hour start, carry-over hours)
+
+
+@dataclass(frozen=True)
+class CachedAction:
+    """One serialized action, exact for request times in ``[lo_ts, hi_ts)``."""
+
+    body: bytes
+    etag: str
+    source: str
+    lo_ts: int
+    hi_ts: int
+
+    def covers(self, now_ts: int) -> bool:
+        return self.lo_ts <= now_ts < self.hi_ts
+
+
+@dataclass
+class _Entry:
+    value: CachedAction
+    expires: float  # monotonic seconds
+
+
+class ActionCache:
+    """A bounded LRU of :class:`CachedAction` with a TTL (see the module docstring).
+
+    Thread-safe: the event loop reads and fills it, writers in worker threads (and the
+    cycle's thread) invalidate it. ``ttl_s = 0`` disables it (every request loads).
+    """
+
+    def __init__(
+        self,
+        *,
+        ttl_s: float,
+        max_entries: int,
+        monotonic: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if ttl_s < 0 or max_entries < 1:
+            raise ValueError(f"ttl_s ≥ 0 and max_entries ≥ 1, got {ttl_s}, {max_entries}")
+        self.ttl_s, self.max_entries, self._now = float(ttl_s), int(max_entries), monotonic
+        self._lock = threading.Lock()
+        self._entries: OrderedDict[Key, _Entry] = OrderedDict()
+        self._flights: SingleFlight[Key, CachedAction] = SingleFlight()
+        self._generation = 0
+        self._single: tuple[tuple[str | None, int], float] | None = None
+        self.hits = self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    # --- reads -------------------------------------------------------------------
+    def get(self, building_id: str, carry_over_h: int, now_ts: int) -> CachedAction | None:
+        """The cached answer at ``now_ts``, or None (absent, expired, outside its span)."""
+        key = (building_id, hour_floor(now_ts), carry_over_h)
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is None or entry.expires <= self._now() or not entry.value.covers(now_ts):
+                return None
+            self._entries.move_to_end(key)
+            self.hits += 1
+            return entry.value
+
+    async def get_or_load(
+        self,
+        building_id: str,
+        carry_over_h: int,
+        now_ts: int,
+        load: Callable[[], CachedAction],
+    ) -> CachedAction:
+        """The cached answer at ``now_ts``, else ``load()`` run in the threadpool (once
+        for all concurrent misses of the key) and stored. ``load``'s exceptions reach
+        every request that waited for it."""
+        for _ in range(2):  # a shared load whose span misses now_ts: load again, once
+            hit = self.get(building_id, carry_over_h, now_ts)
+            if hit is not None:
+                return hit
+            key = (building_id, hour_floor(now_ts), carry_over_h)
+            generation = self.generation()
+            self.misses += 1
+
+            def store(value: CachedAction, key: Key = key, generation: int = generation) -> None:
+                self.put(key, value, generation)
+
+            value = await self._flights.run(key, load, store)
+            if value.covers(now_ts):
+                return value
+        self.misses += 1
+        return await run_in_threadpool(load)
+
+    # --- writes ------------------------------------------------------------------
+    def generation(self) -> int:
+        """Take before reading the database for :meth:`put`."""
+        with self._lock:
+            return self._generation
+
+    def put(self, key: Key, value: CachedAction, generation: int) -> bool:
+        """Store ``value`` unless a change was noticed since ``generation`` was taken."""
+        if self.ttl_s <= 0:
+            return False
+        with self._lock:
+            if generation != self._generation:
+                return False
+            self._entries[key] = _Entry(value, self._now() + self.ttl_s)
+            self._entries.move_to_end(key)
+            while len(self._entries) > self.max_entries:
+                self._entries.popitem(last=False)
+            return True
+
+    def invalidate(self, building_ids: Iterable[str]) -> None:
+        """Drop these buildings' entries and loads in flight (a change was committed)."""
+        ids = set(building_ids)
+        with self._lock:
+            self._generation += 1
+            self._single = None  # a building created or removed changes the short paths
+            for key in [k for k in self._entries if k[0] in ids]:
+                del self._entries[key]
+        self._flights.drop(keep=lambda k: k[0] not in ids)  # later misses load afresh
+
+    def clear(self) -> None:
+        with self._lock:
+            self._generation += 1
+            self._single = None
+            self._entries.clear()
+        self._flights.drop()
+
+    # --- the short paths' only building --------------------------------------------
+    async def single_building(
+        self, load: Callable[[], tuple[str | None, int]]
+    ) -> tuple[str | None, int]:
+        """(the only building's id or None, the number of buildings), cached like an
+        action: for ``ttl_s`` or until a change notice."""
+        with self._lock:
+            generation, memo = self._generation, self._single
+        if memo is not None and memo[1] > self._now():
+            return memo[0]
+        value = await run_in_threadpool(load)
+        with self._lock:
+            if self.ttl_s > 0 and generation == self._generation:
+                self._single = (value, self._now() + self.ttl_s)
+        return value
+
+    def listen(self) -> None:
+        """Invalidate on :func:`service.plan_events.notify_plans_changed` while this
+        cache lives (the listener holds it weakly, so a dropped app is collected)."""
+        plan_events.add_listener(_WeakListener(self))
+
+
+class _WeakListener:
+    def __init__(self, cache: ActionCache) -> None:
+        self._ref = weakref.ref(cache)
+
+    def __call__(self, building_ids: frozenset[str]) -> None:
+        cache = self._ref()
+        if cache is None:
+            plan_events.remove_listener(self)
+        else:
+            cache.invalidate(building_ids)

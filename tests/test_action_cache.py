@@ -1,0 +1,298 @@
+"""The in-process /action cache: hits, expiry, invalidation, and never a different answer.
+
+The reference for "the same answer" is the uncached route (``?at=`` always reads the
+database), asked at the same instant as the cached one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections.abc import Callable
+from datetime import UTC, datetime
+from typing import Any
+
+import pytest
+from conftest import BUILDING, auth
+from fastapi import FastAPI
+from starlette.testclient import TestClient
+
+from service.api.action_cache import ActionCache, CachedAction
+from service.clock import ManualClock
+from service.plan_events import notify_plans_changed
+from service.repo.home import add_away
+from service.repo.plans import PlanStep, save_plan
+
+H = 3600
+URL = "/v1/buildings/house-1/action"
+H0 = 1_705_298_400  # 2024-01-15 06:00 UTC: a whole hour
+# Asia/Kolkata is UTC+5:30: its local hours, and so the comfort schedule, turn at :30 UTC.
+SCHEDULE = [17.0 + 0.25 * k for k in range(24)]
+
+
+def iso(ts: int) -> str:
+    return datetime.fromtimestamp(ts, UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+class FakeMonotonic:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture
+def clock(app: FastAPI) -> ManualClock:
+    c = ManualClock(H0 + 60)
+    app.state.clock = c
+    return c
+
+
+@pytest.fixture
+def mono(app: FastAPI) -> FakeMonotonic:
+    """The action cache on a wall time the test moves (TTL 5 s)."""
+    m = FakeMonotonic()
+    app.state.action_cache = ActionCache(ttl_s=5.0, max_entries=64, monotonic=m)
+    app.state.action_cache.listen()
+    return m
+
+
+@pytest.fixture
+def house(
+    client: TestClient, operator_key: str, clock: ManualClock, mono: FakeMonotonic
+) -> dict[str, str]:
+    body = {**BUILDING, "timezone": "Asia/Kolkata", "comfort_schedule_c": SCHEDULE}
+    r = client.post("/v1/buildings", json=body, headers=auth(operator_key))
+    assert r.status_code == 201, r.text
+    return auth(operator_key)
+
+
+def _plan(app: FastAPI, hour: int, setpoint: float, generated: int, notify: bool = True) -> None:
+    with app.state.sessionmaker() as s:
+        save_plan(
+            s, building_id="house-1", hour_ts=hour, source="mpc", setpoint_c=setpoint,
+            p_hp_kw=1.0, p_bh_kw=0.0,
+            steps=[PlanStep(hour + k * H, 1.0, 0.0, setpoint) for k in range(24)],
+            reason="mpc plan", generated_ts=generated, param_version=None,
+        )  # fmt: skip
+        s.commit()
+    if notify:
+        notify_plans_changed(["house-1"])
+
+
+def test_cached_answer_equals_uncached_over_two_simulated_hours(
+    client: TestClient, app: FastAPI, house: dict[str, str], clock: ManualClock,
+    mono: FakeMonotonic,
+) -> None:  # fmt: skip
+    """Holds and away periods that start and end inside the hour, a zone whose local
+    hour turns at :30, plans written meanwhile: cached == uncached at every instant."""
+    events: dict[int, Callable[[], Any]] = {
+        H0 + 120: lambda: _plan(app, H0, 20.0, H0 + 120),
+        H0 + 700: lambda: client.post(
+            "/v1/buildings/house-1/hold",
+            headers=house,
+            json={"setpoint_c": 23.5, "end": iso(H0 + 1500)},
+        ),
+        H0 + 900: lambda: client.post(
+            "/v1/buildings/house-1/away",
+            headers=house,
+            json={"start": iso(H0 + 2400), "end": iso(H0 + H + 1234), "setpoint_c": 15.0},
+        ),
+        H0 + H + 150: lambda: _plan(app, H0 + H, 19.0, H0 + H + 150),
+    }
+    edges = {H0 + d + e for d in (1500, 1800, 2400, H + 1234, H + 1800) for e in (-1, 0, 1)}
+    sources: set[str] = set()
+    instants = sorted(set(range(H0 + 60, H0 + 2 * H + 30, 41)) | edges | set(events))
+    etags: set[str] = set()
+    first_hour: dict[int, float] = {}  # instant → fallback_schedule[0] setpoint
+    for now in instants:
+        clock.set(now)
+        mono.t += 0.3  # entries live 5 s of wall time: about 16 instants
+        if now in events:
+            out = events[now]()
+            assert out is None or out.status_code == 201, out.text
+        cached = client.get(URL, headers=house)
+        uncached = client.get(URL, headers=house, params={"at": iso(now)})
+        assert cached.status_code == uncached.status_code == 200
+        assert cached.json() == uncached.json(), iso(now)
+        assert cached.headers["etag"] == uncached.headers["etag"]
+        etags.add(cached.headers["etag"])
+        sources.add(cached.json()["source"])
+        first_hour[now] = cached.json()["fallback_schedule"][0]["setpoint_c"]
+    cache: ActionCache = app.state.action_cache
+    assert cache.hits > len(instants) // 2  # it did serve from memory
+    # Every situation did occur: the hour's own plan, hold, away, the :30 turn of the
+    # local hour (06:29 UTC is 11:59 in Kolkata, 06:30 is 12:00).
+    assert {"fallback", "mpc", "hold"} <= sources and len(etags) >= 6
+    assert first_hour[H0 + 1799] == SCHEDULE[11] and first_hour[H0 + 1800] == SCHEDULE[12]
+    assert first_hour[H0 + 2400] == 15.0 and first_hour[H0 + 1499] == 23.5
+
+
+def test_a_write_without_notice_is_served_until_the_ttl(
+    client: TestClient, app: FastAPI, house: dict[str, str], clock: ManualClock,
+    mono: FakeMonotonic,
+) -> None:  # fmt: skip
+    """As a replica's write: not heard in this process, seen once the entry expires."""
+    first = client.get(URL, headers=house).json()
+    assert first["source"] == "fallback"
+    _plan(app, H0, 21.0, H0 + 30, notify=False)
+    mono.t += 4.9
+    assert client.get(URL, headers=house).json() == first  # cached (the TTL is 5 s)
+    mono.t += 0.2
+    assert client.get(URL, headers=house).json()["source"] == "mpc"
+
+
+def test_plan_hold_and_prices_invalidate_at_once(
+    client: TestClient, app: FastAPI, house: dict[str, str], clock: ManualClock
+) -> None:
+    assert client.get(URL, headers=house).json()["source"] == "fallback"
+    _plan(app, H0, 21.0, H0 + 30)  # notifies, as the cycle does
+    assert client.get(URL, headers=house).json()["setpoint_c"] == 21.0
+    r = client.post("/v1/buildings/house-1/hold", headers=house,
+                    json={"setpoint_c": 24.0, "end": iso(H0 + 1200)})  # fmt: skip
+    assert r.status_code == 201, r.text
+    held = client.get(URL, headers=house).json()
+    assert held["source"] == "hold" and held["setpoint_c"] == 24.0
+    assert client.delete("/v1/buildings/house-1/hold", headers=house).status_code == 204
+    assert client.get(URL, headers=house).json()["source"] == "mpc"
+    # Prices do not enter the served action, but a price post drops the entry: a plan
+    # written unheard before it is served right after it.
+    _plan(app, H0, 22.0, H0 + 40, notify=False)
+    assert client.get(URL, headers=house).json()["setpoint_c"] == 21.0  # still cached
+    r = client.post("/v1/buildings/house-1/prices", headers=house,
+                    json={"hours": [{"ts": iso(H0 + H), "usd_per_kwh": 0.3}]})  # fmt: skip
+    assert r.status_code == 200, r.text
+    assert client.get(URL, headers=house).json()["setpoint_c"] == 22.0
+
+
+def test_away_in_this_process_applies_at_once_even_written_by_the_repository(
+    client: TestClient, app: FastAPI, house: dict[str, str], clock: ManualClock
+) -> None:
+    before = client.get(URL, headers=house).json()
+    with app.state.sessionmaker() as s:
+        add_away(s, building_id="house-1", setpoint_c=12.0, start_ts=H0, end_ts=H0 + 5 * H,
+                 actor="test", now_ts=H0)  # fmt: skip
+        s.commit()
+    notify_plans_changed(["house-1"])
+    after = client.get(URL, headers=house).json()
+    assert before["setpoint_c"] != 12.0 and after["setpoint_c"] == 12.0
+
+
+def test_hour_boundary_is_a_new_entry(
+    client: TestClient, app: FastAPI, house: dict[str, str], clock: ManualClock
+) -> None:
+    a = client.get(URL, headers=house).json()
+    clock.set(H0 + H)  # no wall time passes: only the hour changes
+    b = client.get(URL, headers=house).json()
+    assert a["valid_from"] == iso(H0) and b["valid_from"] == iso(H0 + H)
+
+
+def test_304_from_the_cache(client: TestClient, house: dict[str, str], app: FastAPI) -> None:
+    first = client.get(URL, headers=house)
+    etag = first.headers["etag"]
+    again = client.get(URL, headers={**house, "If-None-Match": etag})
+    assert again.status_code == 304 and again.content == b""
+    assert again.headers["etag"] == etag and again.headers["vary"] == "Authorization"
+    assert "must-revalidate" in again.headers["cache-control"]
+    assert app.state.action_cache.hits >= 1
+
+
+def test_unknown_building_is_404_and_not_cached(
+    client: TestClient, house: dict[str, str], app: FastAPI
+) -> None:
+    for _ in range(2):
+        r = client.get("/v1/buildings/nope/action", headers=house)
+        assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+    assert len(app.state.action_cache) == 0
+
+
+def test_a_second_building_ends_the_short_path_at_once(
+    client: TestClient, house: dict[str, str]
+) -> None:
+    assert client.get("/action", headers=house).status_code == 200
+    r = client.post("/v1/buildings", json={**BUILDING, "id": "house-2"}, headers=house)
+    assert r.status_code == 201
+    gone = client.get("/action", headers=house)
+    assert gone.status_code == 404 and "it has 2" in gone.json()["detail"]
+
+
+def _value(tag: str, lo: int = 0, hi: int = 10**10) -> CachedAction:
+    return CachedAction(body=tag.encode(), etag=f'"{tag}"', source="mpc", lo_ts=lo, hi_ts=hi)
+
+
+def test_bounded_lru() -> None:
+    cache = ActionCache(ttl_s=60, max_entries=3)
+    for k in range(5):
+        assert cache.put((f"b{k}", H0, 3), _value(str(k)), cache.generation())
+    assert len(cache) == 3
+    assert cache.get("b0", 3, H0) is None and cache.get("b4", 3, H0) is not None
+    assert cache.get("b2", 3, H0) is not None  # now the most recent: b3 goes next
+    cache.put(("b5", H0, 3), _value("5"), cache.generation())
+    assert cache.get("b3", 3, H0) is None and cache.get("b2", 3, H0) is not None
+
+
+def test_span_and_ttl_limit_a_hit() -> None:
+    mono = FakeMonotonic()
+    cache = ActionCache(ttl_s=5, max_entries=8, monotonic=mono)
+    cache.put(("b", H0, 3), _value("x", H0 + 100, H0 + 200), cache.generation())
+    assert cache.get("b", 3, H0 + 99) is None and cache.get("b", 3, H0 + 200) is None
+    assert cache.get("b", 3, H0 + 150) is not None and cache.get("b", 2, H0 + 150) is None
+    mono.t += 5.0
+    assert cache.get("b", 3, H0 + 150) is None
+
+
+def test_concurrent_misses_load_once_and_a_load_overtaken_by_a_change_is_not_kept() -> None:
+    cache = ActionCache(ttl_s=60, max_entries=8)
+    calls: list[int] = []
+    gate = threading.Event()
+
+    def load() -> CachedAction:
+        calls.append(1)
+        gate.wait(5)
+        return _value("v")
+
+    async def many() -> list[CachedAction]:
+        tasks = [asyncio.create_task(cache.get_or_load("b", 3, H0, load)) for _ in range(20)]
+        await asyncio.sleep(0.05)
+        gate.set()
+        return await asyncio.gather(*tasks)
+
+    results = asyncio.run(many())
+    assert len(calls) == 1 and all(r.body == b"v" for r in results)
+    assert cache.get("b", 3, H0) is not None
+
+    def load_during_a_write() -> CachedAction:
+        notify_plans_changed(["c"])  # committed while this load read the database
+        return _value("stale")
+
+    cache.listen()
+    value = asyncio.run(cache.get_or_load("c", 3, H0, load_during_a_write))
+    assert value.body == b"stale"  # the request concurrent with the write gets it …
+    assert cache.get("c", 3, H0) is None  # … but it is not kept for later ones
+
+
+def test_a_failed_load_reaches_every_waiter_and_is_not_cached() -> None:
+    cache = ActionCache(ttl_s=60, max_entries=8)
+    gate = threading.Event()
+
+    def load() -> CachedAction:
+        gate.wait(5)
+        raise LookupError("gone")
+
+    async def many() -> list[BaseException | CachedAction]:
+        tasks = [asyncio.create_task(cache.get_or_load("b", 3, H0, load)) for _ in range(5)]
+        await asyncio.sleep(0.05)
+        gate.set()
+        return await asyncio.gather(*tasks, return_exceptions=True)
+
+    results = asyncio.run(many())
+    assert all(isinstance(r, LookupError) for r in results) and len(cache) == 0
+
+
+def test_ttl_zero_disables_it() -> None:
+    cache = ActionCache(ttl_s=0, max_entries=8)
+    assert not cache.put(("b", H0, 3), _value("x"), cache.generation())
+    assert cache.get("b", 3, H0) is None
+    with pytest.raises(ValueError, match="ttl_s"):
+        ActionCache(ttl_s=-1, max_entries=8)
