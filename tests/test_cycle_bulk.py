@@ -132,6 +132,7 @@ def test_a_chunks_inputs_equal_each_buildings_own_and_the_stored_data(
         rows = s.execute(
             text("SELECT hour_ts, t_in_c FROM telemetry_hourly WHERE building_id = 'h1'")
         ).all()
+    assert w_e is not None
     assert_allclose(price[12:], w_e)
     fc4 = many["h4"].forecast
     assert fc4.source == ("forecast",) * 6 + ("persistence",) * 18
@@ -143,7 +144,9 @@ def test_a_chunks_inputs_equal_each_buildings_own_and_the_stored_data(
     assert many["h6"].x0_c is None and many["h6"].newest_sample_ts == newest
     assert many["h6"].reading_problem is None
     u = np.array([[st["p_hp_kw"], st["p_bh_kw"]] for st in prev.steps])
-    assert_allclose(many["h1"].previous_u_kw, np.concatenate([u[1:], u[-1:]]))
+    previous_u = many["h1"].previous_u_kw
+    assert previous_u is not None
+    assert_allclose(previous_u, np.concatenate([u[1:], u[-1:]]))
     history = many["h1"].history
     by_hour = {int(h): t for h, t in rows}
     covered = ~history.missing
@@ -351,7 +354,7 @@ def test_the_chunks_refresh_finds_exactly_the_stale_hours(session: Session) -> N
             start_hour_s=hour, end_hour_s=hour + H,
         )  # fmt: skip
         row = session.get(TelemetryHourly, (b, hour))
-        assert row is not None and row.n_samples == 12
+        assert row is not None and row.n_samples == 12 and row.t_in_c is not None
         assert_allclose(row.t_in_c, ref.values[0, 0])
         assert row.computed_ts == (4_000_000_000 if b == "a" else 5)
     assert (

@@ -101,14 +101,14 @@ def stale_candidates(
             .distinct()
         )
         out.update(session.scalars(in_rows))
-        counted = dict(
+        counted: dict[str, int] = dict(
             session.execute(
                 select(_T.c.building_id, func.count())
                 .where(_T.c.building_id.in_(part), _T.c.ts >= start_ts, _T.c.ts < end_ts)
                 .group_by(_T.c.building_id)
             ).all()
         )
-        rows = dict(
+        rows: dict[str, int | None] = dict(
             session.execute(
                 select(_H.c.building_id, func.sum(_H.c.n_samples))
                 .where(_H.c.building_id.in_(part), _H.c.hour_ts >= start_ts, _H.c.hour_ts < end_ts)

@@ -111,9 +111,9 @@ def write_cycles(
     hour = hours.pop()
     ids = [i.building_id for i, _ in items]
     buildings = get_buildings(session, building_ids=ids)
-    for b in ids:
-        if b not in buildings:
-            raise NotFoundError(f"building {b!r} does not exist")
+    for bid in ids:
+        if bid not in buildings:
+            raise NotFoundError(f"building {bid!r} does not exist")
     for inputs, d in items:
         b = buildings[inputs.building_id]
         if d.watermark_ts is not None and b.learned_until_ts != inputs.learned_until_ts:
@@ -131,7 +131,7 @@ def write_cycles(
             set_calibrated(b)
     lo, hi = hour_span(hour)
     ov = overrides_many(session, building_ids=ids, start_ts=lo, end_ts=hi)
-    locked = [b for b in ids if buildings[b].bh_lockout_above_c is not None]
+    locked = [bid for bid in ids if buildings[bid].bh_lockout_above_c is not None]
     weather = forecast_windows(session, building_ids=locked, at_ts=hour) if locked else {}
     plans: list[dict[str, Any]] = []
     for inputs, d in items:
