@@ -59,6 +59,7 @@ from controller.learning import (
     online_calibration_step,
     online_update,
 )
+from controller.learning.anomalies import anomalous_hours, exclude_hours
 from controller.model import DEFAULT_COP, CopModel
 from controller.mpc import MpcConvergenceError, mpc_plan
 from controller.params import ThermalParams
@@ -90,12 +91,15 @@ class StateUpdate:
     ``rejection_max_mse_c2`` is 0); an acceptance or a rejection of a candidate while the
     model is fine ends the run, a skipped update (too little data) leaves it as it is.
     ``fallback`` (B,) bool: the run has reached ``max_rejections``.
+    ``anomalous_hours`` (B,) int: heat-pump hours of the window excluded from the update
+    as COP anomalies (:mod:`controller.learning.anomalies`).
     """
 
     result: OnlineResult
     skipped: Tensor
     rejections: Tensor
     fallback: Tensor
+    anomalous_hours: Tensor | None = None
 
     @property
     def params(self) -> ThermalParams:
@@ -113,10 +117,14 @@ def update_state(
     """One guarded online θ_state update on the recent ``window`` (B, N).
 
     ``rejections`` (B,) int is the run of counted rejections before this hour (see
-    :class:`StateUpdate`).
+    :class:`StateUpdate`). Heat-pump hours whose one-step innovation under ``last`` is a
+    robust outlier (COP anomalies, :func:`~controller.learning.anomalies.anomalous_hours`)
+    are excluded from the update and from its guard, as defrost hours are.
     """
     cfg = config or AgentConfig()
     oc = cfg.online
+    flagged = anomalous_hours(last, window, threshold=cfg.anomaly_threshold, dt_h=cfg.dt_h, cop=cop)
+    window = exclude_hours(window, flagged)
     result = online_update(last, window, oc, cop=cop)
     train = window.take_hours(None, window.hours - oc.holdout_h)
     held = window.take_hours(window.hours - oc.holdout_h - 1, None)
@@ -130,7 +138,7 @@ def update_state(
     reset = result.accepted | (rejected & ~degraded)
     count = torch.where(reset, 0, rejections + counted.to(rejections.dtype))
     fallback = count >= cfg.max_rejections
-    return StateUpdate(result, skipped, count, fallback)
+    return StateUpdate(result, skipped, count, fallback, flagged.sum(1))
 
 
 def hour_problem(

@@ -12,6 +12,7 @@ from controller.learning import (
     OnlineConfig,
     SysIdConfig,
 )
+from controller.learning.anomalies import THRESHOLD as ANOMALY_THRESHOLD
 from controller.params import CostParams, ParamBounds, ThermalParams
 
 
@@ -40,6 +41,10 @@ class AgentConfig:
         When a run of guard rejections asks for the fallback (module docstring).
     horizon_h, dt_h:
         Planning horizon (steps) and step length (hours).
+    anomaly_threshold:
+        Robust z-score above which a heat-pump hour's one-step innovation marks it
+        anomalous and excludes it from learning
+        (:mod:`controller.learning.anomalies`; inf: off).
     """
 
     sysid: SysIdConfig = field(default_factory=lambda: SysIdConfig(optimizer="lm", epochs=30))
@@ -54,12 +59,15 @@ class AgentConfig:
     rejection_max_mse_c2: float = 0.5
     horizon_h: int = 24
     dt_h: float = 1.0
+    anomaly_threshold: float = ANOMALY_THRESHOLD
 
     def __post_init__(self) -> None:
         if self.sysid_starts < 1 or self.calibration_windows < 1 or self.calibration_stride_h < 1:
             raise AgentError("sysid_starts, calibration_windows, calibration_stride_h: need ≥ 1")
         if self.max_rejections < 1 or not self.rejection_max_mse_c2 >= 0:
             raise AgentError("max_rejections ≥ 1 and rejection_max_mse_c2 ≥ 0 are required")
+        if not self.anomaly_threshold > 0:
+            raise AgentError("anomaly_threshold: must be > 0 (inf turns the rule off)")
 
     @property
     def bounds(self) -> ParamBounds:

@@ -27,6 +27,7 @@ from controller.learning import (
     initial_cost_guess,
     state_loss,
 )
+from controller.learning.anomalies import anomalous_hours, exclude_hours
 from controller.model import DEFAULT_COP, CopModel
 from controller.params import CostParams, ThermalParams
 
@@ -102,6 +103,33 @@ class _StageClock:
         self._last = now
 
 
+def warm_start(
+    data: HourlyData,
+    config: AgentConfig | None = None,
+    *,
+    init: ThermalParams | None = None,
+    cop: CopModel = DEFAULT_COP,
+) -> tuple[ThermalParams, HourlyData, Tensor]:
+    """θ_state to start from, the history to learn from and its (B, N) anomalous hours.
+
+    The warm start is system identification on the history (or ``init``). COP anomalies
+    (:mod:`controller.learning.anomalies`) bend it toward them, yet stand out against it:
+    hours flagged under it are masked and, without ``init``, identification runs once more
+    on the rest. Every later step learns from the masked history.
+    """
+    cfg = config or AgentConfig()
+    if init is None:
+        start = fit_state_multistart(data, cfg.sysid, starts=cfg.sysid_starts, cop=cop).params
+    else:
+        start = init
+    flagged = anomalous_hours(start, data, threshold=cfg.anomaly_threshold, dt_h=cfg.dt_h, cop=cop)
+    if bool(flagged.any()):
+        data = exclude_hours(data, flagged)
+        if init is None:
+            start = fit_state_multistart(data, cfg.sysid, starts=cfg.sysid_starts, cop=cop).params
+    return start, data, flagged
+
+
 def initial_fit(
     data: HourlyData,
     target_c: Tensor,
@@ -143,11 +171,7 @@ def initial_fit(
     u_max = torch.as_tensor(u_max_kw, dtype=data.t_in_c.dtype)
     window = cfg.imitation.window_h
     clock = _StageClock()
-    if init is None:
-        warm = fit_state_multistart(data, cfg.sysid, starts=cfg.sysid_starts, cop=cop)
-        start = warm.params
-    else:
-        start = init
+    start, data, flagged = warm_start(data, cfg, init=init, cop=cop)
     clock.lap("warm_start")
     with torch.no_grad():
         start_loss = state_loss(start, data, window, dt_h=cfg.dt_h, cop=cop)
@@ -192,6 +216,7 @@ def initial_fit(
             "calibration_reward_after_usd": float(reward_after[b]),
             "calibration_problems": int((problems.building == b).sum()),
             "hours": int(data.mask[b].sum()),
+            "anomalous_hours": int(flagged[b].sum()),
             "seconds": dict(clock.seconds),
         }
         for b in range(data.batch_size)

@@ -336,6 +336,9 @@ class LearnedMpcController:
                     heldout_before_c2=float(update.result.loss_before[0]),
                     heldout_after_c2=float(update.result.loss_after[0]),
                     fallback=bool(update.fallback[0]),
+                    anomalous_hours=(
+                        0 if update.anomalous_hours is None else int(update.anomalous_hours[0])
+                    ),
                 )
         forecast = obs.env.hourly_forecast(obs.t_h, cfg.horizon_h)
 

@@ -122,6 +122,8 @@ def record_update(
         "loss_before_c2": _finite(res.loss_before[b]),
         "loss_after_c2": _finite(res.loss_after[b]),
         "rejections_in_a_row": int(upd.rejections[b]),
+        # Heat-pump hours of the window left out as COP anomalies (controller.learning.anomalies).
+        "anomalous_hours": 0 if upd.anomalous_hours is None else int(upd.anomalous_hours[b]),
     }
     d.rejections = int(upd.rejections[b])
     if accepted:

@@ -1,0 +1,125 @@
+r"""Anomalous heat-pump hours, found by a robust rule on the model's one-step innovations.
+
+A heat-pump hour whose delivered heat is far from :math:`\mathrm{COP}(T_{out})\,P_{HP}`
+(a defrost cycle nobody flagged, a tripped compressor still drawing power, a meter
+glitch) shows up as a one-step innovation (Eq. 5, from the observed temperature)
+
+.. math::
+
+    e_k = \hat x_{k+1} - x_{k+1}^{obs}, \qquad
+    \hat x_{k+1} = A_k x_k^{obs} + B_{u,k} u_k + f_k,
+
+far outside the spread of the other hours' innovations. Per building, over its valid
+transitions,
+
+.. math::
+
+    m = \mathrm{median}(e), \qquad
+    \hat\sigma = \max\big(1.4826\,\mathrm{median}(|e - m|),\ \sigma_{min}\big),
+
+and transition k is a candidate when the heat pump was the only heater in hour k
+(:math:`P_{HP,k} >` ``hp_on_kw`` ≥ :math:`P_{BH,k}`; with the backup on, a deficit cannot
+be told from the backup's), its innovation is a robust outlier on the cold side,
+:math:`e_k - m > c\,\hat\sigma`, and the missing heat is a large share of what the heat
+pump should have delivered, :math:`e_k \ge \phi\,B_{u,k,HP}\,P_{HP,k}` (φ = ½: less than
+half of COP·P_HP arrived). A candidate is an anomalous hour only where it is rare: at
+most :data:`MAX_PER_DAY` candidates within ±12 hours of it. A defrost cycle or a glitch is
+a short event (the hourly-mean boundary estimate may smear one bad hour into a
+neighbour), whereas a house that keeps behaving unlike its model for hours (an open
+window, a dead compressor) has changed: that is for the online guard and its fallback to
+see, not to be hidden from them here.
+
+1.4826·MAD estimates the standard deviation of Gaussian innovations whatever the
+outliers (up to half the hours), so the rule adapts to each house's own noise;
+c = :data:`THRESHOLD` (5: a Gaussian hour exceeds it with probability 3·10⁻⁷),
+φ = :data:`DEFICIT_FRACTION` and :data:`MAX_PER_DAY` are properties of the rule, not of any
+house; :math:`\sigma_{min}` (:data:`SIGMA_FLOOR_C`) only keeps a noise-free series
+(MAD = 0) from flagging rounding errors. The share test is what tells a COP anomaly from
+the heavy tails a one-node model of hourly means has anyway (the morning ramp of a
+thermostat with staged backup is a 5–10 σ innovation with the heat pump running, but
+most of its heat did arrive). Warm-side outliers (more heat than COP·P_HP: sun, people)
+and hours without the heat pump are never flagged.
+
+:func:`exclude_hours` masks the input hour of each anomalous transition, which removes
+it (and the transition into that hour) from every loss, as a flagged defrost hour is.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from controller.learning.data import HourlyData
+from controller.learning.errors import LearningError
+from controller.learning.state_loss import predict
+from controller.model import DEFAULT_COP, CopModel, discretise
+from controller.params import ThermalParams
+
+THRESHOLD = 5.0
+DEFICIT_FRACTION = 0.5
+MAX_PER_DAY = 3
+_DAY_HALF_H = 12
+SIGMA_FLOOR_C = 0.01
+HP_ON_KW = 1e-3
+_MAD_TO_SIGMA = 1.4826
+
+
+def _median(values: Tensor, valid: Tensor) -> Tensor:
+    """(B,) median of each row over ``valid`` entries (NaN where none)."""
+    masked = torch.where(valid, values, torch.full_like(values, float("nan")))
+    return masked.nanmedian(dim=1).values
+
+
+def anomalous_hours(
+    params: ThermalParams,
+    data: HourlyData,
+    *,
+    threshold: float = THRESHOLD,
+    sigma_floor_c: float = SIGMA_FLOOR_C,
+    deficit_fraction: float = DEFICIT_FRACTION,
+    hp_on_kw: float = HP_ON_KW,
+    dt_h: float = 1.0,
+    cop: CopModel = DEFAULT_COP,
+) -> Tensor:
+    """(B, N) bool: hour k's heat-pump input is anomalous (module docstring) under θ_state
+    ``params`` (B,). ``threshold`` = inf turns the rule off. Never flags the last hour."""
+    B, N = data.batch_size, data.hours
+    flagged = torch.zeros(B, N, dtype=torch.bool)
+    if N < 2 or not threshold < float("inf"):
+        return flagged
+    with torch.no_grad():
+        pred = predict(params, data, 1, dt_h=dt_h, cop=cop)
+    e, valid = pred.residual_c, pred.valid
+    m = _median(e, valid)
+    mad = _median((e - m[:, None]).abs(), valid)
+    sigma = torch.clamp(_MAD_TO_SIGMA * mad, min=sigma_floor_c)
+    p_hp = data.u_kw[:, : N - 1, 0]
+    dyn = discretise(params, data.t_out_c[:, : N - 1], data.q_sol_wm2[:, : N - 1], dt_h, cop)
+    expected_c = dyn.Bu[..., 0].detach() * p_hp  # the heat pump's share of the step, °C
+    outlier = e - m[:, None] > threshold * sigma[:, None]
+    deficit = e >= deficit_fraction * expected_c
+    hp_only = (p_hp > hp_on_kw) & (data.u_kw[:, : N - 1, 1] <= hp_on_kw)
+    candidate = valid & hp_only & outlier & deficit & torch.isfinite(sigma)[:, None]
+    flagged[:, : N - 1] = candidate & (_nearby(candidate, _DAY_HALF_H) <= MAX_PER_DAY)
+    return flagged
+
+
+def _nearby(flags: Tensor, half_h: int) -> Tensor:
+    """(B, M) how many entries of ``flags`` lie within ±``half_h`` of each, itself included."""
+    kernel = torch.ones(1, 1, 2 * half_h + 1, dtype=torch.float64)
+    counts = torch.nn.functional.conv1d(flags.to(torch.float64)[:, None], kernel, padding=half_h)
+    return counts[:, 0].round().to(torch.int64)
+
+
+def exclude_hours(data: HourlyData, hours: Tensor) -> HourlyData:
+    """``data`` with the (B, N) ``hours`` masked (never observed)."""
+    if tuple(hours.shape) != tuple(data.mask.shape):
+        raise LearningError(
+            f"hours: expected shape {tuple(data.mask.shape)}, got {tuple(hours.shape)}"
+        )
+    if not bool(hours.any()):
+        return data
+    return HourlyData.create(
+        t_in_c=data.t_in_c, t_out_c=data.t_out_c, q_sol_wm2=data.q_sol_wm2, u_kw=data.u_kw,
+        mask=data.mask & ~hours, dtype=data.t_in_c.dtype,
+    )  # fmt: skip
