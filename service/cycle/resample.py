@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 
 from controller.resample import CHANNELS, HOUR_S, resample_hourly
 from service.db.models import Telemetry, TelemetryHourly
-from service.repo._sql import id_slices, upsert_rows
+from service.repo._sql import id_slices, plain_rows, upsert_rows
 from service.repo.telemetry import lock_buildings
 
 _T = cast(Table, Telemetry.__table__)
@@ -169,7 +169,7 @@ def refresh_stale_many(
                 for b in part
             )
         )
-        samples.extend(session.execute(select(*cols).where(cond)).all())
+        samples.extend(plain_rows(session, select(*cols).where(cond)))
     rows = _resampled_rows(order, stale, spans, samples, min_coverage, now_ts)
     upsert_rows(session, _H, rows, keys=("building_id", "hour_ts"))
     session.flush()

@@ -5,8 +5,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from sqlalchemy import Table
+from sqlalchemy import Executable, Table
 from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.engine import CursorResult
+from sqlalchemy.engine.cursor import CursorFetchStrategy
 from sqlalchemy.orm import Session
 
 
@@ -59,3 +61,21 @@ def id_slices(ids: Sequence[str]) -> list[Sequence[str]]:
     """``ids`` in slices of at most :data:`IN_MAX` (one statement each; a chunk of the
     fleet cycle is normally a single slice)."""
     return [ids[i : i + IN_MAX] for i in range(0, len(ids), IN_MAX)]
+
+
+def plain_rows(session: Session, stmt: Executable) -> list[tuple[Any, ...]]:
+    """Every row of a Core ``select`` as the driver's own tuples.
+
+    Bulk reads of the fleet cycle fetch hundreds of thousands of rows per chunk; building
+    SQLAlchemy ``Row`` objects (and running result processors) for each costs about as
+    much as the database's own work. Only for columns whose driver value is already the
+    wanted one: numbers and strings (SQLite returns booleans as 0/1). Statement events
+    (``before_cursor_execute``) fire as for any statement.
+    """
+    result = session.execute(stmt)
+    try:
+        if isinstance(result, CursorResult) and type(result.cursor_strategy) is CursorFetchStrategy:
+            return list(result.cursor.fetchall())
+        return [tuple(r) for r in result]  # a buffered strategy: through SQLAlchemy
+    finally:
+        result.close()

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from controller.resample import HOUR_S
 from service.db.models import Forecast, TelemetryHourly
 from service.db.session import now_ts
-from service.repo._sql import id_slices, upsert_rows
+from service.repo._sql import id_slices, plain_rows, upsert_rows
 
 DAY_S = 24 * HOUR_S
 _F = cast(Table, Forecast.__table__)
@@ -137,13 +137,14 @@ def forecast_windows(
     q_sol = np.full((nb, hours), np.nan)
     stored = np.zeros((nb, hours), dtype=bool)
     for part in id_slices(ids):
-        rows = session.execute(
+        rows = plain_rows(
+            session,
             select(_F.c.building_id, _F.c.hour_ts, _F.c.t_out_c, _F.c.q_sol_wm2).where(
                 _F.c.building_id.in_(part),
                 _F.c.hour_ts >= start,
                 _F.c.hour_ts < start + hours * HOUR_S,
-            )
-        ).all()
+            ),
+        )
         for b, h, t, q in rows:
             k, i = index[b], (int(h) - start) // HOUR_S
             t_out[k, i], q_sol[k, i], stored[k, i] = t, q, True
@@ -183,14 +184,15 @@ def past_weather(
     t_out = np.full((len(index), n), np.nan)
     q_sol = np.full((len(index), n), np.nan)
     for part in id_slices(list(index)):
-        rows = session.execute(
+        rows = plain_rows(
+            session,
             select(_H.c.building_id, _H.c.hour_ts, _H.c.t_out_c, _H.c.q_sol_wm2).where(
                 _H.c.building_id.in_(part),
                 _H.c.hour_ts >= lo,
                 _H.c.hour_ts < hi,
                 _H.c.missing.is_(False),
-            )
-        ).all()
+            ),
+        )
         for b, h, t, q in rows:
             k, i = index[b], (int(h) - lo) // HOUR_S
             t_out[k, i] = np.nan if t is None else t

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, cast
 
 from sqlalchemy import Table, select
@@ -58,7 +58,11 @@ def plan_row(
         "setpoint_c": float(setpoint_c),
         "p_hp_kw": p_hp_kw,
         "p_bh_kw": p_bh_kw,
-        "steps": [asdict(s) for s in steps],
+        # Not dataclasses.asdict: its recursive deep copy costs more than the upsert.
+        "steps": [
+            {"ts": s.ts, "p_hp_kw": s.p_hp_kw, "p_bh_kw": s.p_bh_kw, "t_in_c": s.t_in_c}
+            for s in steps
+        ],
         "reason": reason,
         "param_version": param_version,
         "generated_ts": now_ts() if generated_ts is None else generated_ts,

@@ -19,7 +19,7 @@ from controller.resample import CHANNELS, DEFAULT_MIN_COVERAGE, HOUR_S, HourlySe
 from controller.resample import resample_hourly as _resample
 from service.db.models import Building, Telemetry, TelemetryHourly
 from service.db.session import now_ts
-from service.repo._sql import id_slices, upsert_rows
+from service.repo._sql import id_slices, plain_rows, upsert_rows
 
 Sample = tuple[int, float, float, float, float, float, bool]
 SAMPLE_COLUMNS: tuple[str, ...] = ("ts", *CHANNELS, "defrost")
@@ -199,7 +199,7 @@ def get_samples_many(
             .where(_T.c.building_id.in_(part), _T.c.ts >= start_ts, _T.c.ts < end_ts)
             .order_by(_T.c.building_id, _T.c.ts)
         )
-        for r in session.execute(stmt):
+        for r in plain_rows(session, stmt):
             out[r[0]].append((int(r[1]), r[2], r[3], r[4], r[5], r[6], bool(r[7])))
     return out
 
@@ -263,7 +263,7 @@ def get_hourly_many(
         stmt = select(*cols, _H.c.n_samples, _H.c.missing, _H.c.defrost).where(
             _H.c.building_id.in_(part), _H.c.hour_ts >= start, _H.c.hour_ts < end
         )
-        rows = session.execute(stmt).all()
+        rows = plain_rows(session, stmt)
         if not rows:
             continue
         c = list(zip(*rows, strict=True))
