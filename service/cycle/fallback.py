@@ -19,6 +19,7 @@ from controller.resample import HOUR_S
 from service.actions import Action, FallbackStep, fallback_action
 from service.db.models import Building
 from service.repo.home import Overrides
+from service.repo.plans import PlanStep
 
 PLAN_HOURS = 24
 
@@ -28,7 +29,12 @@ def fallback_with(building: Building, *, at_ts: int, reason: str, ov: Overrides)
     [hour, hour + 24 h) of the hour holding ``at_ts``: each step's setpoint is the
     hold or away target in force at ``max(step, at_ts)``, else the comfort schedule."""
     base = fallback_action(building, at_ts=at_ts, reason=reason)
-    steps = tuple(replace(s, t_in_c=ov.target_at(max(s.ts, at_ts), s.t_in_c)[0]) for s in base.plan)
+    if not ov.holds and not ov.away:
+        return base
+    steps = tuple(
+        PlanStep(s.ts, s.p_hp_kw, s.p_bh_kw, ov.target_at(max(s.ts, at_ts), s.t_in_c)[0])
+        for s in base.plan
+    )
     return replace(base, plan=steps, setpoint_c=steps[0].t_in_c)
 
 
