@@ -23,20 +23,21 @@ from service.db.models import Building
 from service.errors import FieldError, InvalidError
 from service.repo.telemetry import Sample, add_samples
 from service.timeutil import EARLIEST_TS, TimestampError, parse_aware
+from service.units import INDOOR, OUTDOOR, TemperatureKind, celsius_problem
 
 NUMERIC = ("t_in_c", "t_out_c", "q_sol_wm2", "p_hp_kw", "p_bh_kw")
 REQUIRED = ("ts", *NUMERIC)
 # Physical plausibility of each channel: closed range (°C, °C, W/m², kW, kW). A heated
-# room above 45 °C is not a reading but a mistake, most often °F sent as °C.
+# room above 45 °C or outdoor air above 50 °C is not a reading but a mistake, most often
+# °F sent as °C, which the rejection says (service.units).
+TEMPERATURES: dict[str, TemperatureKind] = {"t_in_c": INDOOR, "t_out_c": OUTDOOR}
 RANGES: dict[str, tuple[float, float]] = {
-    "t_in_c": (-30.0, 45.0),
-    "t_out_c": (-60.0, 60.0),
+    "t_in_c": (INDOOR.low_c, INDOOR.high_c),
+    "t_out_c": (OUTDOOR.low_c, OUTDOOR.high_c),
     "q_sol_wm2": (0.0, 1500.0),
     "p_hp_kw": (0.0, math.inf),
     "p_bh_kw": (0.0, math.inf),
 }
-# Indoor readings above the range up to this are room temperatures (≤ 35 °C) in °F.
-FAHRENHEIT_INDOOR_MAX_F = 95.0
 _TRUE = {"1", "true", "yes"}
 _FALSE = {"", "0", "false", "no"}
 
@@ -217,12 +218,9 @@ def _first_problem(
         if not math.isfinite(value):
             return name, "must be finite"
         low, high = RANGES[name]
-        if name == "t_in_c" and high < value <= FAHRENHEIT_INDOOR_MAX_F:
-            celsius = (value - 32.0) * 5.0 / 9.0
-            return name, (
-                f"{value:g} is above {high:g} °C: it looks like °F ({value:g} °F = "
-                f"{celsius:.1f} °C); send °C"
-            )
+        kind = TEMPERATURES.get(name)
+        if kind is not None and (problem := celsius_problem(value, kind)) is not None:
+            return name, problem
         if not low <= value <= high:
             return name, f"must lie in [{low:g}, {high:g}]"
         limit = limits.get(name)

@@ -130,6 +130,21 @@ def test_open_meteo_parse_recorded_response() -> None:
         parse_response({"hourly": {"time": [1]}})
 
 
+def test_open_meteo_temperatures_must_be_celsius() -> None:
+    doc = json.loads(DATA.read_text())
+    fahrenheit = dict(doc, hourly_units={**doc["hourly_units"], "temperature_2m": "°F"})
+    with pytest.raises(OpenMeteoError, match="looks like °F"):
+        parse_response(fahrenheit)
+    # An implausible outdoor value (here 77, °F-like) leaves out the hours it touches.
+    hot = dict(doc, hourly=dict(doc["hourly"]))
+    temps = list(doc["hourly"]["temperature_2m"])
+    temps[5] = 77.0
+    hot["hourly"]["temperature_2m"] = temps
+    kept = {h for h, _, _ in parse_response(hot)}
+    times = doc["hourly"]["time"]
+    assert {h for h, _, _ in parse_response(doc)} - kept == {times[4], times[5]}
+
+
 def test_open_meteo_fetch_uses_the_injected_opener() -> None:
     seen: list[str] = []
 

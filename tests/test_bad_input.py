@@ -148,7 +148,7 @@ def test_out_of_range_temperatures_and_powers(
     before = snapshot(app)
     bad = [
         sample(30, t_in_c=-30.5),
-        sample(31, t_out_c=60.5),
+        sample(31, t_out_c=130.5),  # not outdoor air in °C nor in °F
         sample(32, t_out_c=-61.0),
         sample(33, q_sol_wm2=-1.0),
         sample(34, q_sol_wm2=1500.5),

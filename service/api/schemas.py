@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from datetime import datetime
 from functools import lru_cache
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Protocol, TypeVar
 from zoneinfo import available_timezones
 
 from pydantic import (
@@ -23,6 +23,7 @@ from service.api.deps import BUILDING_ID_PATTERN
 from service.db.models import Building
 from service.repo.buildings import default_comfort_schedule
 from service.timeutil import in_range, iso, to_epoch
+from service.units import OUTDOOR, SETPOINT, TemperatureKind, celsius_problem
 
 _ISO_DATE = re.compile(r"\d{4}-\d\d-\d\d[Tt ]")
 
@@ -44,8 +45,63 @@ def _within_range(value: datetime) -> datetime:
 #: An aware datetime given as an ISO 8601 string (JSON body or query parameter), within
 #: the years the API accepts (:data:`service.timeutil.LATEST_TS`).
 IsoDatetime = Annotated[AwareDatetime, BeforeValidator(_iso_string), AfterValidator(_within_range)]
-Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
-Setpoint = Annotated[float, Field(ge=5.0, le=35.0, allow_inf_nan=False, strict=True)]
+
+
+def _start_of_hour(value: datetime) -> datetime:
+    if value.minute or value.second or value.microsecond:
+        raise ValueError("must be the start of an hour")
+    return value
+
+
+#: The start of an hour, as :data:`IsoDatetime`.
+HourStart = Annotated[IsoDatetime, AfterValidator(_start_of_hour)]
+
+
+class _Hourly(Protocol):
+    ts: datetime
+
+
+HourT = TypeVar("HourT", bound=_Hourly)
+
+
+def distinct_hours(hours: list[HourT]) -> list[HourT]:
+    """``hours`` unchanged, or ValueError naming two items for the same hour: two values
+    for one hour contradict each other, so neither is stored."""
+    first: dict[int, int] = {}
+    for i, hour in enumerate(hours):
+        j = first.setdefault(to_epoch(hour.ts), i)
+        if j != i:
+            raise ValueError(f"hours[{i}].ts is the same hour as hours[{j}].ts")
+    return hours
+
+
+def number(**rules: Any) -> Any:
+    """A JSON number field: strict (a string such as "21", or true, is refused rather than
+    read as a number) and finite, with the given bounds (``ge``, ``gt``, ``le``, …)."""
+    return Field(allow_inf_nan=False, strict=True, **rules)
+
+
+def _celsius(kind: TemperatureKind, action: str) -> AfterValidator:
+    def check(value: float) -> float:
+        problem = celsius_problem(value, kind, action)
+        if problem is not None:
+            raise ValueError(problem)
+        return value
+
+    return AfterValidator(check)
+
+
+Finite = Annotated[float, number()]
+#: A setpoint in °C within [5, 35]; a value that looks like °F is named so.
+SetpointC = Annotated[float, number(), _celsius(SETPOINT, "temperatures are °C")]
+#: An outdoor temperature in °C within [−60, 50]; a value that looks like °F is named so.
+OutdoorC = Annotated[float, number(), _celsius(OUTDOOR, "temperatures are °C")]
+# The home's equipment and comfort settings (HomeSettingsFields, BuildingPatch).
+PowerCapKw = Annotated[float, number(gt=0, le=1000)]
+BalancePointC = Annotated[float, number(ge=-30, le=30)]
+HpLockoutC = Annotated[float, number(ge=-40, le=15)]
+HpMinKw = Annotated[float, number(ge=0, le=1000)]
+ComfortBandC = Annotated[float, number(ge=0, le=3)]
 
 
 @lru_cache(maxsize=1)
@@ -54,8 +110,8 @@ def _zones() -> frozenset[str]:
 
 
 class _Strict(BaseModel):
-    """Request bodies: no unknown fields, and numbers must be JSON numbers (strict=True
-    on each): lax mode would read "0.5" and true as numbers."""
+    """Request bodies: no unknown fields, and numbers must be JSON numbers (:func:`number`,
+    strict on each): lax mode would read "0.5" and true as numbers."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -72,56 +128,52 @@ class ThetaStateIn(_Strict):
 
 
 class ThetaCostIn(_Strict):
-    O: Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]  # noqa: E741 (the paper's name)
-    R1: Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
-    R2: Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
+    O: Annotated[float, number(gt=0)]  # noqa: E741 (the paper's name)
+    R1: Annotated[float, number(gt=0)]
+    R2: Annotated[float, number(gt=0)]
 
 
 class HomeSettingsFields(_Strict):
     """Equipment and comfort settings of a building (None: no such limit)."""
 
-    power_cap_kw: float | None = Field(
-        None, gt=0, le=1000, allow_inf_nan=False,
+    power_cap_kw: PowerCapKw | None = Field(
+        None,
         description="Household cap on heat pump + backup power, kW; every planned hour obeys it.",
-    )  # fmt: skip
-    bh_lockout_above_c: float | None = Field(
-        None, ge=-30, le=30, allow_inf_nan=False,
-        description="Balance point: no backup heat when it is warmer outside than this, °C.",
-    )  # fmt: skip
-    hp_lockout_below_c: float | None = Field(
-        None, ge=-40, le=15, allow_inf_nan=False,
-        description="Heat pump minimum operating outdoor temperature, °C.",
-    )  # fmt: skip
-    hp_min_kw: float | None = Field(
-        None, ge=0, le=1000, allow_inf_nan=False,
-        description="Minimum heat-pump modulation, kW: smaller commands become 0 or this.",
-    )  # fmt: skip
-    comfort_band_c: float = Field(
-        0.0, ge=0, le=3, allow_inf_nan=False,
-        description="Half-width of the band around the target with no discomfort, °C.",
-    )  # fmt: skip
+    )
+    bh_lockout_above_c: BalancePointC | None = Field(
+        None, description="Balance point: no backup heat when it is warmer outside than this, °C."
+    )
+    hp_lockout_below_c: HpLockoutC | None = Field(
+        None, description="Heat pump minimum operating outdoor temperature, °C."
+    )
+    hp_min_kw: HpMinKw | None = Field(
+        None, description="Minimum heat-pump modulation, kW: smaller commands become 0 or this."
+    )
+    comfort_band_c: ComfortBandC = Field(
+        0.0, description="Half-width of the band around the target with no discomfort, °C."
+    )
 
 
 class BuildingCreate(HomeSettingsFields):
     id: str = Field(pattern=BUILDING_ID_PATTERN, examples=["house-1"])
     name: str = Field(min_length=1, max_length=200)
     timezone: str = Field(description="IANA time zone, e.g. Europe/Berlin.")
-    p_hp_max_kw: float = Field(gt=0, le=1000, allow_inf_nan=False, strict=True)
-    p_bh_max_kw: float = Field(ge=0, le=1000, allow_inf_nan=False, strict=True)
-    comfort_schedule_c: list[Setpoint] = Field(
+    p_hp_max_kw: float = number(gt=0, le=1000)
+    p_bh_max_kw: float = number(ge=0, le=1000)
+    comfort_schedule_c: list[SetpointC] = Field(
         default_factory=default_comfort_schedule,
         min_length=24,
         max_length=24,
         description="Setpoint (°C) per local hour 0–23; default 21 °C 06–22 h, else 18 °C.",
     )
     calibration_mode: Literal["online", "initial"] = "online"
-    w_c_usd_per_degc_h: float = Field(0.2, gt=0, le=100, allow_inf_nan=False, strict=True)
-    w_e_usd_per_kwh: float = Field(0.15, ge=0, le=100, allow_inf_nan=False, strict=True)
-    w_d_usd_per_kw: float = Field(0.8, ge=0, le=100, allow_inf_nan=False, strict=True)
+    w_c_usd_per_degc_h: float = number(default=0.2, gt=0, le=100)
+    w_e_usd_per_kwh: float = number(default=0.15, ge=0, le=100)
+    w_d_usd_per_kw: float = number(default=0.8, ge=0, le=100)
     theta_state: ThetaStateIn | None = None
     theta_cost: ThetaCostIn | None = None
-    latitude: float | None = Field(None, ge=-90, le=90, strict=True)
-    longitude: float | None = Field(None, ge=-180, le=180, strict=True)
+    latitude: float | None = number(default=None, ge=-90, le=90)
+    longitude: float | None = number(default=None, ge=-180, le=180)
     forecast_provider: Literal["open-meteo"] | None = None
 
     @field_validator("timezone")
@@ -179,9 +231,7 @@ class BuildingOut(BaseModel):
 
 
 class DiscomfortPrice(_Strict):
-    w_c_usd_per_degc_h: float = Field(
-        gt=0, le=100, allow_inf_nan=False, strict=True, description="Price of discomfort, $/°C/h."
-    )
+    w_c_usd_per_degc_h: float = number(gt=0, le=100, description="Price of discomfort, $/°C/h.")
 
 
 class DiscomfortPriceOut(BaseModel):
@@ -191,34 +241,18 @@ class DiscomfortPriceOut(BaseModel):
 
 
 class ForecastHourIn(_Strict):
-    ts: IsoDatetime = Field(description="Start of the hour, with an offset.")
-    t_out_c: float = Field(ge=-60, le=60, allow_inf_nan=False, strict=True)
-    q_sol_wm2: float = Field(ge=0, le=1500, allow_inf_nan=False, strict=True)
-
-    @field_validator("ts")
-    @classmethod
-    def _on_the_hour(cls, value: Any) -> Any:
-        if value.minute or value.second or value.microsecond:
-            raise ValueError("must be the start of an hour")
-        return value
+    ts: HourStart = Field(description="Start of the hour, with an offset.")
+    t_out_c: OutdoorC
+    q_sol_wm2: float = number(ge=0, le=1500)
 
 
 class ForecastIn(_Strict):
     issued_at: IsoDatetime | None = Field(
         None, description="When the forecast was issued (default: now); newest issue wins."
     )
-    hours: list[ForecastHourIn] = Field(min_length=1, max_length=24 * 16)
-
-    @field_validator("hours")
-    @classmethod
-    def _each_hour_once(cls, hours: list[ForecastHourIn]) -> list[ForecastHourIn]:
-        # Two values for one hour of one issue contradict each other: neither is stored.
-        first: dict[int, int] = {}
-        for i, hour in enumerate(hours):
-            j = first.setdefault(to_epoch(hour.ts), i)
-            if j != i:
-                raise ValueError(f"hours[{i}].ts is the same hour as hours[{j}].ts")
-        return hours
+    hours: Annotated[list[ForecastHourIn], AfterValidator(distinct_hours)] = Field(
+        min_length=1, max_length=24 * 16
+    )
 
 
 class ForecastStored(BaseModel):

@@ -6,6 +6,11 @@ hours by their start, [h, h + 1), so hour h gets
 
 * ``t_out_c`` = (temperature(h) + temperature(h + 1)) / 2 (trapezoidal hourly mean), and
 * ``q_sol_wm2`` = radiation(h + 1) (the mean over [h, h + 1)).
+
+Temperatures must be °C: a response whose ``hourly_units`` names another unit for
+``temperature_2m`` (°F from a misconfigured mirror or proxy) is refused, and an hour whose
+temperature at either end is outside the plausible outdoor range (:data:`service.units.OUTDOOR`) is
+left out, as an hour with a null is: persistence fills it, nothing is invented.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from typing import Any
 from urllib.parse import urlencode
 
 from service.repo.forecasts import ForecastHour
+from service.units import OUTDOOR
 
 BASE_URL = "https://api.open-meteo.com/v1/forecast"
 HOURLY = ("temperature_2m", "shortwave_radiation")
@@ -64,6 +70,11 @@ def _number(value: Any) -> float | None:
     return float(value) if math.isfinite(value) else None
 
 
+def _plausible(t_c: float | None) -> float | None:
+    """An outdoor temperature outside the plausible °C range counts as missing."""
+    return t_c if t_c is not None and OUTDOOR.low_c <= t_c <= OUTDOOR.high_c else None
+
+
 def parse_response(doc: Mapping[str, Any]) -> list[ForecastHour]:
     """Hourly (hour start, t_out_c, q_sol_wm2) from an Open-Meteo forecast response.
 
@@ -73,12 +84,17 @@ def parse_response(doc: Mapping[str, Any]) -> list[ForecastHour]:
         hourly = doc["hourly"]
         offset = int(doc.get("utc_offset_seconds", 0))
         times = [_epoch(t, offset) for t in hourly["time"]]
-        temps = [_number(v) for v in hourly["temperature_2m"]]
+        temps = [_plausible(_number(v)) for v in hourly["temperature_2m"]]
         rads = [_number(v) for v in hourly["shortwave_radiation"]]
     except (KeyError, TypeError, ValueError) as exc:
         raise OpenMeteoError(f"unexpected Open-Meteo response: {exc}") from None
     if not len(times) == len(temps) == len(rads):
         raise OpenMeteoError("Open-Meteo hourly arrays differ in length")
+    units = doc.get("hourly_units")
+    unit = units.get("temperature_2m", "°C") if isinstance(units, Mapping) else "°C"
+    if unit != "°C":
+        hint = " (it looks like °F)" if "F" in str(unit) else ""
+        raise OpenMeteoError(f"Open-Meteo temperature_2m is in {unit!r}{hint}; need °C")
     out: list[ForecastHour] = []
     for i in range(len(times) - 1):
         t0, t1, rad = temps[i], temps[i + 1], rads[i + 1]
