@@ -2,12 +2,15 @@
 the hourly cycle of a fleet runs in a thread of the same process.
 
     .venv/bin/python bench/api_load.py [--duration 10] [--connections 64] [--fleet 200]
-        [--no-cycle] [--client auto|wrk|httpx]
+        [--no-cycle | --cycle-child] [--switch-interval S] [--client auto|wrk|httpx]
 
 The server is a child process (``create_app`` under uvicorn, one worker, access log off)
 on a fresh SQLite database with ``--fleet`` synthetic buildings (``bench/fleet_cycle.py``),
 whose cycle a lifespan thread re-runs back to back for the whole measurement (re-running
-an hour is safe: plans are replaced, learning does not repeat). Each request is a gateway
+an hour is safe: plans are replaced, learning does not repeat); with ``--cycle-child``
+that thread hands each run to the scheduler's child process (``cycle_in_child_process``)
+and announces the plans, as ``bldgctl serve`` does with that setting. Each run's plans
+invalidate the cached action, as in production. Each request is a gateway
 key's ``GET /v1/buildings/{id}/action`` without ``If-None-Match`` (a full 200 body).
 
 The load generator is ``wrk`` (C; ``apt-get install -y wrk``) when it is installed: it
@@ -45,8 +48,9 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def serve(url: str, port: int, cycle: bool, stats: Path) -> None:
-    """The server process: the app, and (with ``cycle``) a thread re-running the cycle."""
+def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float) -> None:
+    """The server process: the app, and (``cycle`` thread or child) a thread re-running
+    the cycle, in this process or through the scheduler's child process."""
     import uvicorn
     from fastapi import FastAPI
     from fleet_cycle import HOUR
@@ -54,30 +58,42 @@ def serve(url: str, port: int, cycle: bool, stats: Path) -> None:
     from service.api.app import create_app
     from service.api.runtime import freeze_after_startup, uvicorn_options
     from service.clock import ManualClock
-    from service.cycle.runner import run_due_report
+    from service.cycle.runner import building_ids, run_due_report
+    from service.cycle.scheduler import ChildProcessCycles
+    from service.plan_events import notify_plans_changed
     from service.settings import Settings
 
+    if switch_s > 0:
+        sys.setswitchinterval(switch_s)
     settings = Settings(database_url=url, cycle_history_days=5, cycle_scheduler_enabled=False)
     stop = threading.Event()
     done: list[float] = []
+    child = ChildProcessCycles(settings) if cycle == "child" else None
 
     def loop(app: FastAPI) -> None:
+        ids = building_ids(app.state.sessionmaker)
         while not stop.is_set():
             t0 = time.perf_counter()
-            run_due_report(
-                app.state.sessionmaker, at_ts=HOUR + 120, settings=settings,
-                clock=ManualClock(HOUR + 120),
-            )  # fmt: skip
+            if child is None:
+                run_due_report(
+                    app.state.sessionmaker, at_ts=HOUR + 120, settings=settings,
+                    clock=ManualClock(HOUR + 120), only=ids,
+                )  # fmt: skip
+            else:  # as HourlyScheduler with cycle_in_child_process
+                child.run_due_cycles(HOUR + 120, ids, ManualClock(HOUR + 120))
+                notify_plans_changed(ids)
             done.append(time.perf_counter() - t0)
             stats.write_text(json.dumps(done))
 
     @asynccontextmanager
     async def cycles(app: FastAPI) -> AsyncIterator[None]:
         thread = threading.Thread(target=loop, args=(app,), daemon=True)
-        if cycle:
+        if cycle != "none":
             thread.start()
         yield
         stop.set()
+        if child is not None:
+            child.shutdown()
 
     # As `bldgctl serve`: uvloop + httptools when installed, start-up objects frozen.
     hooks = [cycles, freeze_after_startup]
@@ -190,12 +206,22 @@ def main() -> None:
     p.add_argument("--connections", type=int, default=64)
     p.add_argument("--fleet", type=int, default=200, help="buildings whose cycle runs meanwhile")
     p.add_argument("--no-cycle", action="store_true", help="no cycle in the server process")
+    p.add_argument(
+        "--cycle-child", action="store_true",
+        help="the cycle's computation in the scheduler's child process "
+        "(cycle_in_child_process), not in a thread sharing the API's GIL",
+    )  # fmt: skip
+    p.add_argument(
+        "--switch-interval", type=float, default=0.0,
+        help="sys.setswitchinterval of the server process, s (0: Python's 0.005)",
+    )  # fmt: skip
     p.add_argument("--client", choices=["auto", "wrk", "httpx"], default="auto")
-    p.add_argument("--_serve", nargs=4, help=argparse.SUPPRESS)
+    p.add_argument("--_serve", nargs=5, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a._serve:
-        serve(a._serve[0], int(a._serve[1]), a._serve[2] == "1", Path(a._serve[3]))
+        serve(a._serve[0], int(a._serve[1]), a._serve[2], Path(a._serve[3]), float(a._serve[4]))
         return
+    mode = "none" if a.no_cycle else "child" if a.cycle_child else "thread"
     client = a.client
     if client == "auto":
         client = "wrk" if shutil.which("wrk") else "httpx"
@@ -206,8 +232,8 @@ def main() -> None:
         port = _free_port()
         stats = Path(tmp) / "cycles.json"
         server = subprocess.Popen(
-            [sys.executable, __file__, "--_serve", db, str(port),
-             "0" if a.no_cycle else "1", str(stats)],
+            [sys.executable, __file__, "--_serve", db, str(port), mode, str(stats),
+             str(a.switch_interval)],
             env={**os.environ, "PYTHONPATH": str(ROOT)},
         )  # fmt: skip
         try:
@@ -223,16 +249,16 @@ def main() -> None:
             server.terminate()
             server.wait(30)
     res.update(
-        duration_s=a.duration, connections=a.connections, cycle_in_process=not a.no_cycle,
+        duration_s=a.duration, connections=a.connections, cycle=mode,
+        switch_interval_s=a.switch_interval or sys.getswitchinterval(),
         fleet=a.fleet, cycles_completed_during=len(cycles) - before,
         cycle_s_median=sorted(cycles)[len(cycles) // 2] if cycles else None, cpus=os.cpu_count(),
     )  # fmt: skip
     print(json.dumps(res, indent=2))
     print(
         f"{res['client']}: {res['rps']:.0f} requests/s, p50 {res['p50_ms']:.1f} ms, "
-        f"p99 {res['p99_ms']:.1f} ms, {res['non_2xx']} non-2xx; cycle in process: "
-        f"{res['cycle_in_process']} ({res['cycles_completed_during']} fleet cycles of "
-        f"{a.fleet} buildings meanwhile)"
+        f"p99 {res['p99_ms']:.1f} ms, {res['non_2xx']} non-2xx; cycle: {mode} "
+        f"({res['cycles_completed_during']} fleet cycles of {a.fleet} buildings meanwhile)"
     )
 
 

@@ -73,6 +73,13 @@ class Settings(BaseSettings):
             "this process is refused at once; by `bldgctl keys revoke` within this time."
         ),
     )
+    action_fast_path: bool = Field(
+        default=True,
+        description=(
+            "Answer GET /action from memory in front of FastAPI's routing when the key and "
+            "the answer are cached (the same bytes; anything else goes through the app)."
+        ),
+    )
     page_limit_default: int = Field(default=2016, ge=1, description="Default page size of exports.")
     page_limit_max: int = Field(default=50_000, ge=1, description="Largest page size of exports.")
     bootstrap_key_file: Path | None = Field(
@@ -150,6 +157,16 @@ class Settings(BaseSettings):
             "The cycle's tensors are small; more threads than idle cores slow it down "
             "many times over."
         ),
+    )
+    cycle_in_child_process: bool = Field(
+        default=False,
+        description=(
+            "Run the scheduler's cycle computation in a child process of `serve` instead "
+            "of a thread sharing the API's GIL (keeps /action fast while a cycle runs)."
+        ),
+    )
+    cycle_child_nice: int = Field(
+        default=10, ge=0, le=19, description="CPU niceness added to that child process."
     )
     cycle_rejection_max_mse_c2: float = Field(
         default=0.5,

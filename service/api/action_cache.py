@@ -157,6 +157,12 @@ class ActionCache:
         self._flights.drop()
 
     # --- the short paths' only building --------------------------------------------
+    def peek_single(self) -> tuple[str | None, int] | None:
+        """The cached :meth:`single_building` answer, None when it must be loaded."""
+        with self._lock:
+            memo = self._single
+        return memo[0] if memo is not None and memo[1] > self._now() else None
+
     async def single_building(
         self, load: Callable[[], tuple[str | None, int]]
     ) -> tuple[str | None, int]:

@@ -25,6 +25,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from controller import __version__
 from service.api.action_cache import ActionCache
 from service.api.auth_cache import PrincipalCache
+from service.api.fast_action import ActionFastPath
 from service.api.logs import redact_keys_in_logs
 from service.api.metrics import Metrics, RequestMetricsMiddleware
 from service.api.problem import install_problem_handlers, problem_response, problem_responses
@@ -170,6 +171,8 @@ def create_app(
 
     install_problem_handlers(app)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    if settings.action_fast_path:
+        app.add_middleware(ActionFastPath, state=app.state)
     app.add_middleware(RequestMetricsMiddleware, metrics=app.state.metrics)
     # Routes match in order of inclusion, one by one: the gateways' poll of /action,
     # by far the most frequent request, comes first (no other path overlaps it).

@@ -41,6 +41,10 @@ class Metrics:
             "bldgctl_fallback_actions", "Actions served from the fallback (no MPC plan).",
             registry=reg,
         )  # fmt: skip
+        self.action_fast_answers = Counter(
+            "bldgctl_action_fast_answers", "GET /action answered from memory before routing.",
+            registry=reg,
+        )  # fmt: skip
         self.param_versions = Gauge(
             "bldgctl_parameter_versions", "Stored parameter versions per building.",
             ["building"], registry=reg,

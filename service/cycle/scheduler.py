@@ -9,13 +9,23 @@ It asks the injected :class:`~service.clock.Clock` what time it is. On the wall 
 cron trigger fires the job; under any other clock (the demo's accelerated one, a manual
 one in tests) an interval job polls the clock every ``poll_s`` seconds and runs each
 newly due hour. Both call :meth:`HourlyScheduler.run_pending`.
+
+With ``cycle_in_child_process`` the cycle's computation runs in one long-lived child
+process (:class:`ChildProcessCycles`, at a lower CPU priority) instead of this thread:
+a thread of the API's process shares its GIL, and under load the cycle's Python work
+took about half of the API's throughput and set its p99 latency (bench/api_load.py).
+Either way this process announces the hour's plans (:mod:`service.plan_events`) once
+they are committed.
 """
 
 from __future__ import annotations
 
 import logging
+import multiprocessing
+import os
 import threading
 from collections.abc import AsyncIterator, Callable
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from datetime import UTC, datetime
 from typing import Any
@@ -30,11 +40,12 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from controller.resample import HOUR_S
 from service.api.metrics import Metrics
-from service.clock import Clock, SystemClock, hour_floor
+from service.clock import Clock, ManualClock, SystemClock, hour_floor
 from service.cycle.leader import lead, shard_of
 from service.cycle.metrics import observe
 from service.cycle.runner import CycleOutcome, building_ids, run_due_cycles
 from service.db.models import CycleRun
+from service.plan_events import notify_plans_changed
 from service.settings import Settings
 from service.timeutil import iso
 
@@ -74,6 +85,9 @@ class HourlyScheduler:
         self.trigger = trigger
         self._scheduler = BackgroundScheduler(timezone=UTC)
         self._lock = threading.Lock()
+        self.child: ChildProcessCycles | None = None
+        if settings.cycle_in_child_process:
+            self.child = ChildProcessCycles(settings, nice=settings.cycle_child_nice)
 
     @property
     def running(self) -> bool:
@@ -136,14 +150,23 @@ class HourlyScheduler:
                     continue
                 log.info("cycle for %s (shard %d/%d): %d building(s)", iso(hour), shard,
                          shards, len(left))  # fmt: skip
-                done = run_due_cycles(
-                    self.factory, at_ts=hour, settings=self.settings, clock=self.clock, only=left
-                )
+                done = self._run(hour, left)
                 for outcome in done:
                     observe(self.metrics, outcome, self.factory)
                     log.info("ran %s %s: %s", outcome.building_id, iso(hour), outcome.source)
                 outcomes.extend(done)
         return outcomes, elsewhere
+
+    def _run(self, hour: int, ids: list[str]) -> list[CycleOutcome]:
+        if self.child is None:
+            return run_due_cycles(
+                self.factory, at_ts=hour, settings=self.settings, clock=self.clock, only=ids
+            )
+        try:
+            return self.child.run_due_cycles(hour, ids, self.clock)
+        finally:
+            # The child's own notices reach only its process; the API's cache is here.
+            notify_plans_changed(ids)
 
     def _without_run(self, hour: int, ids: list[str]) -> list[str]:
         with self.factory() as session:
@@ -181,6 +204,54 @@ class HourlyScheduler:
         """Stop scheduling; with ``wait``, let a running cycle finish first."""
         if self._scheduler.running:
             self._scheduler.shutdown(wait=wait)
+        if self.child is not None:
+            self.child.shutdown()
+
+
+class ChildProcessCycles:
+    """:func:`~service.cycle.runner.run_due_cycles` in one long-lived child process.
+
+    The child (``spawn``: no state inherited from the API's threads) opens its own
+    engine on ``settings.database_url``, lowers its CPU priority by ``nice`` (the API
+    answers first; an hour's cycle has the rest of the hour), and keeps torch and the
+    solver warm between hours. It sees the wall clock when the caller's clock is the
+    wall clock, else that clock's time when the run was asked for.
+    """
+
+    def __init__(self, settings: Settings, *, nice: int = 10) -> None:
+        self._pool = ProcessPoolExecutor(
+            max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+            initializer=_child_start, initargs=(settings, nice),
+        )  # fmt: skip
+
+    def run_due_cycles(self, at_ts: int, ids: list[str], clock: Clock) -> list[CycleOutcome]:
+        """Run (and wait for) the cycles of ``ids`` for the hour of ``at_ts``."""
+        now = None if isinstance(clock, SystemClock) else clock.now_ts()
+        return self._pool.submit(_child_run, at_ts, ids, now).result()
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+_CHILD: tuple[sessionmaker[Session], Settings] | None = None
+
+
+def _child_start(settings: Settings, nice: int) -> None:
+    from service.db.engine import make_engine
+    from service.db.session import make_sessionmaker
+
+    global _CHILD
+    if nice > 0 and hasattr(os, "nice"):
+        os.nice(nice)
+    engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+    _CHILD = (make_sessionmaker(engine), settings)
+
+
+def _child_run(at_ts: int, ids: list[str], now_ts: int | None) -> list[CycleOutcome]:
+    assert _CHILD is not None, "the child process was not initialised"
+    factory, settings = _CHILD
+    clock: Clock = SystemClock() if now_ts is None else ManualClock(now_ts)
+    return run_due_cycles(factory, at_ts=at_ts, settings=settings, clock=clock, only=ids)
 
 
 def scheduler_hook(clock: Clock | None = None) -> LifespanHook:

@@ -81,16 +81,24 @@ def make_router(*, single: bool) -> APIRouter:
             found = await cache.get_or_load(
                 bid, carry, now, lambda: load_action(factory, bid, now, carry)
             )
-        headers = {
-            "ETag": found.etag,
-            "Cache-Control": f"private, max-age={settings.action_max_age_s}, must-revalidate",
-            "Vary": "Authorization",
-        }
-        if found.source == "fallback":
-            metrics: Metrics = state.metrics
-            metrics.fallback_actions.inc()
-        if _etag_matches(request.headers.get("if-none-match"), found.etag):
-            return Response(status_code=304, headers=headers)
-        return Response(found.body, media_type="application/json", headers=headers)
+        return action_response(found, settings, state.metrics, request.headers.get("if-none-match"))
 
     return router
+
+
+def action_response(
+    found: CachedAction, settings: Settings, metrics: Metrics, if_none_match: str | None
+) -> Response:
+    """The response for ``found`` (304 when If-None-Match has its ETag); counts fallbacks.
+
+    The one place both the route and :mod:`service.api.fast_action` build it."""
+    headers = {
+        "ETag": found.etag,
+        "Cache-Control": f"private, max-age={settings.action_max_age_s}, must-revalidate",
+        "Vary": "Authorization",
+    }
+    if found.source == "fallback":
+        metrics.fallback_actions.inc()
+    if _etag_matches(if_none_match, found.etag):
+        return Response(status_code=304, headers=headers)
+    return Response(found.body, media_type="application/json", headers=headers)
