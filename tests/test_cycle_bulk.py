@@ -28,6 +28,7 @@ from service.cycle.bulk import refresh_chunk
 from service.cycle.fallback import fallback_with, schedule_with
 from service.cycle.inputs import CycleInputs, load_inputs, load_inputs_many
 from service.cycle.readings import STUCK_S, stuck_hours
+from service.cycle.resample import stale_hours
 from service.cycle.runner import run_cycle
 from service.cycle.timing import PhaseTimer
 from service.db.engine import make_engine
@@ -344,9 +345,19 @@ def test_the_chunks_refresh_finds_exactly_the_stale_hours(session: Session) -> N
         add_samples(session, building_id=b, samples=samples(t0 + H, range(0, 60, 5), 21.0))
     _raw_insert(session, "a", samples(t0, range(30, 60, 5), 20.0), 4_000_000_000)  # late
     _raw_insert(session, "b", samples(t0 + 2 * H, range(0, 60, 5), 22.0), 0)  # no row
+    # c: a receipt stamped ahead of the clock that computed its row; the row has every
+    # sample, so resampling it would change nothing.
+    add_samples(session, building_id="c", samples=samples(t0 + 2 * H, range(0, 60, 5), 19.0),
+                received_ts=5_000_000_000)  # fmt: skip
+    assert set(stale_hours(session, building_id="c", start_ts=t0, end_ts=t0 + 3 * H)) == {
+        t0 + 2 * H
+    }
     settings = fast_settings("sqlite://", cycle_history_days=3)
     got = refresh_chunk(session, ["a", "b", "c"], hour_ts=t0 + 3 * H, settings=settings, now_ts=5)
     assert got == {"a": [t0], "b": [t0 + 2 * H]}
+    row_c = session.get(TelemetryHourly, ("c", t0 + 2 * H))
+    assert row_c is not None and row_c.n_samples == 12 and row_c.t_in_c is not None
+    assert_allclose(row_c.t_in_c, np.mean([19.0 + m / 100 for m in range(0, 60, 5)]))
     for b, hour in (("a", t0), ("b", t0 + 2 * H)):
         stored = get_samples(session, building_id=b, start_ts=hour, end_ts=hour + H)
         ref = resample_hourly(

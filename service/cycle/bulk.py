@@ -4,7 +4,7 @@ A chunk of buildings is read in one read transaction with a fixed number of stat
 whatever the chunk's size: :func:`~service.cycle.inputs.load_inputs_many` reads each
 table once for the chunk (the single-building :func:`~service.cycle.inputs.load_inputs`
 is that function for a batch of one, so both read the same things), and the resample
-step scans the chunk for stale hours with a few grouped statements
+step finds the chunk's out-of-date hourly rows with two per-building counts
 (:func:`~service.cycle.resample.stale_candidates`).
 
 Isolation: a building whose inputs cannot be assembled is reported alone. Should a bulk
@@ -38,8 +38,8 @@ def prefetch_buildings(session: Session, ids: Sequence[str]) -> dict[str, Buildi
 def stale_buildings(
     session: Session, ids: Sequence[str], *, start_ts: int, end_ts: int
 ) -> set[str]:
-    """The buildings of ``ids`` that may have a stale hour in [start, end) (a superset,
-    :func:`~service.cycle.resample.stale_candidates`; the refresh tests them exactly)."""
+    """The buildings of ``ids`` whose hourly rows in [start, end) may be out of date
+    (:func:`~service.cycle.resample.stale_candidates`; the refresh tests them exactly)."""
     return stale_candidates(session, ids, start_ts=start_ts, end_ts=end_ts)
 
 

@@ -6,10 +6,10 @@ of the wall clock). Before each cycle every closed hour in the look-back whose r
 were received after its hourly row was computed, or that has samples but no hourly row,
 is resampled again from all of its samples with :func:`controller.resample.resample_hourly`.
 
-For a chunk of buildings every step is a fixed number of statements: a cheap scan finds
-the candidates (:func:`stale_candidates`), the candidates are locked and their stale
-hours found exactly (:func:`stale_hours_many`), their samples read in one statement,
-resampled in one vectorised call and upserted in one executemany.
+For a chunk of buildings every step is a fixed number of statements: two per-building
+counts find the candidates (:func:`stale_candidates`), the candidates are locked and
+their stale hours found exactly (:func:`stale_hours_many`), their samples read in one
+statement, resampled in one vectorised call and upserted in one executemany.
 """
 
 from __future__ import annotations
@@ -72,35 +72,22 @@ def stale_hours_many(
 def stale_candidates(
     session: Session, building_ids: Sequence[str], *, start_ts: int, end_ts: int
 ) -> set[str]:
-    """A superset of the buildings of ``building_ids`` with a stale hour in [start, end),
-    found without grouping the samples by hour (the cost of the exact test).
+    """The buildings of ``building_ids`` whose samples in [start, end) may differ from
+    what their hourly rows were computed from: their sample count differs from the sum
+    of their rows' ``n_samples``. Two cheap per-building counts, no per-hour grouping of
+    the samples (the cost of :func:`stale_hours_many`, which then tests the candidates
+    exactly).
 
-    A building is a candidate when a sample in the hour of one of its hourly rows was
-    received after the row was computed (rows joined to their samples), or when its
-    sample count differs from the sum of its rows' ``n_samples``. The second test finds
-    hours with samples and no row: a row counts its hour's samples when it is computed,
-    and samples are only ever added, so without such an hour (and without new samples in
-    the rows' hours, which the first test finds) the two counts agree.
+    Why this finds every hour whose row is out of date: samples are only ever added
+    (never updated or deleted, but with their building), and a row counts its hour's
+    samples when it is computed; so an hour that gained samples since, or that has
+    samples and no row, makes the building's two counts differ. An hour whose samples
+    are unchanged but one of whose receipts is stamped after its row was computed (a
+    clock ahead of the computing one) is not a candidate: resampling it would give the
+    same row.
     """
     out: set[str] = set()
     for part in id_slices(list(dict.fromkeys(building_ids))):
-        in_rows = (
-            select(_H.c.building_id)
-            .join(
-                _T,
-                (_T.c.building_id == _H.c.building_id)
-                & (_T.c.ts >= _H.c.hour_ts)
-                & (_T.c.ts < _H.c.hour_ts + HOUR_S),
-            )
-            .where(
-                _H.c.building_id.in_(part),
-                _H.c.hour_ts >= start_ts,
-                _H.c.hour_ts < end_ts,
-                _T.c.received_ts > _H.c.computed_ts,
-            )
-            .distinct()
-        )
-        out.update(session.scalars(in_rows))
         counted: dict[str, int] = dict(
             session.execute(
                 select(_T.c.building_id, func.count())
