@@ -184,27 +184,54 @@ def _solve(
     dt_h: float,
     cop: CopModel,
 ) -> tuple[Tensor, Tensor, int]:
-    """x (B, T), u (B, T, 2) and QP iterations of the plan, one-sided on away steps."""
+    """x (B, T), u (B, T, 2) and QP iterations of the plan, one-sided on away steps.
 
-    def tracking(target_c: Tensor, start: Tensor | None) -> tuple[Tensor, Tensor, int]:
-        if start is not None:
-            start = torch.minimum(torch.maximum(start, lo), hi)
-        sol = mpc_plan(
-            params, cost, problem.x0_c, problem.t_out_c, problem.q_sol_wm2, target_c,
-            lo, hi, dt_h, cop=cop, u_lin=u_lin, u_init=start,
-        )  # fmt: skip
-        return sol.x, sol.u, sol.iterations
-
+    Buildings without away steps are solved once; only those with some are re-solved
+    by :func:`~controller.one_sided.solve_one_sided` (a sub-batch), so one home away
+    does not multiply the solves of a whole fleet's batch."""
     away = _away(problem)
+
+    def rows(index: Tensor, one_sided: bool) -> tuple[Tensor, Tensor, int]:
+        p, c = params.select(index), cost.select(index)
+        lo_i, hi_i = lo[index], hi[index]
+        s_i = None if u_lin is None else u_lin[index]
+        x0, t_out, q_sol = problem.x0_c[index], problem.t_out_c[index], problem.q_sol_wm2[index]
+        target = problem.x_target_c[index]
+
+        def tracking(target_c: Tensor, start: Tensor | None) -> tuple[Tensor, Tensor, int]:
+            if start is not None:
+                start = torch.minimum(torch.maximum(start, lo_i), hi_i)
+            sol = mpc_plan(
+                p, c, x0, t_out, q_sol, target_c, lo_i, hi_i, dt_h, cop=cop, u_lin=s_i,
+                u_init=start,
+            )  # fmt: skip
+            return sol.x, sol.u, sol.iterations
+
+        start = None if u_init is None else u_init[index]
+        if not one_sided or away is None:
+            return tracking(target, start)
+        steps = away[index]
+        weights = torch.stack([c.R1, c.R2], dim=1)
+
+        def objective(x_c: Tensor, u_kw: Tensor) -> Tensor:
+            return one_sided_objective(x_c, u_kw, target, steps, c.O, weights, s_i)
+
+        res = solve_one_sided(tracking, target, steps, objective=objective, u_init=start)
+        return res.x, res.u, res.iterations
+
+    everyone = torch.arange(problem.count)
     if away is None:
-        return tracking(problem.x_target_c, u_init)
-    weights = torch.stack([cost.R1, cost.R2], dim=1)
-
-    def objective(x_c: Tensor, u_kw: Tensor) -> Tensor:
-        return one_sided_objective(x_c, u_kw, problem.x_target_c, away, cost.O, weights, u_lin)
-
-    res = solve_one_sided(tracking, problem.x_target_c, away, objective=objective, u_init=u_init)
-    return res.x, res.u, res.iterations
+        return rows(everyone, False)
+    some = away.any(1)
+    if bool(some.all()):
+        return rows(everyone, True)
+    x = problem.x_target_c.new_empty(problem.x_target_c.shape)
+    u = lo.new_empty(lo.shape)
+    iterations = 0
+    for index, one_sided in ((some.nonzero()[:, 0], True), ((~some).nonzero()[:, 0], False)):
+        x[index], u[index], its = rows(index, one_sided)
+        iterations = max(iterations, its)
+    return x, u, iterations
 
 
 def _bounds3(problem: PlanningProblems) -> tuple[Tensor, Tensor]:

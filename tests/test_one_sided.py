@@ -186,3 +186,27 @@ def test_the_plan_pre_heats_for_the_return_and_coasts_while_away() -> None:
         return float(reward_eq7(p.x_c, p.u_kw, target, w_c=2.0, below_only=away)[0])
 
     assert score(one_sided) > score(symmetric)
+
+
+def test_a_batch_with_one_home_away_plans_each_as_alone() -> None:
+    away = torch.zeros(1, T, dtype=torch.bool)
+    away[0, :RETURN] = True
+    cost = initial_cost_guess(RewardWeights(w_c=2.0), U_MAX)
+    model = agent.AgentModel(PARAMS, CalibrationState.start(cost))
+    target = torch.tensor([[AWAY_C] * RETURN + [COMFORT_C] * (T - RETURN)], dtype=F64)
+
+    def problem(x0: float, steps: torch.Tensor) -> agent.HourProblem:
+        return agent.hour_problem(
+            torch.tensor([x0], dtype=F64), T_OUT, Q_SOL, target, U_MAX, away_steps=steps
+        )
+
+    alone = [problem(19.0, away), problem(17.0, torch.zeros_like(away)), problem(20.0, away)]
+    both = agent.stack_problems(alone)
+    batch_model = agent.AgentModel(
+        ThermalParams.from_tensor(PARAMS.stack().expand(3, -1)),
+        CalibrationState.start(initial_cost_guess(RewardWeights(w_c=2.0), U_MAX.expand(3, -1))),
+    )
+    together = agent.plan(batch_model, both)
+    for b, p in enumerate(alone):
+        single = agent.plan(model, p)
+        assert_allclose(together.u_kw[b].numpy(), single.u_kw[0].numpy(), atol=1e-6)
