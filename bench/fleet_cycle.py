@@ -2,14 +2,17 @@
 memory, on SQLite and on PostgreSQL.
 
     .venv/bin/python bench/fleet_cycle.py [--n 1 100 1000 10000] [--backend sqlite postgres]
-        [--history-h 120] [--batch-size 1000] [--skip sqlite:10000] [--fit-n 0] [--json out]
+        [--history-h 120] [--batch-size 1000] [--skip sqlite:10000] [--workers 1] [--json out]
 
 Each building is a synthetic 2R1C house (its own θ_state, drawn inside the physical bounds)
 under a weather-compensated heat pump, with ``--history-h`` hours of 5-minute telemetry
-(bulk-inserted: executemany on SQLite, COPY on PostgreSQL), its hourly rows, and a first
-parameter version learned up to two hours before the measured hour, so that hour is a
+(bulk-inserted: executemany on SQLite, COPY on PostgreSQL, then ``VACUUM (ANALYZE)``),
+its hourly rows, and a first parameter version learned up to two hours before the measured hour, so that hour is a
 steady-state one: online update, one calibration step and the MPC for every building.
-``--fit-n K`` also times an hour of K first fits (default settings).
+Besides the wall time per phase it reports the measuring process's CPU time (user +
+system): on a machine shared with other work, wall time is what contention makes of it,
+while CPU time is what the cycle itself spent (SQLite's work included; a PostgreSQL
+server's is not).
 
 Population and measurement run in separate child processes, so the reported peak RSS
 (``resource.getrusage`` maxrss of the measuring process: imports, reads, tensors) is the
@@ -134,8 +137,10 @@ def populate(url: str, n: int, hours: int) -> dict[str, float]:
     _insert_samples(engine, ids, ts, t_in, d)
     t4 = time.perf_counter()
     if engine.dialect.name == "postgresql":
-        with engine.connect() as conn:
-            conn.exec_driver_sql("ANALYZE")
+        # The state of a database in operation: autovacuum keeps insert-only tables
+        # vacuumed (PostgreSQL ≥ 13), so their visibility map allows index-only scans.
+        with engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
+            conn.exec_driver_sql("VACUUM (ANALYZE)")
     engine.dispose()
     return {"simulate_s": t_sim, "buildings_s": t2 - t1, "hourly_s": t3 - t2, "samples_s": t4 - t3,
             "samples": float(t_in.size)}  # fmt: skip
@@ -197,17 +202,21 @@ def measure(
     )  # fmt: skip
     engine = make_engine(url)
     factory = make_sessionmaker(engine)
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    usage0 = resource.getrusage(resource.RUSAGE_SELF)
+    rss0 = usage0.ru_maxrss
     t0 = time.perf_counter()
     ids = [b for b in building_ids(factory) if shard_of(b, shard[1]) == shard[0]]
     report = run_due_report(
         factory, at_ts=HOUR + 120, settings=settings, clock=ManualClock(HOUR + 120), only=ids
     )
     wall = time.perf_counter() - t0
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = usage.ru_utime + usage.ru_stime - usage0.ru_utime - usage0.ru_stime
     engine.dispose()
     sources = [o.source for o in report.outcomes]
     return {
-        "n": len(ids), "wall_s": wall, "phases_s": report.phases_s, "chunks": report.chunks,
+        "n": len(ids), "wall_s": wall, "cpu_s": cpu, "phases_s": report.phases_s,
+        "chunks": report.chunks,
         "mpc": sources.count("mpc"), "fallback": sources.count("fallback"),
         "skipped": len(report.skipped),
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -358,7 +367,8 @@ def main() -> None:
                 results.append(res)
                 ph = res["phases_s"]
                 print(
-                    f"{backend:8s} N={n:>6d}  total {res['wall_s']:7.2f} s  "
+                    f"{backend:8s} N={n:>6d}  total {res['wall_s']:7.2f} s "
+                    f"(cpu {res['cpu_s']:6.2f} s)  "
                     + "  ".join(
                         f"{k} {ph[k]:.2f}"
                         for k in (
