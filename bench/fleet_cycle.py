@@ -7,8 +7,9 @@ memory, on SQLite and on PostgreSQL.
 Each building is a synthetic 2R1C house (its own θ_state, drawn inside the physical bounds)
 under a weather-compensated heat pump, with ``--history-h`` hours of 5-minute telemetry
 (bulk-inserted: executemany on SQLite, COPY on PostgreSQL, then ``VACUUM (ANALYZE)``),
-its hourly rows, and a first parameter version learned up to two hours before the measured hour, so that hour is a
-steady-state one: online update, one calibration step and the MPC for every building.
+its hourly rows, and a first parameter version learned up to two hours before the measured
+hour, so that hour is a steady-state one: online update, one calibration step and the MPC
+for every building.
 Besides the wall time per phase it reports the measuring process's CPU time (user +
 system): on a machine shared with other work, wall time is what contention makes of it,
 while CPU time is what the cycle itself spent (SQLite's work included; a PostgreSQL
