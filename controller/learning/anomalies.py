@@ -21,11 +21,14 @@ and transition k is a candidate when the heat pump was the only heater in hour k
 (:math:`P_{HP,k} >` ``hp_on_kw`` ≥ :math:`P_{BH,k}`; with the backup on, a deficit cannot
 be told from the backup's), its innovation is a robust outlier on the cold side,
 :math:`e_k - m > c\,\hat\sigma`, and the missing heat is a large share of what the heat
-pump should have delivered, :math:`e_k \ge \phi\,B_{u,k,HP}\,P_{HP,k}` (φ = ½: less than
-half of COP·P_HP arrived). A candidate is an anomalous hour only where it is rare: at
-most :data:`MAX_PER_DAY` candidates within ±12 hours of it. A defrost cycle or a glitch is
-a short event (the hourly-mean boundary estimate may smear one bad hour into a
-neighbour), whereas a house that keeps behaving unlike its model for hours (an open
+pump should have delivered,
+:math:`e_{k-1} + e_k + e_{k+1} \ge \phi\,B_{u,k,HP}\,P_{HP,k}` (φ = ½: less than half
+of COP·P_HP arrived; the neighbours count because boundary temperatures estimated from
+hourly means spread one hour's deficit over three transitions, about ¼, ½, ¼, while the
+smear of a ramp is a +/− pair that cancels). A candidate is an anomalous hour only where
+it is rare: at most :data:`MAX_PER_DAY` candidates within ±12 hours of it. A defrost
+cycle or a glitch is a short event (hourly means may make one bad hour two), whereas a
+house that keeps behaving unlike its model for hours (an open
 window, a dead compressor) has changed: that is for the online guard and its fallback to
 see, not to be hidden from them here.
 
@@ -97,7 +100,13 @@ def anomalous_hours(
     dyn = discretise(params, data.t_out_c[:, : N - 1], data.q_sol_wm2[:, : N - 1], dt_h, cop)
     expected_c = dyn.Bu[..., 0].detach() * p_hp  # the heat pump's share of the step, °C
     outlier = e - m[:, None] > threshold * sigma[:, None]
-    deficit = e >= deficit_fraction * expected_c
+    # The deficit of hour k over transitions k-1, k, k+1: with boundary temperatures
+    # estimated from hourly means an hour's missing heat is spread over them (about ¼, ½,
+    # ¼); with exact boundaries it is all in transition k. Residuals are 0 where invalid.
+    local = e.clone()
+    local[:, 1:] += e[:, :-1]
+    local[:, :-1] += e[:, 1:]
+    deficit = local >= deficit_fraction * expected_c
     hp_only = (p_hp > hp_on_kw) & (data.u_kw[:, : N - 1, 1] <= hp_on_kw)
     candidate = valid & hp_only & outlier & deficit & torch.isfinite(sigma)[:, None]
     flagged[:, : N - 1] = candidate & (_nearby(candidate, _DAY_HALF_H) <= MAX_PER_DAY)
