@@ -48,7 +48,7 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float) -> None:
+def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: int) -> None:
     """The server process: the app, and (``cycle`` thread or child) a thread re-running
     the cycle, in this process or through the scheduler's child process."""
     import uvicorn
@@ -68,7 +68,7 @@ def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float) -> None
     settings = Settings(database_url=url, cycle_history_days=5, cycle_scheduler_enabled=False)
     stop = threading.Event()
     done: list[float] = []
-    child = ChildProcessCycles(settings) if cycle == "child" else None
+    child = ChildProcessCycles(settings, nice=nice) if cycle == "child" else None
 
     def loop(app: FastAPI) -> None:
         ids = building_ids(app.state.sessionmaker)
@@ -216,10 +216,15 @@ def main() -> None:
         help="sys.setswitchinterval of the server process, s (0: Python's 0.005)",
     )  # fmt: skip
     p.add_argument("--client", choices=["auto", "wrk", "httpx"], default="auto")
-    p.add_argument("--_serve", nargs=5, help=argparse.SUPPRESS)
+    p.add_argument(
+        "--child-nice", type=int, default=10,
+        help="with --cycle-child: niceness added to the child (cycle_child_nice)",
+    )  # fmt: skip
+    p.add_argument("--_serve", nargs=6, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a._serve:
-        serve(a._serve[0], int(a._serve[1]), a._serve[2], Path(a._serve[3]), float(a._serve[4]))
+        url, port, mode, stats, switch, nice = a._serve
+        serve(url, int(port), mode, Path(stats), float(switch), int(nice))
         return
     mode = "none" if a.no_cycle else "child" if a.cycle_child else "thread"
     client = a.client
@@ -233,7 +238,7 @@ def main() -> None:
         stats = Path(tmp) / "cycles.json"
         server = subprocess.Popen(
             [sys.executable, __file__, "--_serve", db, str(port), mode, str(stats),
-             str(a.switch_interval)],
+             str(a.switch_interval), str(a.child_nice)],
             env={**os.environ, "PYTHONPATH": str(ROOT)},
         )  # fmt: skip
         try:
@@ -251,6 +256,7 @@ def main() -> None:
     res.update(
         duration_s=a.duration, connections=a.connections, cycle=mode,
         switch_interval_s=a.switch_interval or sys.getswitchinterval(),
+        child_nice=a.child_nice if mode == "child" else None,
         fleet=a.fleet, cycles_completed_during=len(cycles) - before,
         cycle_s_median=sorted(cycles)[len(cycles) // 2] if cycles else None, cpus=os.cpu_count(),
     )  # fmt: skip

@@ -296,3 +296,37 @@ def test_ttl_zero_disables_it() -> None:
     assert cache.get("b", 3, H0) is None
     with pytest.raises(ValueError, match="ttl_s"):
         ActionCache(ttl_s=-1, max_entries=8)
+
+
+def test_a_notice_reloads_this_hours_entry_in_the_writers_thread(
+    client: TestClient, app: FastAPI, operator_key: str, clock: ManualClock
+) -> None:
+    """The app's own cache: after a plan write the gateways do not miss (and wait)."""
+    r = client.post("/v1/buildings", json=BUILDING, headers=auth(operator_key))
+    assert r.status_code == 201
+    gw = auth(operator_key)
+    cache: ActionCache = app.state.action_cache
+    assert client.get(URL, headers=gw).json()["source"] == "fallback"
+    misses = cache.misses
+    _plan(app, H0, 20.5, H0 + 30)  # notifies: the entry is read again here
+    body = client.get(URL, headers=gw).json()
+    assert body["source"] == "mpc" and body["setpoint_c"] == 20.5
+    assert cache.misses == misses  # served from memory, already the new answer
+    assert body == client.get(URL, headers=gw, params={"at": iso(H0 + 60)}).json()
+    # Only the building's newest entry is read again; it is stored under the hour now.
+    clock.set(H0 + H + 10)
+    client.get(URL, headers=gw)
+    clock.set(H0 + 70)
+    _plan(app, H0 + H, 19.0, H0 + H + 5)
+    assert cache.get("house-1", 3, H0 + H + 10) is None
+    assert cache.get("house-1", 3, H0 + 70) is not None and len(cache) == 1
+
+
+def test_a_failed_reload_drops_the_entry() -> None:
+    def broken(building_id: str, carry: int) -> CachedAction:
+        raise LookupError("the database went away")
+
+    cache = ActionCache(ttl_s=60, max_entries=8, reload=broken)
+    cache.put(("b", H0, 3), _value("x"), cache.generation())
+    cache.invalidate(["b"])
+    assert cache.get("b", 3, H0 + 5) is None and len(cache) == 0

@@ -18,6 +18,7 @@ connection.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 import weakref
@@ -32,6 +33,8 @@ from service.api.single_flight import SingleFlight
 from service.clock import hour_floor
 
 Key = tuple[str, int, int]  # (building id, UTC hour start, carry-over hours)
+Reload = Callable[[str, int], "CachedAction"]  # (building id, carry-over h) → answer now
+log = logging.getLogger("bldgctl.action_cache")
 
 
 @dataclass(frozen=True)
@@ -67,12 +70,16 @@ class ActionCache:
         ttl_s: float,
         max_entries: int,
         monotonic: Callable[[], float] = time.monotonic,
+        reload: Reload | None = None,
+        max_reloads: int = 16,
     ) -> None:
         if ttl_s < 0 or max_entries < 1:
             raise ValueError(f"ttl_s ≥ 0 and max_entries ≥ 1, got {ttl_s}, {max_entries}")
         self.ttl_s, self.max_entries, self._now = float(ttl_s), int(max_entries), monotonic
+        self.reload, self.max_reloads = reload, max_reloads
         self._lock = threading.Lock()
         self._entries: OrderedDict[Key, _Entry] = OrderedDict()
+        self._keys: dict[str, set[Key]] = {}  # building id → its keys in _entries
         self._flights: SingleFlight[Key, CachedAction] = SingleFlight()
         self._generation = 0
         self._single: tuple[tuple[str | None, int], float] | None = None
@@ -133,27 +140,72 @@ class ActionCache:
         with self._lock:
             if generation != self._generation:
                 return False
-            self._entries[key] = _Entry(value, self._now() + self.ttl_s)
-            self._entries.move_to_end(key)
-            while len(self._entries) > self.max_entries:
-                self._entries.popitem(last=False)
+            self._store(key, value)
             return True
 
+    def _store(self, key: Key, value: CachedAction) -> None:  # holding the lock
+        self._entries[key] = _Entry(value, self._now() + self.ttl_s)
+        self._entries.move_to_end(key)
+        self._keys.setdefault(key[0], set()).add(key)
+        while len(self._entries) > self.max_entries:
+            self._unlink(self._entries.popitem(last=False)[0])
+
+    def _unlink(self, key: Key) -> None:  # holding the lock; key already out of _entries
+        keys = self._keys.get(key[0])
+        if keys is not None:
+            keys.discard(key)
+            if not keys:
+                del self._keys[key[0]]
+
+    def _drop(self, key: Key) -> None:  # holding the lock
+        if self._entries.pop(key, None) is not None:
+            self._unlink(key)
+
     def invalidate(self, building_ids: Iterable[str]) -> None:
-        """Drop these buildings' entries and loads in flight (a change was committed)."""
+        """A change to these buildings was committed: no answer read before it is served
+        once this returns.
+
+        With a ``reload``, each building's newest entry (up to ``max_reloads``) is read
+        again here, in the writer's thread, and replaces the old one (served until then:
+        the writer has not returned yet), so that polling gateways do not all wait for
+        one load; other entries are dropped, as are loads in flight."""
         ids = set(building_ids)
         with self._lock:
             self._generation += 1
+            generation = self._generation
             self._single = None  # a building created or removed changes the short paths
-            for key in [k for k in self._entries if k[0] in ids]:
-                del self._entries[key]
+            kept: dict[Key, _Entry] = {}
+            for b in ids:
+                keys = sorted(self._keys.get(b, ()), key=lambda k: k[1])
+                if self.reload is not None and keys and len(kept) < self.max_reloads:
+                    kept[keys[-1]] = self._entries[keys[-1]]
+                    keys.pop()
+                for key in keys:
+                    self._drop(key)
         self._flights.drop(keep=lambda k: k[0] not in ids)  # later misses load afresh
+        for key, old in kept.items():
+            self._reload_one(key, old, generation)
+
+    def _reload_one(self, key: Key, old: _Entry, generation: int) -> None:
+        value = None
+        try:
+            if self.reload is not None:
+                value = self.reload(key[0], key[2])
+        except Exception:  # the entry is dropped: the next request loads it
+            log.exception("reloading the action of %s failed", key[0])
+        with self._lock:
+            if self._entries.get(key) is not old:
+                return  # replaced or dropped meanwhile: leave it
+            self._drop(key)
+            if value is not None and generation == self._generation:
+                self._store((key[0], hour_floor(value.lo_ts), key[2]), value)
 
     def clear(self) -> None:
         with self._lock:
             self._generation += 1
             self._single = None
             self._entries.clear()
+            self._keys.clear()
         self._flights.drop()
 
     # --- the short paths' only building --------------------------------------------

@@ -160,9 +160,13 @@ def create_app(
     app.state.metrics = Metrics()
     app.state.clock = clock or SystemClock()
     # Served from memory for up to the TTLs; this process's writes invalidate at once.
+    state = app.state  # the reload reads the clock at the time (tests replace it)
     app.state.action_cache = ActionCache(
-        ttl_s=settings.action_cache_ttl_s, max_entries=settings.action_cache_max_entries
-    )
+        ttl_s=settings.action_cache_ttl_s, max_entries=settings.action_cache_max_entries,
+        reload=lambda b, carry: action.load_action(
+            state.sessionmaker, b, state.clock.now_ts(), carry
+        ),
+    )  # fmt: skip
     app.state.action_cache.listen()
     app.state.principal_cache = PrincipalCache(ttl_s=settings.auth_cache_ttl_s)
     app.state.principal_cache.listen()

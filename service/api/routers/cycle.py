@@ -66,7 +66,8 @@ def make_router(*, single: bool) -> APIRouter:
             run_cycle, request.app.state.sessionmaker, building_id=access.building.id,
             at_ts=at_ts, settings=settings, clock=clock,
         )  # fmt: skip
-        notify_plans_changed([access.building.id])  # idempotent with the cycle's own notice
+        # As the cycle's own notice (listeners may read the database: not in the loop).
+        await run_in_threadpool(notify_plans_changed, [access.building.id])
         observe(metrics, outcome, request.app.state.sessionmaker)
         return outcome_json(outcome)
 
