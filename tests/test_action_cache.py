@@ -330,3 +330,38 @@ def test_a_failed_reload_drops_the_entry() -> None:
     cache.put(("b", H0, 3), _value("x"), cache.generation())
     cache.invalidate(["b"])
     assert cache.get("b", 3, H0 + 5) is None and len(cache) == 0
+
+
+@pytest.mark.parametrize(
+    ("zone", "hour"),
+    [
+        ("Australia/Lord_Howe", 1_728_140_400),  # 2024-10-05 15:00 UTC: +10:30 → +11 at :30
+        ("Asia/Kathmandu", H0),  # +5:45: the local hour turns at :15 UTC
+        ("America/New_York", 1_710_054_000),  # 2024-03-10 07:00 UTC: spring forward
+        # 2010-03-14 03:00 UTC: -3:30 → -2:30 at 00:01 local, 03:31 UTC (not a local hour)
+        ("America/St_Johns", 1_268_535_600),
+    ],
+)
+def test_constant_span_against_the_schedule_second_by_second(zone: str, hour: int) -> None:
+    """Independent reference: the comfort setpoint and the override in force, evaluated at
+    every 20 s of the hour, never change inside the span computed at any instant."""
+    from service.actions import comfort_setpoint_c, constant_span
+    from service.db.models import Building
+    from service.repo.home import Overrides
+
+    b = Building(id="x", timezone=zone, comfort_schedule_c=SCHEDULE)
+    ov = Overrides(
+        holds=((hour + 1000, hour + 1300, 22.0),), away=((hour + 3000, hour + 9000, 15.0),)
+    )
+
+    def state(t: int) -> tuple[float, float]:
+        return comfort_setpoint_c(b, t), ov.target_at(t, -1.0)[0]
+
+    grid = list(range(hour, hour + H, 20))
+    for at in grid:
+        lo, hi = constant_span(b, ov, at)
+        assert hour <= lo <= at < hi <= hour + H
+        for t in [*range(lo, hi, 20), hi - 1]:
+            assert state(t) == state(at), (zone, at, t)
+    changes = [t for t in grid[1:] if state(t) != state(t - 20)]
+    assert changes  # the hour does hold changes: the spans were put to the test
