@@ -101,9 +101,14 @@ def reading_problem(samples: Sequence[Sample]) -> str | None:
     """Why the recent samples (oldest first) cannot be trusted, or None."""
     if len(samples) >= 2:
         span = int(samples[-1][0]) - int(samples[0][0])
-        values = {float(s[1]) for s in samples}
-        drivers = {(round(float(s[2]), 1), round(float(s[4]) + float(s[5]), 2)) for s in samples}
-        if span >= STUCK_S and len(values) == 1 and len(drivers) > 1:
+        # The drivers are only rounded when the readings are constant over the span.
+        constant = span >= STUCK_S and len({float(s[1]) for s in samples}) == 1
+        drivers = (
+            {(round(float(s[2]), 1), round(float(s[4]) + float(s[5]), 2)) for s in samples}
+            if constant
+            else set()
+        )
+        if len(drivers) > 1:
             return (
                 f"the indoor temperature has not changed from {float(samples[0][1]):g} °C "
                 f"for {span / 3600:.1f} h while heating and weather changed: the "

@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 
 from controller.resample import CHANNELS, HOUR_S, resample_hourly
 from service.db.models import Telemetry, TelemetryHourly
-from service.repo._sql import id_slices, plain_rows, upsert_rows
+from service.repo._sql import id_in, id_slices, plain_rows, upsert_rows
 from service.repo.telemetry import lock_buildings
 
 _T = cast(Table, Telemetry.__table__)
@@ -51,14 +51,16 @@ def stale_hours_many(
     for part in id_slices(list(dict.fromkeys(building_ids))):
         raw = session.execute(
             select(_T.c.building_id, hour, func.max(_T.c.received_ts))
-            .where(_T.c.building_id.in_(part), _T.c.ts >= start_ts, _T.c.ts < end_ts)
+            .where(id_in(session, _T.c.building_id, part), _T.c.ts >= start_ts, _T.c.ts < end_ts)
             .group_by(_T.c.building_id, hour)
         ).all()
         computed = {
             (b, int(h)): c
             for b, h, c in session.execute(
                 select(_H.c.building_id, _H.c.hour_ts, _H.c.computed_ts).where(
-                    _H.c.building_id.in_(part), _H.c.hour_ts >= start_ts, _H.c.hour_ts < end_ts
+                    id_in(session, _H.c.building_id, part),
+                    _H.c.hour_ts >= start_ts,
+                    _H.c.hour_ts < end_ts,
                 )
             )
         }
@@ -91,14 +93,20 @@ def stale_candidates(
         counted: dict[str, int] = dict(
             session.execute(
                 select(_T.c.building_id, func.count())
-                .where(_T.c.building_id.in_(part), _T.c.ts >= start_ts, _T.c.ts < end_ts)
+                .where(
+                    id_in(session, _T.c.building_id, part), _T.c.ts >= start_ts, _T.c.ts < end_ts
+                )
                 .group_by(_T.c.building_id)
             ).all()
         )
         rows: dict[str, int | None] = dict(
             session.execute(
                 select(_H.c.building_id, func.sum(_H.c.n_samples))
-                .where(_H.c.building_id.in_(part), _H.c.hour_ts >= start_ts, _H.c.hour_ts < end_ts)
+                .where(
+                    id_in(session, _H.c.building_id, part),
+                    _H.c.hour_ts >= start_ts,
+                    _H.c.hour_ts < end_ts,
+                )
                 .group_by(_H.c.building_id)
             ).all()
         )

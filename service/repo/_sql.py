@@ -5,11 +5,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from sqlalchemy import Executable, Table
+from sqlalchemy import ARRAY, ColumnElement, Executable, String, Table, any_, literal
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.engine.cursor import CursorFetchStrategy
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import InstrumentedAttribute, Session
 
 
 class UnsupportedDialectError(ValueError):
@@ -79,3 +79,14 @@ def plain_rows(session: Session, stmt: Executable) -> list[tuple[Any, ...]]:
         return [tuple(r) for r in result]  # a buffered strategy: through SQLAlchemy
     finally:
         result.close()
+
+
+def id_in(
+    session: Session, column: ColumnElement[str] | InstrumentedAttribute[str], ids: Sequence[str]
+) -> ColumnElement[bool]:
+    """``column IN ids``; on PostgreSQL ``column = ANY(:ids)`` with one array parameter,
+    so a chunk's statement has the same text for any number of ids (no thousand
+    placeholders to render and parse, and psycopg can prepare it)."""
+    if session.get_bind().dialect.name == "postgresql":
+        return column == any_(literal(list(ids), ARRAY(String())))
+    return column.in_(list(ids))

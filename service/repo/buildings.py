@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 from service.db.models import Building
 from service.db.session import now_ts
 from service.errors import ConflictError, NotFoundError
-from service.repo._sql import id_slices
+from service.repo._sql import id_in, id_slices
 from service.repo.audit import add_audit
 
 COMFORT_DAY_C = 21.0
@@ -84,7 +84,7 @@ def get_buildings(session: Session, *, building_ids: Sequence[str]) -> dict[str,
     ``IN_MAX`` ids); later look-ups of them hit the session's identity map."""
     out: dict[str, Building] = {}
     for part in id_slices(list(dict.fromkeys(building_ids))):
-        for b in session.scalars(select(Building).where(Building.id.in_(part))):
+        for b in session.scalars(select(Building).where(id_in(session, Building.id, part))):
             out[b.id] = b
     return out
 

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from controller.resample import HOUR_S
 from service.db.models import Forecast, TelemetryHourly
 from service.db.session import now_ts
-from service.repo._sql import id_slices, plain_rows, upsert_rows
+from service.repo._sql import id_in, id_slices, plain_rows, upsert_rows
 
 DAY_S = 24 * HOUR_S
 _F = cast(Table, Forecast.__table__)
@@ -140,7 +140,7 @@ def forecast_windows(
         rows = plain_rows(
             session,
             select(_F.c.building_id, _F.c.hour_ts, _F.c.t_out_c, _F.c.q_sol_wm2).where(
-                _F.c.building_id.in_(part),
+                id_in(session, _F.c.building_id, part),
                 _F.c.hour_ts >= start,
                 _F.c.hour_ts < start + hours * HOUR_S,
             ),
@@ -187,7 +187,7 @@ def past_weather(
         rows = plain_rows(
             session,
             select(_H.c.building_id, _H.c.hour_ts, _H.c.t_out_c, _H.c.q_sol_wm2).where(
-                _H.c.building_id.in_(part),
+                id_in(session, _H.c.building_id, part),
                 _H.c.hour_ts >= lo,
                 _H.c.hour_ts < hi,
                 _H.c.missing.is_(False),

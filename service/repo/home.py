@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from controller.resample import HOUR_S
 from service.db.models import AwayPeriod, Building, EnergyPrice, Hold
-from service.repo._sql import id_slices, upsert_rows
+from service.repo._sql import id_in, id_slices, upsert_rows
 from service.repo.audit import add_audit
 
 #: Building columns of the home settings (PATCH /v1/buildings/{id}).
@@ -194,7 +194,11 @@ def overrides_many(
     for part in id_slices(list(holds)):
         hold_rows = session.execute(
             select(Hold.building_id, Hold.start_ts, Hold.end_ts, Hold.ended_ts, Hold.setpoint_c)
-            .where(Hold.building_id.in_(part), Hold.start_ts < end_ts, Hold.end_ts > start_ts)
+            .where(
+                id_in(session, Hold.building_id, part),
+                Hold.start_ts < end_ts,
+                Hold.end_ts > start_ts,
+            )
             .order_by(Hold.building_id, Hold.id.desc())
         )
         for b, start, stop, ended, value in hold_rows:
@@ -205,7 +209,7 @@ def overrides_many(
             select(AwayPeriod.building_id, AwayPeriod.start_ts, AwayPeriod.end_ts,
                    AwayPeriod.setpoint_c)
             .where(
-                AwayPeriod.building_id.in_(part), AwayPeriod.cancelled_ts.is_(None),
+                id_in(session, AwayPeriod.building_id, part), AwayPeriod.cancelled_ts.is_(None),
                 AwayPeriod.end_ts > start_ts, AwayPeriod.start_ts < end_ts,
             )
             .order_by(AwayPeriod.building_id, AwayPeriod.start_ts, AwayPeriod.id)
@@ -259,7 +263,7 @@ def hourly_prices_many(
     out = {b.id: (np.full(hours, float(b.w_e)), np.zeros(hours, dtype=bool)) for b in buildings}
     for part in id_slices(list(out)):
         stmt = select(EnergyPrice.building_id, EnergyPrice.hour_ts, EnergyPrice.usd_per_kwh).where(
-            EnergyPrice.building_id.in_(part),
+            id_in(session, EnergyPrice.building_id, part),
             EnergyPrice.hour_ts >= start_ts,
             EnergyPrice.hour_ts < start_ts + hours * HOUR_S,
         )

@@ -13,7 +13,7 @@ from controller.params import COST_NAMES, STATE_NAMES, ParamBounds
 from service.db.models import ParamVersion
 from service.db.session import now_ts
 from service.errors import FieldError, InvalidError
-from service.repo._sql import id_slices
+from service.repo._sql import id_in, id_slices
 
 
 def check_theta_state(
@@ -172,7 +172,7 @@ def usable_versions(
         ranked = (
             select(ParamVersion.id, rank)
             .where(
-                ParamVersion.building_id.in_(part),
+                id_in(session, ParamVersion.building_id, part),
                 ParamVersion.learned_until_ts.is_(None) | (ParamVersion.learned_until_ts < hour_ts),
             )
             .subquery()
@@ -195,7 +195,7 @@ def buildings_with_reason(
     for part in id_slices(list(dict.fromkeys(building_ids))):
         stmt = (
             select(ParamVersion.building_id)
-            .where(ParamVersion.building_id.in_(part), ParamVersion.reason == reason)
+            .where(id_in(session, ParamVersion.building_id, part), ParamVersion.reason == reason)
             .distinct()
         )
         out.update(session.scalars(stmt))
@@ -208,7 +208,7 @@ def latest_version_numbers(session: Session, *, building_ids: Sequence[str]) -> 
     for part in id_slices(list(out)):
         stmt = (
             select(ParamVersion.building_id, func.max(ParamVersion.version))
-            .where(ParamVersion.building_id.in_(part))
+            .where(id_in(session, ParamVersion.building_id, part))
             .group_by(ParamVersion.building_id)
         )
         for b, v in session.execute(stmt):

@@ -14,7 +14,7 @@ from controller.resample import HOUR_S
 from service.db.models import Plan
 from service.db.session import now_ts
 from service.errors import InvalidError
-from service.repo._sql import id_slices, upsert_rows
+from service.repo._sql import id_in, id_slices, upsert_rows
 
 SOURCES = ("mpc", "fallback")
 
@@ -121,7 +121,7 @@ def get_plans(session: Session, *, building_ids: Sequence[str], hour_ts: int) ->
     for part in id_slices(list(dict.fromkeys(building_ids))):
         stmt = (
             select(Plan)
-            .where(Plan.building_id.in_(part), Plan.hour_ts == hour)
+            .where(id_in(session, Plan.building_id, part), Plan.hour_ts == hour)
             .execution_options(populate_existing=True)
         )
         for plan in session.scalars(stmt):

@@ -19,7 +19,7 @@ from controller.resample import CHANNELS, DEFAULT_MIN_COVERAGE, HOUR_S, HourlySe
 from controller.resample import resample_hourly as _resample
 from service.db.models import Building, Telemetry, TelemetryHourly
 from service.db.session import now_ts
-from service.repo._sql import id_slices, plain_rows, upsert_rows
+from service.repo._sql import id_in, id_slices, plain_rows, upsert_rows
 
 Sample = tuple[int, float, float, float, float, float, bool]
 SAMPLE_COLUMNS: tuple[str, ...] = ("ts", *CHANNELS, "defrost")
@@ -74,14 +74,14 @@ def lock_buildings(session: Session, *, building_ids: Sequence[str]) -> None:
         if session.get_bind().dialect.name == "postgresql":
             session.execute(
                 select(Building.id)
-                .where(Building.id.in_(part))
+                .where(id_in(session, Building.id, part))
                 .order_by(Building.id)
                 .with_for_update(key_share=True)
             ).all()
         else:
             session.execute(
                 update(Building)
-                .where(Building.id.in_(part))
+                .where(id_in(session, Building.id, part))
                 .values(updated_ts=Building.updated_ts)
                 .execution_options(synchronize_session=False)
             )
@@ -196,7 +196,7 @@ def get_samples_many(
     for part in id_slices(list(out)):
         stmt = (
             select(*cols)
-            .where(_T.c.building_id.in_(part), _T.c.ts >= start_ts, _T.c.ts < end_ts)
+            .where(id_in(session, _T.c.building_id, part), _T.c.ts >= start_ts, _T.c.ts < end_ts)
             .order_by(_T.c.building_id, _T.c.ts)
         )
         for r in plain_rows(session, stmt):
@@ -216,7 +216,9 @@ def newest_sample_ts_many(
         .scalar_subquery()
     )
     for part in id_slices(list(out)):
-        for b, ts in session.execute(select(Building.id, newest).where(Building.id.in_(part))):
+        for b, ts in session.execute(
+            select(Building.id, newest).where(id_in(session, Building.id, part))
+        ):
             out[b] = None if ts is None else int(ts)
     return out
 
@@ -261,7 +263,7 @@ def get_hourly_many(
     cols = [_H.c.building_id, _H.c.hour_ts, *(_H.c[c] for c in CHANNELS), _H.c.coverage]
     for part in id_slices(ids):
         stmt = select(*cols, _H.c.n_samples, _H.c.missing, _H.c.defrost).where(
-            _H.c.building_id.in_(part), _H.c.hour_ts >= start, _H.c.hour_ts < end
+            id_in(session, _H.c.building_id, part), _H.c.hour_ts >= start, _H.c.hour_ts < end
         )
         rows = plain_rows(session, stmt)
         if not rows:
