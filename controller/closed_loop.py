@@ -118,6 +118,9 @@ class ClosedLoopResult:
     telemetry: Telemetry
     dt_h: float
     wall_s: float
+    # (N+1,) whether the target at each boundary is an away period's (one-sided
+    # discomfort in the KPIs); None: no away periods
+    away: NDArray[np.bool_] | None = None
 
 
 def run_closed_loop(
@@ -186,4 +189,15 @@ def run_closed_loop(
         telemetry=sim.telemetry(start=n_warm),
         dt_h=dt_h,
         wall_s=time.perf_counter() - started,
+        away=_away_flags(env.schedule, sim.t_h[kept]),
     )
+
+
+def _away_flags(schedule: ComfortSchedule, t_h: FloatArray) -> NDArray[np.bool_] | None:
+    """(N+1,) away flags of an override schedule at ``t_h``; None when it has none (a plain
+    comfort schedule: :class:`controller.overrides.OverrideSchedule` imports this module)."""
+    away_at_hours = getattr(schedule, "away_at_hours", None)
+    if away_at_hours is None:
+        return None
+    flags = np.asarray(away_at_hours(t_h), dtype=bool)
+    return flags if bool(flags.any()) else None

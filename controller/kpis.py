@@ -4,8 +4,11 @@ Over N steps of Δt hours (5 minutes) with electrical powers :math:`P_k = P_{HP,
 and true indoor temperatures :math:`T_k` at the step boundaries,
 
 * ``energy_kwh`` :math:`= \sum_k P_k \Delta t` (``hp_kwh`` and ``backup_kwh`` split it);
-* ``discomfort_degch`` :math:`= \sum_{k=1}^{N} |T_k - x_{target}(t_k)|\,\Delta t` (°C·h),
-  the temperature after each step against the target at that instant, as in Eq. 7;
+* ``discomfort_degch`` :math:`= \sum_{k=1}^{N} d_k\,\Delta t` (°C·h), the temperature after
+  each step against the target at that instant, as in Eq. 7: :math:`d_k = |T_k -
+  x_{target}(t_k)|`, or :math:`d_k = \max(0, x_{target}(t_k) - T_k)` where :math:`t_k` lies
+  in an away period (one-sided, as the MPC and the oracle plan it: a house warmer than the
+  away target costs nothing);
 * hourly-mean power :math:`\bar P_h` per clock hour; ``peak_kw`` is its maximum and
   ``daily_peak_sum_kw`` the sum over calendar days of each day's maximum;
 * ``cost_usd`` :math:`= \sum_k w_e(t_k) P_k \Delta t + w_c\,\mathrm{discomfort}
@@ -146,6 +149,18 @@ def ppd_percent(t_in_c: ArrayLike) -> FloatArray:
     return np.asarray(result.ppd, dtype=float)
 
 
+def discomfort_c(
+    t_in_c: ArrayLike, target_c: ArrayLike, below_only: ArrayLike | None = None
+) -> FloatArray:
+    """Per-boundary discomfort, °C: |T − x_target|, or max(0, x_target − T) where
+    ``below_only`` (away periods); arrays of one shape."""
+    t, target = np.asarray(t_in_c, dtype=float), np.asarray(target_c, dtype=float)
+    out = np.abs(t - target)
+    if below_only is not None:
+        out = np.where(np.asarray(below_only, dtype=bool), np.maximum(target - t, 0.0), out)
+    return out
+
+
 def kpis_from_series(
     t_h: FloatArray,
     t_in_c: FloatArray,
@@ -154,17 +169,22 @@ def kpis_from_series(
     p_bh_kw: FloatArray,
     dt_h: float,
     weights: CostWeights,
+    below_only: ArrayLike | None = None,
 ) -> Kpis:
     """KPIs of one house from step boundaries ``t_h``, ``t_in_c``, ``target_c`` (N+1,)
-    and the powers ``p_hp_kw``, ``p_bh_kw`` (N,) applied over each step."""
+    and the powers ``p_hp_kw``, ``p_bh_kw`` (N,) applied over each step; ``below_only``
+    (N+1,) bool marks boundaries in an away period (one-sided discomfort)."""
     t_h, t_in_c, target_c = (np.asarray(a, dtype=float) for a in (t_h, t_in_c, target_c))
     p_hp_kw, p_bh_kw = np.asarray(p_hp_kw, dtype=float), np.asarray(p_bh_kw, dtype=float)
     if not (t_h.shape == t_in_c.shape == target_c.shape == (p_hp_kw.shape[0] + 1,)):
         raise ValueError("kpis: need N+1 boundary values and N powers")
+    if below_only is not None and np.shape(below_only) != t_h.shape:
+        raise ValueError("kpis: below_only needs N+1 boundary flags")
     p_kw = p_hp_kw + p_bh_kw
     starts = t_h[:-1]
     after = t_in_c[1:]
-    discomfort = float(np.abs(after - target_c[1:]).sum() * dt_h)
+    below = None if below_only is None else np.asarray(below_only, dtype=bool)[1:]
+    discomfort = float(discomfort_c(after, target_c[1:], below).sum() * dt_h)
     energy_cost = float((weights.energy_price(starts) * p_kw).sum() * dt_h)
     peaks = daily_peaks(starts, p_kw)
     ppd = ppd_percent(after)
@@ -187,7 +207,8 @@ def kpis_from_series(
 
 
 def compute_kpis(result: ClosedLoopResult, weights: CostWeights, house: int = 0) -> Kpis:
-    """KPIs of one house of a closed-loop run (true temperatures, not the noisy sensor)."""
+    """KPIs of one house of a closed-loop run (true temperatures, not the noisy sensor);
+    one-sided discomfort at the run's away boundaries (``result.away``)."""
     return kpis_from_series(
         result.t_h,
         result.t_in_c[house],
@@ -196,6 +217,7 @@ def compute_kpis(result: ClosedLoopResult, weights: CostWeights, house: int = 0)
         result.p_bh_kw[house],
         result.dt_h,
         weights,
+        below_only=result.away,
     )
 
 
@@ -209,7 +231,8 @@ def cumulative_cost(result: ClosedLoopResult, weights: CostWeights, house: int =
     p_kw = result.p_hp_kw[house] + result.p_bh_kw[house]
     dt = result.dt_h
     energy = np.cumsum(weights.energy_price(starts) * p_kw * dt)
-    discomfort = np.cumsum(np.abs(result.t_in_c[house, 1:] - result.target_c[1:]) * dt)
+    away = None if result.away is None else result.away[1:]
+    discomfort = np.cumsum(discomfort_c(result.t_in_c[house, 1:], result.target_c[1:], away) * dt)
     hours, mean_kw = hourly_mean_power(starts, p_kw)
     hour_of_step = np.floor(starts + 1e-9)
     last_step = np.searchsorted(hour_of_step, hours, side="right") - 1  # where each hour ends

@@ -9,14 +9,20 @@ Every hour it solves, for each house, over the next H = 24 hours with hourly dec
          + w_c \sum_{j} e_j\, \Delta t_j + w_d \sum_{d} p_d
 
     \text{s.t.}\quad z_{j+1} = A_d z_j + G_j u_{k(j)} + h_j, \quad
-    e_j \ge \pm (T_{j+1} - x_{target,j+1}), \quad
+    e_j \ge x_{target,j+1} - T_{j+1}, \quad
+    e_j \ge T_{j+1} - x_{target,j+1} \ (j \notin \mathcal{A}), \quad
     p_{d(k)} \ge P_{HP,k} + P_{BH,k}, \quad p_{today} \ge \hat p_{today},
     \quad 0 \le u_k \le \bar u_k, \quad P_{HP,k} + P_{BH,k} \le P_{cap},
 
 where :math:`z` is the simulator's true state (air, and the mass node if the house has
 one), :math:`A_d, G_j, h_j` its exact 5-minute dynamics including the internal gains, and
 the absolute value and maxima are written with epigraph variables :math:`e_j` and
-:math:`p_d`. The peak is charged per calendar day :math:`d`, as the KPIs do; today's peak
+:math:`p_d`. On the sub-steps :math:`\mathcal{A}` ending in an away period
+(:meth:`controller.overrides.OverrideSchedule.away_at_hours`) discomfort is one-sided, as
+in Eq. 7 with ``below_only`` and the MPC (:mod:`controller.one_sided`): only the lower
+row is kept, so :math:`e_j = \max(0, x_{target,j+1} - T_{j+1})` and a house warmer than
+the away target costs nothing — the LP coasts and pre-heats for the return.
+The peak is charged per calendar day :math:`d`, as the KPIs do; today's peak
 so far :math:`\hat p_{today}` is sunk, so only raising it costs anything. The first hour
 is applied and the problem is solved again an hour later. With a perfect model and
 forecast, this is the best any hourly controller can do, up to the receding horizon.
@@ -41,12 +47,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linprog
 
 from controller.closed_loop import Environment, Observation
 from controller.kpis import CostWeights
-from controller.overrides import Equipment
+from controller.overrides import Equipment, OverrideSchedule
+from controller.schedule import ComfortSchedule
 from controller.simulator import TrueHouse
 
 FloatArray = NDArray[np.float64]
@@ -54,6 +61,15 @@ FloatArray = NDArray[np.float64]
 
 class OracleError(RuntimeError):
     """The oracle's linear programme could not be solved."""
+
+
+def away_at(schedule: ComfortSchedule, t_h: ArrayLike) -> NDArray[np.bool_]:
+    """Whether the effective target at each clock time is an away period's (one-sided
+    discomfort); all False for a plain comfort schedule. Same shape as ``t_h``."""
+    t = np.asarray(t_h, dtype=np.float64)
+    if isinstance(schedule, OverrideSchedule):
+        return np.asarray(schedule.away_at_hours(t), dtype=bool)
+    return np.zeros(t.shape, dtype=bool)
 
 
 @dataclass(frozen=True)
@@ -108,6 +124,7 @@ class OracleController:
             self.env.weather.t_out_at(t), self.env.weather.ghi_at(t), self.truth.gains_at(t), dt
         )
         target = self.env.schedule.at_hours(t + dt)
+        away = away_at(self.env.schedule, t + dt)
         t_out_hourly = self.env.weather.t_out_at(t).reshape(H, S).mean(axis=1)
         hours = t0_h + np.arange(H, dtype=float)
         price = self.weights.energy_price(hours)
@@ -122,6 +139,7 @@ class OracleController:
                     dyn.h[b],
                     z0[b],
                     target,
+                    away,
                     price,
                     day_of_hour,
                     self.equipment.upper_bounds(t_out_hourly, self.truth.u_max_kw[b]),
@@ -137,12 +155,14 @@ class OracleController:
         h: FloatArray,
         z0: FloatArray,
         target: FloatArray,
+        away: NDArray[np.bool_],
         price: FloatArray,
         day_of_hour: NDArray[np.intp],
         u_hi: FloatArray,
         sunk_peak_kw: float,
     ) -> OraclePlan:
-        """One house's LP; ``u_hi`` (H, 2) per-hour power bounds (lockouts, cap), kW."""
+        """One house's LP; ``u_hi`` (H, 2) per-hour power bounds (lockouts, cap), kW;
+        ``away`` (M,) sub-steps with one-sided discomfort."""
         H, S, dt = self.horizon_h, self.sub_steps, self.env.dt_h
         M, n = G.shape[0], Ad.shape[0]
         D = int(day_of_hour.max()) + 1
@@ -174,21 +194,24 @@ class OracleController:
         b_eq[0] += Ad @ z0
         b_eq = b_eq.ravel()
 
-        # Epigraphs: ±(T_{j+1} − target) − e_j ≤ ∓target; P_k − p_{d(k)} ≤ 0.
+        # Epigraphs: −T_{j+1} − e_j ≤ −target (every step); T_{j+1} − e_j ≤ target
+        # (two-sided steps only: away steps charge only being too cold); P_k − p_{d(k)} ≤ 0.
         r = np.arange(M)
+        two = np.flatnonzero(~away)
+        m2 = two.size
         ub_rows = [
             r,
             r,
-            M + r,
-            M + r,
-            2 * M + np.arange(H),
-            2 * M + np.arange(H),
-            2 * M + np.arange(H),
+            M + np.arange(m2),
+            M + np.arange(m2),
+            M + m2 + np.arange(H),
+            M + m2 + np.arange(H),
+            M + m2 + np.arange(H),
         ]
-        ub_cols = [iz[:, 0], ie, iz[:, 0], ie, iu_hp, iu_bh, ip[day_of_hour]]
-        ub_vals = [np.ones(M), -np.ones(M), -np.ones(M), -np.ones(M)]
+        ub_cols = [iz[:, 0], ie, iz[two, 0], ie[two], iu_hp, iu_bh, ip[day_of_hour]]
+        ub_vals = [-np.ones(M), -np.ones(M), np.ones(m2), -np.ones(m2)]
         ub_vals += [np.ones(H), np.ones(H), -np.ones(H)]
-        n_ub, b_cap = 2 * M + H, np.zeros(0)
+        n_ub, b_cap = M + m2 + H, np.zeros(0)
         cap = self.equipment.power_cap_kw
         if math.isfinite(cap):  # household cap: P_HP,k + P_BH,k ≤ cap
             ub_rows += [n_ub + np.arange(H), n_ub + np.arange(H)]
@@ -199,7 +222,7 @@ class OracleController:
             (np.concatenate(ub_vals), (np.concatenate(ub_rows), np.concatenate(ub_cols))),
             shape=(n_ub, n_var),
         )
-        b_ub = np.concatenate([target, -target, np.zeros(H), b_cap])
+        b_ub = np.concatenate([-target, target[two], np.zeros(H), b_cap])
 
         cost = np.zeros(n_var)
         cost[iu_hp] = cost[iu_bh] = price * (S * dt)

@@ -116,3 +116,14 @@ def test_closed_loop_kpis_and_running_cost_agree() -> None:
     assert running[0] == 0.0 and np.all(np.diff(running) >= -1e-12)
     assert_allclose(running[-1], k.cost_usd)
     assert len(daily_peaks(result.t_h[:-1], result.p_hp_kw[0] + result.p_bh_kw[0])) == 2
+
+
+def test_away_boundaries_charge_only_being_too_cold() -> None:
+    # Boundaries 1 and 2 (21 vs 21, 19 vs 21) and 3 (22 vs 21) flagged away: only the
+    # 2 °C deficit at boundary 2 counts there; boundary 4 (20 vs 18) stays two-sided.
+    away = np.array([False, True, True, True, False])
+    k = kpis_from_series(T_H, T_IN, TARGET, P_HP, P_BH, 0.5, CostWeights(), below_only=away)
+    assert_allclose(k.discomfort_degch, (0 + 2 + 0 + 2) * 0.5)
+    assert_allclose(k.cost_usd, k.energy_cost_usd + 0.2 * 2.0 + k.peak_cost_usd)
+    with pytest.raises(ValueError, match="below_only"):
+        kpis_from_series(T_H, T_IN, TARGET, P_HP, P_BH, 0.5, CostWeights(), below_only=away[1:])

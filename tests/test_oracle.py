@@ -8,12 +8,15 @@ from typing import Any
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
+from scipy.optimize import linprog
 
 from controller.closed_loop import Environment, run_closed_loop
 from controller.house import House, house_from_dict, load_house
-from controller.kpis import CostWeights, compute_kpis, kpis_from_series
-from controller.oracle import OracleController
+from controller.kpis import CostWeights, compute_kpis, cumulative_cost, kpis_from_series
+from controller.oracle import OracleController, away_at
+from controller.overrides import Equipment, Override, OverrideSchedule, home_feature_effects
 from controller.schedule import ComfortSchedule
+from controller.sim_controllers import build_controller
 from controller.simulator import HouseSimulator, TrueHouse
 from controller.thermostat import ThermostatController
 from controller.weather import WeatherYear, load_weather
@@ -39,12 +42,17 @@ def _cold_weather() -> WeatherYear:
 
 
 def _open_loop_cost(
-    house: House, env: Environment, weights: CostWeights, u_kw: np.ndarray, t0_h: float
+    house: House,
+    env: Environment,
+    weights: CostWeights,
+    u_kw: np.ndarray,
+    t0_h: float,
+    x0_c: float | None = None,
 ) -> float:
     """Eq. 7 cost (KPIs) of applying hourly powers ``u_kw`` (H, 2) open loop from ``t0_h``."""
     truth = TrueHouse.from_houses([house])
     n = 12 * u_kw.shape[0]
-    sim = HouseSimulator(truth, env.weather, t0_h, n, env.schedule.at_hours([t0_h])[0])
+    sim = HouseSimulator(truth, env.weather, t0_h, n, x0_c or env.schedule.at_hours([t0_h])[0])
     for k in range(n):
         sim.step(u_kw[k // 12, 0], u_kw[k // 12, 1])
     k = kpis_from_series(
@@ -55,6 +63,7 @@ def _open_loop_cost(
         sim.u_kw[0, :, 1],
         sim.dt_h,
         weights,
+        below_only=away_at(env.schedule, sim.t_h),
     )
     return k.cost_usd
 
@@ -156,3 +165,126 @@ def test_noise_does_not_reach_the_oracle() -> None:
         truth = TrueHouse.from_houses([house])
         results.append(run_closed_loop(truth, env, OracleController(truth, env, weights), 50, 0.25))
     assert_allclose(results[0].t_in_c, results[1].t_in_c)
+
+
+# --- away periods: one-sided discomfort -------------------------------------------------
+
+
+def _away_env(period: Override) -> Environment:
+    schedule = ComfortSchedule.day_night()
+    return Environment(_cold_weather(), OverrideSchedule.wrap(schedule, (), (period,)))
+
+
+def _reference_lp(
+    house: House, env: Environment, weights: CostWeights, t0_h: float, hours: int, x0_c: float
+) -> tuple[float, np.ndarray]:
+    """Independent reference: the oracle's problem as a dense LP over (u, e, p), with the
+    indoor temperature affine in u from impulse responses of the simulator itself, and the
+    discomfort rows written per step from the KPIs' rule (one row on away steps)."""
+    truth = TrueHouse.from_houses([house])
+    n = 12 * hours
+
+    def roll(u_kw: np.ndarray) -> np.ndarray:
+        sim = HouseSimulator(truth, env.weather, t0_h, n, x0_c)
+        for k in range(n):
+            sim.step(u_kw[k // 12, 0], u_kw[k // 12, 1])
+        return sim.z[0, 1:, 0]
+
+    free = roll(np.zeros((hours, 2)))
+    phi = np.zeros((n, 2 * hours))  # ∂T_{j+1}/∂u, columns: hp hours, then backup hours
+    for col in range(2 * hours):
+        u = np.zeros((hours, 2))
+        u[col % hours, col // hours] = 1.0
+        phi[:, col] = roll(u) - free
+    ends = t0_h + (np.arange(n) + 1) / 12.0
+    target = env.schedule.at_hours(ends)
+    away = env.schedule.away_at_hours(ends)
+    nu = 2 * hours
+    n_var = nu + n + 1  # u, e_j, one day's peak (the horizon lies in one calendar day)
+    rows, rhs = [], []
+    for j in range(n):
+        e = np.zeros(n_var)
+        e[nu + j] = -1.0
+        rows.append(np.concatenate([-phi[j], e[nu:]]))  # target − T_j ≤ e_j
+        rhs.append(free[j] - target[j])
+        if not away[j]:
+            rows.append(np.concatenate([phi[j], e[nu:]]))  # T_j − target ≤ e_j
+            rhs.append(target[j] - free[j])
+    for k in range(hours):
+        row = np.zeros(n_var)
+        row[[k, hours + k]] = 1.0
+        row[-1] = -1.0
+        rows.append(row)
+        rhs.append(0.0)
+    price = weights.energy_price(t0_h + np.arange(hours))
+    cost = np.concatenate([price, price, np.full(n, weights.w_c / 12.0), [weights.w_d]])
+    bounds = [(0.0, house.p_hp_max_kw)] * hours + [(0.0, house.p_bh_max_kw)] * hours
+    bounds += [(0.0, None)] * (n + 1)
+    res = linprog(cost, A_ub=np.array(rows), b_ub=np.array(rhs), bounds=bounds, method="highs")
+    assert res.status == 0, res.message
+    return float(res.fun), res.x[:nu].reshape(2, hours).T
+
+
+@pytest.mark.parametrize("c_m", [None, 10.0])
+def test_away_steps_are_one_sided_like_an_independent_dense_lp(c_m: float | None) -> None:
+    house = _house(c_m)
+    t0_h = 24.0 * 40  # midnight; away 01:00–05:00 at 15 °C, then 18 °C night, 21 °C at 06:00
+    env = _away_env(Override(t0_h + 1.0, t0_h + 5.0, 15.0))
+    truth = TrueHouse.from_houses([house])
+    weights = CostWeights(0.15, 0.5, 0.8)
+    oracle = OracleController(truth, env, weights, horizon_h=8)
+    plan = oracle.plan(t0_h, truth.initial_state(np.array([21.0])), np.zeros(1))[0]
+    ref_usd, ref_u = _reference_lp(house, env, weights, t0_h, 8, 21.0)
+    assert_allclose(plan.objective_usd, ref_usd, rtol=1e-6)
+    assert_allclose(_open_loop_cost(house, env, weights, plan.u_kw, t0_h, 21.0), ref_usd, rtol=1e-6)
+    # The same period as a hold (tracked both ways) charges the warm start: costs more.
+    hold = OverrideSchedule.wrap(ComfortSchedule.day_night(), (Override(t0_h + 1, t0_h + 5, 15),))
+    sym = OracleController(truth, Environment(env.weather, hold), weights, horizon_h=8).plan(
+        t0_h, truth.initial_state(np.array([21.0])), np.zeros(1)
+    )[0]
+    assert plan.objective_usd < sym.objective_usd - 0.05
+    # LP solutions may differ where the optimum is not unique; the costs agree above, and
+    # the reference's plan costs the same in the simulator.
+    assert_allclose(_open_loop_cost(house, env, weights, ref_u, t0_h, 21.0), ref_usd, rtol=1e-6)
+
+
+def test_away_kpis_are_one_sided_and_match_the_running_cost() -> None:
+    house = _house(10.0)
+    t0_h = 24.0 * 40
+    env = _away_env(Override(t0_h + 2.0, t0_h + 10.0, 15.0))
+    truth = TrueHouse.from_houses([house])
+    weights = CostWeights(0.15, 1.0, 0.8)
+    result = run_closed_loop(truth, env, OracleController(truth, env, weights), 41, 0.5)
+    assert result.away is not None
+    assert_allclose(result.away, env.schedule.away_at_hours(result.t_h))
+    k = compute_kpis(result, weights)
+    t, target = result.t_in_c[0, 1:], result.target_c[1:]
+    per_step = np.where(result.away[1:], np.maximum(target - t, 0.0), np.abs(t - target))
+    assert_allclose(k.discomfort_degch, per_step.sum() * result.dt_h)
+    assert_allclose(cumulative_cost(result, weights)[-1], k.cost_usd)
+
+
+def test_with_an_away_period_the_oracle_costs_no_more_than_the_mpc() -> None:
+    """The example house in Greensboro, 15 °C away 08:00 to 06:00 the next day, w_c = 2:
+    both plan one-sidedly; the oracle (true model, perfect forecast) costs no more."""
+    house, year, start_day = load_house(), load_weather("greensboro"), 11
+    t0_h = 24.0 * (start_day - 1)
+    period = Override(t0_h + 8.0, t0_h + 30.0, 15.0)
+    env = Environment(year, OverrideSchedule.wrap(house.schedule, (), (period,)))
+    truth = TrueHouse.from_houses([house])
+    weights = CostWeights(w_c=2.0)
+    cost, fx = {}, {}
+    for name in ("oracle", "mpc"):
+        ctrl = build_controller(name, [house], truth, env, weights)
+        result = run_closed_loop(truth, env, ctrl, start_day, 1.5)
+        cost[name] = compute_kpis(result, weights).cost_usd
+        fx[name] = home_feature_effects(result, Equipment(), house.schedule, (), (period,))
+    assert cost["oracle"] <= cost["mpc"] + 1e-9
+    # Being away lowers the oracle's cost (it may now store heat above the away target,
+    # e.g. under the sunk part of a day's peak), and it is back at comfort at the return.
+    plain = Environment(year, house.schedule)
+    never_away = run_closed_loop(
+        truth, plain, OracleController(truth, plain, weights), start_day, 1.5
+    )
+    assert cost["oracle"] < compute_kpis(never_away, weights).cost_usd
+    assert fx["oracle"]["away0_return_c"] >= fx["oracle"]["away0_comfort_c"] - 0.3
