@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pandas as pd
 import pytest
+from numpy.testing import assert_allclose
 from typer.testing import CliRunner
 
 from controller.house import example_house_path, load_house
@@ -104,3 +106,33 @@ def test_simulate_controller_runs_one_house_by_name() -> None:
     assert result.controller == "thermostat" and result.p_hp_kw.shape == (1, 144)
     assert len(result.telemetry.frame()) == 144
     assert compute_kpis(result, CostWeights()).energy_kwh > 0
+
+
+def test_away_prints_the_return_temperature_comfort_target_and_energy(
+    runner: CliRunner, tmp_path: Path
+) -> None:
+    """The away line against the run's own time series: energy of the steps starting in
+    the period, the true temperature at its end and the comfort target from then on."""
+    out = tmp_path / "away"
+    args = ["simulate", "--controller", "oracle", "--days", "2", "--warmup-hours", "0"]
+    result = runner.invoke(app, [*args, "--w-c", "2", "--away", "0.25:1.25@15", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    line = next(x for x in result.output.splitlines() if x.startswith("oracle: away at 15 °C"))
+    found = re.search(
+        r"mean (?P<mean>[\d.]+) °C, (?P<kwh>[\d.]+) kWh while away; at the return "
+        r"(?P<ret>[\d.]+) °C \(comfort target (?P<comfort>[\d.]+) °C\)",
+        line,
+    )
+    assert found is not None, line
+    series = pd.read_csv(out / "timeseries.csv")
+    t0_h = float(series["t_h"].iloc[0])
+    start_h, end_h = t0_h + 6.0, t0_h + 30.0
+    during = (series["t_h"] >= start_h - 1e-6) & (series["t_h"] < end_h - 1e-6)
+    kwh = float((series["p_hp_kw"] + series["p_bh_kw"])[during].sum() / 12.0)
+    at_end = (series["t_h"] - end_h).abs().idxmin()
+    assert_allclose(float(found["kwh"]), kwh, atol=0.006)
+    assert_allclose(float(found["ret"]), series["t_in_c"].iloc[at_end], atol=0.006)
+    assert_allclose(float(found["comfort"]), series["target_c"].iloc[at_end], atol=0.006)
+    assert float(found["comfort"]) > 15.0
+    features = json.loads((out / "kpis.json").read_text())["home_features"]
+    assert_allclose(features["away0_kwh"], kwh, rtol=1e-9)

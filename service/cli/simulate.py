@@ -370,6 +370,8 @@ def _feature_lines(
                 text = (
                     f"{name}: away at {period.target_c:g} °C — mean {fx[f'away{i}_mean_c']:.2f} °C"
                 )
+                if f"away{i}_kwh" in fx:
+                    text += f", {fx[f'away{i}_kwh']:.2f} kWh while away"
                 if f"away{i}_return_c" in fx:
                     text += (
                         f"; at the return {fx[f'away{i}_return_c']:.2f} °C "
