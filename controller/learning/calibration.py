@@ -21,6 +21,11 @@ the reward is flat along :math:`(1,1,1)` in r. Adam's per-coordinate normalisati
 would still drift along it; each step is therefore projected onto the zero-mean
 subspace, which keeps the geometric mean of θ_cost fixed at its initial value.
 
+Away steps. Problems that carry them (a home's hourly problem in ``online`` mode) are
+planned one-sidedly and scored with Eq. 7's ``below_only`` there
+(:func:`~controller.learning.planning.plan_and_reward`, :mod:`controller.learning.away`),
+as the home's plan is; history problems have none.
+
 Piecewise linearity. Where the planned controls sit on their bounds the plan does not
 react to θ_cost, and the gradient passes only through the free controls. A start where
 the plan saturates everywhere (heater always full, or always off) gives no gradient at
@@ -41,6 +46,7 @@ from controller.learning.planning import (
     PlanningProblems,
     RewardWeights,
     initial_cost_guess,
+    repeat_problems,
     reward_gradient,
 )
 from controller.model import DEFAULT_COP, CopModel
@@ -234,12 +240,7 @@ def initial_calibration(
     # Start j of building b is batch entry j·B + b.
     starts = init_cost.stack().to(torch.float64).repeat(S, 1)
     starts[:, 0] *= torch.tensor(cfg.o_multipliers, dtype=torch.float64).repeat_interleave(B)
-    expanded = PlanningProblems(
-        *(
-            torch.cat([getattr(problems, f) + (j * B if f == "building" else 0) for j in range(S)])
-            for f in PlanningProblems.__dataclass_fields__
-        )
-    )
+    expanded = repeat_problems(problems, S, B)
     all_params = ThermalParams.from_tensor(params.stack().repeat(S, 1))
     runs = _iterate(all_params, expanded, weights, CostParams(*starts.unbind(1)), cfg, dt_h, cop)
     best_reward = runs.reward_history.amax(0).reshape(S, B)

@@ -1,20 +1,27 @@
 """Planning problems for calibration, the Eq. 7 prices, and the reward of a plan.
 
 A calibration step plans P problems at once (several start states and forecast days per
-building, batched as the MPC batch) and scores each plan with the Eq. 7 reward.
+building, batched as the MPC batch) and scores each plan with the Eq. 7 reward
+(:func:`problem_reward`, shared with :mod:`controller.learning.shaping`). Problems that
+carry away steps (a home's hourly problem, :class:`controller.agent_home.HourProblem`)
+are planned and scored one-sidedly there, as the home's plan is
+(:mod:`controller.learning.away`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import TypeVar
 
 import torch
 from torch import Tensor
 
+from controller.learning.away import away_steps_of, plan_tracking
 from controller.learning.errors import LearningError
 from controller.learning.windows import Windows, per_building_mean
 from controller.model import DEFAULT_COP, CopModel
-from controller.mpc import MpcConvergenceError, MpcSolution, mpc_plan
+from controller.mpc import MpcConvergenceError, MpcSolution
 from controller.params import CostParams, ThermalParams
 from controller.reward import reward_eq7
 
@@ -133,7 +140,7 @@ def plan_and_reward(
     """
     b = problems.building
     try:
-        plan = mpc_plan(
+        plan = plan_tracking(
             params.select(b),
             cost.select(b),
             problems.x0_c,
@@ -142,12 +149,21 @@ def plan_and_reward(
             problems.x_target_c,
             problems.u_min_kw,
             problems.u_max_kw,
-            dt_h,
+            away_steps_of(problems),
+            dt_h=dt_h,
             cop=cop,
         )
     except (MpcConvergenceError, ValueError) as exc:
         raise LearningError(f"mpc: planning failed: {exc}") from exc
-    reward = reward_eq7(
+    return plan, problem_reward(plan, problems, weights, dt_h=dt_h)
+
+
+def problem_reward(
+    plan: MpcSolution, problems: PlanningProblems, weights: RewardWeights, *, dt_h: float = 1.0
+) -> Tensor:
+    """(P,) Eq. 7 reward ($) of plans of ``problems`` against their ``x_target_c`` under
+    ``weights``; one-sided (``below_only``) on the problems' away steps, if any."""
+    return reward_eq7(
         plan.x,
         plan.u,
         problems.x_target_c,
@@ -156,8 +172,25 @@ def plan_and_reward(
         w_d=weights.w_d,
         dt_h=dt_h,
         band_c=weights.band_c,
+        below_only=away_steps_of(problems),
     )
-    return plan, reward
+
+
+P = TypeVar("P", bound=PlanningProblems)
+
+
+def repeat_problems(problems: P, copies: int, buildings: int) -> P:
+    """``copies`` copies of a problem batch (its type and every tensor field kept, e.g. a
+    home problem's away steps), copy j's problems pointing at buildings j·B + b."""
+    out = {}
+    for f in dataclasses.fields(problems):
+        value = getattr(problems, f.name)
+        if f.name == "building":
+            value = torch.cat([value + j * buildings for j in range(copies)])
+        elif isinstance(value, Tensor):
+            value = torch.cat([value] * copies)
+        out[f.name] = value
+    return type(problems)(**out)
 
 
 def reward_gradient(

@@ -28,6 +28,10 @@ Adam ascent on the mean Eq. 7 reward of the planned trajectories, gradients thro
 MPC. The plan is unchanged when O, R and S are scaled together, so the step of the five
 log weights is projected onto their zero-mean subspace; the offsets are in °C and kept
 within ±``offset_limit_c``.
+
+Away steps (a home's hourly problem) are planned one-sidedly about the shifted target and
+scored one-sidedly against the true one, as in the paper's form
+(:mod:`controller.learning.away`).
 """
 
 from __future__ import annotations
@@ -37,14 +41,19 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from controller.learning.away import away_steps_of, plan_tracking
 from controller.learning.cost_optimizer import AdamSettings
 from controller.learning.errors import LearningError
-from controller.learning.planning import PlanningProblems, RewardWeights
+from controller.learning.planning import (
+    PlanningProblems,
+    RewardWeights,
+    problem_reward,
+    repeat_problems,
+)
 from controller.learning.windows import per_building_mean
 from controller.model import DEFAULT_COP, CopModel
-from controller.mpc import MpcConvergenceError, MpcSolution, mpc_plan
+from controller.mpc import MpcConvergenceError, MpcSolution
 from controller.params import CostParams, ThermalParams
-from controller.reward import reward_eq7
 
 N_SCALE = 5  # log O, log R1, log R2, log S1, log S2
 N_HOURS = 24
@@ -122,7 +131,9 @@ def plan_shaped(
 ) -> MpcSolution:
     """The MPC plan of every problem with its building's shaped cost ``raw`` (B, 29).
 
-    ``hour_of_step`` (P, T) is the local hour in which each step ends.
+    ``hour_of_step`` (P, T) is the local hour in which each step ends. Problems with away
+    steps are planned one-sidedly there, about the shifted target
+    (:mod:`controller.learning.away`).
 
     Raises
     ------
@@ -140,7 +151,7 @@ def plan_shaped(
     linear = shape[:, 3:N_SCALE].exp()[:, None, :].expand(-1, hour_of_step.shape[1], 2)
     offsets = torch.gather(shape[:, N_SCALE:], 1, hour_of_step)
     try:
-        return mpc_plan(
+        return plan_tracking(
             params.select(b),
             cost,
             problems.x0_c,
@@ -149,7 +160,8 @@ def plan_shaped(
             problems.x_target_c + offsets,
             problems.u_min_kw,
             problems.u_max_kw,
-            dt_h,
+            away_steps_of(problems),
+            dt_h=dt_h,
             cop=cop,
             u_lin=linear,
             u_init=u_init,
@@ -169,19 +181,11 @@ def shaped_reward_gradient(
     cop: CopModel = DEFAULT_COP,
 ) -> tuple[Tensor, Tensor]:
     """(B,) mean Eq. 7 reward over each building's problems and its (B, 29) gradient with
-    respect to ``raw``; the reward is scored against the unshifted comfort target."""
+    respect to ``raw``; the reward is scored against the unshifted comfort target, one-sided
+    on away steps."""
     leaf = raw.detach().clone().requires_grad_(True)
     plan = plan_shaped(params.detach(), leaf, problems, hour_of_step, dt_h=dt_h, cop=cop)
-    reward = reward_eq7(
-        plan.x,
-        plan.u,
-        problems.x_target_c,
-        w_c=weights.w_c,
-        w_e=weights.w_e,
-        w_d=weights.w_d,
-        dt_h=dt_h,
-        band_c=weights.band_c,
-    )
+    reward = problem_reward(plan, problems, weights, dt_h=dt_h)
     mean = per_building_mean(reward, problems.building, raw.shape[0])
     (grad,) = torch.autograd.grad(mean.sum(), leaf)
     return mean.detach(), grad
@@ -322,12 +326,7 @@ def shaped_initial_calibration(
             starts.append(ShapedCost.start(CostParams(*cost.unbind(1)), linear).raw)
     S = len(starts)
     raw = torch.cat(starts)  # start j of building b is row j·B + b
-    expanded = PlanningProblems(
-        *(
-            torch.cat([getattr(problems, f) + (j * B if f == "building" else 0) for j in range(S)])
-            for f in PlanningProblems.__dataclass_fields__
-        )
-    )
+    expanded = repeat_problems(problems, S, B)
     hours = hour_of_step.repeat(S, 1)
     all_params = ThermalParams.from_tensor(params.stack().repeat(S, 1))
     state = ShapedCalibrationState.start(ShapedCost(raw))
