@@ -1,5 +1,7 @@
-"""``…/params``: what the controller learned, with units, bounds and identifiability, and
-(``in_words``) how long it has learned, how confident it is and what is poorly identified."""
+"""``…/params``: what the controller learned, with units, bounds and identifiability, the
+hours left out of learning (``excluded_hours``: COP anomalies, defrost;
+:mod:`service.api.params_exclusions`), and (``in_words``) how long it has learned, how
+confident it is, what is poorly identified and what was left out."""
 
 from typing import Annotated, Any
 
@@ -10,6 +12,7 @@ from sqlalchemy.orm import Session
 from controller.params import STATE_NAMES, STATE_UNITS, ParamBounds
 from service.api.auth import OPERATOR_ONLY
 from service.api.deps import Access, SessionDep, building_access
+from service.api.params_exclusions import exclusions_in_words, learning_exclusions
 from service.api.problem import ProblemError
 from service.db.models import ParamVersion
 from service.repo.params import latest_param_version, list_param_versions
@@ -47,15 +50,24 @@ def _confidence(entry: dict[str, Any]) -> str:
     return f"{level} (±{100 * rel:.0f} %)"
 
 
-def params_in_words(session: Session, v: ParamVersion) -> dict[str, Any]:
-    """How long the model has learned, how confident it is per θ_state parameter, and what
-    is still poorly identified, in words (from the version's identifiability)."""
-    first = session.scalar(
+def _first_fit(session: Session, v: ParamVersion) -> ParamVersion | None:
+    return session.scalar(
         select(ParamVersion)
         .where(ParamVersion.building_id == v.building_id, ParamVersion.reason == "initial-fit")
         .order_by(ParamVersion.version)
         .limit(1)
     )
+
+
+def params_in_words(
+    session: Session, v: ParamVersion, exclusions: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """How long the model has learned, how confident it is per θ_state parameter, what is
+    still poorly identified (from the version's identifiability) and which hours were left
+    out of learning (``exclusions``: :func:`learning_exclusions`, read when None), in words."""
+    first = _first_fit(session, v)
+    if exclusions is None:
+        exclusions = learning_exclusions(session, v, first)
     if first is None or v.learned_until_ts is None:
         learning = "not learning yet: these parameters were set by an operator"
     else:
@@ -77,6 +89,7 @@ def params_in_words(session: Session, v: ParamVersion) -> dict[str, Any]:
         "confidence": confidence or None,
         "poorly_identified": poor,
         "summary": ident.get("summary") or "no identifiability analysis yet",
+        "excluded_from_learning": exclusions_in_words(exclusions),
     }
 
 
@@ -90,7 +103,12 @@ def make_router(*, single: bool) -> APIRouter:
         v = latest_param_version(session, building_id=access.building.id)
         if v is None:
             raise ProblemError(404, "no parameters have been learned for this building yet")
-        return {**version_json(v), "in_words": params_in_words(session, v)}
+        excluded = learning_exclusions(session, v, _first_fit(session, v))
+        return {
+            **version_json(v),
+            "excluded_hours": excluded,
+            "in_words": params_in_words(session, v, excluded),
+        }
 
     @router.get("/params/history")
     def read_history(
