@@ -15,10 +15,11 @@ from controller.learning.synthetic import random_weather, reactive_thermostat
 from controller.model import simulate_hours
 from controller.params import STATE_NAMES, ParamBounds, ThermalParams
 from service.cli.main import _register, app
+from service.cli.train import COLUMNS
+from service.units import INDOOR, OUTDOOR, TemperatureKind, celsius_problem, fahrenheit_message
 
 DAYS = 4
 HEADER = "ts,t_in_c,t_out_c,q_sol_wm2,p_hp_kw,p_bh_kw"
-
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +140,14 @@ def _error(runner: CliRunner, args: list[str]) -> tuple[int, str]:
         (HEADER + "\n2024-01-01T00:00:00,20,0,0,1,0\n", "ts: line 2: must carry a UTC offset"),
         (HEADER + "\n2024-01-01T00:00:00Z,20,cold,0,1,0\n", "t_out_c: line 2: not a number"),
         (HEADER + "\n2024-01-01T00:00:00Z,20,0,0,-1,0\n", "p_hp_kw: line 2: -1 outside"),
-        (HEADER + "\n2024-01-01T00:00:00Z,200,0,0,1,0\n", "t_in_c: line 2: 200 outside"),
+        (
+            HEADER + "\n2024-01-01T00:00:00Z,200,0,0,1,0\n",
+            "t_in_c: line 2: 200 outside [-30, 45] °C",
+        ),
+        (
+            HEADER + "\n2024-01-01T00:00:00Z,20,-61,0,1,0\n",
+            "t_out_c: line 2: -61 outside [-60, 50] °C",
+        ),
         (HEADER + "\n2024-01-01T00:00:00Z,20,0,0,1,0\n", "usable hour-to-hour transitions"),
     ],
 )
@@ -177,3 +185,45 @@ def test_bad_option_gives_one_line_naming_it(
 def test_missing_file_is_one_line(runner: CliRunner, tmp_path: Path) -> None:
     code, err = _error(runner, ["--telemetry", str(tmp_path / "nope.csv")])
     assert code == 2 and err.startswith("error: --telemetry: cannot read")
+
+
+@pytest.mark.parametrize(
+    ("row", "field", "kind"),
+    [
+        ("69.8,0,0,1,0", "t_in_c", INDOOR),  # a room at 21 °C sent in °F
+        ("20,77,0,1,0", "t_out_c", OUTDOOR),  # a 25 °C afternoon sent in °F
+        ("45.5,0,0,1,0", "t_in_c", INDOOR),  # just above the indoor range
+    ],
+)
+def test_a_fahrenheit_column_is_rejected_saying_so(
+    runner: CliRunner, tmp_path: Path, row: str, field: str, kind: TemperatureKind
+) -> None:
+    """The service's °C ranges and °F rule (service.units), as telemetry ingest applies them."""
+    csv = tmp_path / "f.csv"
+    csv.write_text(f"{HEADER}\n2024-01-01T00:00:00Z,{row}\n", encoding="utf-8")
+    code, err = _error(runner, ["--telemetry", str(csv), "--out", str(tmp_path / "p.json")])
+    value = float(row.split(",")[COLUMNS.index(field) - 1])
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert err == f"error: {field}: line 2: " + fahrenheit_message(
+        value, kind.high_c, "convert the column to °C"
+    )
+    assert f"{(value - 32) * 5 / 9:.1f} °C" in err and "looks like °F" in err
+    # The same value is refused by the service's ingest too, for the same reason.
+    assert celsius_problem(value, kind) == fahrenheit_message(value, kind.high_c)
+
+
+def test_the_temperature_ranges_are_the_services(runner: CliRunner, tmp_path: Path) -> None:
+    """Values just inside the service's ranges pass the range check (the run then stops
+    later, for too little data), just outside they are refused naming the range."""
+    for field, kind in (("t_in_c", INDOOR), ("t_out_c", OUTDOOR)):
+        for value, ok in ((kind.low_c, True), (kind.high_c, True), (kind.low_c - 0.5, False)):
+            cells = {"t_in_c": 20.0, "t_out_c": 0.0, field: value}
+            csv = tmp_path / "r.csv"
+            csv.write_text(
+                f"{HEADER}\n2024-01-01T00:00:00Z,{cells['t_in_c']},{cells['t_out_c']},0,1,0\n",
+                encoding="utf-8",
+            )
+            code, err = _error(runner, ["--telemetry", str(csv), "--out", str(tmp_path / "p")])
+            assert code != 0
+            expected = f"{field}: line 2: {value:g} outside [{kind.low_c:g}, {kind.high_c:g}] °C"
+            assert (expected in err) is not ok, err

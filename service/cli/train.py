@@ -35,16 +35,19 @@ import typer
 
 from service.cli.main import app
 from service.timeutil import TimestampError, iso, parse_aware
+from service.units import INDOOR, OUTDOOR, TemperatureKind, fahrenheit_message
 
 if TYPE_CHECKING:  # torch and the learning library load when the command runs
     from controller.learning import HourlyData
 
 COLUMNS = ("ts", "t_in_c", "t_out_c", "q_sol_wm2", "p_hp_kw", "p_bh_kw")
 EXIT_UNPUBLISHED = 3
-# Plausible ranges of one sample; outside them a value is a unit or wiring error.
+# Plausible ranges of one sample; outside them a value is a unit or wiring error. The
+# temperatures use the service's °C ranges and °F rule (service.units, as ingest does): a
+# value that only makes sense in °F is rejected saying so.
+_TEMPERATURES: dict[str, TemperatureKind] = {"t_in_c": INDOOR, "t_out_c": OUTDOOR}
+_FAHRENHEIT_ACTION = "convert the column to °C"
 _RANGES = {
-    "t_in_c": (-80.0, 80.0),
-    "t_out_c": (-80.0, 80.0),
     "q_sol_wm2": (-50.0, 1500.0),
     "p_hp_kw": (0.0, 1000.0),
     "p_bh_kw": (0.0, 1000.0),
@@ -66,6 +69,19 @@ def _number(option: str, text: str, low: float, high: float, *, integer: bool = 
     if integer and value != int(value):
         raise _InputError(f"{option}: must be an integer, got {text}")
     return value
+
+
+def _check_value(name: str, value: float, line: int) -> None:
+    """A finite value of column ``name`` on CSV ``line`` within its plausible range."""
+    kind = _TEMPERATURES.get(name)
+    if kind is not None and kind.high_c < value <= kind.fahrenheit_max:
+        message = fahrenheit_message(value, kind.high_c, _FAHRENHEIT_ACTION)
+        raise _InputError(f"{name}: line {line}: {message}")
+    low, high = (kind.low_c, kind.high_c) if kind is not None else _RANGES[name]
+    if not low <= value <= high:
+        raise _InputError(
+            f"{name}: line {line}: {value:g} outside [{low:g}, {high:g}] {_UNITS[name]}"
+        )
 
 
 def read_telemetry(path: Path) -> tuple[np.ndarray, np.ndarray, int]:
@@ -100,11 +116,8 @@ def read_telemetry(path: Path) -> tuple[np.ndarray, np.ndarray, int]:
                     raise _InputError(f"{name}: line {line}: not a number: {cell!r}") from None
                 if math.isinf(value):
                     raise _InputError(f"{name}: line {line}: infinite value")
-                low, high = _RANGES[name]
-                if not (math.isnan(value) or low <= value <= high):
-                    raise _InputError(
-                        f"{name}: line {line}: {value:g} outside [{low:g}, {high:g}] {_UNITS[name]}"
-                    )
+                if not math.isnan(value):
+                    _check_value(name, value, line)
                 values.append(value)
             rows.append(values)
     if not rows:
