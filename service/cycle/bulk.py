@@ -19,12 +19,14 @@ from collections.abc import Sequence
 
 from sqlalchemy.orm import Session
 
-from controller.resample import HOUR_S
-from service.cycle.inputs import CycleInputs, load_inputs_many
+from service.cycle.inputs import INITIAL_FIT, CycleInputs, load_inputs_many
 from service.cycle.resample import refresh_stale_many, stale_candidates
 from service.cycle.timing import PhaseTimer
+from service.cycle.window import history_starts
 from service.db.models import Building
 from service.repo.buildings import get_buildings
+from service.repo.params import buildings_with_reason
+from service.repo.telemetry import lock_buildings
 from service.settings import Settings
 
 log = logging.getLogger("bldgctl.cycle")
@@ -53,18 +55,42 @@ def refresh_chunk(
 ) -> dict[str, list[int]]:
     """Step 1 for a chunk: resample the stale hours of each building's look-back.
 
-    Only the buildings the bulk scan finds are locked and refreshed, together
+    The look-back is the history the hour will read (:func:`~service.cycle.window.history_starts`:
+    the full ``cycle_history_days`` for a building that may need it, the recent hours
+    for a steady-state one), one scan per distinct start. Only the buildings the bulk
+    scan finds are locked and refreshed, together
     (:func:`~service.cycle.resample.refresh_stale_many`). Returns the refreshed hours by
     building. The caller commits.
     """
-    start = hour_ts - settings.cycle_history_days * 24 * HOUR_S
-    candidates = stale_buildings(session, ids, start_ts=start, end_ts=hour_ts)
-    if not candidates:
-        return {}
-    return refresh_stale_many(
-        session, building_ids=sorted(candidates), start_ts=start, end_ts=hour_ts,
-        min_coverage=settings.min_hourly_coverage, now_ts=now_ts,
-    )  # fmt: skip
+    buildings = get_buildings(session, building_ids=ids)
+    known = [b for b in dict.fromkeys(ids) if b in buildings]
+    fitted = buildings_with_reason(session, building_ids=known, reason=INITIAL_FIT)
+    starts = history_starts(buildings, known, fitted=fitted, hour_ts=hour_ts, settings=settings)
+    groups: dict[int, list[str]] = {}
+    for b in known:
+        groups.setdefault(starts[b], []).append(b)
+    found = {
+        start: stale_buildings(session, group, start_ts=start, end_ts=hour_ts)
+        for start, group in sorted(groups.items())
+    }
+    found = {start: c for start, c in found.items() if c}
+    if len(found) > 1:
+        # All candidates locked at once, in id order, as refresh_stale_many locks them
+        # (two lockers taking the same rows in one order never deadlock).
+        lock_buildings(session, building_ids=sorted(set().union(*found.values())))
+    out: dict[str, list[int]] = {}
+    for start, candidates in found.items():
+        out.update(
+            refresh_stale_many(
+                session,
+                building_ids=sorted(candidates),
+                start_ts=start,
+                end_ts=hour_ts,
+                min_coverage=settings.min_hourly_coverage,
+                now_ts=now_ts,
+            )
+        )
+    return out
 
 
 def load_chunk(

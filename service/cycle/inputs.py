@@ -2,7 +2,9 @@
 
 Only telemetry before the hour is read (``ts < at``), so a replay of a past hour sees what
 the live cycle saw then. The parameters are those of the newest version learned from data
-before the hour (an operator's version counts as learned before any hour).
+before the hour (an operator's version counts as learned before any hour). A
+steady-state building reads only the recent hourly rows its hour uses, any other the
+whole ``cycle_history_days`` (:mod:`service.cycle.window`).
 """
 
 from __future__ import annotations
@@ -22,11 +24,19 @@ from sqlalchemy.orm import Session
 from controller.resample import HOUR_S, HourlySeries
 from service.cycle.readings import WINDOW_S, reading_problem, stuck_hours_many
 from service.cycle.timing import PhaseTimer
+from service.cycle.window import (
+    PERSISTENCE_DAYS,
+    ambiguous_runs,
+    full_history_h,
+    history_starts,
+    needs_calibration,
+)
 from service.db.models import Building, ParamVersion, Plan
 from service.errors import NotFoundError
 from service.repo.buildings import get_buildings
 from service.repo.forecasts import (
     ForecastWindow,
+    PastWeather,
     forecast_windows,
     past_weather_of,
     persistence_span,
@@ -44,7 +54,7 @@ from service.settings import Settings
 
 PLAN_HOURS = 24
 INITIAL_FIT = "initial-fit"
-_DAYS_BACK = 7  # persistence looks back this many days (forecast_window's default)
+_DAYS_BACK = PERSISTENCE_DAYS  # persistence looks back this many days
 
 
 @dataclass(frozen=True)
@@ -248,19 +258,10 @@ def load_inputs_many(
     ids = [b for b in ids if b in buildings]
     if not ids:
         return {}, errors
-    start = hour_ts - settings.cycle_history_days * 24 * HOUR_S
-    past_lo, past_hi = persistence_span(hour_ts, PLAN_HOURS, _DAYS_BACK)
-    lo = min(start, past_lo)
-    # One read of the hourly rows serves the history and the forecast's persistence.
-    dense = get_hourly_many(session, building_ids=ids, start_ts=lo, end_ts=max(hour_ts, past_hi))
-    histories = _histories(dense, ids, start - lo, hour_ts - start)
-    k0, k1 = (past_lo - lo) // HOUR_S, (past_hi - lo) // HOUR_S
-    past = past_weather_of(
-        past_lo,
-        np.stack([dense[b].channel("t_out_c")[k0:k1] for b in ids]),
-        np.stack([dense[b].channel("q_sol_wm2")[k0:k1] for b in ids]),
-        np.stack([dense[b].missing[k0:k1] for b in ids]),
-    )
+    # Who may need the whole history is decided before reading it (service.cycle.window).
+    fitted = buildings_with_reason(session, building_ids=ids, reason=INITIAL_FIT)
+    starts = history_starts(buildings, ids, fitted=fitted, hour_ts=hour_ts, settings=settings)
+    histories, past = _read_hourly(session, ids, starts, hour_ts, settings)
     span = max(WINDOW_S, settings.cycle_x0_max_age_s)
     samples = get_samples_many(session, building_ids=ids, start_ts=hour_ts - span, end_ts=hour_ts)
     without = [b for b in ids if not samples[b]]
@@ -271,8 +272,8 @@ def load_inputs_many(
         forecasts = forecast_windows(
             session, building_ids=ids, at_ts=hour_ts, hours=PLAN_HOURS, past=past
         )
-    fitted = buildings_with_reason(session, building_ids=ids, reason=INITIAL_FIT)
     ends = hour_ts + HOUR_S * np.arange(1, PLAN_HOURS + 1, dtype=np.int64)
+    start = min(starts.values())
     ov = overrides_many(
         session, building_ids=ids, start_ts=min(start, hour_ts), end_ts=int(ends[-1]) + 1
     )
@@ -295,6 +296,68 @@ def load_inputs_many(
         except Exception as exc:  # isolated per building, reported by the caller
             errors[b] = exc
     return out, errors
+
+
+def _read_hourly(
+    session: Session,
+    ids: list[str],
+    starts: dict[str, int],
+    hour_ts: int,
+    settings: Settings,
+) -> tuple[dict[str, HourlySeries], PastWeather]:
+    """Each building's history from ``starts[b]`` to the hour (stuck hours marked
+    missing) and the chunk's persistence weather: one statement per distinct start (one
+    read of the hourly rows serves a building's history and its persistence).
+
+    A building read from the short start whose stuck rule may depend on older hours
+    (:func:`~service.cycle.window.ambiguous_runs`) is read again from the full start, so
+    its history is exactly the full read's newest hours.
+    """
+    past_lo, past_hi = persistence_span(hour_ts, PLAN_HOURS, _DAYS_BACK)
+    full = hour_ts - full_history_h(settings) * HOUR_S
+    needed_h = settings.cycle_online_window_h + 1
+    histories: dict[str, HourlySeries] = {}
+    weather: dict[str, tuple[Any, Any, Any]] = {}
+    todo = dict(starts)
+    while todo:
+        groups: dict[int, list[str]] = {}
+        for b, s in todo.items():
+            groups.setdefault(s, []).append(b)
+        todo = {}
+        for start, group in sorted(groups.items()):
+            lo = min(start, past_lo)
+            dense = get_hourly_many(
+                session, building_ids=group, start_ts=lo, end_ts=max(hour_ts, past_hi)
+            )
+            cut = _histories(dense, group, start - lo, hour_ts - start)
+            again: set[str] = set()
+            if start > full:
+                j0, j1 = (start - lo) // HOUR_S, (hour_ts - lo) // HOUR_S
+                runs = ambiguous_runs(
+                    np.stack([cut[b].channel("t_in_c") for b in group]),
+                    np.stack([dense[b].missing[j0:j1] for b in group]),
+                    needed_h=needed_h,
+                )
+                again = {b for b, r in zip(group, runs.tolist(), strict=True) if r}
+                todo.update((b, full) for b in again)
+            k0, k1 = (past_lo - lo) // HOUR_S, (past_hi - lo) // HOUR_S
+            for b in group:
+                if b in again:
+                    continue
+                histories[b] = cut[b]
+                row = dense[b]
+                weather[b] = (
+                    row.channel("t_out_c")[k0:k1],
+                    row.channel("q_sol_wm2")[k0:k1],
+                    row.missing[k0:k1],
+                )
+    past = past_weather_of(
+        past_lo,
+        np.stack([weather[b][0] for b in ids]),
+        np.stack([weather[b][1] for b in ids]),
+        np.stack([weather[b][2] for b in ids]),
+    )
+    return histories, past
 
 
 def _histories(
@@ -349,7 +412,6 @@ def _assemble(
     plan_target, schedule_target, target_source = effective_targets(b, ends, ov)
     history_target, _, _ = effective_targets(b, history.hour_ts, ov)
     last = recent[-1] if recent else None
-    calibrated = (b.calibrated_w_c, b.calibrated_w_e, b.calibrated_w_d)
     return CycleInputs(
         building_id=b.id,
         timezone=b.timezone,
@@ -369,7 +431,7 @@ def _assemble(
         fitted=fitted,
         learned_until_ts=b.learned_until_ts,
         rejections=int(b.online_rejections or 0),
-        needs_calibration=bool(b.calibration_needed) or calibrated != weights,
+        needs_calibration=needs_calibration(b),
         previous_u_kw=_previous_u(previous),
         home=HomeSettings.of(b),
         plan_target_source=target_source,
