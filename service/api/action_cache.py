@@ -84,6 +84,7 @@ class ActionCache:
         self._generation = 0
         self._single: tuple[tuple[str | None, int], float] | None = None
         self.hits = self.misses = 0
+        self._listener: _WeakListener | None = None
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -231,9 +232,21 @@ class ActionCache:
         return value
 
     def listen(self) -> None:
-        """Invalidate on :func:`service.plan_events.notify_plans_changed` while this
-        cache lives (the listener holds it weakly, so a dropped app is collected)."""
-        plan_events.add_listener(_WeakListener(self))
+        """Invalidate on :func:`service.plan_events.notify_plans_changed` until
+        :meth:`close` (the listener holds the cache weakly, so a dropped app is
+        collected even if it never closed it)."""
+        if self._listener is None:
+            self._listener = _WeakListener(self)
+            plan_events.add_listener(self._listener)
+
+    def close(self) -> None:
+        """Stop listening and forget everything (the app shut down: its engine is gone,
+        so a later notice must not read through it); :meth:`listen` starts again."""
+        if self._listener is not None:
+            plan_events.remove_listener(self._listener)
+            self._listener = None
+        self.reload = None
+        self.clear()
 
 
 class _WeakListener:

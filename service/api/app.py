@@ -140,10 +140,22 @@ def create_app(
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        state = app.state
+        state.action_cache.listen()  # again, after an earlier shutdown
+        state.principal_cache.listen()
+        # While the app runs (never through a disposed engine), a change notice reads
+        # the changed buildings' answers again at the clock's time (tests replace it).
+        state.action_cache.reload = lambda b, carry: action.load_action(
+            state.sessionmaker, b, state.clock.now_ts(), carry
+        )
         async with AsyncExitStack() as stack:
             for hook in list(app.state.lifespan_hooks):
                 await stack.enter_async_context(hook(app))
             yield
+        # Shut down: the caches stop hearing this process's changes (whoever disposes
+        # the engine next must not have it reopened by a reload).
+        app.state.action_cache.close()
+        app.state.principal_cache.close()
 
     app = FastAPI(
         title="bldgctl",
@@ -160,13 +172,9 @@ def create_app(
     app.state.metrics = Metrics()
     app.state.clock = clock or SystemClock()
     # Served from memory for up to the TTLs; this process's writes invalidate at once.
-    state = app.state  # the reload reads the clock at the time (tests replace it)
     app.state.action_cache = ActionCache(
-        ttl_s=settings.action_cache_ttl_s, max_entries=settings.action_cache_max_entries,
-        reload=lambda b, carry: action.load_action(
-            state.sessionmaker, b, state.clock.now_ts(), carry
-        ),
-    )  # fmt: skip
+        ttl_s=settings.action_cache_ttl_s, max_entries=settings.action_cache_max_entries
+    )
     app.state.action_cache.listen()
     app.state.principal_cache = PrincipalCache(ttl_s=settings.auth_cache_ttl_s)
     app.state.principal_cache.listen()

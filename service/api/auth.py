@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import logging
 import re
-from collections.abc import Collection
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -82,14 +83,18 @@ def _verify(session: Session, token: str) -> tuple[Principal | None, str | None]
 
 
 def authenticate(
-    session: Session, authorization: str | None, cache: PrincipalCache | None = None
+    session: Session,
+    authorization: str | None,
+    cache: PrincipalCache | None = None,
+    scope: Mapping[str, Any] | None = None,
 ) -> Principal:
     """The principal of an ``Authorization: Bearer <key>`` header; 401 otherwise.
 
-    With a ``cache``, a key it knows needs no database read.
+    With a ``cache``, a key it knows needs no database read (``scope``: the request's,
+    so that a check already made for it is not made twice).
     """
     token = bearer_token(authorization)
-    found = UNKNOWN if cache is None else cache.lookup(token)
+    found = UNKNOWN if cache is None else cache.lookup(token, scope)
     if found is UNKNOWN:
         generation = 0 if cache is None else cache.generation()
         principal, stored_hash = _verify(session, token)
@@ -102,13 +107,16 @@ def authenticate(
 
 
 async def authenticate_async(
-    factory: sessionmaker[Session], authorization: str | None, cache: PrincipalCache
+    factory: sessionmaker[Session],
+    authorization: str | None,
+    cache: PrincipalCache,
+    scope: Mapping[str, Any] | None = None,
 ) -> Principal:
     """:func:`authenticate` from the event loop: a key the cache knows costs no I/O; any
     other is verified against the database in the threadpool (once for concurrent
     requests with the same key)."""
     token = bearer_token(authorization)
-    found = cache.lookup(token)
+    found = cache.lookup(token, scope)
     if found is UNKNOWN:
 
         def verify() -> tuple[Principal | None, str | None]:

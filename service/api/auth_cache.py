@@ -19,9 +19,9 @@ import threading
 import time
 import weakref
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from service.api.single_flight import SingleFlight
 from service.repo.keys import add_key_listener, key_hash, remove_key_listener, split_token
@@ -42,6 +42,8 @@ class Unknown:
 
 
 UNKNOWN = Unknown()
+# ASGI scope key: (token, lookup result) of a check already made for this request.
+CHECKED_KEY = "bldgctl.key_checked"
 Verified = tuple["Principal | None", str | None]  # the database's answer, its stored hash
 
 
@@ -68,13 +70,23 @@ class PrincipalCache:
         self._refused: OrderedDict[str, float] = OrderedDict()  # token hash → expiry
         self._generation = 0
         self._flights: SingleFlight[str, Verified] = SingleFlight()
+        self._listener: _WeakListener | None = None
 
     def sizes(self) -> tuple[int, int]:
         """(cached valid keys, cached refused token hashes)."""
         return len(self._known), len(self._refused)
 
-    def lookup(self, token: str) -> Principal | Unknown | None:
-        """The principal of ``token``, None when it is known to be refused, else UNKNOWN."""
+    def lookup(
+        self, token: str, scope: Mapping[str, Any] | None = None
+    ) -> Principal | Unknown | None:
+        """The principal of ``token``, None when it is known to be refused, else UNKNOWN.
+
+        ``scope``: the request's ASGI scope; a check made earlier in the same request
+        (:data:`CHECKED_KEY`) is reused rather than made again."""
+        if scope is not None:
+            checked = scope.get(CHECKED_KEY)
+            if checked is not None and checked[0] == token:
+                return checked[1]
         parts = split_token(token)
         if parts is None:
             return None  # malformed: refused without a lookup, as by verify_key
@@ -141,8 +153,21 @@ class PrincipalCache:
         self._flights.drop()
 
     def listen(self) -> None:
-        """Hear this process's key commits while the cache lives (held weakly)."""
-        add_key_listener(_WeakListener(self))
+        """Hear this process's key commits until :meth:`close` (held weakly)."""
+        if self._listener is None:
+            self._listener = _WeakListener(self)
+            add_key_listener(self._listener)
+
+    def close(self) -> None:
+        """Stop listening and forget every answer (the app shut down); :meth:`listen`
+        starts again."""
+        if self._listener is not None:
+            remove_key_listener(self._listener)
+            self._listener = None
+        with self._lock:
+            self._generation += 1
+            self._known.clear()
+            self._refused.clear()
 
 
 class _WeakListener:

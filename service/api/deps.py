@@ -65,7 +65,7 @@ ClockDep = Annotated[Clock, Depends(get_clock)]
 def get_principal(request: Request, session: SessionDep) -> Principal:
     # The session opens a connection only if the key cache misses.
     cache = request.app.state.principal_cache
-    return authenticate(session, request.headers.get("authorization"), cache)
+    return authenticate(session, request.headers.get("authorization"), cache, request.scope)
 
 
 PrincipalDep = Annotated[Principal, Depends(get_principal)]
@@ -172,7 +172,9 @@ def scoped_access(
 async def _principal_async(request: Request) -> Principal:
     state = request.app.state
     header = request.headers.get("authorization")
-    return await authenticate_async(state.sessionmaker, header, state.principal_cache)
+    return await authenticate_async(
+        state.sessionmaker, header, state.principal_cache, request.scope
+    )
 
 
 def role_access(roles: Collection[str]) -> Callable[..., Principal]:

@@ -23,7 +23,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.api.action_cache import ActionCache
 from service.api.auth import READ_ACTION, Principal
-from service.api.auth_cache import PrincipalCache
+from service.api.auth_cache import CHECKED_KEY, PrincipalCache
 from service.api.routers.action import action_response
 
 _PREFIX, _SUFFIX = "/v1/buildings/", "/action"
@@ -73,7 +73,7 @@ class ActionFastPath:
                 if_none_match = value
             elif name in (b"content-length", b"transfer-encoding") and value != b"0":
                 return False  # a body: the app decides (413, or ignores it)
-        principal = self._principal(authorization)
+        principal = self._principal(scope, authorization)
         if principal is None or principal.role not in READ_ACTION:
             return False
         if not principal.may_access(building_id):
@@ -89,7 +89,7 @@ class ActionFastPath:
         await response(scope, receive, send)
         return True
 
-    def _principal(self, authorization: bytes | None) -> Principal | None:
+    def _principal(self, scope: Scope, authorization: bytes | None) -> Principal | None:
         if authorization is None:
             return None
         scheme, _, token = authorization.decode("latin-1").partition(" ")
@@ -98,4 +98,6 @@ class ActionFastPath:
             return None
         keys: PrincipalCache = self.state.principal_cache
         found = keys.lookup(token)
+        # If the app answers after all, it reuses this check: one comparison a request.
+        scope[CHECKED_KEY] = (token, found)
         return found if isinstance(found, Principal) else None
