@@ -103,7 +103,7 @@ def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: i
 
 
 def _prepare(tmp: Path, fleet: int) -> tuple[str, str, str]:
-    from fleet_cycle import HOUR, populate
+    from fleet_cycle import HOUR, _steady_history_h, populate
 
     from service.clock import ManualClock
     from service.cycle.runner import run_due_report
@@ -115,7 +115,8 @@ def _prepare(tmp: Path, fleet: int) -> tuple[str, str, str]:
 
     url = f"sqlite:///{tmp / 'api.db'}"
     upgrade_url(url)
-    populate(url, fleet, 120)
+    # 5-minute samples for the hours a steady-state cycle reads (as bench/fleet_cycle.py).
+    populate(url, fleet, 120, min(120, _steady_history_h(5)))
     engine = make_engine(url)
     factory = make_sessionmaker(engine)
     settings = Settings(database_url=url, cycle_history_days=5)
