@@ -1,15 +1,26 @@
 """Fleet cycle benchmark: one steady-state hour of N buildings, seconds per phase and peak
-memory, on SQLite and on PostgreSQL.
+memory, on SQLite and on PostgreSQL, with the daemon's settings.
 
     .venv/bin/python bench/fleet_cycle.py [--n 1 100 1000 10000] [--backend sqlite postgres]
-        [--history-h 120] [--batch-size 1000] [--skip sqlite:10000] [--workers 1] [--json out]
+        [--history-h 672] [--samples-h H] [--history-days D] [--batch-size 1000]
+        [--skip sqlite:10000] [--workers 1] [--json out]
 
 Each building is a synthetic 2R1C house (its own θ_state, drawn inside the physical bounds)
-under a weather-compensated heat pump, with ``--history-h`` hours of 5-minute telemetry
-(bulk-inserted: executemany on SQLite, COPY on PostgreSQL, then ``VACUUM (ANALYZE)``),
-its hourly rows, and a first parameter version learned up to two hours before the measured
-hour, so that hour is a steady-state one: online update, one calibration step and the MPC
-for every building.
+under a weather-compensated heat pump, with ``--history-h`` hourly rows (default 672 h:
+the daemon's ``cycle_history_days`` of 28 days), 5-minute telemetry for the newest
+``--samples-h`` of those hours (bulk-inserted: executemany on SQLite, COPY on PostgreSQL,
+then ``VACUUM (ANALYZE)``), and a first parameter version learned up to two hours before
+the measured hour, so that hour is a steady-state one: online update, one calibration step
+and the MPC for every building. The cycle runs with the daemon's defaults
+(``cycle_history_days`` 28 unless ``--history-days``).
+
+The 5-minute samples default to the hours a steady-state hour resamples and reads
+(:func:`service.cycle.window.steady_history_h`, 168 h): older samples are never read by
+a steady-state hour (its resample step scans, and its load reads, only that look-back;
+only a first fit or an initial recalibration reads the whole history), so the figures are
+those of a fleet with 28 days of samples, at a fifth of the population time and disk
+(10 000 × 28 days × 288 samples would be 80 M rows). ``--samples-h 672`` populates all of
+them, to check that.
 Besides the wall time per phase it reports the measuring process's CPU time (user +
 system): on a machine shared with other work, wall time is what contention makes of it,
 while CPU time is what the cycle itself spent (SQLite's work included; a PostgreSQL
@@ -43,6 +54,16 @@ ROOT = Path(__file__).resolve().parents[1]
 H = 3600
 HOUR = 1_700_000_000 // H * H  # the measured hour (UTC)
 PG_DEFAULT = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+DAEMON_HISTORY_H = 28 * 24  # service.settings' default cycle_history_days, in hours
+
+
+def _steady_history_h(history_days: int | None) -> int:
+    """The hours a steady-state hour reads and resamples under these settings."""
+    from service.cycle.window import steady_history_h
+    from service.settings import Settings
+
+    days: dict[str, Any] = {} if history_days is None else {"cycle_history_days": history_days}
+    return steady_history_h(Settings(database_url="sqlite://", **days))
 
 
 def synthetic(n: int, hours: int, seed: int = 0) -> dict[str, Any]:
@@ -73,13 +94,13 @@ def synthetic(n: int, hours: int, seed: int = 0) -> dict[str, Any]:
     return {"theta": theta, "t": t, "t_out": t_out, "q_sol": q_sol, "u": u, "x0": x_start, "x1": x}
 
 
-def populate(url: str, n: int, hours: int) -> dict[str, float]:
+def populate(url: str, n: int, hours: int, samples_h: int) -> dict[str, float]:
     """Create the fleet in a migrated database; seconds per step."""
     from sqlalchemy import insert
 
     from controller.learning import CalibrationState, RewardWeights, initial_cost_guess
     from service.db.engine import make_engine
-    from service.db.models import Building, ParamVersion, TelemetryHourly
+    from service.db.models import Building, ParamVersion
 
     t0 = time.perf_counter()
     d = synthetic(n, hours)
@@ -116,26 +137,18 @@ def populate(url: str, n: int, hours: int) -> dict[str, float]:
     with engine.begin() as conn:
         conn.execute(insert(Building), buildings)
         conn.execute(insert(ParamVersion), versions)
-    # 5-minute samples: T_in linear within each hour, the rest constant.
-    frac = np.arange(12) / 12.0
-    t_in = d["x0"][:, :, None] + (d["x1"] - d["x0"])[:, :, None] * frac
-    ts = (d["t"][:, None] + 300 * np.arange(12)).reshape(-1)
-    hourly_rows = []
-    for i, b in enumerate(ids):
-        means = t_in[i].mean(1)
-        for k, hour in enumerate(d["t"].tolist()):
-            hourly_rows.append({
-                "building_id": b, "hour_ts": hour, "t_in_c": float(means[k]),
-                "t_out_c": float(d["t_out"][i, k]), "q_sol_wm2": float(d["q_sol"][i, k]),
-                "p_hp_kw": float(d["u"][i, k, 0]), "p_bh_kw": 0.0, "coverage": 1.0,
-                "n_samples": 12, "missing": False, "defrost": False, "computed_ts": HOUR,
-            })  # fmt: skip
     t2 = time.perf_counter()
-    with engine.begin() as conn:
-        for k in range(0, len(hourly_rows), 50_000):
-            conn.execute(insert(TelemetryHourly), hourly_rows[k : k + 50_000])
+    t2 = time.perf_counter()
+    _insert_hourly(engine, ids, d)
     t3 = time.perf_counter()
-    _insert_samples(engine, ids, ts, t_in, d)
+    # 5-minute samples of the newest ``samples_h`` hours: T_in linear within each hour,
+    # the rest constant (the hourly rows of those hours are their means).
+    k0 = hours - min(samples_h, hours)
+    frac = np.arange(12) / 12.0
+    t_in = d["x0"][:, k0:, None] + (d["x1"] - d["x0"])[:, k0:, None] * frac
+    ts = (d["t"][k0:, None] + 300 * np.arange(12)).reshape(-1)
+    recent = {**d, "t_out": d["t_out"][:, k0:], "q_sol": d["q_sol"][:, k0:], "u": d["u"][:, k0:]}
+    _insert_samples(engine, ids, ts, t_in, recent)
     t4 = time.perf_counter()
     if engine.dialect.name == "postgresql":
         # The state of a database in operation: autovacuum keeps insert-only tables
@@ -144,7 +157,49 @@ def populate(url: str, n: int, hours: int) -> dict[str, float]:
             conn.exec_driver_sql("VACUUM (ANALYZE)")
     engine.dispose()
     return {"simulate_s": t_sim, "buildings_s": t2 - t1, "hourly_s": t3 - t2, "samples_s": t4 - t3,
-            "samples": float(t_in.size)}  # fmt: skip
+            "samples": float(t_in.size), "hourly_rows": float(n * hours)}  # fmt: skip
+
+
+def _hourly_means(d: dict[str, Any]) -> np.ndarray:
+    """(n, hours) the hourly means of T_in linear within each hour (12 samples)."""
+    frac = np.arange(12) / 12.0
+    return d["x0"] + (d["x1"] - d["x0"]) * frac.mean()
+
+
+def _insert_hourly(engine: Any, ids: list[str], d: dict[str, Any]) -> None:
+    """Every building's hourly rows (12 samples each, covered), streamed per building:
+    executemany on SQLite, COPY on PostgreSQL."""
+    means = _hourly_means(d)
+    hours = d["t"].tolist()
+    cols = (
+        "building_id, hour_ts, t_in_c, t_out_c, q_sol_wm2, p_hp_kw, p_bh_kw, coverage, "
+        "n_samples, missing, defrost, computed_ts"
+    )
+    raw = engine.raw_connection()
+    try:
+        cur = raw.cursor()
+        if engine.dialect.name == "postgresql":
+            with cur.copy(f"COPY telemetry_hourly ({cols}) FROM STDIN") as copy:
+                for i, b in enumerate(ids):
+                    copy.write("".join(
+                        f"{b}\t{h}\t{m!r}\t{o!r}\t{q!r}\t{p!r}\t0\t1\t12\tf\tf\t{HOUR}\n"
+                        for h, m, o, q, p in zip(
+                            hours, means[i].tolist(), d["t_out"][i].tolist(),
+                            d["q_sol"][i].tolist(), d["u"][i, :, 0].tolist(), strict=True,
+                        )
+                    ))  # fmt: skip
+        else:
+            marks = "?, ?, ?, ?, ?, ?, 0, 1, 12, 0, 0, ?"
+            sql = f"INSERT INTO telemetry_hourly ({cols}) VALUES ({marks})"
+            for i, b in enumerate(ids):
+                cur.executemany(sql, zip(
+                    [b] * len(hours), hours, means[i].tolist(), d["t_out"][i].tolist(),
+                    d["q_sol"][i].tolist(), d["u"][i, :, 0].tolist(), [HOUR] * len(hours),
+                    strict=True,
+                ))  # fmt: skip
+        raw.commit()
+    finally:
+        raw.close()
 
 
 def _insert_samples(
@@ -186,7 +241,11 @@ def _insert_samples(
 
 
 def measure(
-    url: str, n: int, history_h: int, batch_size: int, shard: tuple[int, int] = (0, 1)
+    url: str,
+    n: int,
+    history_days: int | None,
+    batch_size: int,
+    shard: tuple[int, int] = (0, 1),
 ) -> dict[str, Any]:
     """Run the measured hour once (in this process) for the buildings of ``shard`` (k of
     n shards, :func:`service.cycle.leader.shard_of`); phases, totals and peak memory."""
@@ -197,10 +256,11 @@ def measure(
     from service.db.session import make_sessionmaker
     from service.settings import Settings
 
+    # The daemon's settings (cycle_history_days 28 unless --history-days says otherwise).
+    days: dict[str, Any] = {} if history_days is None else {"cycle_history_days": history_days}
     settings = Settings(
-        database_url=url, cycle_history_days=max(3, -(-history_h // 24)),
-        cycle_batch_size=batch_size, cycle_torch_threads=1,
-    )  # fmt: skip
+        database_url=url, cycle_batch_size=batch_size, cycle_torch_threads=1, **days
+    )
     engine = make_engine(url)
     factory = make_sessionmaker(engine)
     usage0 = resource.getrusage(resource.RUSAGE_SELF)
@@ -316,7 +376,19 @@ def main() -> None:
     p.add_argument(
         "--backend", nargs="+", default=["sqlite", "postgres"], choices=["sqlite", "postgres"]
     )
-    p.add_argument("--history-h", type=int, default=120)
+    p.add_argument(
+        "--history-h", type=int, default=DAEMON_HISTORY_H,
+        help="hours of hourly rows per building (default: the daemon's cycle_history_days)",
+    )  # fmt: skip
+    p.add_argument(
+        "--samples-h", type=int, default=None,
+        help="newest hours with 5-minute samples (default: the hours a steady-state hour "
+        "resamples and reads, service.cycle.window.steady_history_h; at most --history-h)",
+    )  # fmt: skip
+    p.add_argument(
+        "--history-days", type=int, default=None,
+        help="the cycle's cycle_history_days (default: the daemon's, 28)",
+    )  # fmt: skip
     p.add_argument("--batch-size", type=int, default=1000)
     p.add_argument("--skip", nargs="*", default=[], help="backend:N pairs not to run")
     p.add_argument("--json", type=Path, default=None)
@@ -331,19 +403,20 @@ def main() -> None:
         "(shards of BLDGCTL_CYCLE_SHARDS, as `bldgctl worker` replicas do)",
     )
     a = p.parse_args()
+    samples_h = min(a.history_h, a.samples_h or _steady_history_h(a.history_days))
     if a._populate:
-        print(json.dumps(populate(a._populate[0], int(a._populate[1]), a.history_h)))
+        print(json.dumps(populate(a._populate[0], int(a._populate[1]), a.history_h, samples_h)))
         return
     if a._measure:
         shard = (a._shard[0], a._shard[1])
-        print(
-            json.dumps(measure(a._measure[0], int(a._measure[1]), a.history_h, a.batch_size, shard))
-        )
+        got = measure(a._measure[0], int(a._measure[1]), a.history_days, a.batch_size, shard)
+        print(json.dumps(got))
         return
     results = []
     print(
-        f"{os.cpu_count()} CPUs visible; torch threads 1; history {a.history_h} h; "
-        f"chunks of {a.batch_size}"
+        f"{os.cpu_count()} CPUs visible; torch threads 1; hourly rows {a.history_h} h, "
+        f"5-minute samples {samples_h} h; cycle_history_days "
+        f"{a.history_days or DAEMON_HISTORY_H // 24}; chunks of {a.batch_size}"
     )
     with tempfile.TemporaryDirectory(prefix="bldgctl-fleet-") as tmp:
         for backend in a.backend:
@@ -353,8 +426,11 @@ def main() -> None:
                     continue
                 url, drop = _database(backend, Path(tmp))
                 try:
-                    pop = _child(["--history-h", str(a.history_h), "--_populate", url, str(n)])
-                    common = ["--history-h", str(a.history_h), "--batch-size", str(a.batch_size)]
+                    hist = ["--history-h", str(a.history_h), "--samples-h", str(samples_h)]
+                    if a.history_days is not None:
+                        hist += ["--history-days", str(a.history_days)]
+                    pop = _child([*hist, "--_populate", url, str(n)])
+                    common = [*hist, "--batch-size", str(a.batch_size)]
                     res = _child([*common, "--_measure", url, str(n)])
                     if backend == "postgres" and a.workers > 1:
                         res["parallel"] = _parallel(common, url, n, a.workers)
