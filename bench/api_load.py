@@ -199,6 +199,32 @@ def run_httpx(url: str, token: str, duration: int, connections: int) -> dict[str
     return asyncio.run(go())
 
 
+def machine_stalls(seconds: float) -> dict[str, Any]:
+    """The machine's own scheduling stalls, measured before the load: an idle asyncio loop
+    (a child process, nothing else in it) sleeping 1 ms at a time, and how late it wakes.
+
+    A p99 latency cannot be below the stalls every process on the machine suffers: on a
+    shared virtual machine a stall of 30–60 ms a few times a second is common, and it
+    delays every request in flight, whatever the server does."""
+    probe = (
+        "import asyncio, json, sys, time\n"
+        "async def main():\n"
+        "    lags, end = [], time.perf_counter() + float(sys.argv[1])\n"
+        "    while time.perf_counter() < end:\n"
+        "        t = time.perf_counter(); await asyncio.sleep(0.001)\n"
+        "        lags.append(time.perf_counter() - t - 0.001)\n"
+        "    print(json.dumps(lags))\n"
+        "asyncio.run(main())\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", probe, str(seconds)], check=True, capture_output=True
+    )
+    lags = sorted(json.loads(out.stdout))
+    stalls = [x for x in lags if x > 0.020]
+    return {"baseline_s": seconds, "stalls_over_20ms": len(stalls),
+            "stall_max_ms": 1e3 * lags[-1], "stalled_share": sum(stalls) / seconds}  # fmt: skip
+
+
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -221,6 +247,10 @@ def main() -> None:
         "--child-nice", type=int, default=10,
         help="with --cycle-child: niceness added to the child (cycle_child_nice)",
     )  # fmt: skip
+    p.add_argument(
+        "--baseline", type=float, default=5.0,
+        help="seconds of the machine's own stall probe before the load (0: none)",
+    )  # fmt: skip
     p.add_argument("--_serve", nargs=6, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a._serve:
@@ -233,6 +263,7 @@ def main() -> None:
         client = "wrk" if shutil.which("wrk") else "httpx"
         if client == "httpx":
             print("wrk is not installed (apt-get install -y wrk): falling back to asyncio+httpx")
+    baseline = machine_stalls(a.baseline) if a.baseline > 0 else {}
     with tempfile.TemporaryDirectory(prefix="bldgctl-api-") as tmp:
         db, token, building = _prepare(Path(tmp), a.fleet)
         port = _free_port()
@@ -255,6 +286,7 @@ def main() -> None:
             server.terminate()
             server.wait(30)
     res.update(
+        **baseline,
         duration_s=a.duration, connections=a.connections, cycle=mode,
         switch_interval_s=a.switch_interval or sys.getswitchinterval(),
         child_nice=a.child_nice if mode == "child" else None,
@@ -267,6 +299,13 @@ def main() -> None:
         f"p99 {res['p99_ms']:.1f} ms, {res['non_2xx']} non-2xx; cycle: {mode} "
         f"({res['cycles_completed_during']} fleet cycles of {a.fleet} buildings meanwhile)"
     )
+    if baseline:
+        print(
+            f"machine baseline (idle asyncio loop, {a.baseline:.0f} s before the load): "
+            f"{baseline['stalls_over_20ms']} stalls over 20 ms, longest "
+            f"{baseline['stall_max_ms']:.0f} ms, {100 * baseline['stalled_share']:.1f} % of the "
+            "time stalled"
+        )
 
 
 if __name__ == "__main__":
