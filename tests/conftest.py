@@ -98,11 +98,11 @@ def postgres_migrated_url() -> Iterator[str]:
     drop_pg_schema(base, schema)
 
 
-@pytest.fixture(params=BACKENDS)
-def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
-    """The URL of a migrated, empty database of each back-end."""
+def fresh_db_url(request: pytest.FixtureRequest, tmp: Path, name: str = "bldgctl") -> str:
+    """A migrated, empty database of the back-end ``request.param`` ("sqlite": a copy of
+    the migrated template in ``tmp``; "postgres": the session's schema, truncated)."""
     if request.param == "sqlite":
-        target = tmp_path / "bldgctl.db"
+        target = tmp / f"{name}.db"
         shutil.copyfile(request.getfixturevalue("sqlite_template"), target)
         return f"sqlite:///{target}"
     url: str = request.getfixturevalue("postgres_migrated_url")
@@ -112,6 +112,12 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
         conn.execute(text(f"TRUNCATE {tables} RESTART IDENTITY CASCADE"))
     engine.dispose()
     return url
+
+
+@pytest.fixture(params=BACKENDS)
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    """The URL of a migrated, empty database of each back-end."""
+    return fresh_db_url(request, tmp_path)
 
 
 @pytest.fixture(params=BACKENDS)

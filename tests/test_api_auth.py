@@ -4,20 +4,17 @@ from __future__ import annotations
 
 import itertools
 import logging
-import shutil
 import time
 from collections.abc import Callable, Iterator
 from datetime import UTC, datetime
-from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import BACKENDS, BUILDING, auth
-from sqlalchemy import create_engine, text
+from conftest import BACKENDS, BUILDING, auth, fresh_db_url
+from sqlalchemy import text
 from starlette.testclient import TestClient
 
 from service.api.app import create_app
-from service.db.models import Base
 from service.repo.keys import create_key, revoke_key
 from service.repo.params import add_param_version
 from service.settings import Settings
@@ -111,24 +108,10 @@ class Env:
         self.app.state.engine.dispose()
 
 
-def _fresh_url(request: pytest.FixtureRequest, tmp: Path) -> str:
-    if request.param == "sqlite":
-        target = tmp / "auth.db"
-        shutil.copyfile(request.getfixturevalue("sqlite_template"), target)
-        return f"sqlite:///{target}"
-    url: str = request.getfixturevalue("postgres_migrated_url")
-    engine = create_engine(url)
-    tables = ", ".join(f'"{t.name}"' for t in Base.metadata.sorted_tables)
-    with engine.begin() as conn:
-        conn.execute(text(f"TRUNCATE {tables} RESTART IDENTITY CASCADE"))
-    engine.dispose()
-    return url
-
-
 @pytest.fixture(scope="module", params=BACKENDS)
 def env(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
     """One app shared by the matrix (state changes are repeatable, e.g. duplicate posts)."""
-    e = Env(_fresh_url(request, tmp_path_factory.mktemp("auth")))
+    e = Env(fresh_db_url(request, tmp_path_factory.mktemp("auth"), "auth"))
     yield e
     e.close()
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import hashlib
 import inspect
 import itertools
-import shutil
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -24,9 +23,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import BACKENDS, BUILDING, auth
+from conftest import BACKENDS, BUILDING, auth, fresh_db_url
 from fastapi.routing import iter_route_contexts
-from sqlalchemy import Engine, create_engine, text
+from sqlalchemy import Engine, text
 from starlette.routing import Mount
 from starlette.testclient import TestClient
 
@@ -242,24 +241,10 @@ class Env:
         self.app.state.engine.dispose()
 
 
-def _fresh_url(request: pytest.FixtureRequest, tmp: Path, name: str) -> str:
-    if request.param == "sqlite":
-        target = tmp / f"{name}.db"
-        shutil.copyfile(request.getfixturevalue("sqlite_template"), target)
-        return f"sqlite:///{target}"
-    url: str = request.getfixturevalue("postgres_migrated_url")
-    engine = create_engine(url)
-    tables = ", ".join(f'"{t.name}"' for t in Base.metadata.sorted_tables)
-    with engine.begin() as conn:
-        conn.execute(text(f"TRUNCATE {tables} RESTART IDENTITY CASCADE"))
-    engine.dispose()
-    return url
-
-
 @pytest.fixture(scope="module", params=BACKENDS)
 def env(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
     """Two buildings (the long paths); reused by every cell of a back-end."""
-    e = Env(_fresh_url(request, tmp_path_factory.mktemp("roles"), "two"), single=False)
+    e = Env(fresh_db_url(request, tmp_path_factory.mktemp("roles"), "two"), single=False)
     yield e
     e.close()
 
@@ -320,7 +305,7 @@ def test_cell(env: Env, method: str, path: str, target: str, kind: str) -> None:
 def single_env(
     request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[Env]:
-    e = Env(_fresh_url(request, tmp_path_factory.mktemp("roles1"), "one"), single=True)
+    e = Env(fresh_db_url(request, tmp_path_factory.mktemp("roles1"), "one"), single=True)
     yield e
     e.close()
 

@@ -10,24 +10,21 @@ status code is documented and whose body and content type match the documented s
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
 import schemathesis
-from conftest import BACKENDS, BUILDING, auth
+from conftest import BACKENDS, BUILDING, auth, fresh_db_url
 from fastapi import FastAPI
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from schemathesis import GenerationMode
 from schemathesis.specs.openapi.checks import positive_data_acceptance
-from sqlalchemy import create_engine, text
+from sqlalchemy import text
 from starlette.testclient import TestClient
 
 from service.api.app import create_app
-from service.db.models import Base
 from service.repo.keys import create_key
 from service.settings import Settings
 
@@ -91,23 +88,12 @@ def _assert_semantic_refusal(response: Any) -> None:
     assert fields and all(fields), problem
 
 
-def _fresh_url(request: pytest.FixtureRequest, tmp: Path) -> str:
-    if request.param == "sqlite":
-        target = tmp / "schemathesis.db"
-        shutil.copyfile(request.getfixturevalue("sqlite_template"), target)
-        return f"sqlite:///{target}"
-    url: str = request.getfixturevalue("postgres_migrated_url")
-    engine = create_engine(url)
-    tables = ", ".join(f'"{t.name}"' for t in Base.metadata.sorted_tables)
-    with engine.begin() as conn:
-        conn.execute(text(f"TRUNCATE {tables} RESTART IDENTITY CASCADE"))
-    engine.dispose()
-    return url
-
-
 @pytest.fixture(scope="module", params=BACKENDS)
 def env(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Env]:
-    e = Env(_fresh_url(request, tmp_path_factory.mktemp("schemathesis")), request.param)
+    e = Env(
+        fresh_db_url(request, tmp_path_factory.mktemp("schemathesis"), "schemathesis"),
+        request.param,
+    )
     yield e
     e.app.state.engine.dispose()
 
