@@ -6,6 +6,7 @@ MPC cannot run) build actions here, so a fallback looks the same wherever it com
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from typing import Any
@@ -89,31 +90,43 @@ def _setpoint(building: Building, ov: Overrides | None, ts: int) -> float:
     return schedule if ov is None else ov.target_at(ts, schedule)[0]
 
 
-def _hour_overrides(session: Session, building: Building, at_ts: int) -> Overrides:
+def fallback_span(at_ts: int) -> tuple[int, int]:
+    """[hour, hour + 24 h) of the hour holding ``at_ts``: the window a fallback covers."""
     hour = int(at_ts) // HOUR_S * HOUR_S
-    return overrides(
-        session, building_id=building.id, start_ts=hour, end_ts=hour + PLAN_HOURS * HOUR_S
-    )
+    return hour, hour + PLAN_HOURS * HOUR_S
+
+
+def _hour_overrides(session: Session, building: Building, at_ts: int) -> Overrides:
+    start, end = fallback_span(at_ts)
+    return overrides(session, building_id=building.id, start_ts=start, end_ts=end)
 
 
 def fallback_schedule(
-    session: Session, *, building: Building, at_ts: int, ov: Overrides | None = None
+    session: Session,
+    *,
+    building: Building,
+    at_ts: int,
+    ov: Overrides | None = None,
+    t_out_c: Iterable[float] | None = None,
 ) -> tuple[FallbackStep, ...]:
     """The next 24 hourly setpoints from the hour holding ``at_ts`` (hold, away, comfort
     schedule) and whether backup heat is allowed (not above the balance point in the
     stored forecast or its persistence): what the gateway runs without bldgctl. The first
     hour's setpoint is the one in force at ``at_ts`` (a hold set mid-hour counts).
 
-    ``ov``: the building's overrides from that hour on, when the caller has read them."""
-    hour = int(at_ts) // HOUR_S * HOUR_S
-    end = hour + PLAN_HOURS * HOUR_S
+    ``ov``: the building's overrides from that hour on, and ``t_out_c``: the (24,) outdoor
+    temperatures (°C) of its forecast window, when the caller has read them (the cycle
+    reads them for a whole chunk)."""
+    hour, end = fallback_span(at_ts)
     if ov is None:
         ov = _hour_overrides(session, building, at_ts)
     lockout = building.bh_lockout_above_c
     warm = [False] * PLAN_HOURS
     if lockout is not None:
-        fc = forecast_window(session, building_id=building.id, at_ts=hour, hours=PLAN_HOURS)
-        warm = [bool(t > lockout) for t in fc.t_out_c]  # NaN (no weather): allowed
+        if t_out_c is None:
+            fc = forecast_window(session, building_id=building.id, at_ts=hour, hours=PLAN_HOURS)
+            t_out_c = fc.t_out_c
+        warm = [bool(t > lockout) for t in t_out_c]  # NaN (no weather): allowed
     return tuple(
         FallbackStep(
             ts=t, setpoint_c=_setpoint(building, ov, max(t, at_ts)), backup_allowed=not warm[k]

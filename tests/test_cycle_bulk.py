@@ -25,7 +25,6 @@ from controller.resample import HourlySeries, resample_hourly
 from service.actions import fallback_action, fallback_schedule
 from service.cycle.batch import run_batch
 from service.cycle.bulk import refresh_chunk
-from service.cycle.fallback import fallback_with, schedule_with
 from service.cycle.inputs import CycleInputs, load_inputs, load_inputs_many
 from service.cycle.readings import STUCK_S, stuck_hours
 from service.cycle.resample import stale_hours
@@ -314,10 +313,10 @@ def test_the_chunks_fallback_equals_the_action_modules(
             for at in (HOUR, HOUR + 2400):
                 ov = overrides(s, building_id=b, start_ts=HOUR, end_ts=HOUR + 24 * H)
                 fc = forecast_window(s, building_id=b, at_ts=HOUR)
-                mine = fallback_with(building, at_ts=at, reason="r", ov=ov)
+                mine = fallback_action(building, at_ts=at, reason="r", ov=ov)
                 theirs = fallback_action(building, at_ts=at, reason="r", session=s)
                 assert mine == theirs, (b, at)
-                sched = schedule_with(building, at_ts=at, ov=ov, t_out_c=fc.t_out_c)
+                sched = fallback_schedule(s, building=building, at_ts=at, ov=ov, t_out_c=fc.t_out_c)
                 assert sched == fallback_schedule(s, building=building, at_ts=at), (b, at)
     assert any(not step.backup_allowed for step in sched)  # h4's lockout mattered
 

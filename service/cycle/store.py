@@ -17,11 +17,16 @@ from sqlalchemy import Table
 from sqlalchemy.orm import Session
 
 from controller.resample import HOUR_S
-from service.actions import Action, action_from_plan
+from service.actions import (
+    Action,
+    action_from_plan,
+    fallback_action,
+    fallback_schedule,
+    fallback_span,
+)
 from service.cycle.decision import Decision, NewVersion
 from service.cycle.errors import FitError
 from service.cycle.explain import explain_context, explain_plan
-from service.cycle.fallback import fallback_with, hour_span, schedule_with
 from service.cycle.inputs import CycleInputs
 from service.db.models import CycleRun, Plan
 from service.errors import InvalidError, NotFoundError
@@ -129,7 +134,7 @@ def write_cycles(
             b.online_rejections = d.rejections
         if d.calibrated:
             set_calibrated(b)
-    lo, hi = hour_span(hour)
+    lo, hi = fallback_span(hour)
     ov = overrides_many(session, building_ids=ids, start_ts=lo, end_ts=hi)
     locked = [bid for bid in ids if buildings[bid].bh_lockout_above_c is not None]
     weather = forecast_windows(session, building_ids=locked, at_ts=hour) if locked else {}
@@ -143,7 +148,7 @@ def write_cycles(
             sources: list[str] | None = list(inputs.forecast.source)
             d.learning["param_version_used"] = used
         else:
-            fb = fallback_with(b, at_ts=hour, reason=str(d.error)[:500], ov=ov[b.id])
+            fb = fallback_action(b, at_ts=hour, reason=str(d.error)[:500], ov=ov[b.id])
             plan = {
                 "source": "fallback", "setpoint_c": fb.setpoint_c, "p_hp_kw": None,
                 "p_bh_kw": None, "steps": list(fb.plan), "reason": fb.reason,
@@ -171,9 +176,10 @@ def write_cycles(
     for p in plans:
         b = buildings[p["building_id"]]
         fc = weather.get(b.id)
-        schedule = schedule_with(
-            b, at_ts=hour, ov=ov[b.id], t_out_c=None if fc is None else fc.t_out_c
-        )
+        schedule = fallback_schedule(
+            session, building=b, at_ts=hour, ov=ov[b.id],
+            t_out_c=None if fc is None else fc.t_out_c,
+        )  # fmt: skip
         action = action_from_plan(Plan(**p))  # as stored: what /action reads back
         out.append((replace(action, fallback_schedule=schedule), p["param_version"]))
     return out
