@@ -34,7 +34,7 @@ import tempfile
 import threading
 import time
 from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -133,14 +133,13 @@ def _wait_ready(port: int, token: str, path: str) -> None:
 
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        try:
+        # Refused connections mean the server is still starting: poll again.
+        with suppress(httpx.TransportError):
             r = httpx.get(
                 f"http://127.0.0.1:{port}{path}", headers={"Authorization": f"Bearer {token}"}
             )
             if r.status_code == 200:
                 return
-        except httpx.TransportError:
-            pass
         time.sleep(0.2)
     raise RuntimeError("the server did not answer in 60 s")
 

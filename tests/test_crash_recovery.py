@@ -31,6 +31,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from contextlib import suppress
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -235,12 +236,11 @@ class Server:
         headers = {"Authorization": f"Bearer {self.gateway_token}"}
         while True:
             assert self.proc.poll() is None, self.log.read_text()[-3000:]
-            try:
+            # Refused connections mean the server is still starting: poll again.
+            with suppress(httpx.TransportError):
                 r = httpx.get(f"{self.base}/v1/buildings/b0/action", headers=headers, timeout=1)
                 if r.status_code == 200:
                     return time.monotonic() - t0
-            except httpx.TransportError:
-                pass
             assert time.monotonic() - t0 < 60, "the server did not come up"
             time.sleep(0.05)
 

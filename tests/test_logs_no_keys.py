@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
+from contextlib import suppress
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -147,11 +148,10 @@ def test_no_key_in_a_real_servers_output_at_debug(tmp_path: Path) -> None:
             deadline = time.monotonic() + 60
             while True:
                 assert server.poll() is None, log_path.read_text()
-                try:
+                # Refused connections mean the server is still starting: poll again.
+                with suppress(httpx.TransportError):
                     if httpx.get(f"{base}/readyz", timeout=1).status_code == 200:
                         break
-                except httpx.TransportError:
-                    pass
                 assert time.monotonic() < deadline, "server did not start"
                 time.sleep(0.2)
             with httpx.Client(base_url=base, timeout=10) as http:
