@@ -58,9 +58,8 @@ import torch
 from torch import Tensor
 
 from controller.learning import PlanningProblems
+from controller.learning.away import away_steps_of, plan_tracking
 from controller.model import DEFAULT_COP, CopModel, simulate_hours
-from controller.mpc import mpc_plan
-from controller.one_sided import one_sided_objective, solve_one_sided
 from controller.params import CostParams, ThermalParams
 from controller.reward import reward_eq7
 
@@ -163,14 +162,8 @@ def plan_reward(problem: HourProblem, x_c: Tensor, u_kw: Tensor, dt_h: float = 1
         w_e=problem.price_usd_per_kwh if problem.price_usd_per_kwh is not None else zeros + 0.15,
         w_d=problem.w_d if problem.w_d is not None else zeros + 0.8,
         band_c=problem.band_c if problem.band_c is not None else zeros, dt_h=dt_h,
-        below_only=_away(problem),
+        below_only=away_steps_of(problem),
     )  # fmt: skip
-
-
-def _away(problem: PlanningProblems) -> Tensor | None:
-    """(B, T) away steps of a home problem, None when there are none."""
-    steps = getattr(problem, "away_steps", None)
-    return steps if steps is not None and bool(steps.any()) else None
 
 
 def _solve(
@@ -184,54 +177,14 @@ def _solve(
     dt_h: float,
     cop: CopModel,
 ) -> tuple[Tensor, Tensor, int]:
-    """x (B, T), u (B, T, 2) and QP iterations of the plan, one-sided on away steps.
-
-    Buildings without away steps are solved once; only those with some are re-solved
-    by :func:`~controller.one_sided.solve_one_sided` (a sub-batch), so one home away
-    does not multiply the solves of a whole fleet's batch."""
-    away = _away(problem)
-
-    def rows(index: Tensor, one_sided: bool) -> tuple[Tensor, Tensor, int]:
-        p, c = params.select(index), cost.select(index)
-        lo_i, hi_i = lo[index], hi[index]
-        s_i = None if u_lin is None else u_lin[index]
-        x0, t_out, q_sol = problem.x0_c[index], problem.t_out_c[index], problem.q_sol_wm2[index]
-        target = problem.x_target_c[index]
-
-        def tracking(target_c: Tensor, start: Tensor | None) -> tuple[Tensor, Tensor, int]:
-            if start is not None:
-                start = torch.minimum(torch.maximum(start, lo_i), hi_i)
-            sol = mpc_plan(
-                p, c, x0, t_out, q_sol, target_c, lo_i, hi_i, dt_h, cop=cop, u_lin=s_i,
-                u_init=start,
-            )  # fmt: skip
-            return sol.x, sol.u, sol.iterations
-
-        start = None if u_init is None else u_init[index]
-        if not one_sided or away is None:
-            return tracking(target, start)
-        steps = away[index]
-        weights = torch.stack([c.R1, c.R2], dim=1)
-
-        def objective(x_c: Tensor, u_kw: Tensor) -> Tensor:
-            return one_sided_objective(x_c, u_kw, target, steps, c.O, weights, s_i)
-
-        res = solve_one_sided(tracking, target, steps, objective=objective, u_init=start)
-        return res.x, res.u, res.iterations
-
-    everyone = torch.arange(problem.count)
-    if away is None:
-        return rows(everyone, False)
-    some = away.any(1)
-    if bool(some.all()):
-        return rows(everyone, True)
-    x = problem.x_target_c.new_empty(problem.x_target_c.shape)
-    u = lo.new_empty(lo.shape)
-    iterations = 0
-    for index, one_sided in ((some.nonzero()[:, 0], True), ((~some).nonzero()[:, 0], False)):
-        x[index], u[index], its = rows(index, one_sided)
-        iterations = max(iterations, its)
-    return x, u, iterations
+    """x (B, T), u (B, T, 2) and QP iterations of the plan, one-sided on away steps
+    (:func:`controller.learning.away.plan_tracking`: only the buildings with away steps
+    are re-solved, so one home away does not multiply a whole fleet's solves)."""
+    sol = plan_tracking(
+        params, cost, problem.x0_c, problem.t_out_c, problem.q_sol_wm2, problem.x_target_c,
+        lo, hi, away_steps_of(problem), u_lin=u_lin, u_init=u_init, dt_h=dt_h, cop=cop,
+    )  # fmt: skip
+    return sol.x, sol.u, sol.iterations
 
 
 def _bounds3(problem: PlanningProblems) -> tuple[Tensor, Tensor]:
