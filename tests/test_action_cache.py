@@ -365,3 +365,70 @@ def test_constant_span_against_the_schedule_second_by_second(zone: str, hour: in
             assert state(t) == state(at), (zone, at, t)
     changes = [t for t in grid[1:] if state(t) != state(t - 20)]
     assert changes  # the hour does hold changes: the spans were put to the test
+
+
+async def _settled(cache: ActionCache) -> None:
+    for _ in range(500):
+        if not len(cache.refreshes):
+            return
+        await asyncio.sleep(0.002)
+    raise AssertionError("the background reload did not finish")
+
+
+def test_a_hit_late_in_its_life_reloads_it_ahead_of_expiry() -> None:
+    """Refresh-ahead: served fresh meanwhile, renewed before it expires, one reload for
+    many hits, and nothing older than the TTL is ever served."""
+    mono = FakeMonotonic()
+    reloads: list[str] = []
+
+    def reload(building_id: str, carry: int) -> CachedAction:
+        reloads.append(building_id)
+        return _value(f"v{len(reloads)}", H0, H0 + H)
+
+    cache = ActionCache(ttl_s=10, max_entries=8, monotonic=mono, reload=reload)
+
+    async def go() -> None:
+        cache.put(("b", H0, 3), _value("v0", H0, H0 + H), cache.generation())
+        mono.t += 7.0  # before 3/4 of the TTL: a plain hit
+        assert (
+            cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + H) and cache.refreshes.started == 0
+        )
+        mono.t += 1.0
+        for _ in range(5):  # late in its life: still served, and reloaded once
+            assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + H)
+        assert cache.refreshes.started == 1
+        await _settled(cache)
+        assert reloads == ["b"]
+        mono.t += 9.0  # past the old entry's expiry: the reloaded one lives on
+        assert cache.get("b", 3, H0 + 5) == _value("v1", H0, H0 + H)
+        assert cache.refreshes.started == 2  # itself late in its life by now
+        await _settled(cache)
+
+    asyncio.run(go())
+    # No event loop in this thread (a sync route's worker): nothing starts, it expires.
+    mono.t += 8.0
+    assert cache.get("b", 3, H0 + 5) == _value("v2", H0, H0 + H)
+    assert cache.refreshes.started == 2
+    mono.t += 2.0
+    assert cache.get("b", 3, H0 + 5) is None
+
+
+def test_a_failed_reload_ahead_leaves_the_entry_to_expire() -> None:
+    mono = FakeMonotonic()
+
+    def broken(building_id: str, carry: int) -> CachedAction:
+        raise LookupError("the database went away")
+
+    cache = ActionCache(ttl_s=10, max_entries=8, monotonic=mono, reload=broken)
+
+    async def go() -> None:
+        cache.put(("b", H0, 3), _value("v0", H0, H0 + H), cache.generation())
+        mono.t += 8.0
+        assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + H)
+        await _settled(cache)
+        assert cache.refreshes.started == 1
+        assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + H)  # still fresh: kept
+        mono.t += 2.0
+        assert cache.get("b", 3, H0 + 5) is None
+
+    asyncio.run(go())

@@ -108,21 +108,43 @@ def test_fast_answers_are_counted_under_the_route(
 
 
 def test_other_methods_and_query_strings_go_to_the_app() -> None:
-    class State:  # the middleware reads only these
+    class State:  # the fast path reads only these, and none before these checks
         action_cache = principal_cache = settings = clock = metrics = None
 
-    called: list[str] = []
+    fast = ActionFastPath(state=State())  # type: ignore[arg-type]
+    sent: list[Any] = []
 
-    async def inner(scope: Any, receive: Any, send: Any) -> None:
-        called.append(scope["path"])
+    async def send(message: Any) -> None:
+        sent.append(message)
 
-    mw = ActionFastPath(inner, state=State())  # type: ignore[arg-type]
-
-    async def go(path: str, method: str = "GET", query: bytes = b"") -> None:
-        scope = {"type": "http", "method": method, "path": path, "query_string": query,
+    async def go(path: str, method: str = "GET", query: bytes = b"", kind: str = "http") -> bool:
+        scope = {"type": kind, "method": method, "path": path, "query_string": query,
                  "headers": []}  # fmt: skip
-        await mw(scope, None, None)  # type: ignore[arg-type]
+        return await fast.answer(scope, None, send)  # type: ignore[arg-type]
 
-    asyncio.run(go("/v1/buildings/a/action", method="POST"))
-    asyncio.run(go("/v1/buildings/a/action", query=b"at=x"))
-    assert called == ["/v1/buildings/a/action"] * 2
+    assert not asyncio.run(go("/v1/buildings/a/action", method="POST"))
+    assert not asyncio.run(go("/v1/buildings/a/action", query=b"at=x"))
+    assert not asyncio.run(go("/v1/buildings/a/action", kind="websocket"))
+    assert sent == []
+
+
+def test_fast_answers_skip_fastapi(pair: tuple[TestClient, TestClient, FastAPI]) -> None:
+    """A fast answer never reaches FastAPI's own __call__ (routing, middleware, telemetry)."""
+    f, _, app = pair
+    op = _key(app, "operator", None)
+    assert f.post("/v1/buildings", json=BUILDING, headers=op).status_code == 201
+    gw = _key(app, "gateway", "house-1")
+    assert f.get(URL, headers=gw).status_code == 200  # fills the caches through the app
+    reached: list[str] = []
+    stack = app.middleware_stack
+    assert stack is not None
+
+    async def spy(scope: Any, receive: Any, send: Any) -> None:
+        reached.append(scope["path"])
+        await stack(scope, receive, send)
+
+    app.middleware_stack = spy
+    assert f.get(URL, headers=gw).status_code == 200
+    assert reached == []
+    assert f.get(URL, headers=gw, params={"at": "2024-01-15T05:30:00Z"}).status_code == 200
+    assert reached == [URL]

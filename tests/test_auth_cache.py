@@ -4,6 +4,7 @@ wrong secrets refused; refusals bounded in memory."""
 from __future__ import annotations
 
 import secrets
+import time
 from typing import Any
 
 import pytest
@@ -12,7 +13,7 @@ from fastapi import FastAPI
 from sqlalchemy import update
 from starlette.testclient import TestClient
 
-from service.api.auth import Principal
+from service.api.auth import Principal, verify_in_database
 from service.api.auth_cache import UNKNOWN, PrincipalCache
 from service.db.models import ApiKey
 from service.repo.keys import create_key, key_hash, revoke_key
@@ -31,8 +32,10 @@ class FakeMonotonic:
 @pytest.fixture
 def mono(app: FastAPI) -> FakeMonotonic:
     m = FakeMonotonic()
-    app.state.principal_cache = PrincipalCache(ttl_s=10.0, max_refused=8, monotonic=m)
-    app.state.principal_cache.listen()
+    cache = PrincipalCache(ttl_s=10.0, max_refused=8, monotonic=m)
+    cache.revalidate = lambda token: verify_in_database(app.state.sessionmaker, token)
+    cache.listen()
+    app.state.principal_cache = cache
     return m
 
 
@@ -134,3 +137,36 @@ def test_store_after_a_change_is_dropped_and_ttl_zero_caches_nothing() -> None:
     off.store(token, p, key_hash(token), off.generation())
     assert off.lookup(token) is UNKNOWN and off.sizes() == (0, 0)
     assert cache.lookup("not-a-key") is None
+
+
+def _settled(cache: PrincipalCache) -> None:
+    for _ in range(500):
+        if not len(cache.refreshes):
+            return
+        time.sleep(0.002)
+    raise AssertionError("the background re-check did not finish")
+
+
+def test_a_key_used_late_in_its_life_is_rechecked_ahead_of_expiry(
+    client: TestClient, app: FastAPI, gw: tuple[str, str], mono: FakeMonotonic
+) -> None:
+    """Refresh-ahead: a busy key never expires under load, and a revocation by another
+    process is seen by the background re-check, still within the TTL."""
+    key_id, token = gw
+    cache: PrincipalCache = app.state.principal_cache
+    assert client.get(URL, headers=auth(token)).status_code == 200
+    mono.t += 8.0  # past 3/4 of the 10 s TTL: served, and checked again meanwhile
+    assert client.get(URL, headers=auth(token)).status_code == 200
+    _settled(cache)
+    assert cache.refreshes.started == 1
+    mono.t += 8.0  # past the first entry's expiry: the re-checked one is still fresh
+    started = cache.refreshes.started
+    assert isinstance(cache.lookup(token), Principal)
+    assert cache.refreshes.started == started  # no event loop in this thread: none
+    with app.state.engine.begin() as conn:  # revoked by another process
+        conn.execute(update(ApiKey).where(ApiKey.id == key_id).values(revoked_ts=1))
+    assert client.get(URL, headers=auth(token)).status_code == 200  # starts the re-check
+    _settled(cache)
+    r = client.get(URL, headers=auth(token))
+    assert r.status_code == 401 and r.json()["detail"] == "unknown or revoked API key"
+    assert cache.lookup(token) is None  # its entry is gone: refused from memory

@@ -6,7 +6,9 @@ which that answer is exact (it can change inside an hour: a hold ending at :30).
 served only while the request's "now" lies in that span and for at most ``ttl_s``
 seconds of wall time, and dropped at once when this process changes anything the
 action reads (:mod:`service.plan_events`). Another process's change (a replica, a CLI)
-is seen when the entry expires, after at most ``ttl_s``.
+is seen when the entry expires, after at most ``ttl_s``. A hit late in an entry's life
+reloads it in the background (:mod:`service.api.refresh_ahead`), so that a polled entry
+is renewed before it expires rather than missed by every connection at once.
 
 Races: a miss reads the database while a writer may commit. Each miss takes a
 *generation* before reading; a change notice bumps it, and an answer read before the
@@ -29,6 +31,7 @@ from dataclasses import dataclass
 from starlette.concurrency import run_in_threadpool
 
 from service import plan_events
+from service.api.refresh_ahead import REFRESH_FRACTION, BackgroundRefresh
 from service.api.single_flight import SingleFlight
 from service.clock import hour_floor
 
@@ -55,6 +58,7 @@ class CachedAction:
 class _Entry:
     value: CachedAction
     expires: float  # monotonic seconds
+    refresh_at: float  # a hit from then on reloads it in the background
 
 
 class ActionCache:
@@ -81,6 +85,7 @@ class ActionCache:
         self._entries: OrderedDict[Key, _Entry] = OrderedDict()
         self._keys: dict[str, set[Key]] = {}  # building id → its keys in _entries
         self._flights: SingleFlight[Key, CachedAction] = SingleFlight()
+        self.refreshes: BackgroundRefresh[Key] = BackgroundRefresh("action")
         self._generation = 0
         self._single: tuple[tuple[str | None, int], float] | None = None
         self.hits = self.misses = 0
@@ -93,13 +98,17 @@ class ActionCache:
     def get(self, building_id: str, carry_over_h: int, now_ts: int) -> CachedAction | None:
         """The cached answer at ``now_ts``, or None (absent, expired, outside its span)."""
         key = (building_id, hour_floor(now_ts), carry_over_h)
+        now = self._now()
         with self._lock:
             entry = self._entries.get(key)
-            if entry is None or entry.expires <= self._now() or not entry.value.covers(now_ts):
+            if entry is None or entry.expires <= now or not entry.value.covers(now_ts):
                 return None
             self._entries.move_to_end(key)
             self.hits += 1
-            return entry.value
+            generation = self._generation
+        if entry.refresh_at <= now and self.reload is not None:
+            self.refreshes.start(key, lambda: self._reload_one(key, entry, generation, True))
+        return entry.value
 
     async def get_or_load(
         self,
@@ -145,7 +154,8 @@ class ActionCache:
             return True
 
     def _store(self, key: Key, value: CachedAction) -> None:  # holding the lock
-        self._entries[key] = _Entry(value, self._now() + self.ttl_s)
+        now = self._now()
+        self._entries[key] = _Entry(value, now + self.ttl_s, now + REFRESH_FRACTION * self.ttl_s)
         self._entries.move_to_end(key)
         self._keys.setdefault(key[0], set()).add(key)
         while len(self._entries) > self.max_entries:
@@ -187,13 +197,17 @@ class ActionCache:
         for key, old in kept.items():
             self._reload_one(key, old, generation)
 
-    def _reload_one(self, key: Key, old: _Entry, generation: int) -> None:
+    def _reload_one(self, key: Key, old: _Entry, generation: int, ahead: bool = False) -> None:
+        """Replace ``old`` by a fresh read. A failed reload drops it (after a change
+        notice: the next request loads) or, ``ahead`` of its expiry, leaves it to expire."""
         value = None
         try:
             if self.reload is not None:
                 value = self.reload(key[0], key[2])
-        except Exception:  # the entry is dropped: the next request loads it
+        except Exception:
             log.exception("reloading the action of %s failed", key[0])
+            if ahead:
+                return
         with self._lock:
             if self._entries.get(key) is not old:
                 return  # replaced or dropped meanwhile: leave it

@@ -24,6 +24,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from controller import __version__
 from service.api.action_cache import ActionCache
+from service.api.auth import verify_in_database
 from service.api.auth_cache import PrincipalCache
 from service.api.fast_action import ActionFastPath
 from service.api.logs import redact_keys_in_logs
@@ -58,6 +59,19 @@ _ANY = problem_responses(413)
 _AUTHENTICATED = problem_responses(401, 403, 413, 422)
 _SCOPED = problem_responses(401, 403, 404, 413, 422)
 _SCOPED_PREFIX = "/v1/buildings/{building_id}"
+
+
+class BldgctlApi(FastAPI):
+    """FastAPI, with the ``/action`` fast path (:mod:`service.api.fast_action`) asked
+    first, before FastAPI's own per-request work; None when ``action_fast_path`` is off."""
+
+    fast_path: ActionFastPath | None = None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        fast = self.fast_path
+        if fast is not None and await fast.answer(scope, receive, send):
+            return
+        await super().__call__(scope, receive, send)
 
 
 class BodyLimitMiddleware:
@@ -148,6 +162,9 @@ def create_app(
         state.action_cache.reload = lambda b, carry: action.load_action(
             state.sessionmaker, b, state.clock.now_ts(), carry
         )
+        state.principal_cache.revalidate = lambda token: verify_in_database(
+            state.sessionmaker, token
+        )
         async with AsyncExitStack() as stack:
             for hook in list(app.state.lifespan_hooks):
                 await stack.enter_async_context(hook(app))
@@ -157,7 +174,7 @@ def create_app(
         app.state.action_cache.close()
         app.state.principal_cache.close()
 
-    app = FastAPI(
+    app = BldgctlApi(
         title="bldgctl",
         version=__version__,
         summary="Learning, physics-informed MPC for homes with a heat pump and backup heater.",
@@ -184,7 +201,7 @@ def create_app(
     install_problem_handlers(app)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     if settings.action_fast_path:
-        app.add_middleware(ActionFastPath, state=app.state)
+        app.fast_path = ActionFastPath(app.state)
     app.add_middleware(RequestMetricsMiddleware, metrics=app.state.metrics)
     # Routes match in order of inclusion, one by one: the gateways' poll of /action,
     # by far the most frequent request, comes first (no other path overlaps it).

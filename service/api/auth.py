@@ -15,7 +15,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.api.auth_cache import UNKNOWN, PrincipalCache
+from service.api.auth_cache import UNKNOWN, PrincipalCache, Verified
 from service.api.problem import ProblemError
 from service.repo.keys import split_token, verify_key
 
@@ -75,11 +75,17 @@ def _refused(token: str) -> ProblemError:
     return _unauthorized("unknown or revoked API key", "invalid_token")
 
 
-def _verify(session: Session, token: str) -> tuple[Principal | None, str | None]:
+def _verify(session: Session, token: str) -> Verified:
     row = verify_key(session, token=token)
     if row is None:
         return None, None
     return Principal(key_id=row.id, role=row.role, building_id=row.building_id), row.key_hash
+
+
+def verify_in_database(factory: sessionmaker[Session], token: str) -> Verified:
+    """The database's (principal or None, stored hash) of ``token``, in a new session."""
+    with factory() as session:
+        return _verify(session, token)
 
 
 def authenticate(
@@ -118,12 +124,7 @@ async def authenticate_async(
     token = bearer_token(authorization)
     found = cache.lookup(token, scope)
     if found is UNKNOWN:
-
-        def verify() -> tuple[Principal | None, str | None]:
-            with factory() as session:
-                return _verify(session, token)
-
-        found = await cache.verify(token, verify)
+        found = await cache.verify(token, lambda: verify_in_database(factory, token))
     if not isinstance(found, Principal):
         raise _refused(token)
     return found

@@ -9,7 +9,9 @@ separate, smaller LRU, so a flood of made-up keys cannot grow memory beyond it.
 
 A key created or revoked by this process takes effect at once (the repository's
 post-commit notice, :func:`service.repo.keys.add_key_listener`); one revoked by another
-process (``bldgctl keys revoke``, a replica) within ``ttl_s``.
+process (``bldgctl keys revoke``, a replica) within ``ttl_s``. With ``revalidate`` set,
+a key used late in its entry's life is checked again in the background
+(:mod:`service.api.refresh_ahead`), so that a busy gateway's key never expires under load.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from service.api.refresh_ahead import REFRESH_FRACTION, BackgroundRefresh
 from service.api.single_flight import SingleFlight
 from service.repo.keys import add_key_listener, key_hash, remove_key_listener, split_token
 
@@ -35,6 +38,7 @@ class _Known:
     key_hash: str
     principal: Principal
     expires: float
+    refresh_at: float
 
 
 class Unknown:
@@ -50,8 +54,12 @@ Verified = tuple["Principal | None", str | None]  # the database's answer, its s
 class PrincipalCache:
     """Authentication results by key id (valid) and by token hash (refused); thread-safe.
 
-    ``ttl_s = 0`` disables caching (every request reads the database).
+    ``ttl_s = 0`` disables caching (every request reads the database). ``revalidate``
+    (set by the app while it runs): the database's (principal, stored hash) of a token,
+    for background re-checks.
     """
+
+    revalidate: Callable[[str], Verified] | None = None
 
     def __init__(
         self,
@@ -71,6 +79,7 @@ class PrincipalCache:
         self._generation = 0
         self._flights: SingleFlight[str, Verified] = SingleFlight()
         self._listener: _WeakListener | None = None
+        self.refreshes: BackgroundRefresh[str] = BackgroundRefresh("API key")
 
     def sizes(self) -> tuple[int, int]:
         """(cached valid keys, cached refused token hashes)."""
@@ -96,8 +105,12 @@ class PrincipalCache:
             known = self._known.get(parts[0])
             if known is not None and known.expires > now:
                 self._known.move_to_end(parts[0])
-                ok = hmac.compare_digest(known.key_hash, digest)
-                return known.principal if ok else None
+                if not hmac.compare_digest(known.key_hash, digest):
+                    return None
+                generation = self._generation
+                if known.refresh_at <= now and self.revalidate is not None:
+                    self.refreshes.start(parts[0], lambda: self._recheck(token, generation))
+                return known.principal
             refused = self._refused.get(digest)
             if refused is not None and refused > now:
                 return None
@@ -119,18 +132,31 @@ class PrincipalCache:
         with self._lock:
             if generation != self._generation or parts is None:
                 return
-            expires = self._now() + self.ttl_s
+            now = self._now()
+            expires = now + self.ttl_s
             if principal is not None and stored_hash is not None:
-                self._known[parts[0]] = _Known(stored_hash, principal, expires)
+                refresh_at = now + REFRESH_FRACTION * self.ttl_s
+                self._known[parts[0]] = _Known(stored_hash, principal, expires, refresh_at)
                 self._known.move_to_end(parts[0])
                 while len(self._known) > self.max_keys:
                     self._known.popitem(last=False)
-            elif self.max_refused > 0:
-                digest = key_hash(token)
+                return
+            digest = key_hash(token)
+            known = self._known.get(parts[0])
+            if known is not None and hmac.compare_digest(known.key_hash, digest):
+                del self._known[parts[0]]  # this very key is refused now: revoked
+            if self.max_refused > 0:
                 self._refused[digest] = expires
                 self._refused.move_to_end(digest)
                 while len(self._refused) > self.max_refused:
                     self._refused.popitem(last=False)
+
+    def _recheck(self, token: str, generation: int) -> None:
+        """The background re-check of a cached key (in the threadpool)."""
+        check = self.revalidate
+        if check is not None:
+            principal, stored_hash = check(token)
+            self.store(token, principal, stored_hash, generation)
 
     async def verify(self, token: str, load: Callable[[], Verified]) -> Principal | None:
         """``load()`` (the database's (principal, stored hash)) in the threadpool, once
@@ -164,6 +190,7 @@ class PrincipalCache:
         if self._listener is not None:
             remove_key_listener(self._listener)
             self._listener = None
+        self.revalidate = None  # its engine is disposed next
         with self._lock:
             self._generation += 1
             self._known.clear()

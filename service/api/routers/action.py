@@ -28,7 +28,8 @@ from service.settings import Settings
 from service.timeutil import to_epoch
 
 
-def _etag_matches(header: str | None, etag: str) -> bool:
+def etag_matches(header: str | None, etag: str) -> bool:
+    """Whether an If-None-Match header (weak or strong tags, or ``*``) names ``etag``."""
     if not header:
         return False
     tags = [t.strip() for t in header.split(",")]
@@ -89,7 +90,14 @@ def make_router(*, single: bool) -> APIRouter:
 def action_response(
     found: CachedAction, settings: Settings, metrics: Metrics, if_none_match: str | None
 ) -> Response:
-    """The response for ``found`` (304 when If-None-Match has its ETag); counts fallbacks.
+    """The response for ``found`` (304 when If-None-Match has its ETag); counts fallbacks."""
+    if found.source == "fallback":
+        metrics.fallback_actions.inc()
+    return build_action_response(found, settings, etag_matches(if_none_match, found.etag))
+
+
+def build_action_response(found: CachedAction, settings: Settings, not_modified: bool) -> Response:
+    """The 200 (or, ``not_modified``, 304) for ``found``, counting nothing.
 
     The one place both the route and :mod:`service.api.fast_action` build it."""
     headers = {
@@ -97,8 +105,6 @@ def action_response(
         "Cache-Control": f"private, max-age={settings.action_max_age_s}, must-revalidate",
         "Vary": "Authorization",
     }
-    if found.source == "fallback":
-        metrics.fallback_actions.inc()
-    if _etag_matches(if_none_match, found.etag):
+    if not_modified:
         return Response(status_code=304, headers=headers)
     return Response(found.body, media_type="application/json", headers=headers)
