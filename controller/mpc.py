@@ -19,11 +19,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from controller.model import DEFAULT_COP, CopModel, LinearDynamics, discretise
-from controller.params import CostParams, ThermalParams
+from controller.params import STATE_NAMES, CostParams, ThermalParams
 from controller.qp import MpcConvergenceError, TrackingQp, solve_box_qp
 
 __all__ = ["MpcConvergenceError", "MpcSolution", "mpc_plan", "solve_tracking_qp"]
@@ -63,15 +64,41 @@ def _check(name: str, value: Tensor, shape: tuple[int, ...], like: Tensor) -> No
         )
 
 
-def _check_finite(named: dict[str, Tensor]) -> None:
-    """ValueError naming the first argument with a NaN or ±inf."""
+Host = np.ndarray | Tensor
+
+
+def _host(value: Tensor) -> Host:
+    """A CPU tensor's NumPy view (a check costs ~1 µs there against several in torch);
+    on another device the detached tensor itself."""
+    value = value.detach()
+    return value.numpy() if value.device.type == "cpu" else value
+
+
+def _all_finite(value: Host) -> bool:
+    if isinstance(value, np.ndarray):
+        return bool(np.isfinite(value).all())
+    return bool(torch.isfinite(value).all())
+
+
+def _check_values(host: dict[str, Host]) -> None:
+    """ValueError naming the first argument with a NaN or ±inf, then for O < 0, R ≤ 0
+    or u_min_kw > u_max_kw anywhere (``host``: the arguments by name, see :func:`_host`)."""
     # One check over everything in the common case; the per-argument pass names the culprit.
-    flat = torch.cat([value.reshape(-1) for value in named.values()])
-    if bool(torch.isfinite(flat).all()):
-        return
-    for name, value in named.items():
-        if not bool(torch.isfinite(value).all()):
-            raise ValueError(f"{name}: contains non-finite values")
+    values = list(host.values())
+    if isinstance(values[0], np.ndarray):
+        ok = _all_finite(np.concatenate([np.ravel(value) for value in values]))
+    else:
+        ok = _all_finite(torch.cat([torch.as_tensor(value).reshape(-1) for value in values]))
+    if not ok:
+        for name, value in host.items():
+            if not _all_finite(value):
+                raise ValueError(f"{name}: contains non-finite values")
+    if bool((host["cost.O"] < 0).any()):
+        raise ValueError("cost.O: must be ≥ 0")
+    if bool((host["cost.R1"] <= 0).any()) or bool((host["cost.R2"] <= 0).any()):
+        raise ValueError("cost.R1, cost.R2: must be > 0 (the QP must be strictly convex)")
+    if bool((host["u_min_kw"] > host["u_max_kw"]).any()):
+        raise ValueError("u_min_kw, u_max_kw: need u_min_kw ≤ u_max_kw everywhere")
 
 
 def _bounds(name: str, value: Tensor, B: int, T: int, like: Tensor) -> Tensor:
@@ -163,13 +190,7 @@ def solve_tracking_qp(
     if u_init is not None:
         _check("u_init", u_init, (B, T, 2), A)
         named["u_init"] = u_init
-    _check_finite(named)
-    if bool((cost.O < 0).any()):
-        raise ValueError("cost.O: must be ≥ 0")
-    if bool((cost.R1 <= 0).any()) or bool((cost.R2 <= 0).any()):
-        raise ValueError("cost.R1, cost.R2: must be > 0 (the QP must be strictly convex)")
-    if bool((lo > hi).any()):
-        raise ValueError("u_min_kw, u_max_kw: need u_min_kw ≤ u_max_kw everywhere")
+    _check_values({name: _host(value) for name, value in named.items()})
     s = torch.zeros_like(dynamics.Bu) if u_lin is None else u_lin
     if not tol > 0:
         raise ValueError(f"tol: must be positive, got {tol}")
@@ -240,15 +261,14 @@ def mpc_plan(
         if not isinstance(value, Tensor) or value.ndim != 2 or value.shape[0] != B:
             shape = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
             raise ValueError(f"{name}: expected shape (B={B}, T), got {shape}")
-        if not bool(torch.isfinite(value).all()):
+        if not _all_finite(_host(value)):
             raise ValueError(f"{name}: contains non-finite values")
     if t_out_c.shape != q_sol_wm2.shape:
         raise ValueError(
             f"q_sol_wm2: expected the shape of t_out_c {tuple(t_out_c.shape)}, "
             f"got {tuple(q_sol_wm2.shape)}"
         )
-    stacked = params.stack()
-    if not bool(torch.isfinite(stacked).all()):
+    if not all(_all_finite(_host(getattr(params, n))) for n in STATE_NAMES):
         raise ValueError("params: contains non-finite values")
     dynamics = discretise(params, t_out_c, q_sol_wm2, dt_h, cop)
     return solve_tracking_qp(

@@ -18,6 +18,10 @@ step on a free set, the exact decrease along a step — with the same results:
 * :class:`Condensed`, for a handful of buildings, where per-call overhead dominates: the
   dense 2T × 2T Hessian :math:`H = O\,G^\top G + R` (G = M·diag(b)) built once, so each
   step is a few batched products and one small Cholesky factorisation.
+
+On the CPU, a handful of buildings (B ≤ :data:`SMALL_BATCH`) does not reach these: the
+same iterations run in NumPy (:mod:`controller.small_qp`, with Condensed's H for the
+gradient and the decrease and Structured's tridiagonal system for the Newton step).
 """
 
 from __future__ import annotations

@@ -30,7 +30,13 @@ method (Bertsekas 1982) therefore costs O(T) per building.
 
 Differentiation is implicit: the iterations run without autograd; with the final active
 set fixed, the KKT system of that active set is differentiated as one autograd node
-(:func:`controller.kkt.kkt_replay`).
+(:func:`controller.kkt.kkt_replay`), which takes the problem's own tensors.
+
+Two implementations of the same iterations (constants and errors in
+:mod:`controller.convergence`): for B ≤ 16 buildings on the CPU they run in NumPy
+(:mod:`controller.small_qp`, and the backward in :mod:`controller.small_kkt`), where a
+solve is per-operation overhead and NumPy's is a fraction of torch's; otherwise in torch
+(:func:`_iterate` with a back-end of :mod:`controller.newton`), on any device.
 """
 
 from __future__ import annotations
@@ -41,35 +47,27 @@ import torch
 from torch import Tensor
 
 from controller import chain as chain_module
+from controller import small_qp
 from controller.chain import Chain
+from controller.convergence import (
+    ARMIJO,
+    BACKTRACK,
+    EPS_ACTIVE,
+    MAX_BACKTRACKS,
+    RESOLVABLE,
+    MpcConvergenceError,
+    non_finite,
+    not_converged,
+)
 from controller.kkt import kkt_replay
 from controller.newton import Backend, Centred, backend_for, dot2
 from controller.threads import single_thread_if_small
 
-# Armijo sufficient-decrease fraction and backtracking of the projected line search.
-_ARMIJO = 1e-4
-_BACKTRACK = 0.5
-_MAX_BACKTRACKS = 30
+__all__ = ["MpcConvergenceError", "QpResult", "TrackingQp", "effective_tolerance", "solve_box_qp"]
+
 # Drop converged buildings from the working set once this fraction of it has converged.
 _SHRINK_FRACTION = 0.125
 _SHRINK_MIN_BATCH = 64
-# Tolerance floor as a multiple of machine epsilon: ~5.7e-14 in float64, ~3.1e-5 in float32.
-_RESOLVABLE = 256.0
-# Largest distance to a bound (kW) at which a control counts as ε-active.
-_EPS_ACTIVE = 1e-3
-
-
-class MpcConvergenceError(RuntimeError):
-    """The QP iterations did not meet the tolerance within ``max_iter`` iterations.
-
-    Attributes: ``iterations`` done, ``n_unconverged`` buildings, worst ``residual`` (kW).
-    """
-
-    def __init__(self, message: str, iterations: int, n_unconverged: int, residual: float):
-        super().__init__(message)
-        self.iterations = iterations
-        self.n_unconverged = n_unconverged
-        self.residual = residual
 
 
 @dataclass(frozen=True)
@@ -120,7 +118,7 @@ def effective_tolerance(tol: float, lo: Tensor, hi: Tensor) -> Tensor:
     """(B,) residual tolerance in kW: ``tol`` floored at what the dtype can resolve,
     scaled by 1 + the largest bound magnitude."""
     scale = 1.0 + torch.maximum(lo.abs(), hi.abs()).amax(dim=(1, 2))
-    return max(tol, _RESOLVABLE * torch.finfo(lo.dtype).eps) * scale
+    return max(tol, RESOLVABLE * torch.finfo(lo.dtype).eps) * scale
 
 
 def _iterate(
@@ -145,23 +143,9 @@ def _iterate(
             return (u if len(work) == B else u_all.index_copy(0, work, u)), iterations
         finite = torch.isfinite(res)
         if not bool(finite.all()):
-            raise MpcConvergenceError(
-                f"MPC QP: non-finite iterates for {int((~finite).sum())} of {B} building(s) "
-                "(dynamics or costs so extreme that the horizon overflows)",
-                iterations=iterations,
-                n_unconverged=len(work) - n_done,
-                residual=float("inf"),
-            )
+            raise non_finite(iterations, len(work) - n_done, int((~finite).sum()), B)
         if iterations >= max_iter:
-            worst = float(res[~done].max())
-            raise MpcConvergenceError(
-                f"MPC QP did not converge in {iterations} iteration(s): "
-                f"{len(work) - n_done} of {B} building(s) above tolerance "
-                f"(worst scaled residual {worst:.3g} kW)",
-                iterations=iterations,
-                n_unconverged=len(work) - n_done,
-                residual=worst,
-            )
+            raise not_converged(iterations, len(work) - n_done, B, float(res[~done].max()))
         if len(work) >= _SHRINK_MIN_BATCH and n_done >= _SHRINK_FRACTION * len(work):
             u_all = u_all.index_copy(0, work, u)
             keep = (~done).nonzero()[:, 0]
@@ -177,7 +161,7 @@ def _iterate(
 
         # Bertsekas' ε-active set: near a bound with the gradient pushing outwards. Those
         # controls take a diagonally scaled projected-gradient step, the rest a Newton step.
-        eps = res.clamp(max=_EPS_ACTIVE)[:, None, None]
+        eps = res.clamp(max=EPS_ACTIVE)[:, None, None]
         clamped = ((u <= sub.lo + eps) & (grad > 0)) | ((u >= sub.hi - eps) & (grad < 0))
         newton = backend.newton(~clamped, grad)
         diag_step = sub.clip(u - grad / h_diag) - u
@@ -188,17 +172,17 @@ def _iterate(
         alpha = torch.ones_like(res)
         pending = ~done
         u_next = u
-        for _ in range(_MAX_BACKTRACKS):
+        for _ in range(MAX_BACKTRACKS):
             # The trial point itself (not u + step) so a clipped control sits exactly on
             # its bound.
             trial = sub.clip(torch.addcmul(u, alpha[:, None, None], direction))
             decrease, predicted = backend.decrease(grad, trial - u)
-            ok = pending & (decrease >= _ARMIJO * predicted)
+            ok = pending & (decrease >= ARMIJO * predicted)
             u_next = torch.where(ok[:, None, None], trial, u_next)
             pending = pending & ~ok
             if not bool(pending.any()):
                 break
-            alpha = torch.where(pending, alpha * _BACKTRACK, alpha)
+            alpha = torch.where(pending, alpha * BACKTRACK, alpha)
         u = u_next
 
 
@@ -234,12 +218,16 @@ def solve_box_qp(
 
 
 def _solve(p: TrackingQp, u_init: Tensor | None, tol: float, max_iter: int) -> QpResult:
-    with torch.no_grad():
-        q = _centred(p)
-        chain = Chain(q.A, p.A.shape[0] <= chain_module.DENSE_MAX_BATCH)
-        start = None if u_init is None else u_init.detach()
-        u_star, iterations = _iterate(backend_for(q, chain), start, tol, max_iter)
-        e_star = chain.propagate(dot2(q.b, u_star) + q.f)
+    start = None if u_init is None else u_init.detach()
+    if small_qp.applies(p.A):
+        u_star, e_star, mu_star, iterations = small_qp.solve(p, start, tol, max_iter)
+    else:
+        with torch.no_grad():
+            q = _centred(p)
+            chain = Chain(q.A, p.A.shape[0] <= chain_module.DENSE_MAX_BATCH)
+            u_star, iterations = _iterate(backend_for(q, chain), start, tol, max_iter)
+            e_star = chain.propagate(dot2(q.b, u_star) + q.f)
+            mu_star = chain.adjoint(e_star)
     differentiable = torch.is_grad_enabled() and any(
         getattr(p, f.name).requires_grad for f in fields(p)
     )
@@ -249,21 +237,25 @@ def _solve(p: TrackingQp, u_init: Tensor | None, tol: float, max_iter: int) -> Q
     at_hi = u_star >= p.hi.detach()
     # Values: the refined iterate and its rollout (a one-shot solve is less accurate in
     # float32); derivatives: those of the KKT system of the final active set.
-    u, e = kkt_replay(
+    u, x = kkt_replay(
         p.A,
         p.b,
-        _error_drive(p),
+        p.f,
+        p.x0,
         p.O,
-        p.R[:, None, :],
+        p.R,
+        p.r,
         p.s,
-        torch.where(at_lo, p.lo, p.hi),
+        p.lo,
+        p.hi,
+        at_lo,
         ~(at_lo | at_hi),
-        chain.M is not None,
+        p.A.shape[0] <= chain_module.DENSE_MAX_BATCH,
         u_star,
         e_star,
-        chain.adjoint(e_star),
+        mu_star,
     )
-    return QpResult(u=u, x=e + p.r, iterations=iterations)
+    return QpResult(u=u, x=x, iterations=iterations)
 
 
 def _error_drive(p: TrackingQp) -> Tensor:

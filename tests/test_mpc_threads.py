@@ -11,7 +11,7 @@ import torch
 from numpy.testing import assert_allclose
 from test_mpc import random_case, solve_case
 
-from controller import threads
+from controller import small_qp, threads
 
 
 @pytest.fixture
@@ -37,6 +37,8 @@ def _record_threads(monkeypatch: pytest.MonkeyPatch) -> list[int]:
 
 @pytest.mark.usefixtures("two_threads")
 def test_small_batch_forward_and_backward_use_one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The torch path for a small batch (the NumPy path, below, makes no MKL call at all).
+    monkeypatch.setattr(small_qp, "MAX_BATCH", 0)
     case = random_case(1, seed=3)
     case.cost.O.requires_grad_(True)
     seen = _record_threads(monkeypatch)
@@ -46,6 +48,18 @@ def test_small_batch_forward_and_backward_use_one_thread(monkeypatch: pytest.Mon
     assert case.cost.O.grad is not None
     # The process's setting is back once the solve and its backward are done.
     assert torch.get_num_threads() == 2
+
+
+def test_numpy_path_makes_no_torch_factorisation(monkeypatch: pytest.MonkeyPatch) -> None:
+    """B ≤ 16 on the CPU runs its dense algebra in NumPy: OpenBLAS keeps LAPACK and BLAS
+    calls this small on the calling thread, and torch's MKL threads are never woken."""
+    case = random_case(1, seed=3)
+    case.cost.O.requires_grad_(True)
+    seen = _record_threads(monkeypatch)
+    sol = solve_case(case)
+    (sol.x.sum() + sol.u.sum()).backward()
+    assert case.cost.O.grad is not None
+    assert seen == []
 
 
 @pytest.mark.usefixtures("two_threads")
