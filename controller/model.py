@@ -21,7 +21,9 @@ With :math:`a = -(1/R_m + 1/R_{out})/C` (1/h), the exact zero-order-hold solutio
           + \frac{\alpha Q_{sol,k}}{1000}\right),
 
 which is Eq. 5 with B_d d_k collected into the affine term f_k. B_u is recomputed at
-every step from the outdoor-temperature forecast since the COP depends on it.
+every step from the outdoor-temperature forecast since the COP depends on it. For up to
+16 buildings on the CPU the discretisation is one autograd node with its analytic
+derivative (:mod:`controller.zoh`), with the same values.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from controller import zoh as zoh_module
 from controller.cop import StaffellCop
 from controller.params import ThermalParams
 
@@ -89,6 +92,13 @@ def discretise(
     """
     if dt_h <= 0:
         raise ValueError(f"dt_h: must be positive, got {dt_h}")
+    cop_k = cop(t_out_c)
+    theta = (params.C, params.R_m, params.R_out, params.T_m, params.alpha, params.eta)
+    if zoh_module.applies(theta, t_out_c, q_sol_wm2, cop_k):
+        # One autograd node, the same values (controller.zoh): a few buildings' backward
+        # is otherwise mostly the walk through the thirty nodes below.
+        A_k, Bu_k, f_k = zoh_module.zoh(*theta, t_out_c, q_sol_wm2, cop_k, dt_h)
+        return LinearDynamics(A=A_k, Bu=Bu_k, f=f_k)
     C = params.C[:, None]
     R_m = params.R_m[:, None]
     R_out = params.R_out[:, None]
@@ -98,7 +108,6 @@ def discretise(
     # expm1 keeps g = (e^{aΔt} − 1)/a accurate when |aΔt| is small.
     g = torch.expm1(adt) / a
     gain = g / C  # °C per kW·(held for the step)
-    cop_k = cop(t_out_c)
     eta = params.eta[:, None].expand_as(cop_k)
     Bu = gain[..., None] * torch.stack([cop_k, eta], dim=-1)
     q_sol_kw = params.alpha[:, None] * q_sol_wm2 / 1000.0
