@@ -71,6 +71,8 @@ def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: i
     child = ChildProcessCycles(settings, nice=nice) if cycle == "child" else None
 
     def loop(app: FastAPI) -> None:
+        if child is None and nice > 0:  # this thread only (Linux: niceness is per thread)
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
         ids = building_ids(app.state.sessionmaker)
         while not stop.is_set():
             t0 = time.perf_counter()
@@ -153,18 +155,29 @@ def _ms(text: str) -> float:
     return float(m.group(1)) * _UNITS[m.group(2)]
 
 
-def run_wrk(url: str, token: str, duration: int, connections: int) -> dict[str, Any]:
-    out = subprocess.run(
-        ["wrk", "-t1", f"-c{connections}", f"-d{duration}s", "--latency",
-         "-H", f"Authorization: Bearer {token}", url],
-        check=True, capture_output=True, text=True,
-    ).stdout  # fmt: skip
+def run_wrk(
+    url: str, token: str, duration: int, connections: int, rate: float = 0.0
+) -> dict[str, Any]:
+    """wrk with ``connections`` connections: each sends its next request as soon as the
+    last is answered, or, with a ``rate`` (requests/s in all), after a random pause
+    averaging ``connections / rate`` seconds (wrk's ``delay()``; the latency is measured
+    from the request's sending, so it is the server's answer time at that rate)."""
+    cmd = ["wrk", "-t1", f"-c{connections}", f"-d{duration}s", "--latency",
+           "-H", f"Authorization: Bearer {token}"]  # fmt: skip
+    with tempfile.TemporaryDirectory(prefix="bldgctl-wrk-") as tmp:
+        if rate > 0:
+            gap_ms = 1000.0 * connections / rate
+            script = Path(tmp) / "pace.lua"
+            script.write_text(f"function delay()\n  return math.random(0, {2 * gap_ms:.0f})\nend\n")
+            cmd += ["-s", str(script)]
+        out = subprocess.run([*cmd, url], check=True, capture_output=True, text=True).stdout
     rps = float(re.search(r"Requests/sec:\s+([0-9.]+)", out).group(1))  # type: ignore[union-attr]
     lat = dict(re.findall(r"^\s*(50|99)(?:\.0+)?%\s+(\S+)\s*$", out, flags=re.M))
     if not {"50", "99"} <= set(lat):
         raise RuntimeError(f"could not read wrk's latency distribution:\n{out}")
     errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
-    return {"client": "wrk (1 thread)", "rps": rps, "p50_ms": _ms(lat["50"]),
+    client = "wrk (1 thread)" + (f", paced to {rate:.0f} requests/s" if rate > 0 else "")
+    return {"client": client, "rps": rps, "p50_ms": _ms(lat["50"]),
             "p99_ms": _ms(lat["99"]), "non_2xx": int(errors.group(1)) if errors else 0}  # fmt: skip
 
 
@@ -243,8 +256,14 @@ def main() -> None:
     )  # fmt: skip
     p.add_argument("--client", choices=["auto", "wrk", "httpx"], default="auto")
     p.add_argument(
-        "--child-nice", type=int, default=10,
-        help="with --cycle-child: niceness added to the child (cycle_child_nice)",
+        "--rate", type=float, default=0.0,
+        help="with wrk: pace the connections to this many requests/s in all (0: as fast as "
+        "the server answers, the saturation test)",
+    )  # fmt: skip
+    p.add_argument(
+        "--cycle-nice", type=int, default=10,
+        help="niceness added to the cycle's thread, or with --cycle-child to its child "
+        "process (cycle_nice)",
     )  # fmt: skip
     p.add_argument(
         "--baseline", type=float, default=5.0,
@@ -269,7 +288,7 @@ def main() -> None:
         stats = Path(tmp) / "cycles.json"
         server = subprocess.Popen(
             [sys.executable, __file__, "--_serve", db, str(port), mode, str(stats),
-             str(a.switch_interval), str(a.child_nice)],
+             str(a.switch_interval), str(a.cycle_nice)],
             env={**os.environ, "PYTHONPATH": str(ROOT)},
         )  # fmt: skip
         try:
@@ -278,8 +297,10 @@ def main() -> None:
             time.sleep(2.0)  # let the cycle thread get going
             before = len(json.loads(stats.read_text())) if stats.exists() else 0
             target = f"http://127.0.0.1:{port}{path}"
-            runner = run_wrk if client == "wrk" else run_httpx
-            res = runner(target, token, a.duration, a.connections)
+            if client == "wrk":
+                res = run_wrk(target, token, a.duration, a.connections, a.rate)
+            else:
+                res = run_httpx(target, token, a.duration, a.connections)
             cycles = json.loads(stats.read_text()) if stats.exists() else []
         finally:
             server.terminate()
@@ -288,7 +309,7 @@ def main() -> None:
         **baseline,
         duration_s=a.duration, connections=a.connections, cycle=mode,
         switch_interval_s=a.switch_interval or sys.getswitchinterval(),
-        child_nice=a.child_nice if mode == "child" else None,
+        cycle_nice=a.cycle_nice if mode != "none" else None,
         fleet=a.fleet, cycles_completed_during=len(cycles) - before,
         cycle_s_median=sorted(cycles)[len(cycles) // 2] if cycles else None, cpus=os.cpu_count(),
     )  # fmt: skip

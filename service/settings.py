@@ -165,8 +165,15 @@ class Settings(BaseSettings):
             "of a thread sharing the API's GIL (keeps /action fast while a cycle runs)."
         ),
     )
-    cycle_child_nice: int = Field(
-        default=10, ge=0, le=19, description="CPU niceness added to that child process."
+    cycle_nice: int = Field(
+        default=10,
+        ge=0,
+        le=19,
+        description=(
+            "CPU niceness added to what runs the scheduler's cycles inside `serve`: its "
+            "thread (on Linux), or the child process with cycle_in_child_process. The API "
+            "then preempts the cycle, which has the rest of the hour."
+        ),
     )
     cycle_rejection_max_mse_c2: float = Field(
         default=0.5,

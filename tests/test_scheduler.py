@@ -7,8 +7,12 @@ is which hours run, and in what order.
 
 from __future__ import annotations
 
+import os
+import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
+from typing import Any
 
 import pytest
 from apscheduler.triggers.cron import CronTrigger
@@ -138,3 +142,30 @@ def test_the_lifespan_hook_runs_the_scheduler_and_readyz_reports_it(db_url: str)
             assert client.get("/readyz").json()["checks"]["scheduler"] == "not configured"
     finally:
         disabled.state.engine.dispose()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness: Linux")
+def test_the_scheduler_thread_runs_cycles_below_the_api_priority(
+    factory: sessionmaker[Session], db_url: str
+) -> None:
+    """cycle_nice lowers the scheduler's own thread; the caller's thread is untouched."""
+    seen: list[int] = []
+    sched = HourlyScheduler(
+        factory, Settings(database_url=db_url, cycle_nice=7), ManualClock(T + 120),
+        catch_up_hours=1, poll_s=0.02,
+    )  # fmt: skip
+    run = sched.run_pending
+
+    def spy() -> list[Any]:
+        seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+        return run()
+
+    sched.run_pending = spy  # type: ignore[method-assign]
+    base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    sched.start()
+    try:
+        _wait(lambda: len(runs(factory)) == 2)
+    finally:
+        sched.shutdown()
+    assert seen and set(seen) == {min(19, base + 7)}
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == base

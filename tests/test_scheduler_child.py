@@ -37,7 +37,7 @@ def test_child_process_runs_the_hours_and_this_process_announces_them(
 ) -> None:
     heard: list[frozenset[str]] = []
     plan_events.add_listener(heard.append)
-    settings = Settings(database_url=db_url, cycle_in_child_process=True, cycle_child_nice=5)
+    settings = Settings(database_url=db_url, cycle_in_child_process=True, cycle_nice=5)
     sched = HourlyScheduler(factory, settings, ManualClock(T + 2 * H + 180), catch_up_hours=2)
     try:
         assert sched.child is not None

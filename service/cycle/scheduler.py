@@ -11,9 +11,10 @@ one in tests) an interval job polls the clock every ``poll_s`` seconds and runs 
 newly due hour. Both call :meth:`HourlyScheduler.run_pending`.
 
 With ``cycle_in_child_process`` the cycle's computation runs in one long-lived child
-process (:class:`ChildProcessCycles`, at a lower CPU priority) instead of this thread:
-a thread of the API's process shares its GIL, and under load the cycle's Python work
-took about half of the API's throughput and set its p99 latency (bench/api_load.py).
+process (:class:`ChildProcessCycles`) instead of this thread: a thread of the API's
+process shares its GIL, and under load the cycle's Python work took about half of the
+API's throughput (bench/api_load.py). Either way the cycle runs ``cycle_nice`` below the
+API's CPU priority: the child process, or this thread alone (on Linux).
 Either way this process announces the hour's plans (:mod:`service.plan_events`) once
 they are committed.
 """
@@ -43,6 +44,7 @@ from service.api.metrics import Metrics
 from service.clock import Clock, ManualClock, SystemClock, hour_floor
 from service.cycle.leader import lead, shard_of
 from service.cycle.metrics import observe
+from service.cycle.priority import lower_this_thread
 from service.cycle.runner import CycleOutcome, building_ids, run_due_cycles
 from service.db.models import CycleRun
 from service.plan_events import notify_plans_changed
@@ -87,7 +89,7 @@ class HourlyScheduler:
         self._lock = threading.Lock()
         self.child: ChildProcessCycles | None = None
         if settings.cycle_in_child_process:
-            self.child = ChildProcessCycles(settings, nice=settings.cycle_child_nice)
+            self.child = ChildProcessCycles(settings, nice=settings.cycle_nice)
 
     @property
     def running(self) -> bool:
@@ -127,6 +129,13 @@ class HourlyScheduler:
                 done, _ = self.run_hour(hour, todo)
                 outcomes.extend(done)
         return outcomes
+
+    def _scheduled_run(self) -> None:
+        """The jobs' entry, in the scheduler's own thread: below the API's priority when
+        it computes the cycles itself (:mod:`service.cycle.priority`)."""
+        if self.child is None:
+            lower_this_thread(self.settings.cycle_nice)
+        self.run_pending()
 
     def run_hour(self, hour: int, todo: list[str]) -> tuple[list[CycleOutcome], int]:
         """Run the buildings of ``todo`` still without a run for ``hour``, shard by shard,
@@ -180,7 +189,7 @@ class HourlyScheduler:
             # A poll every second would otherwise log two lines a second.
             logging.getLogger("apscheduler.executors.default").setLevel(logging.WARNING)
         self._scheduler.add_job(
-            self.run_pending,
+            self._scheduled_run,
             self.trigger,
             id=JOB_ID,
             coalesce=True,
@@ -192,7 +201,8 @@ class HourlyScheduler:
             # Replicas: a replica that did not lead an hour looks again soon, so that the
             # hour is finished even if its leader dies.
             self._scheduler.add_job(
-                self.run_pending, IntervalTrigger(seconds=self.settings.cycle_leader_retry_s),
+                self._scheduled_run,
+                IntervalTrigger(seconds=self.settings.cycle_leader_retry_s),
                 id=RETRY_JOB_ID, coalesce=True, max_instances=1,
             )  # fmt: skip
         self._scheduler.start()
