@@ -2,21 +2,29 @@
 the hourly cycle of a fleet runs in a thread of the same process.
 
     .venv/bin/python bench/api_load.py [--duration 10] [--connections 64] [--fleet 200]
-        [--no-cycle | --cycle-child] [--switch-interval S] [--client auto|wrk|httpx]
+        [--no-cycle | --cycle-child] [--cycle-nice N] [--switch-interval S]
+        [--rates 0 2000] [--client auto|wrk|httpx]
 
 The server is a child process (``create_app`` under uvicorn, one worker, access log off)
 on a fresh SQLite database with ``--fleet`` synthetic buildings (``bench/fleet_cycle.py``),
 whose cycle a lifespan thread re-runs back to back for the whole measurement (re-running
 an hour is safe: plans are replaced, learning does not repeat); with ``--cycle-child``
 that thread hands each run to the scheduler's child process (``cycle_in_child_process``)
-and announces the plans, as ``bldgctl serve`` does with that setting. Each run's plans
+and announces the plans, as ``bldgctl serve`` does with that setting. Either runs
+``--cycle-nice`` (default 10, serve's ``cycle_nice``) below the API's CPU priority. Each
+run's plans
 invalidate the cached action, as in production. Each request is a gateway
 key's ``GET /v1/buildings/{id}/action`` without ``If-None-Match`` (a full 200 body).
 
 The load generator is ``wrk`` (C; ``apt-get install -y wrk``) when it is installed: it
 produces this rate from one thread; the fallback, asyncio + httpx with 64 connections,
 is itself CPU-bound below ~1000 requests/s on 2 cores, and the report says which ran.
-Prints requests/s, p50 and p99 latency, and the cycles completed during the run.
+Each of ``--rates`` is one wrk run on the same server: 0 is the goal's test (every
+connection sends its next request as soon as it has its answer: the most the server
+serves, and the latency at that saturation, which for a closed loop of 64 connections is
+at least 64 / throughput); a rate paces the connections to that many requests/s in all,
+for the latency at that load. Prints requests/s, p50 and p99 latency, and the cycles
+completed during each run.
 """
 
 from __future__ import annotations
@@ -256,9 +264,10 @@ def main() -> None:
     )  # fmt: skip
     p.add_argument("--client", choices=["auto", "wrk", "httpx"], default="auto")
     p.add_argument(
-        "--rate", type=float, default=0.0,
-        help="with wrk: pace the connections to this many requests/s in all (0: as fast as "
-        "the server answers, the saturation test)",
+        "--rates", type=float, nargs="+", default=[0.0, 2000.0],
+        help="one wrk run per rate, on the same server: 0 sends as fast as the server "
+        "answers (saturation), R paces the connections to R requests/s in all (the latency "
+        "at that load)",
     )  # fmt: skip
     p.add_argument(
         "--cycle-nice", type=int, default=10,
@@ -295,30 +304,43 @@ def main() -> None:
             path = f"/v1/buildings/{building}/action"
             _wait_ready(port, token, path)
             time.sleep(2.0)  # let the cycle thread get going
-            before = len(json.loads(stats.read_text())) if stats.exists() else 0
             target = f"http://127.0.0.1:{port}{path}"
-            if client == "wrk":
-                res = run_wrk(target, token, a.duration, a.connections, a.rate)
-            else:
-                res = run_httpx(target, token, a.duration, a.connections)
-            cycles = json.loads(stats.read_text()) if stats.exists() else []
+            results = []
+            for rate in a.rates if client == "wrk" else [0.0]:
+                before = len(json.loads(stats.read_text())) if stats.exists() else 0
+                if client == "wrk":
+                    res = run_wrk(target, token, a.duration, a.connections, rate)
+                else:
+                    res = run_httpx(target, token, a.duration, a.connections)
+                cycles = json.loads(stats.read_text()) if stats.exists() else []
+                res.update(
+                    rate=rate, cycles_completed_during=len(cycles) - before,
+                    cycle_s_median=sorted(cycles)[len(cycles) // 2] if cycles else None,
+                )  # fmt: skip
+                results.append(res)
         finally:
             server.terminate()
             server.wait(30)
-    res.update(
-        **baseline,
-        duration_s=a.duration, connections=a.connections, cycle=mode,
-        switch_interval_s=a.switch_interval or sys.getswitchinterval(),
-        cycle_nice=a.cycle_nice if mode != "none" else None,
-        fleet=a.fleet, cycles_completed_during=len(cycles) - before,
-        cycle_s_median=sorted(cycles)[len(cycles) // 2] if cycles else None, cpus=os.cpu_count(),
-    )  # fmt: skip
-    print(json.dumps(res, indent=2))
-    print(
-        f"{res['client']}: {res['rps']:.0f} requests/s, p50 {res['p50_ms']:.1f} ms, "
-        f"p99 {res['p99_ms']:.1f} ms, {res['non_2xx']} non-2xx; cycle: {mode} "
-        f"({res['cycles_completed_during']} fleet cycles of {a.fleet} buildings meanwhile)"
-    )
+    setup = {
+        **baseline, "duration_s": a.duration, "connections": a.connections, "cycle": mode,
+        "switch_interval_s": a.switch_interval or sys.getswitchinterval(),
+        "cycle_nice": a.cycle_nice if mode != "none" else None, "fleet": a.fleet,
+        "cpus": os.cpu_count(), "load_average": os.getloadavg(),
+    }  # fmt: skip
+    print(json.dumps({"setup": setup, "runs": results}, indent=2))
+    for res in results:
+        if res["rate"] > 0:  # the latency at a given load, not the goal's own test
+            ok = res["p99_ms"] <= 20
+            goal = f"p99 ≤ 20 ms at an offered {res['rate']:.0f} requests/s"
+        else:
+            ok = res["rps"] >= 2000 and res["p99_ms"] <= 20
+            goal = "goal ≥ 2000 requests/s with p99 ≤ 20 ms"
+        print(
+            f"{res['client']}: {res['rps']:.0f} requests/s, p50 {res['p50_ms']:.1f} ms, "
+            f"p99 {res['p99_ms']:.1f} ms, {res['non_2xx']} non-2xx; cycle: {mode} "
+            f"({res['cycles_completed_during']} fleet cycles of {a.fleet} buildings "
+            f"meanwhile); {goal}: {'met' if ok else 'NOT met'}"
+        )
     if baseline:
         print(
             f"machine baseline (idle asyncio loop, {a.baseline:.0f} s before the load): "

@@ -85,7 +85,11 @@ def synthetic(n: int, hours: int, seed: int = 0) -> dict[str, Any]:
     q_sol = np.clip(600 * np.sin(np.pi * (hod - 6) / 12), 0, None)[None].repeat(n, 0)
     p_hp = np.clip(0.18 * (21.0 - t_out) + rng.normal(0, 0.15, (n, hours)), 0.0, 3.0)
     u = np.stack([p_hp, np.zeros_like(p_hp)], -1)
-    params = ThermalParams.create(**{k: torch.as_tensor(v) for k, v in theta.items()})
+    tensors = {k: torch.as_tensor(v) for k, v in theta.items()}
+    params = ThermalParams.create(
+        C=tensors["C"], R_m=tensors["R_m"], R_out=tensors["R_out"], T_m=tensors["T_m"],
+        eta=tensors["eta"], alpha=tensors["alpha"],
+    )  # fmt: skip
     x = simulate_hours(
         params, torch.full((n,), 20.0, dtype=torch.float64), torch.as_tensor(u),
         torch.as_tensor(t_out), torch.as_tensor(q_sol),
@@ -355,8 +359,8 @@ def _database(backend: str, tmp: Path) -> tuple[str, Any]:
     with admin.begin() as conn:
         conn.exec_driver_sql(f'CREATE SCHEMA "{schema}"')
     admin.dispose()
-    url = make_url(base).update_query_dict({"options": f"-csearch_path={schema}"})
-    rendered = url.render_as_string(hide_password=False)
+    in_schema = make_url(base).update_query_dict({"options": f"-csearch_path={schema}"})
+    rendered = in_schema.render_as_string(hide_password=False)
     upgrade_url(rendered)
 
     def drop() -> None:
