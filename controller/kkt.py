@@ -73,7 +73,7 @@ class _KktReplay(torch.autograd.Function):
     def backward(ctx: Any, g_u: Tensor, g_x: Tensor) -> tuple[Tensor | None, ...]:
         B = g_u.shape[0]
         if small_kkt.applies(g_u):
-            grads = small_kkt.backward(ctx.saved_tensors, g_u, g_x)
+            grads = small_kkt.backward(ctx.saved_tensors, g_u, g_x, ctx.needs_input_grad)
         else:
             with single_thread_if_small(B):
                 grads = _backward(ctx, g_u, g_x)

@@ -104,40 +104,47 @@ def _clip(u: Array, lo: Array, hi: Array) -> Array:
 class _Problem:
     """The condensed QP of a few buildings in the tracking error (see the module doc).
 
-    A (B, T); b, R (B, 1, 2), s, lo, hi (B, T, 2); O (B,); drive f' (B, T); M (B, T, T);
-    H (B, 2T, 2T) and c (B, T, 2); the bands of L Lᵀ, base (B, T) and off (B, T-1).
+    Given A (B, T), b (B, T, 2), the drive f' (B, T), O (B,), R (B, 1, 2) and s (B, T, 2):
+    M (B, T, T); H (B, 2T, 2T), its diagonal h_diag and c (B, T, 2); the bands of L Lᵀ,
+    base (B, T) and off (B, T-1); b/R and b²/R for the Newton step.
     """
 
     def __init__(self, A: Array, b: Array, drive: Array, o_w: Array, R: Array, s: Array):
         B, T = A.shape
-        self.b, self.o_w, self.R, self.s, self.drive = b, o_w, R, s, drive
-        self.b_over_r = b / R
-        self.b2_over_r = self.b_over_r * b
+        n = 2 * T
+        self.b, self.R, self.drive = b, R, drive
+        self.zero = A.dtype.type(0.0)
+        self.o_col = o_w[:, None]
+        # Negated once: x / (−R) and Σ(−w) are exactly −(x / R) and −Σw.
+        self.neg_R = -R
+        b_over_r = b / R
+        self.neg_b_over_r = -b_over_r
+        self.b2_over_r = b_over_r * b
         self.M = transition_matrix(A)
-        G = (self.M[:, :, :, None] * b[:, None, :, :]).reshape(B, T, 2 * T)
+        G = (self.M[:, :, :, None] * b[:, None, :, :]).reshape(B, T, n)
         Gt = G.transpose(0, 2, 1)
         self.H = o_w[:, None, None] * (Gt @ G)
-        idx = np.arange(2 * T)
-        self.H[:, idx, idx] += np.broadcast_to(R, (B, T, 2)).reshape(B, 2 * T)
+        diagonal = self.H.reshape(B, n * n)[:, :: n + 1]  # a view of H's diagonal
+        self.h_diag = diagonal.reshape(B, T, 2) + R
+        diagonal[...] = self.h_diag.reshape(B, n)
         free_err = np.matmul(self.M, drive[:, :, None])
         self.c = (o_w[:, None, None] * (Gt @ free_err)).reshape(B, T, 2) + s
-        self.h_diag = self.H[:, idx, idx].reshape(B, T, 2)
         a_next = A[:, 1:]
-        self.base = np.concatenate([np.ones_like(A[:, :1]), 1.0 + a_next * a_next], axis=1)
+        self.base = np.ones_like(A)
+        self.base[:, 1:] += a_next * a_next
         self.off = -a_next
 
     def step(self, free: Array, s: Array, drive: Array | None) -> Array:
         """Minimiser over the free controls with the others at 0 for the linear cost s
         and error drive ``drive`` (None: zero): one tridiagonal solve in μ, as
         :meth:`controller.newton.Structured._solve`."""
-        zero = self.b.dtype.type(0.0)
-        rhs = -(np.where(free, self.b_over_r, zero) * s).sum(-1)
+        rhs = (np.where(free, self.neg_b_over_r, self.zero) * s).sum(-1)
         if drive is not None:
             rhs = rhs + drive
-        diag = self.base + self.o_w[:, None] * np.where(free, self.b2_over_r, zero).sum(-1)
+        diag = self.base + self.o_col * np.where(free, self.b2_over_r, self.zero).sum(-1)
         mu = tridiag_solve(diag, self.off, rhs)
-        u_free = -(s + self.b * (self.o_w[:, None] * mu)[:, :, None]) / self.R
-        return np.where(free, u_free, self.b.dtype.type(0.0))
+        u_free = (s + self.b * (self.o_col * mu)[:, :, None]) / self.neg_R
+        return np.where(free, u_free, self.zero)
 
 
 def solve(
@@ -222,19 +229,26 @@ def _iterate(
         if n_done:
             direction = np.where(done[:, None, None], zero, direction)
 
-        alpha = np.ones_like(res)
+        alpha = res  # set to ones at the first backtrack
         pending = ~done
         u_next = u
-        for _ in range(MAX_BACKTRACKS):
-            trial = _clip(u + alpha[:, None, None] * direction, lo, hi)
+        for attempt in range(MAX_BACKTRACKS):
+            scaled = direction if attempt == 0 else alpha[:, None, None] * direction
+            trial = _clip(u + scaled, lo, hi)
             step = trial - u
             # J(u) − J(u + Δ) = −gᵀΔ − ½ΔᵀHΔ, without cancellation.
             linear = -(grad * step).sum((1, 2))
             decrease = linear - 0.5 * (step * _matvec(q.H, step)).sum((1, 2))
             ok = pending & (decrease >= ARMIJO * linear)
+            if attempt == 0 and ok.all():
+                # The common case: every building takes the full step.
+                u_next = trial
+                break
             u_next = np.where(ok[:, None, None], trial, u_next)
             pending = pending & ~ok
             if not pending.any():
                 break
+            if attempt == 0:
+                alpha = np.ones_like(res)
             alpha = np.where(pending, alpha * BACKTRACK, alpha)
         u = u_next
