@@ -23,7 +23,7 @@ With :math:`a = -(1/R_m + 1/R_{out})/C` (1/h), the exact zero-order-hold solutio
 which is Eq. 5 with B_d d_k collected into the affine term f_k. B_u is recomputed at
 every step from the outdoor-temperature forecast since the COP depends on it. For up to
 16 buildings on the CPU the discretisation is one autograd node with its analytic
-derivative (:mod:`controller.zoh`), with the same values.
+derivative (:mod:`controller.zoh`), the same values to the last place.
 """
 
 from __future__ import annotations
@@ -95,8 +95,8 @@ def discretise(
     cop_k = cop(t_out_c)
     theta = (params.C, params.R_m, params.R_out, params.T_m, params.alpha, params.eta)
     if zoh_module.applies(theta, t_out_c, q_sol_wm2, cop_k):
-        # One autograd node, the same values (controller.zoh): a few buildings' backward
-        # is otherwise mostly the walk through the thirty nodes below.
+        # One autograd node with the formulas below (controller.zoh): a few buildings'
+        # backward is otherwise largely the walk through the thirty nodes below.
         A_k, Bu_k, f_k = zoh_module.zoh(*theta, t_out_c, q_sol_wm2, cop_k, dt_h)
         return LinearDynamics(A=A_k, Bu=Bu_k, f=f_k)
     C = params.C[:, None]

@@ -11,13 +11,14 @@ With :math:`a = -(1/R_m + 1/R_{out})/C`, :math:`A = e^{a\Delta t}`,
 
 Unfused, these are some thirty torch operations, each an autograd node whose backward
 costs several µs: for a few buildings, a sizeable part of a plan's backward. The node
-computes the same values with the same torch operations (identical results) and
-differentiates them analytically: in reverse mode in NumPy (a µs or two per operation;
-measured on 2 cores, B = 1: discretise forward + backward 0.75 ms against 0.84 ms), in
-forward mode (``jvp``) in torch. :class:`_Zoh` serves plain autograd;
-:class:`_ZohTransformable` (``setup_context``, generated vmap rule) serves
-:func:`torch.func.jvp` and :func:`torch.func.vmap`, as in the system identification's
-Jacobians. With δ a perturbation,
+evaluates the same formulas and differentiates them analytically. :class:`_Zoh` serves
+plain autograd: values and reverse mode in NumPy (a µs or two per operation; measured on
+2 cores, B = 1: discretise forward + backward 0.67 ms against 0.83 ms unfused; the values
+equal the unfused ones but for NumPy's and torch's exp possibly rounding differently in
+the last place). :class:`_ZohTransformable` (``setup_context``, generated vmap rule)
+serves :func:`torch.func.jvp` and :func:`torch.func.vmap`, as in the system
+identification's Jacobians, with the unfused torch operations for the values and the
+forward mode (``jvp``) in torch. With δ a perturbation,
 
 .. math::
 
@@ -114,8 +115,10 @@ class _Zoh(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, *inputs: Any) -> tuple[Tensor, Tensor, Tensor]:
         _save(ctx, inputs)
-        A, Bu, f = _values(*inputs)[:3]
-        return A.contiguous(), Bu, f
+        with np.errstate(all="ignore"):  # as torch: an overflow gives inf, not an error
+            values = _values_numpy([t.detach().numpy() for t in inputs[:-1]], inputs[-1])
+        A, Bu, f = (torch.from_numpy(v) for v in values)
+        return A, Bu, f
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -150,6 +153,23 @@ class _ZohTransformable(torch.autograd.Function):
     @staticmethod
     def jvp(ctx: Any, *tangents: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
         return _forward_mode(ctx, *tangents)
+
+
+def _values_numpy(arrays: list[np.ndarray], dt: float) -> tuple[np.ndarray, ...]:
+    """A, Bu, f of :func:`_values` in NumPy (the same formulas; NumPy's exp and expm1 may
+    round differently from torch's in the last place)."""
+    C, R_m, R_out, T_m, alpha, eta, t_out, q_sol, cop_k = arrays
+    C_, R_m_, R_out_ = C[:, None], R_m[:, None], R_out[:, None]
+    a = -(1.0 / R_m_ + 1.0 / R_out_) / C_
+    adt = a * dt
+    gain = np.expm1(adt) / a / C_
+    A = np.empty_like(t_out)
+    A[...] = np.exp(adt)
+    Bu = np.empty((*t_out.shape, 2), dtype=t_out.dtype)
+    Bu[..., 0] = gain * cop_k
+    Bu[..., 1] = gain * eta[:, None]
+    f = gain * (T_m[:, None] / R_m_ + t_out / R_out_ + alpha[:, None] * q_sol / 1000.0)
+    return A, Bu, f
 
 
 def _backward(arrays: list[np.ndarray], dt: float) -> tuple[np.ndarray, ...]:

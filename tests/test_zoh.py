@@ -35,10 +35,14 @@ def _dynamics(theta: torch.Tensor, t_out: torch.Tensor, q_sol: torch.Tensor) -> 
 def test_same_values_as_the_unfused_graph(
     dtype: torch.dtype, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    inputs = _inputs(4, 24, dtype)
+    """Equal but for NumPy's and torch's exp rounding differently in the last place."""
+    inputs = _inputs(16, 24, dtype)
     fused = _dynamics(*inputs)
     monkeypatch.setattr(zoh_module, "MAX_BATCH", 0)
-    assert torch.equal(fused, _dynamics(*inputs))
+    unfused = _dynamics(*inputs)
+    assert fused.dtype == dtype
+    eps = torch.finfo(dtype).eps
+    torch.testing.assert_close(fused, unfused, rtol=2 * eps, atol=0.0)
 
 
 def test_taken_only_for_small_cpu_batches() -> None:
@@ -72,5 +76,5 @@ def test_torch_func_jacobian_matches_the_unfused_graph(monkeypatch: pytest.Monke
     r_fused, j_fused = batched_jacobian(fn, theta)
     monkeypatch.setattr(zoh_module, "MAX_BATCH", 0)
     r_plain, j_plain = batched_jacobian(fn, theta)
-    assert torch.equal(r_fused, r_plain)
+    torch.testing.assert_close(r_fused, r_plain, rtol=1e-15, atol=0.0)
     torch.testing.assert_close(j_fused, j_plain, rtol=1e-12, atol=1e-15)
