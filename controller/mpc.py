@@ -13,6 +13,10 @@ subject to :math:`x_{k+1} = A_k x_k + B_{u,k} u_k + f_k` and
 (:func:`controller.qp.solve_box_qp`); gradients of x*, u* with respect to θ_cost,
 θ_state, x0, the disturbances, targets and bounds follow by implicit differentiation of
 the KKT conditions of the final active set (Amos et al. 2018), not through iterations.
+For up to 16 buildings on the CPU the discretisation, the iterations and the backward run
+largely in NumPy (:mod:`controller.zoh`, :mod:`controller.small_qp`,
+:mod:`controller.small_kkt`), where a plan is otherwise per-operation overhead; the
+inputs' values are checked there too, in one pass over NumPy views of the tensors.
 """
 
 from __future__ import annotations
