@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import os
 import re
@@ -41,6 +42,8 @@ import sys
 import tempfile
 import threading
 import time
+import traceback
+from collections import Counter
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager, suppress
 from pathlib import Path
@@ -56,6 +59,47 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+class StallWatch:
+    """In the server: how late its event loop wakes from 1 ms sleeps, and what the
+    cycle's thread was doing when it woke more than 15 ms late; garbage collections over
+    5 ms (after start-up). Written to ``path`` as JSON at each stall."""
+
+    def __init__(self, path: Path, cycle_thread: threading.Thread) -> None:
+        self.path, self.thread = path, cycle_thread
+        self.stalls: list[dict[str, Any]] = []
+        self.collections: list[dict[str, Any]] = []
+        self._gc_start = 0.0
+        gc.callbacks.append(self._on_gc)
+
+    def _on_gc(self, phase: str, info: dict[str, Any]) -> None:
+        if phase == "start":
+            self._gc_start = time.perf_counter()
+            return
+        took = time.perf_counter() - self._gc_start
+        if took > 0.005:
+            self.collections.append({"generation": info["generation"], "ms": 1e3 * took,
+                                     "thread": threading.current_thread().name})  # fmt: skip
+
+    async def probe(self) -> None:
+        while True:
+            t0 = time.perf_counter()
+            await asyncio.sleep(0.001)
+            late = time.perf_counter() - t0 - 0.001
+            if late > 0.015:
+                frame = sys._current_frames().get(self.thread.ident or -1)
+                stack = traceback.extract_stack(frame)[-4:] if frame is not None else []
+                self.stalls.append({"ms": 1e3 * late, "cycle_thread": [
+                    f"{Path(f.filename).name}:{f.lineno} {f.name}" for f in stack]})  # fmt: skip
+                self._write()
+
+    def _write(self) -> None:
+        self.path.write_text(json.dumps({"stalls": self.stalls, "gc": self.collections}))
+
+    def close(self) -> None:
+        gc.callbacks.remove(self._on_gc)
+        self._write()
+
+
 def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: int) -> None:
     """The server process: the app, and (``cycle`` thread or child) a thread re-running
     the cycle, in this process or through the scheduler's child process."""
@@ -64,23 +108,23 @@ def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: i
     from fleet_cycle import HOUR
 
     from service.api.app import create_app
-    from service.api.runtime import freeze_after_startup, uvicorn_options
+    from service.api.runtime import freeze_after_startup, set_switch_interval, uvicorn_options
     from service.clock import ManualClock
+    from service.cycle.priority import lower_this_thread
     from service.cycle.runner import building_ids, run_due_report
     from service.cycle.scheduler import ChildProcessCycles
     from service.plan_events import notify_plans_changed
     from service.settings import Settings
 
-    if switch_s > 0:
-        sys.setswitchinterval(switch_s)
     settings = Settings(database_url=url, cycle_history_days=5, cycle_scheduler_enabled=False)
+    set_switch_interval(switch_s or settings.gil_switch_interval_s)  # as `bldgctl serve`
     stop = threading.Event()
     done: list[float] = []
     child = ChildProcessCycles(settings, nice=nice) if cycle == "child" else None
 
     def loop(app: FastAPI) -> None:
-        if child is None and nice > 0:  # this thread only (Linux: niceness is per thread)
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+        if child is None:
+            lower_this_thread(nice)  # as serve's scheduler thread
         ids = building_ids(app.state.sessionmaker)
         while not stop.is_set():
             t0 = time.perf_counter()
@@ -100,8 +144,12 @@ def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: i
         thread = threading.Thread(target=loop, args=(app,), daemon=True)
         if cycle != "none":
             thread.start()
+        watch = StallWatch(stats.with_name("stalls.json"), thread)
+        probe = asyncio.create_task(watch.probe())
         yield
         stop.set()
+        probe.cancel()
+        watch.close()
         if child is not None:
             child.shutdown()
 
@@ -260,7 +308,8 @@ def main() -> None:
     )  # fmt: skip
     p.add_argument(
         "--switch-interval", type=float, default=0.0,
-        help="sys.setswitchinterval of the server process, s (0: Python's 0.005)",
+        help="sys.setswitchinterval of the server process, s (0: serve's "
+        "gil_switch_interval_s, 0.001; Python's own default is 0.005)",
     )  # fmt: skip
     p.add_argument("--client", choices=["auto", "wrk", "httpx"], default="auto")
     p.add_argument(
@@ -321,9 +370,14 @@ def main() -> None:
         finally:
             server.terminate()
             server.wait(30)
+        watched = stats.with_name("stalls.json")
+        inside = json.loads(watched.read_text()) if watched.exists() else {"stalls": [], "gc": []}
+    from service.settings import Settings
+
+    serve_switch_s = Settings(database_url="sqlite://").gil_switch_interval_s
     setup = {
         **baseline, "duration_s": a.duration, "connections": a.connections, "cycle": mode,
-        "switch_interval_s": a.switch_interval or sys.getswitchinterval(),
+        "switch_interval_s": a.switch_interval or serve_switch_s,
         "cycle_nice": a.cycle_nice if mode != "none" else None, "fleet": a.fleet,
         "cpus": os.cpu_count(), "load_average": os.getloadavg(),
     }  # fmt: skip
@@ -341,6 +395,21 @@ def main() -> None:
             f"({res['cycles_completed_during']} fleet cycles of {a.fleet} buildings "
             f"meanwhile); {goal}: {'met' if ok else 'NOT met'}"
         )
+    stalls = inside["stalls"]
+    where = Counter(" < ".join(reversed(x["cycle_thread"][-2:])) for x in stalls)
+    print(
+        f"server's event loop, whole life: {len(stalls)} wake-ups over 15 ms late"
+        + (f", longest {max(x['ms'] for x in stalls):.0f} ms" if stalls else "")
+        + "; garbage collections over 5 ms: "
+        + (
+            ", ".join(
+                f"gen{x['generation']} {x['ms']:.0f} ms ({x['thread']})" for x in inside["gc"]
+            )
+            or "none"
+        )
+    )
+    for spot, n in where.most_common(5):
+        print(f"  {n:4d} × the cycle thread at {spot}")
     if baseline:
         print(
             f"machine baseline (idle asyncio loop, {a.baseline:.0f} s before the load): "

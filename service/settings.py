@@ -158,6 +158,16 @@ class Settings(BaseSettings):
             "many times over."
         ),
     )
+    gil_switch_interval_s: float = Field(
+        default=0.001,
+        gt=0,
+        le=0.1,
+        description=(
+            "Python's thread switch interval in `serve` (sys.setswitchinterval): how long "
+            "a computing thread (the hourly cycle) may keep the interpreter lock once the "
+            "event loop asks for it. Python's default is 0.005."
+        ),
+    )
     cycle_in_child_process: bool = Field(
         default=False,
         description=(

@@ -1,5 +1,13 @@
-"""How the daemon's process runs the API: uvicorn's event loop and HTTP parser, and the
-garbage collector after start-up.
+"""How the daemon's process runs the API: uvicorn's event loop and HTTP parser, the
+interpreter's thread switch interval, and the garbage collector after start-up.
+
+The event loop (uvloop) gives up the interpreter lock (GIL) between its callbacks, and
+takes it back for the next one; while another thread of the process computes — the
+hourly cycle, in ``serve``'s scheduler thread — each take waits until that thread hands
+the lock over, which Python forces only after the switch interval (5 ms by default). A
+request needs several callbacks, and they queue: measured with ``bench/api_load.py``
+(64 connections paced to 2000 requests/s, a 200-building cycle in a thread), p99 was
+110–230 ms at 5 ms and 12–66 ms at 1 ms (:func:`set_switch_interval`).
 
 Measured on 2 cores (bench/api_load.py): with torch, SQLAlchemy and the app loaded the
 heap holds about a million objects, and each full (generation-2) collection walked all
@@ -14,6 +22,7 @@ from __future__ import annotations
 import gc
 import importlib.util
 import logging
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -32,6 +41,14 @@ def uvicorn_options() -> dict[str, Any]:
         "loop": "uvloop" if fast_loop else "asyncio",
         "http": "httptools" if fast_http else "h11",
     }
+
+
+def set_switch_interval(seconds: float) -> float:
+    """Set the process's thread switch interval (``sys.setswitchinterval``); returns the
+    previous one. For a server process: it applies to every thread."""
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(seconds)
+    return before
 
 
 @asynccontextmanager

@@ -13,7 +13,7 @@ import typer
 import uvicorn
 
 from service.api.app import LifespanHook, create_app
-from service.api.runtime import freeze_after_startup, uvicorn_options
+from service.api.runtime import freeze_after_startup, set_switch_interval, uvicorn_options
 from service.cli.common import fail, migrate_or_exit
 from service.cli.main import app
 from service.settings import Settings
@@ -27,6 +27,7 @@ def run_server(settings: Settings, *, hooks: Sequence[LifespanHook] = ()) -> Non
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     migrate_or_exit(settings)
+    set_switch_interval(settings.gil_switch_interval_s)
     application = create_app(settings, lifespan_hooks=[*hooks, freeze_after_startup])
     options = uvicorn_options()
     log.info("serving on http://%s:%d (database %s; loop %s, http %s)", settings.host,
