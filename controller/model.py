@@ -95,24 +95,12 @@ def discretise(
     cop_k = cop(t_out_c)
     theta = (params.C, params.R_m, params.R_out, params.T_m, params.alpha, params.eta)
     if zoh_module.applies(theta, t_out_c, q_sol_wm2, cop_k):
-        # One autograd node with the formulas below (controller.zoh): a few buildings'
-        # backward is otherwise largely the walk through the thirty nodes below.
+        # One autograd node (controller.zoh): a few buildings' backward is otherwise
+        # largely the walk through the thirty nodes of the plain operations.
         A_k, Bu_k, f_k = zoh_module.zoh(*theta, t_out_c, q_sol_wm2, cop_k, dt_h)
         return LinearDynamics(A=A_k, Bu=Bu_k, f=f_k)
-    C = params.C[:, None]
-    R_m = params.R_m[:, None]
-    R_out = params.R_out[:, None]
-    a = -(1.0 / R_m + 1.0 / R_out) / C  # (B, 1), 1/h
-    adt = a * dt_h
-    A = torch.exp(adt)
-    # expm1 keeps g = (e^{aΔt} − 1)/a accurate when |aΔt| is small.
-    g = torch.expm1(adt) / a
-    gain = g / C  # °C per kW·(held for the step)
-    eta = params.eta[:, None].expand_as(cop_k)
-    Bu = gain[..., None] * torch.stack([cop_k, eta], dim=-1)
-    q_sol_kw = params.alpha[:, None] * q_sol_wm2 / 1000.0
-    f = gain * (params.T_m[:, None] / R_m + t_out_c / R_out + q_sol_kw)
-    return LinearDynamics(A=A.expand_as(t_out_c), Bu=Bu, f=f)
+    A_k, Bu_k, f_k, *_ = zoh_module.zoh_values(*theta, t_out_c, q_sol_wm2, cop_k, dt_h)
+    return LinearDynamics(A=A_k, Bu=Bu_k, f=f_k)
 
 
 def rollout(dynamics: LinearDynamics, x0_c: Tensor, u_kw: Tensor) -> Tensor:

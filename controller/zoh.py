@@ -44,7 +44,7 @@ from torch import Tensor
 MAX_BATCH = 16
 
 
-def _values(
+def zoh_values(
     C: Tensor,
     R_m: Tensor,
     R_out: Tensor,
@@ -57,7 +57,8 @@ def _values(
     dt_h: float,
 ) -> tuple[Tensor, ...]:
     """A (B, T), Bu (B, T, 2), f (B, T) and the intermediates a, A_d, g, γ (B, 1), h (B, T),
-    by the operations of the unfused :func:`controller.model.discretise`."""
+    in plain torch operations: :func:`controller.model.discretise`'s values (and, where
+    the fused node does not apply, its autograd graph)."""
     C_, R_m_, R_out_ = C[:, None], R_m[:, None], R_out[:, None]
     a = -(1.0 / R_m_ + 1.0 / R_out_) / C_  # (B, 1), 1/h
     adt = a * dt_h
@@ -88,7 +89,8 @@ def _reverse(ctx: Any, *grads: Tensor) -> tuple[Tensor | None, ...]:
 def _forward_mode(ctx: Any, *tangents: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
     C, R_m, R_out, T_m, alpha, eta, t_out, q_sol, cop_k = ctx.saved_tensors
     dt = ctx.dt_h
-    _, _, _, a, A_d, g, gain, h = _values(C, R_m, R_out, T_m, alpha, eta, t_out, q_sol, cop_k, dt)
+    inputs = (C, R_m, R_out, T_m, alpha, eta, t_out, q_sol, cop_k)
+    _, _, _, a, A_d, g, gain, h = zoh_values(*inputs, dt)
     zero_b, zero_bt = torch.zeros_like(C), torch.zeros_like(t_out)
     d_C, d_R_m, d_R_out, d_T_m, d_alpha, d_eta = (zero_b if d is None else d for d in tangents[:6])
     d_t_out, d_q, d_cop = (zero_bt if d is None else d for d in tangents[6:9])
@@ -138,7 +140,7 @@ class _ZohTransformable(torch.autograd.Function):
 
     @staticmethod
     def forward(*inputs: Any) -> tuple[Tensor, Tensor, Tensor]:
-        A, Bu, f = _values(*inputs)[:3]
+        A, Bu, f = zoh_values(*inputs)[:3]
         return A.contiguous(), Bu, f
 
     @staticmethod
@@ -156,7 +158,7 @@ class _ZohTransformable(torch.autograd.Function):
 
 
 def _values_numpy(arrays: list[np.ndarray], dt: float) -> tuple[np.ndarray, ...]:
-    """A, Bu, f of :func:`_values` in NumPy (the same formulas; NumPy's exp and expm1 may
+    """A, Bu, f of :func:`zoh_values` in NumPy (the same formulas; NumPy's exp and expm1 may
     round differently from torch's in the last place)."""
     C, R_m, R_out, T_m, alpha, eta, t_out, q_sol, cop_k = arrays
     C_, R_m_, R_out_ = C[:, None], R_m[:, None], R_out[:, None]
