@@ -432,3 +432,87 @@ def test_a_failed_reload_ahead_leaves_the_entry_to_expire() -> None:
         assert cache.get("b", 3, H0 + 5) is None
 
     asyncio.run(go())
+
+
+class _Gated:
+    """A reload whose n-th call returns ``values[n]`` once ``gates[n]`` is set."""
+
+    def __init__(self, *values: str) -> None:
+        self.values = values
+        self.gates = [threading.Event() for _ in values]
+        self.entered = [threading.Event() for _ in values]
+        self.calls = 0
+        self._lock = threading.Lock()
+
+    def __call__(self, building_id: str, carry: int) -> CachedAction:
+        with self._lock:
+            n, self.calls = self.calls, self.calls + 1
+        self.entered[n].set()
+        assert self.gates[n].wait(5)
+        return _value(self.values[n], H0, H0 + H)
+
+
+def test_a_refresh_landing_during_a_notices_reload_leaves_the_entry_to_it() -> None:
+    """The notice's reload, not the older refresh, decides the entry: it is never
+    dropped in between (every poller would then wait for a load), and the refresh's
+    answer, read before the notice, is not kept."""
+    mono = FakeMonotonic()
+    reload = _Gated("ahead", "notice")
+    cache = ActionCache(ttl_s=10, max_entries=8, monotonic=mono, reload=reload)
+
+    async def go() -> None:
+        cache.put(("b", H0, 3), _value("v0", H0, H0 + H), cache.generation())
+        mono.t += 8.0
+        assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + H)  # starts the refresh
+        assert await asyncio.to_thread(reload.entered[0].wait, 5)
+        notice = threading.Thread(target=cache.invalidate, args=(["b"],))
+        notice.start()
+        assert await asyncio.to_thread(reload.entered[1].wait, 5)
+        reload.gates[0].set()  # the refresh lands while the notice is still reading
+        await _settled(cache)
+        assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + H)  # still served
+        reload.gates[1].set()
+        await asyncio.to_thread(notice.join, 5)
+        assert cache.get("b", 3, H0 + 5) == _value("notice", H0, H0 + H)
+
+    asyncio.run(go())
+
+
+def test_overlapping_notices_never_serve_an_answer_older_than_the_first() -> None:
+    """Two writers' notices overlap: once the first returns, the answer read before it
+    is gone; the later notice's answer stays, whichever reload lands last."""
+    reload = _Gated("first", "second")
+    cache = ActionCache(ttl_s=60, max_entries=8, reload=reload)
+    cache.put(("b", H0, 3), _value("v0", H0, H0 + H), cache.generation())
+    first = threading.Thread(target=cache.invalidate, args=(["b"],))
+    first.start()
+    assert reload.entered[0].wait(5)
+    second = threading.Thread(target=cache.invalidate, args=(["b"],))
+    second.start()
+    assert reload.entered[1].wait(5)
+    reload.gates[0].set()
+    first.join(5)
+    # The first writer has returned: its own read (after its commit) is served until the
+    # second writer's read lands, never v0.
+    assert cache.get("b", 3, H0 + 5) == _value("first", H0, H0 + H)
+    reload.gates[1].set()
+    second.join(5)
+    assert cache.get("b", 3, H0 + 5) == _value("second", H0, H0 + H)
+
+
+def test_a_notice_for_another_building_does_not_discard_a_refresh() -> None:
+    mono = FakeMonotonic()
+    reload = _Gated("ahead")
+    cache = ActionCache(ttl_s=10, max_entries=8, monotonic=mono, reload=reload)
+
+    async def go() -> None:
+        cache.put(("b", H0, 3), _value("v0", H0, H0 + H), cache.generation())
+        mono.t += 8.0
+        cache.get("b", 3, H0 + 5)
+        assert await asyncio.to_thread(reload.entered[0].wait, 5)
+        cache.invalidate(["other"])
+        reload.gates[0].set()
+        await _settled(cache)
+        assert cache.get("b", 3, H0 + 5) == _value("ahead", H0, H0 + H)
+
+    asyncio.run(go())

@@ -13,7 +13,10 @@ is renewed before it expires rather than missed by every connection at once.
 Races: a miss reads the database while a writer may commit. Each miss takes a
 *generation* before reading; a change notice bumps it, and an answer read before the
 notice is never stored (it still goes to the requests that were waiting for it, which
-were concurrent with the write). Concurrent misses of one key share one load
+were concurrent with the write). Reloads (a notice's, or one ahead of expiry) count the
+notices *per building*: one replaces any entry read before its notice, whatever other
+reloads are under way, so an entry is never dropped between two answers, and notices for
+other buildings do not void it. Concurrent misses of one key share one load
 (single flight), so a change notice under load costs one database read, not one per
 connection.
 """
@@ -59,6 +62,7 @@ class _Entry:
     value: CachedAction
     expires: float  # monotonic seconds
     refresh_at: float  # a hit from then on reloads it in the background
+    changes: int  # its building's change notices when it was read
 
 
 class ActionCache:
@@ -87,6 +91,9 @@ class ActionCache:
         self._flights: SingleFlight[Key, CachedAction] = SingleFlight()
         self.refreshes: BackgroundRefresh[Key] = BackgroundRefresh("action")
         self._generation = 0
+        # Change notices per building: a reload stores its answer only if none came for
+        # its building since it started (the later notice's own reload owns the entry).
+        self._changes: dict[str, int] = {}
         self._single: tuple[tuple[str | None, int], float] | None = None
         self.hits = self.misses = 0
         self._listener: _WeakListener | None = None
@@ -105,9 +112,9 @@ class ActionCache:
                 return None
             self._entries.move_to_end(key)
             self.hits += 1
-            generation = self._generation
+            changes = self._changes.get(building_id, 0)
         if entry.refresh_at <= now and self.reload is not None:
-            self.refreshes.start(key, lambda: self._reload_one(key, entry, generation, True))
+            self.refreshes.start(key, lambda: self._reload_one(key, entry, changes, True))
         return entry.value
 
     async def get_or_load(
@@ -150,12 +157,13 @@ class ActionCache:
         with self._lock:
             if generation != self._generation:
                 return False
-            self._store(key, value)
+            self._store(key, value, self._changes.get(key[0], 0))
             return True
 
-    def _store(self, key: Key, value: CachedAction) -> None:  # holding the lock
+    def _store(self, key: Key, value: CachedAction, changes: int) -> None:  # holding the lock
         now = self._now()
-        self._entries[key] = _Entry(value, now + self.ttl_s, now + REFRESH_FRACTION * self.ttl_s)
+        refresh_at = now + REFRESH_FRACTION * self.ttl_s
+        self._entries[key] = _Entry(value, now + self.ttl_s, refresh_at, changes)
         self._entries.move_to_end(key)
         self._keys.setdefault(key[0], set()).add(key)
         while len(self._entries) > self.max_entries:
@@ -183,23 +191,27 @@ class ActionCache:
         ids = set(building_ids)
         with self._lock:
             self._generation += 1
-            generation = self._generation
             self._single = None  # a building created or removed changes the short paths
-            kept: dict[Key, _Entry] = {}
+            kept: dict[Key, tuple[_Entry, int]] = {}
             for b in ids:
+                self._changes[b] = self._changes.get(b, 0) + 1
                 keys = sorted(self._keys.get(b, ()), key=lambda k: k[1])
                 if self.reload is not None and keys and len(kept) < self.max_reloads:
-                    kept[keys[-1]] = self._entries[keys[-1]]
+                    kept[keys[-1]] = (self._entries[keys[-1]], self._changes[b])
                     keys.pop()
                 for key in keys:
                     self._drop(key)
         self._flights.drop(keep=lambda k: k[0] not in ids)  # later misses load afresh
-        for key, old in kept.items():
-            self._reload_one(key, old, generation)
+        for key, (old, changes) in kept.items():
+            self._reload_one(key, old, changes)
 
-    def _reload_one(self, key: Key, old: _Entry, generation: int, ahead: bool = False) -> None:
-        """Replace ``old`` by a fresh read. A failed reload drops it (after a change
-        notice: the next request loads) or, ``ahead`` of its expiry, leaves it to expire."""
+    def _reload_one(self, key: Key, old: _Entry, changes: int, ahead: bool = False) -> None:
+        """Replace the entry of ``key`` by a fresh read made after ``changes`` notices for
+        its building: a notice's reload replaces any entry read before its notice (even
+        when a later notice's reload is under way: that one replaces this one in turn); a
+        reload ``ahead`` of expiry replaces only ``old``, and only if no notice came since.
+        A failed reload drops the entry (after a notice: the next request loads) or, ahead
+        of expiry, leaves it to expire. An entry dropped meanwhile stays dropped."""
         value = None
         try:
             if self.reload is not None:
@@ -209,11 +221,17 @@ class ActionCache:
             if ahead:
                 return
         with self._lock:
-            if self._entries.get(key) is not old:
-                return  # replaced or dropped meanwhile: leave it
+            current = self._entries.get(key)
+            if current is None:
+                return
+            if ahead:
+                if current is not old or self._changes.get(key[0], 0) != changes:
+                    return
+            elif current.changes >= changes:
+                return  # read after this notice already
             self._drop(key)
-            if value is not None and generation == self._generation:
-                self._store((key[0], hour_floor(value.lo_ts), key[2]), value)
+            if value is not None:
+                self._store((key[0], hour_floor(value.lo_ts), key[2]), value, changes)
 
     def clear(self) -> None:
         with self._lock:
