@@ -28,7 +28,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from controller import small_kkt
+from controller import small_kkt, small_qp
 from controller.chain import factor_tridiag, solve_factored
 from controller.threads import single_thread_if_small
 
@@ -72,7 +72,7 @@ class _KktReplay(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, g_u: Tensor, g_x: Tensor) -> tuple[Tensor | None, ...]:
         B = g_u.shape[0]
-        if small_kkt.applies(g_u):
+        if small_qp.applies(g_u):
             grads = small_kkt.backward(ctx.saved_tensors, g_u, g_x, ctx.needs_input_grad)
         else:
             with single_thread_if_small(B):

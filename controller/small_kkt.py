@@ -19,11 +19,6 @@ from torch import Tensor
 from controller import small_qp
 
 
-def applies(t: Tensor) -> bool:
-    """Whether a backward with gradients like ``t`` (B, ...) takes the NumPy path."""
-    return t.shape[0] <= small_qp.MAX_BATCH and t.device.type == "cpu"
-
-
 def backward(
     saved: tuple[Tensor, ...], g_u_t: Tensor, g_x_t: Tensor, needs: tuple[bool, ...]
 ) -> tuple[Tensor | None, ...]:

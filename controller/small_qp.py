@@ -59,9 +59,10 @@ MAX_BATCH = SMALL_BATCH
 Array = np.ndarray
 
 
-def applies(A: Tensor) -> bool:
-    """Whether the problems of transitions A (B, T) take the NumPy path."""
-    return A.shape[0] <= MAX_BATCH and A.device.type == "cpu"
+def applies(t: Tensor) -> bool:
+    """Whether a batch of problems with tensors like ``t`` (B, ...) takes the NumPy path
+    (iterations and KKT backward): a handful of buildings on the CPU."""
+    return t.shape[0] <= MAX_BATCH and t.device.type == "cpu"
 
 
 @functools.lru_cache(maxsize=32)

@@ -40,8 +40,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from controller.newton import SMALL_BATCH
+
 # Up to this many buildings (on the CPU) discretise uses the fused node.
-MAX_BATCH = 16
+MAX_BATCH = SMALL_BATCH
 
 
 def zoh_values(
@@ -157,21 +159,28 @@ class _ZohTransformable(torch.autograd.Function):
         return _forward_mode(ctx, *tangents)
 
 
-def _values_numpy(arrays: list[np.ndarray], dt: float) -> tuple[np.ndarray, ...]:
-    """A, Bu, f of :func:`zoh_values` in NumPy (the same formulas; NumPy's exp and expm1 may
-    round differently from torch's in the last place)."""
-    C, R_m, R_out, T_m, alpha, eta, t_out, q_sol, cop_k = arrays
+def _parts_numpy(arrays: list[np.ndarray], dt: float) -> tuple[np.ndarray, ...]:
+    """a, A_d, g, γ (B, 1) and h (B, T) of :func:`zoh_values` in NumPy (the same formulas;
+    NumPy's exp and expm1 may round differently from torch's in the last place)."""
+    C, R_m, R_out, T_m, alpha, _eta, t_out, q_sol, _cop = arrays
     C_, R_m_, R_out_ = C[:, None], R_m[:, None], R_out[:, None]
     a = -(1.0 / R_m_ + 1.0 / R_out_) / C_
     adt = a * dt
-    gain = np.expm1(adt) / a / C_
+    g = np.expm1(adt) / a
+    h = T_m[:, None] / R_m_ + t_out / R_out_ + alpha[:, None] * q_sol / 1000.0
+    return a, np.exp(adt), g, g / C_, h
+
+
+def _values_numpy(arrays: list[np.ndarray], dt: float) -> tuple[np.ndarray, ...]:
+    """A, Bu, f of :func:`zoh_values` in NumPy."""
+    eta, t_out, cop_k = arrays[5], arrays[6], arrays[8]
+    _, A_d, _, gain, h = _parts_numpy(arrays, dt)
     A = np.empty_like(t_out)
-    A[...] = np.exp(adt)
+    A[...] = A_d
     Bu = np.empty((*t_out.shape, 2), dtype=t_out.dtype)
     Bu[..., 0] = gain * cop_k
     Bu[..., 1] = gain * eta[:, None]
-    f = gain * (T_m[:, None] / R_m_ + t_out / R_out_ + alpha[:, None] * q_sol / 1000.0)
-    return A, Bu, f
+    return A, Bu, gain * h
 
 
 def _backward(arrays: list[np.ndarray], dt: float) -> tuple[np.ndarray, ...]:
@@ -179,11 +188,7 @@ def _backward(arrays: list[np.ndarray], dt: float) -> tuple[np.ndarray, ...]:
     and the output gradients ḡ_A, ḡ_Bu, ḡ_f (the module's formulas, transposed)."""
     C, R_m, R_out, T_m, alpha, eta, t_out, q_sol, cop_k, g_A, g_Bu, g_f = arrays
     C_, R_m_, R_out_ = C[:, None], R_m[:, None], R_out[:, None]
-    a = -(1.0 / R_m_ + 1.0 / R_out_) / C_
-    A_d = np.exp(a * dt)
-    g = np.expm1(a * dt) / a
-    gain = g / C_
-    h = T_m[:, None] / R_m_ + t_out / R_out_ + alpha[:, None] * q_sol / 1000.0
+    a, A_d, g, gain, h = _parts_numpy(arrays[:9], dt)
     g_hp, g_bh = g_Bu[..., 0], g_Bu[..., 1]
     g_fg = g_f * gain  # the gradient of h
     g_gain = (g_hp * cop_k + g_bh * eta[:, None] + g_f * h).sum(1, keepdims=True)
