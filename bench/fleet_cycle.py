@@ -54,7 +54,14 @@ ROOT = Path(__file__).resolve().parents[1]
 H = 3600
 HOUR = 1_700_000_000 // H * H  # the measured hour (UTC)
 PG_DEFAULT = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
-DAEMON_HISTORY_H = 28 * 24  # service.settings' default cycle_history_days, in hours
+
+
+def _daemon_history_h() -> int:
+    """Hours of the daemon's default look-back (``cycle_history_days``)."""
+    from service.cycle.window import full_history_h
+    from service.settings import Settings
+
+    return full_history_h(Settings(database_url="sqlite://"))
 
 
 def _steady_history_h(history_days: int | None) -> int:
@@ -141,7 +148,6 @@ def populate(url: str, n: int, hours: int, samples_h: int) -> dict[str, float]:
     with engine.begin() as conn:
         conn.execute(insert(Building), buildings)
         conn.execute(insert(ParamVersion), versions)
-    t2 = time.perf_counter()
     t2 = time.perf_counter()
     _insert_hourly(engine, ids, d)
     t3 = time.perf_counter()
@@ -381,7 +387,7 @@ def main() -> None:
         "--backend", nargs="+", default=["sqlite", "postgres"], choices=["sqlite", "postgres"]
     )
     p.add_argument(
-        "--history-h", type=int, default=DAEMON_HISTORY_H,
+        "--history-h", type=int, default=_daemon_history_h(),
         help="hours of hourly rows per building (default: the daemon's cycle_history_days)",
     )  # fmt: skip
     p.add_argument(
@@ -420,7 +426,7 @@ def main() -> None:
     print(
         f"{os.cpu_count()} CPUs visible; torch threads 1; hourly rows {a.history_h} h, "
         f"5-minute samples {samples_h} h; cycle_history_days "
-        f"{a.history_days or DAEMON_HISTORY_H // 24}; chunks of {a.batch_size}"
+        f"{a.history_days or _daemon_history_h() // 24}; chunks of {a.batch_size}"
     )
     with tempfile.TemporaryDirectory(prefix="bldgctl-fleet-") as tmp:
         for backend in a.backend:

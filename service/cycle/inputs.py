@@ -25,7 +25,6 @@ from controller.resample import HOUR_S, HourlySeries
 from service.cycle.readings import WINDOW_S, reading_problem, stuck_hours_many
 from service.cycle.timing import PhaseTimer
 from service.cycle.window import (
-    PERSISTENCE_DAYS,
     ambiguous_runs,
     full_history_h,
     history_starts,
@@ -35,6 +34,7 @@ from service.db.models import Building, ParamVersion, Plan
 from service.errors import NotFoundError
 from service.repo.buildings import get_buildings
 from service.repo.forecasts import (
+    PERSISTENCE_DAYS,
     ForecastWindow,
     PastWeather,
     forecast_windows,
@@ -54,7 +54,6 @@ from service.settings import Settings
 
 PLAN_HOURS = 24
 INITIAL_FIT = "initial-fit"
-_DAYS_BACK = PERSISTENCE_DAYS  # persistence looks back this many days
 
 
 @dataclass(frozen=True)
@@ -313,7 +312,7 @@ def _read_hourly(
     (:func:`~service.cycle.window.ambiguous_runs`) is read again from the full start, so
     its history is exactly the full read's newest hours.
     """
-    past_lo, past_hi = persistence_span(hour_ts, PLAN_HOURS, _DAYS_BACK)
+    past_lo, past_hi = persistence_span(hour_ts, PLAN_HOURS, PERSISTENCE_DAYS)
     full = hour_ts - full_history_h(settings) * HOUR_S
     needed_h = settings.cycle_online_window_h + 1
     histories: dict[str, HourlySeries] = {}

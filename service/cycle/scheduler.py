@@ -14,9 +14,8 @@ With ``cycle_in_child_process`` the cycle's computation runs in one long-lived c
 process (:class:`ChildProcessCycles`) instead of this thread: a thread of the API's
 process shares its GIL, and under load the cycle's Python work took about half of the
 API's throughput (bench/api_load.py). Either way the cycle runs ``cycle_nice`` below the
-API's CPU priority: the child process, or this thread alone (on Linux).
-Either way this process announces the hour's plans (:mod:`service.plan_events`) once
-they are committed.
+API's CPU priority (the child process, or this thread alone on Linux), and this process
+announces the hour's plans (:mod:`service.plan_events`) once they are committed.
 """
 
 from __future__ import annotations

@@ -35,10 +35,10 @@ from numpy.typing import NDArray
 
 from controller.resample import HOUR_S
 from service.db.models import Building
+from service.repo.forecasts import PERSISTENCE_DAYS
 from service.settings import Settings
 
 STUCK_MARGIN_H = 24  # hours read before the window's boundary hour for the stuck rule
-PERSISTENCE_DAYS = 7  # forecast_window's default look-back
 
 
 def needs_calibration(b: Building) -> bool:
@@ -98,7 +98,6 @@ def ambiguous_runs(
 
 
 __all__ = [
-    "PERSISTENCE_DAYS",
     "STUCK_MARGIN_H",
     "ambiguous_runs",
     "full_history_h",

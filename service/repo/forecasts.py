@@ -16,6 +16,9 @@ from service.db.models import Forecast, TelemetryHourly
 from service.db.session import now_ts
 from service.repo._sql import id_in, id_slices, plain_rows, upsert_rows
 
+# Persistence looks back at most this many days for the same hour of an earlier day.
+PERSISTENCE_DAYS = 7
+
 DAY_S = 24 * HOUR_S
 _F = cast(Table, Forecast.__table__)
 _H = cast(Table, TelemetryHourly.__table__)
@@ -83,7 +86,7 @@ def forecast_window(
     building_id: str,
     at_ts: int,
     hours: int = 24,
-    max_days_back: int = 7,
+    max_days_back: int = PERSISTENCE_DAYS,
 ) -> ForecastWindow:
     """The forecast for [at, at + hours·1 h) with ``at`` floored to the hour.
 
@@ -123,7 +126,7 @@ def forecast_windows(
     building_ids: Sequence[str],
     at_ts: int,
     hours: int = 24,
-    max_days_back: int = 7,
+    max_days_back: int = PERSISTENCE_DAYS,
     past: PastWeather | None = None,
 ) -> dict[str, ForecastWindow]:
     """:func:`forecast_window` of many buildings: one statement for the stored forecasts
