@@ -1,19 +1,20 @@
 """``GET /action`` under load: one uvicorn worker, 64 connections, a fixed duration, while
-the hourly cycle of a fleet runs in a thread of the same process.
+the hourly cycle of a fleet runs in the same server.
 
     .venv/bin/python bench/api_load.py [--duration 10] [--connections 64] [--fleet 200]
-        [--no-cycle | --cycle-child] [--cycle-nice N] [--switch-interval S]
+        [--cycle serve|thread|child|none] [--cycle-nice N] [--switch-interval S]
         [--rates 0 2000] [--client auto|wrk|httpx]
 
 The server is a child process (``create_app`` under uvicorn, one worker, access log off)
 on a fresh SQLite database with ``--fleet`` synthetic buildings (``bench/fleet_cycle.py``),
 whose cycle a lifespan thread re-runs back to back for the whole measurement (re-running
-an hour is safe: plans are replaced, learning does not repeat); with ``--cycle-child``
-that thread hands each run to the scheduler's child process (``cycle_in_child_process``)
-and announces the plans, as ``bldgctl serve`` does with that setting. Either runs
+an hour is safe: plans are replaced, learning does not repeat). ``--cycle`` places the
+computation: ``serve`` (the default) as ``bldgctl serve`` places an hour of ``--fleet``
+buildings (``cycle_in_child_process=auto``: from ``cycle_child_min_buildings`` on, the
+scheduler's child process, whose plans the thread then announces); ``thread`` in that
+thread, sharing the API's GIL; ``child`` in the child whatever the fleet. Either runs
 ``--cycle-nice`` (default 10, serve's ``cycle_nice``) below the API's CPU priority. Each
-run's plans
-invalidate the cached action, as in production. Each request is a gateway
+run's plans invalidate the cached action, as in production. Each request is a gateway
 key's ``GET /v1/buildings/{id}/action`` without ``If-None-Match`` (a full 200 body).
 
 The load generator is ``wrk`` (C; ``apt-get install -y wrk``) when it is installed: it
@@ -300,11 +301,11 @@ def main() -> None:
     p.add_argument("--duration", type=int, default=10)
     p.add_argument("--connections", type=int, default=64)
     p.add_argument("--fleet", type=int, default=200, help="buildings whose cycle runs meanwhile")
-    p.add_argument("--no-cycle", action="store_true", help="no cycle in the server process")
     p.add_argument(
-        "--cycle-child", action="store_true",
-        help="the cycle's computation in the scheduler's child process "
-        "(cycle_in_child_process), not in a thread sharing the API's GIL",
+        "--cycle", choices=["serve", "thread", "child", "none"], default="serve",
+        help="where the cycle computes: as `bldgctl serve` places a fleet of --fleet "
+        "(cycle_in_child_process=auto: the child from cycle_child_min_buildings on), in a "
+        "thread sharing the API's GIL, in the scheduler's child process, or no cycle",
     )  # fmt: skip
     p.add_argument(
         "--switch-interval", type=float, default=0.0,
@@ -320,8 +321,7 @@ def main() -> None:
     )  # fmt: skip
     p.add_argument(
         "--cycle-nice", type=int, default=10,
-        help="niceness added to the cycle's thread, or with --cycle-child to its child "
-        "process (cycle_nice)",
+        help="niceness added to the cycle's thread, or to its child process (cycle_nice)",
     )  # fmt: skip
     p.add_argument(
         "--baseline", type=float, default=5.0,
@@ -333,7 +333,12 @@ def main() -> None:
         url, port, mode, stats, switch, nice = a._serve
         serve(url, int(port), mode, Path(stats), float(switch), int(nice))
         return
-    mode = "none" if a.no_cycle else "child" if a.cycle_child else "thread"
+    mode = a.cycle
+    if mode == "serve":
+        from service.cycle.scheduler import runs_in_child
+        from service.settings import Settings
+
+        mode = "child" if runs_in_child(Settings(database_url="sqlite://"), a.fleet) else "thread"
     client = a.client
     if client == "auto":
         client = "wrk" if shutil.which("wrk") else "httpx"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -168,11 +169,23 @@ class Settings(BaseSettings):
             "event loop asks for it. Python's default is 0.005."
         ),
     )
-    cycle_in_child_process: bool = Field(
-        default=False,
+    cycle_in_child_process: bool | Literal["auto"] = Field(
+        default="auto",
         description=(
-            "Run the scheduler's cycle computation in a child process of `serve` instead "
-            "of a thread sharing the API's GIL (keeps /action fast while a cycle runs)."
+            "Where `serve`'s scheduler computes an hour's cycles: true, in a child process "
+            "(the API keeps its interpreter lock to itself: /action stays fast while a "
+            "fleet's cycle runs); false, in the scheduler's thread (no second process "
+            "with torch, about 360 MiB); auto, in the child once an hour has "
+            "cycle_child_min_buildings buildings to run. `bldgctl worker` serves no API: "
+            "auto there means its own thread."
+        ),
+    )
+    cycle_child_min_buildings: int = Field(
+        default=20,
+        ge=1,
+        description=(
+            "With cycle_in_child_process=auto: the fewest buildings in one hour's run that "
+            "go to the child process (fewer take a few seconds of the hour in the thread)."
         ),
     )
     cycle_nice: int = Field(

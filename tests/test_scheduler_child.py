@@ -3,9 +3,15 @@ same database, and this process announces the plans (its /action cache hears the
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
+from pydantic import ValidationError
 from sqlalchemy.orm import Session, sessionmaker
 from test_cycle import new_building
 from test_scheduler import runs
@@ -55,3 +61,100 @@ def test_child_process_runs_the_hours_and_this_process_announces_them(
         assert plan is not None and plan.source == "fallback"
         assert plan.generated_ts == T + 2 * H + 180  # the scheduler's clock, in the child
     assert heard == [frozenset({"a", "b"})] * 2
+
+
+def test_auto_keeps_small_hours_in_the_thread_and_sends_fleet_hours_to_the_child(
+    factory: sessionmaker[Session], db_url: str
+) -> None:
+    settings = Settings(database_url=db_url, cycle_child_min_buildings=2)
+    assert settings.cycle_in_child_process == "auto"
+    sched = HourlyScheduler(factory, settings, ManualClock(T + 2 * H + 180), catch_up_hours=2)
+    try:
+        assert (sched.in_child(1), sched.in_child(2)) == (False, True)
+        sched.run_hour(T + H, ["a"])
+        assert sched.child is None  # one building: no second process was started
+        done = sched.run_pending()  # hour 1: b alone (thread); hour 2: a and b (child)
+        assert [(o.hour_ts, o.building_id) for o in done] == [
+            (T + H, "b"), (T + 2 * H, "a"), (T + 2 * H, "b")
+        ]  # fmt: skip
+        assert sched.child is not None
+    finally:
+        sched.shutdown()
+    assert runs(factory) == [(b, T + k * H) for k in (1, 2) for b in ("a", "b")]
+
+
+@pytest.mark.parametrize(
+    ("placement", "serves_api", "fleet_hour_in_child"),
+    [("auto", True, True), ("auto", False, False), (True, False, True), (False, True, False)],
+)
+def test_placement_follows_the_setting_and_whether_an_api_shares_the_process(
+    db_url: str, placement: bool | str, serves_api: bool, fleet_hour_in_child: bool
+) -> None:
+    settings = Settings.model_validate(
+        {"database_url": db_url, "cycle_in_child_process": placement}
+    )
+    engine = make_engine(db_url)
+    sched = HourlyScheduler(
+        make_sessionmaker(engine), settings, ManualClock(T), serves_api=serves_api
+    )
+    try:
+        assert sched.in_child(1) is (placement is True)
+        assert sched.in_child(settings.cycle_child_min_buildings) is fleet_hour_in_child
+    finally:
+        sched.shutdown()
+        engine.dispose()
+
+
+@pytest.mark.parametrize(("raw", "value"), [("true", True), ("false", False), ("auto", "auto")])
+def test_the_placement_reads_from_the_environment(
+    monkeypatch: pytest.MonkeyPatch, raw: str, value: bool | str
+) -> None:
+    monkeypatch.setenv("BLDGCTL_CYCLE_IN_CHILD_PROCESS", raw)
+    assert Settings().cycle_in_child_process == value
+
+
+def test_an_unknown_placement_is_refused_with_the_field_named(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("BLDGCTL_CYCLE_IN_CHILD_PROCESS", "sometimes")
+    with pytest.raises(ValidationError, match="cycle_in_child_process"):
+        Settings()
+
+
+def _gone(pid: int) -> bool:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except FileNotFoundError:
+        return True
+    return "\nState:\tZ" in status  # exited; whoever adopted it has not reaped it yet
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads /proc (Linux)")
+def test_the_child_ends_when_its_parent_is_killed(tmp_path: Path) -> None:
+    # The parent holds the hour's lock: an orphan would compute an hour another replica
+    # now leads.
+    script = (
+        "import sys\n"
+        "from service.cycle.scheduler import ChildProcessCycles\n"
+        "from service.settings import Settings\n"
+        f"c = ChildProcessCycles(Settings(database_url='sqlite:///{tmp_path / 'x.db'}'))\n"
+        "print(c.pid(), flush=True)\n"
+        "sys.stdin.read()\n"
+    )
+    with subprocess.Popen(
+        [sys.executable, "-c", script], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL, text=True, cwd=Path(__file__).resolve().parents[1],
+    ) as parent:  # fmt: skip
+        try:
+            assert parent.stdout is not None
+            child = int(parent.stdout.readline())
+            assert not _gone(child)
+            parent.send_signal(signal.SIGKILL)
+            parent.wait(10)
+            deadline = time.monotonic() + 10
+            while not _gone(child):
+                assert time.monotonic() < deadline, "the child outlived its parent by 10 s"
+                time.sleep(0.05)
+        finally:
+            if parent.poll() is None:
+                parent.kill()

@@ -102,15 +102,20 @@ def _replay(settings: Settings, start: int, end: int) -> None:
     with migrated_engine(settings) as engine:
         factory = make_sessionmaker(engine)
         clock = ManualClock(start)
-        sched = HourlyScheduler(factory, settings, clock, minute=settings.cycle_minute)
-        for hour in range(start, end, HOUR_S):
-            clock.set(hour + settings.cycle_minute * 60)
-            while True:
-                _, elsewhere = sched.run_hour(hour, building_ids(factory))
-                if not elsewhere:
-                    break
-                time.sleep(min(1.0, settings.cycle_poll_s))  # another replica leads
-            typer.echo(f"{iso(hour)} done")
+        sched = HourlyScheduler(
+            factory, settings, clock, minute=settings.cycle_minute, serves_api=False
+        )
+        try:
+            for hour in range(start, end, HOUR_S):
+                clock.set(hour + settings.cycle_minute * 60)
+                while True:
+                    _, elsewhere = sched.run_hour(hour, building_ids(factory))
+                    if not elsewhere:
+                        break
+                    time.sleep(min(1.0, settings.cycle_poll_s))  # another replica leads
+                typer.echo(f"{iso(hour)} done")
+        finally:
+            sched.shutdown()  # its child process, with cycle_in_child_process=true
 
 
 def _live(settings: Settings, heartbeat_file: Path, period_s: float) -> None:
@@ -129,7 +134,7 @@ def _live(settings: Settings, heartbeat_file: Path, period_s: float) -> None:
         factory = make_sessionmaker(engine)
         sched = HourlyScheduler(
             factory, settings, SystemClock(), minute=settings.cycle_minute,
-            catch_up_hours=settings.cycle_catch_up_hours,
+            catch_up_hours=settings.cycle_catch_up_hours, serves_api=False,
         )  # fmt: skip
         sched.start()
         log.info("worker running (database %s)", settings.database_url.split("@")[-1])

@@ -11,11 +11,18 @@ one in tests) an interval job polls the clock every ``poll_s`` seconds and runs 
 newly due hour. Both call :meth:`HourlyScheduler.run_pending`.
 
 With ``cycle_in_child_process`` the cycle's computation runs in one long-lived child
-process (:class:`ChildProcessCycles`) instead of this thread: a thread of the API's
-process shares its GIL, and under load the cycle's Python work took about half of the
-API's throughput (bench/api_load.py). Either way the cycle runs ``cycle_nice`` below the
-API's CPU priority (the child process, or this thread alone on Linux), and this process
-announces the hour's plans (:mod:`service.plan_events`) once they are committed.
+process (:class:`ChildProcessCycles`) instead of this thread. A thread of the API's
+process shares its GIL, which has no priorities: niceness orders the CPU, not the lock.
+Measured with bench/api_load.py (64 connections at saturation, a 200-building cycle
+re-run throughout), p99 of ``/action`` was 16–37 ms with the cycle in this thread and
+10–12 ms with it in the child. ``auto`` (the default) keeps an hour of a few buildings
+in this thread, which spares a gateway box a second process with torch, and sends a
+fleet's hour (``cycle_child_min_buildings`` or more) to the child, started at the first
+such hour. A scheduler without an API in its process (``bldgctl worker``) has nothing to
+protect: ``serves_api=False`` makes ``auto`` mean this thread. Either way the cycle runs
+``cycle_nice`` below the API's CPU priority (the child process, or this thread alone on
+Linux), and this process announces the hour's plans (:mod:`service.plan_events`) once
+they are committed.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import logging
 import multiprocessing
 import os
 import threading
+import time
 from collections.abc import AsyncIterator, Callable
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
@@ -60,6 +68,8 @@ class HourlyScheduler:
     """Runs the hourly cycle of every building on schedule (see the module docstring).
 
     ``trigger`` replaces the default trigger (cron on the wall clock, polling otherwise).
+    ``serves_api``: whether an API shares this process (``auto`` placement then sends
+    fleet-sized hours to the child process).
     """
 
     def __init__(
@@ -73,6 +83,7 @@ class HourlyScheduler:
         trigger: Any = None,
         metrics: Metrics | None = None,
         poll_s: float | None = None,
+        serves_api: bool = True,
     ) -> None:
         if not 0 <= minute <= 59 or catch_up_hours < 0:
             raise ValueError(f"minute: need 0–59 and catch_up_hours ≥ 0, got {minute}")
@@ -86,8 +97,9 @@ class HourlyScheduler:
         self.trigger = trigger
         self._scheduler = BackgroundScheduler(timezone=UTC)
         self._lock = threading.Lock()
+        self.serves_api = serves_api
         self.child: ChildProcessCycles | None = None
-        if settings.cycle_in_child_process:
+        if settings.cycle_in_child_process is True:
             self.child = ChildProcessCycles(settings, nice=settings.cycle_nice)
 
     @property
@@ -132,7 +144,7 @@ class HourlyScheduler:
     def _scheduled_run(self) -> None:
         """The jobs' entry, in the scheduler's own thread: below the API's priority when
         it computes the cycles itself (:mod:`service.cycle.priority`)."""
-        if self.child is None:
+        if self.settings.cycle_in_child_process is not True:
             lower_this_thread(self.settings.cycle_nice)
         self.run_pending()
 
@@ -165,11 +177,17 @@ class HourlyScheduler:
                 outcomes.extend(done)
         return outcomes, elsewhere
 
+    def in_child(self, buildings: int) -> bool:
+        """Whether an hour with this many buildings to run goes to the child process."""
+        return runs_in_child(self.settings, buildings, serves_api=self.serves_api)
+
     def _run(self, hour: int, ids: list[str]) -> list[CycleOutcome]:
-        if self.child is None:
+        if not self.in_child(len(ids)):
             return run_due_cycles(
                 self.factory, at_ts=hour, settings=self.settings, clock=self.clock, only=ids
             )
+        if self.child is None:  # auto: the first fleet-sized hour; kept warm from then on
+            self.child = ChildProcessCycles(self.settings, nice=self.settings.cycle_nice)
         try:
             return self.child.run_due_cycles(hour, ids, self.clock)
         finally:
@@ -217,6 +235,16 @@ class HourlyScheduler:
             self.child.shutdown()
 
 
+def runs_in_child(settings: Settings, buildings: int, *, serves_api: bool = True) -> bool:
+    """Whether a scheduler sends an hour with ``buildings`` to run to its child process:
+    ``cycle_in_child_process``, where ``auto`` means fleet-sized hours
+    (``cycle_child_min_buildings``) in a process that also serves the API."""
+    placement = settings.cycle_in_child_process
+    if placement == "auto":
+        return serves_api and buildings >= settings.cycle_child_min_buildings
+    return placement
+
+
 class ChildProcessCycles:
     """:func:`~service.cycle.runner.run_due_cycles` in one long-lived child process.
 
@@ -230,8 +258,12 @@ class ChildProcessCycles:
     def __init__(self, settings: Settings, *, nice: int = 10) -> None:
         self._pool = ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-            initializer=_child_start, initargs=(settings, nice),
+            initializer=_child_start, initargs=(settings, nice, os.getpid()),
         )  # fmt: skip
+
+    def pid(self) -> int:
+        """The child's process id (starts the child if it is not running yet)."""
+        return self._pool.submit(os.getpid).result()
 
     def run_due_cycles(self, at_ts: int, ids: list[str], clock: Clock) -> list[CycleOutcome]:
         """Run (and wait for) the cycles of ``ids`` for the hour of ``at_ts``."""
@@ -245,15 +277,29 @@ class ChildProcessCycles:
 _CHILD: tuple[sessionmaker[Session], Settings] | None = None
 
 
-def _child_start(settings: Settings, nice: int) -> None:
+def _child_start(settings: Settings, nice: int, parent_pid: int) -> None:
     from service.db.engine import make_engine
     from service.db.session import make_sessionmaker
 
     global _CHILD
     if nice > 0 and hasattr(os, "nice"):
         os.nice(nice)
+    threading.Thread(
+        target=_exit_with_parent, args=(parent_pid,), name="parent-watch", daemon=True
+    ).start()
     engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
     _CHILD = (make_sessionmaker(engine), settings)
+
+
+def _exit_with_parent(parent_pid: int, period_s: float = 0.2) -> None:
+    """End the child within ``period_s`` of its parent's death (a SIGKILL included).
+
+    The parent holds the hour's advisory lock; once it is gone another replica leads the
+    hour, and an orphan child would go on computing and writing the same buildings.
+    """
+    while os.getppid() == parent_pid:
+        time.sleep(period_s)
+    os._exit(1)
 
 
 def _child_run(at_ts: int, ids: list[str], now_ts: int | None) -> list[CycleOutcome]:
