@@ -32,7 +32,6 @@ U_MAX = torch.tensor([[3.0, 3.0]], dtype=torch.float64)
 DT = torch.float64
 
 
-
 def _targets(hours: int) -> torch.Tensor:
     h = torch.arange(hours)
     return torch.where((h % 24 >= 6) & (h % 24 < 22), 21.0, 18.0).to(DT)

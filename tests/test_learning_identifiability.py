@@ -17,7 +17,6 @@ TRUE = ThermalParams.create(C=8.0, R_m=1.5, R_out=5.0, T_m=20.0, eta=0.95, alpha
 IDX = {n: j for j, n in enumerate(STATE_NAMES)}
 
 
-
 def _data(*, solar: bool = True, backup: bool = True, noise_c: float = 0.05) -> HourlyData:
     weather = random_weather(1, HOURS, seed=6)
     if not solar:

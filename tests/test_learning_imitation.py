@@ -28,7 +28,6 @@ COST0 = CostParams.create(O=1.0, R1=0.1, R2=0.1)
 U_MAX = torch.tensor([3.0, 3.0], dtype=DT)
 
 
-
 def _history() -> tuple[HourlyData, torch.Tensor]:
     weather = random_weather(1, N, seed=3)
     h = torch.arange(N)

@@ -18,7 +18,6 @@ OFF = ThermalParams.create(C=10.4, R_m=1.5, R_out=4.0, T_m=20.0, eta=0.665, alph
 CFG = OnlineConfig(steps=10, lr=0.02)
 
 
-
 def _weather_actions(seed: int = 3) -> tuple[Weather, torch.Tensor]:
     weather = random_weather(1, HOURS, seed=seed)
     return weather, random_actions(1, HOURS, seed=seed, p_hp_max_kw=1.5)

@@ -24,7 +24,6 @@ TRUE = ThermalParams.create(
 )
 
 
-
 def _reference_loss(
     p: dict[str, float],
     t_in: np.ndarray,

@@ -28,7 +28,6 @@ INIT = ThermalParams.create(C=5.0, R_m=1.0, R_out=4.0, T_m=20.0, eta=0.7, alpha=
 HOURS = 24 * 7
 
 
-
 def _data(
     params: ThermalParams,
     seed: int,
