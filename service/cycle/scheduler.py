@@ -291,11 +291,14 @@ def _child_start(settings: Settings, nice: int, parent_pid: int) -> None:
     _CHILD = (make_sessionmaker(engine), settings)
 
 
-def _exit_with_parent(parent_pid: int, period_s: float = 0.2) -> None:
+def _exit_with_parent(parent_pid: int, period_s: float = 0.05) -> None:
     """End the child within ``period_s`` of its parent's death (a SIGKILL included).
 
     The parent holds the hour's advisory lock; once it is gone another replica leads the
-    hour, and an orphan child would go on computing and writing the same buildings.
+    hour, and an orphan child would go on computing and writing the same buildings. The
+    other replica looks again only after ``cycle_leader_retry_s`` (30 s by default), long
+    after this; and the writes are keyed by (building, hour), so even a late write
+    replaces a plan rather than adding one.
     """
     while os.getppid() == parent_pid:
         time.sleep(period_s)
