@@ -3,6 +3,7 @@ same database, and this process announces the plans (its /action cache hears the
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -130,7 +131,7 @@ def _gone(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads /proc (Linux)")
-def test_the_child_ends_when_its_parent_is_killed(tmp_path: Path) -> None:
+def test_the_child_outlives_stop_signals_but_not_its_parent(tmp_path: Path) -> None:
     # The parent holds the hour's lock: an orphan would compute an hour another replica
     # now leads.
     script = (
@@ -148,6 +149,11 @@ def test_the_child_ends_when_its_parent_is_killed(tmp_path: Path) -> None:
         try:
             assert parent.stdout is not None
             child = int(parent.stdout.readline())
+            # Ctrl-C and systemd signal the whole group: the child leaves its end to the
+            # parent, which lets a running cycle finish first.
+            os.kill(child, signal.SIGINT)
+            os.kill(child, signal.SIGTERM)
+            time.sleep(0.3)
             assert not _gone(child)
             parent.send_signal(signal.SIGKILL)
             parent.wait(10)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import signal
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
@@ -284,6 +285,10 @@ def _child_start(settings: Settings, nice: int, parent_pid: int) -> None:
     global _CHILD
     if nice > 0 and hasattr(os, "nice"):
         os.nice(nice)
+    # Ctrl-C and systemd's stop signal the whole process group; the parent then lets the
+    # running cycle finish and ends this process itself (or, if it dies, the watch does).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     threading.Thread(
         target=_exit_with_parent, args=(parent_pid,), name="parent-watch", daemon=True
     ).start()
