@@ -35,14 +35,16 @@ def _dynamics(theta: torch.Tensor, t_out: torch.Tensor, q_sol: torch.Tensor) -> 
 def test_same_values_as_the_unfused_graph(
     dtype: torch.dtype, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Equal but for NumPy's and torch's exp rounding differently in the last place."""
+    """Equal but for last-place rounding: NumPy's and torch's exp differ by an ulp, by
+    CPU (their vector kernels follow the instruction set), and a value is a few chained
+    operations on them (seen: 2.4e-7 relative in float32 on one machine, 2.03 eps)."""
     inputs = _inputs(16, 24, dtype)
     fused = _dynamics(*inputs)
     monkeypatch.setattr(zoh_module, "MAX_BATCH", 0)
     unfused = _dynamics(*inputs)
     assert fused.dtype == dtype
     eps = torch.finfo(dtype).eps
-    torch.testing.assert_close(fused, unfused, rtol=2 * eps, atol=0.0)
+    torch.testing.assert_close(fused, unfused, rtol=8 * eps, atol=0.0)
 
 
 def test_taken_only_for_small_cpu_batches() -> None:
