@@ -15,14 +15,14 @@ process (:class:`ChildProcessCycles`) instead of this thread. A thread of the AP
 process shares its GIL, which has no priorities: niceness orders the CPU, not the lock.
 Measured with bench/api_load.py (64 connections at saturation, a 200-building cycle
 re-run throughout), p99 of ``/action`` was 16–84 ms with the cycle in this thread and
-8.6–11.6 ms with it in the child (docs/scaling.md). ``auto`` (the default) keeps an hour of a few buildings
-in this thread, which spares a gateway box a second process with torch, and sends a
-fleet's hour (``cycle_child_min_buildings`` or more) to the child, started at the first
-such hour. A scheduler without an API in its process (``bldgctl worker``) has nothing to
-protect: ``serves_api=False`` makes ``auto`` mean this thread. Either way the cycle runs
-``cycle_nice`` below the API's CPU priority (the child process, or this thread alone on
-Linux), and this process announces the hour's plans (:mod:`service.plan_events`) once
-they are committed.
+8.6–11.6 ms with it in the child (docs/scaling.md). ``auto`` (the default) keeps an
+hour of a few buildings in this thread, which spares a gateway box a second process
+with torch, and sends a fleet's hour (``cycle_child_min_buildings`` or more) to the
+child, started at the first such hour. A scheduler without an API in its process
+(``bldgctl worker``) has nothing to protect: ``serves_api=False`` makes ``auto`` mean
+this thread. Either way the cycle runs ``cycle_nice`` below the API's CPU priority (the
+child process, or this thread alone on Linux), and this process announces the hour's
+plans (:mod:`service.plan_events`) once they are committed.
 """
 
 from __future__ import annotations
