@@ -11,11 +11,20 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import create_pg_schema, drop_pg_schema, postgres_url_or_skip
 from sqlalchemy import func, select
 from typer.testing import CliRunner
 
 from service.cli.main import _register, app
-from service.cycle.leader import SchedulerFileLock, SchedulerLockedError, lead, lock_key, shard_of
+from service.cycle.leader import (
+    LOCK_NAMESPACE,
+    SchedulerFileLock,
+    SchedulerLockedError,
+    lead,
+    lock_key,
+    lock_namespace,
+    shard_of,
+)
 from service.db.engine import make_engine
 from service.db.models import CycleRun, ParamVersion
 from service.db.session import make_sessionmaker
@@ -66,6 +75,25 @@ def test_only_one_replica_leads_an_hour_shard(db_url: str) -> None:
     finally:
         a.dispose()
         b.dispose()
+
+
+@pytest.mark.postgres
+@pytest.mark.parametrize("db_url", ["postgres"], indirect=True)
+def test_deployments_in_two_schemas_do_not_share_leadership(db_url: str) -> None:
+    # Advisory locks belong to the database: without the schema in the key, a staging
+    # deployment beside production (or a concurrent test run) would take its hours.
+    schema, other_url = create_pg_schema(postgres_url_or_skip())
+    a, b = make_engine(db_url), make_engine(other_url)
+    try:
+        with lead(a, 7200) as here, lead(b, 7200) as there:
+            assert here and there
+    finally:
+        a.dispose()
+        b.dispose()
+        drop_pg_schema(postgres_url_or_skip(), schema)
+    assert lock_namespace("public") == LOCK_NAMESPACE
+    spaces = {lock_namespace(f"s{k}") for k in range(100)}
+    assert len(spaces) == 100 and all(0 <= n < 2**31 for n in spaces)
 
 
 def _worker(url: str, start: int, end: int, log: Path) -> subprocess.Popen[bytes]:

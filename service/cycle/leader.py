@@ -28,8 +28,8 @@ from sqlalchemy.engine import make_url
 
 from controller.resample import HOUR_S
 
-#: First key of every advisory lock of bldgctl ("bldg"), so other users of the same
-#: database do not collide with ours.
+#: First key of every advisory lock of bldgctl ("bldg") in the schema ``public``, so
+#: other users of the same database do not collide with ours.
 LOCK_NAMESPACE = 0x626C6467  # fits a signed int4
 
 
@@ -40,6 +40,18 @@ class SchedulerLockedError(RuntimeError):
 def shard_of(building_id: str, shards: int) -> int:
     """The shard (0 … shards-1) of a building: a stable hash of its id (CRC-32)."""
     return zlib.crc32(building_id.encode()) % max(1, shards)
+
+
+def lock_namespace(schema: str) -> int:
+    """The first (int4) key of the advisory locks of the deployment in ``schema``.
+
+    Advisory locks belong to the database, not to a schema: two deployments in two
+    schemas of one database (staging beside production, or concurrent test runs) would
+    otherwise take each other's hours. ``public`` keeps :data:`LOCK_NAMESPACE`.
+    """
+    if schema == "public":
+        return LOCK_NAMESPACE
+    return (LOCK_NAMESPACE ^ zlib.crc32(schema.encode())) & 0x7FFFFFFF
 
 
 def lock_key(hour_ts: int, shard: int, shards: int) -> int:
@@ -58,9 +70,11 @@ def lead(engine: Engine, hour_ts: int, shard: int = 0, shards: int = 1) -> Itera
         yield True
         return
     with engine.connect() as conn, conn.begin():
+        # The schema the deployment's tables resolve to (its search_path's first).
+        schema = conn.execute(text("SELECT current_schema()")).scalar_one()
         got = conn.execute(
             text("SELECT pg_try_advisory_xact_lock(:ns, :key)"),
-            {"ns": LOCK_NAMESPACE, "key": lock_key(hour_ts, shard, shards)},
+            {"ns": lock_namespace(str(schema)), "key": lock_key(hour_ts, shard, shards)},
         ).scalar_one()
         yield bool(got)
 
