@@ -3,6 +3,7 @@ same database, and this process announces the plans (its /action cache hears the
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import subprocess
@@ -19,7 +20,7 @@ from test_scheduler import runs
 
 from service import plan_events
 from service.clock import ManualClock
-from service.cycle.scheduler import HourlyScheduler
+from service.cycle.scheduler import ChildProcessCycles, HourlyScheduler
 from service.db.engine import make_engine
 from service.db.session import make_sessionmaker
 from service.repo.plans import get_plan
@@ -164,3 +165,24 @@ def test_the_child_outlives_stop_signals_but_not_its_parent(tmp_path: Path) -> N
         finally:
             if parent.poll() is None:
                 parent.kill()
+
+
+def test_a_dead_child_is_replaced_and_the_hour_runs_in_the_new_one(
+    factory: sessionmaker[Session], db_url: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    child = ChildProcessCycles(Settings(database_url=db_url))
+    try:
+        first = child.pid()
+        os.kill(first, signal.SIGKILL)  # as the out-of-memory killer would
+        deadline = time.monotonic() + 10
+        while not _gone(first):
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        with caplog.at_level(logging.ERROR, logger="bldgctl.scheduler"):
+            done = child.run_due_cycles(T + H, ["a"], ManualClock(T + H + 180))
+        assert [(o.hour_ts, o.building_id) for o in done] == [(T + H, "a")]
+        assert "child process died" in caplog.text
+        assert child.pid() != first
+    finally:
+        child.shutdown()
+    assert runs(factory) == [("a", T + H)]

@@ -35,9 +35,10 @@ import threading
 import time
 from collections.abc import AsyncIterator, Callable
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, TypeVar
 
 from apscheduler.schedulers.background import BackgroundScheduler
 from apscheduler.triggers.cron import CronTrigger
@@ -63,6 +64,7 @@ log = logging.getLogger("bldgctl.scheduler")
 LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
 JOB_ID = "hourly-cycle"
 RETRY_JOB_ID = "hourly-cycle-retry"
+_T = TypeVar("_T")
 
 
 class HourlyScheduler:
@@ -188,6 +190,8 @@ class HourlyScheduler:
                 self.factory, at_ts=hour, settings=self.settings, clock=self.clock, only=ids
             )
         if self.child is None:  # auto: the first fleet-sized hour; kept warm from then on
+            log.info("%d buildings to run: fleet-sized hours go to a child process from now "
+                     "on (cycle_in_child_process=auto)", len(ids))  # fmt: skip
             self.child = ChildProcessCycles(self.settings, nice=self.settings.cycle_nice)
         try:
             return self.child.run_due_cycles(hour, ids, self.clock)
@@ -254,22 +258,45 @@ class ChildProcessCycles:
     answers first; an hour's cycle has the rest of the hour), and keeps torch and the
     solver warm between hours. It sees the wall clock when the caller's clock is the
     wall clock, else that clock's time when the run was asked for.
+
+    A child that dies (the kernel's out-of-memory killer, a crash in native code) is
+    replaced, and the hour asked for runs once more in the new one: re-running an hour is
+    safe (writes keyed by building and hour, learning never repeats). A second death in
+    a row raises :class:`~concurrent.futures.process.BrokenProcessPool`; the next call
+    starts a fresh child again.
     """
 
     def __init__(self, settings: Settings, *, nice: int = 10) -> None:
-        self._pool = ProcessPoolExecutor(
+        self._settings, self._nice = settings, nice
+        self._pool = self._start()
+
+    def _start(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-            initializer=_child_start, initargs=(settings, nice, os.getpid()),
+            initializer=_child_start, initargs=(self._settings, self._nice, os.getpid()),
         )  # fmt: skip
 
     def pid(self) -> int:
         """The child's process id (starts the child if it is not running yet)."""
-        return self._pool.submit(os.getpid).result()
+        return self._call(os.getpid)
 
     def run_due_cycles(self, at_ts: int, ids: list[str], clock: Clock) -> list[CycleOutcome]:
         """Run (and wait for) the cycles of ``ids`` for the hour of ``at_ts``."""
         now = None if isinstance(clock, SystemClock) else clock.now_ts()
-        return self._pool.submit(_child_run, at_ts, ids, now).result()
+        return self._call(_child_run, at_ts, ids, now)
+
+    def _call(self, fn: Callable[..., _T], *args: Any) -> _T:
+        for attempt in (1, 2):
+            try:
+                return self._pool.submit(fn, *args).result()
+            except BrokenProcessPool:
+                log.error("the cycle's child process died; starting a new one (attempt %d of 2)",
+                          attempt)  # fmt: skip
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = self._start()
+                if attempt == 2:
+                    raise
+        raise AssertionError("unreachable")
 
     def shutdown(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
