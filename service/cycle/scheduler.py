@@ -286,17 +286,14 @@ class ChildProcessCycles:
         return self._call(_child_run, at_ts, ids, now)
 
     def _call(self, fn: Callable[..., _T], *args: Any) -> _T:
-        for attempt in (1, 2):
-            try:
-                return self._pool.submit(fn, *args).result()
-            except BrokenProcessPool:
-                log.error("the cycle's child process died; starting a new one (attempt %d of 2)",
-                          attempt)  # fmt: skip
-                self._pool.shutdown(wait=False, cancel_futures=True)
-                self._pool = self._start()
-                if attempt == 2:
-                    raise
-        raise AssertionError("unreachable")
+        try:
+            return self._pool.submit(fn, *args).result()
+        except BrokenProcessPool:
+            log.error("the cycle's child process died; running this once more in a new one")
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = self._start()
+        # A second death raises; the next call finds the pool broken and replaces it.
+        return self._pool.submit(fn, *args).result()
 
     def shutdown(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
