@@ -110,12 +110,12 @@ def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: i
 
     from service.api.app import create_app
     from service.api.runtime import freeze_after_startup, set_switch_interval, uvicorn_options
-    from service.clock import ManualClock
-    from service.cycle.priority import lower_this_thread
-    from service.cycle.runner import building_ids, run_due_report
-    from service.cycle.scheduler import ChildProcessCycles
+    from service.core.clock import ManualClock
+    from service.core.settings import Settings
+    from service.cycle.scheduling.priority import lower_this_thread
+    from service.cycle.scheduling.runner import building_ids, run_due_report
+    from service.cycle.scheduling.scheduler import ChildProcessCycles
     from service.plan_events import notify_plans_changed
-    from service.settings import Settings
 
     settings = Settings(database_url=url, cycle_history_days=5, cycle_scheduler_enabled=False)
     set_switch_interval(switch_s or settings.gil_switch_interval_s)  # as `bldgctl serve`
@@ -164,13 +164,13 @@ def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: i
 def _prepare(tmp: Path, fleet: int) -> tuple[str, str, str]:
     from fleet_cycle import HOUR, _steady_history_h, populate
 
-    from service.clock import ManualClock
-    from service.cycle.runner import run_due_report
+    from service.core.clock import ManualClock
+    from service.core.settings import Settings
+    from service.cycle.scheduling.runner import run_due_report
     from service.db.engine import make_engine
     from service.db.migrate import upgrade_url
     from service.db.session import make_sessionmaker
     from service.repo.keys import create_key
-    from service.settings import Settings
 
     url = f"sqlite:///{tmp / 'api.db'}"
     upgrade_url(url)
@@ -335,8 +335,8 @@ def main() -> None:
         return
     mode = a.cycle
     if mode == "serve":
-        from service.cycle.scheduler import runs_in_child
-        from service.settings import Settings
+        from service.core.settings import Settings
+        from service.cycle.scheduling.scheduler import runs_in_child
 
         mode = "child" if runs_in_child(Settings(database_url="sqlite://"), a.fleet) else "thread"
     client = a.client
@@ -377,7 +377,7 @@ def main() -> None:
             server.wait(30)
         watched = stats.with_name("stalls.json")
         inside = json.loads(watched.read_text()) if watched.exists() else {"stalls": [], "gc": []}
-    from service.settings import Settings
+    from service.core.settings import Settings
 
     serve_switch_s = Settings(database_url="sqlite://").gil_switch_interval_s
     setup = {

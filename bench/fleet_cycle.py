@@ -15,7 +15,7 @@ and the MPC for every building. The cycle runs with the daemon's defaults
 (``cycle_history_days`` 28 unless ``--history-days``).
 
 The 5-minute samples default to the hours a steady-state hour resamples and reads
-(:func:`service.cycle.window.steady_history_h`, 168 h): older samples are never read by
+(:func:`service.cycle.storage.window.steady_history_h`, 168 h): older samples are never read by
 a steady-state hour (its resample step scans, and its load reads, only that look-back;
 only a first fit or an initial recalibration reads the whole history), so the figures are
 those of a fleet with 28 days of samples, at a fifth of the population time and disk
@@ -58,16 +58,16 @@ PG_DEFAULT = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 
 def _daemon_history_h() -> int:
     """Hours of the daemon's default look-back (``cycle_history_days``)."""
-    from service.cycle.window import full_history_h
-    from service.settings import Settings
+    from service.core.settings import Settings
+    from service.cycle.storage.window import full_history_h
 
     return full_history_h(Settings(database_url="sqlite://"))
 
 
 def _steady_history_h(history_days: int | None) -> int:
     """The hours a steady-state hour reads and resamples under these settings."""
-    from service.cycle.window import steady_history_h
-    from service.settings import Settings
+    from service.core.settings import Settings
+    from service.cycle.storage.window import steady_history_h
 
     days: dict[str, Any] = {} if history_days is None else {"cycle_history_days": history_days}
     return steady_history_h(Settings(database_url="sqlite://", **days))
@@ -75,8 +75,8 @@ def _steady_history_h(history_days: int | None) -> int:
 
 def synthetic(n: int, hours: int, seed: int = 0) -> dict[str, Any]:
     """Hourly weather, powers and simulated indoor temperatures of n houses, (n, hours)."""
-    from controller.model import simulate_hours
-    from controller.params import ThermalParams
+    from controller.model.params import ThermalParams
+    from controller.model.thermal import simulate_hours
 
     rng = np.random.default_rng(seed)
     theta = {
@@ -258,13 +258,13 @@ def measure(
     shard: tuple[int, int] = (0, 1),
 ) -> dict[str, Any]:
     """Run the measured hour once (in this process) for the buildings of ``shard`` (k of
-    n shards, :func:`service.cycle.leader.shard_of`); phases, totals and peak memory."""
-    from service.clock import ManualClock
-    from service.cycle.leader import shard_of
-    from service.cycle.runner import building_ids, run_due_report
+    n shards, :func:`service.cycle.scheduling.leader.shard_of`); phases, totals and peak memory."""
+    from service.core.clock import ManualClock
+    from service.core.settings import Settings
+    from service.cycle.scheduling.leader import shard_of
+    from service.cycle.scheduling.runner import building_ids, run_due_report
     from service.db.engine import make_engine
     from service.db.session import make_sessionmaker
-    from service.settings import Settings
 
     # The daemon's settings (cycle_history_days 28 unless --history-days says otherwise).
     days: dict[str, Any] = {} if history_days is None else {"cycle_history_days": history_days}
@@ -393,7 +393,7 @@ def main() -> None:
     p.add_argument(
         "--samples-h", type=int, default=None,
         help="newest hours with 5-minute samples (default: the hours a steady-state hour "
-        "resamples and reads, service.cycle.window.steady_history_h; at most --history-h)",
+        "resamples and reads, service.cycle.storage.window.steady_history_h; at most --history-h)",
     )  # fmt: skip
     p.add_argument(
         "--history-days", type=int, default=None,

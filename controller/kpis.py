@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 if TYPE_CHECKING:  # the simulator (pandas, pvlib) is no import of the daemon's KPIs
-    from controller.closed_loop import ClosedLoopResult
+    from controller.sim.closed_loop import ClosedLoopResult
 
 FloatArray = NDArray[np.float64]
 

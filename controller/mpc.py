@@ -10,12 +10,12 @@ For each building the plan minimises, over a horizon of T steps,
 subject to :math:`x_{k+1} = A_k x_k + B_{u,k} u_k + f_k` and
 :math:`u_{min} \le u_k \le u_{max}` (p = −O·x_target as in the paper, s = 0 unless
 ``u_lin`` is given). The forward pass is the exact constrained optimum
-(:func:`controller.qp.solve_box_qp`); gradients of x*, u* with respect to θ_cost,
+(:func:`controller.solver.box_qp.solve_box_qp`); gradients of x*, u* with respect to θ_cost,
 θ_state, x0, the disturbances, targets and bounds follow by implicit differentiation of
 the KKT conditions of the final active set (Amos et al. 2018), not through iterations.
 For up to 16 buildings on the CPU the discretisation, the iterations and the backward run
-largely in NumPy (:mod:`controller.zoh`, :mod:`controller.small_qp`,
-:mod:`controller.small_kkt`), where a plan is otherwise per-operation overhead; the
+largely in NumPy (:mod:`controller.model.zoh`, :mod:`controller.solver.box_qp_numpy`,
+:mod:`controller.solver.sensitivity_numpy`), where a plan is otherwise per-operation overhead; the
 inputs' values are checked there too, in one pass over NumPy views of the tensors.
 """
 
@@ -27,9 +27,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from controller.model import DEFAULT_COP, CopModel, LinearDynamics, discretise
-from controller.params import STATE_NAMES, CostParams, ThermalParams
-from controller.qp import MpcConvergenceError, TrackingQp, solve_box_qp
+from controller.model.params import STATE_NAMES, CostParams, ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel, LinearDynamics, discretise
+from controller.solver.box_qp import MpcConvergenceError, TrackingQp, solve_box_qp
 
 __all__ = ["MpcConvergenceError", "MpcSolution", "mpc_plan", "solve_tracking_qp"]
 
@@ -145,7 +145,7 @@ def solve_tracking_qp(
     u_init:
         Optional (B, T, 2) warm start, e.g. the previous plan shifted by one step.
     tol:
-        Convergence tolerance in kW (see :func:`controller.qp.solve_box_qp`).
+        Convergence tolerance in kW (see :func:`controller.solver.box_qp.solve_box_qp`).
     max_iter:
         Maximum number of projected Newton iterations.
 
@@ -253,7 +253,7 @@ def mpc_plan(
     dt_h:
         Step length in hours.
     cop, u_lin, u_init, tol, max_iter:
-        As in :func:`controller.model.discretise` and :func:`solve_tracking_qp`.
+        As in :func:`controller.model.thermal.discretise` and :func:`solve_tracking_qp`.
 
     Returns
     -------

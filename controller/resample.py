@@ -25,9 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from controller.units import HOUR_S, STEP_S
+
 CHANNELS: tuple[str, ...] = ("t_in_c", "t_out_c", "q_sol_wm2", "p_hp_kw", "p_bh_kw")
-HOUR_S = 3600
-STEP_S = 300
 SLOTS_PER_HOUR = HOUR_S // STEP_S
 DEFAULT_MIN_COVERAGE = 0.75
 

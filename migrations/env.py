@@ -8,7 +8,7 @@ from sqlalchemy.engine import Connection
 
 from service.db.engine import make_engine
 from service.db.models import Base
-from service.settings import Settings
+from service.core.settings import Settings
 
 config = context.config
 target_metadata = Base.metadata

@@ -23,11 +23,11 @@ from sqlalchemy import Engine, create_engine, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 
+from service.core.settings import Settings
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.db.models import Base
 from service.db.session import make_sessionmaker
-from service.settings import Settings
 
 with warnings.catch_warnings():
     # Starlette 1.x prefers httpx2 for its test client; httpx (a dev dependency) still works.

@@ -18,7 +18,7 @@ from fastapi import FastAPI
 from starlette.testclient import TestClient
 
 from service.api.action_cache import ActionCache, CachedAction
-from service.clock import ManualClock
+from service.core.clock import ManualClock
 from service.plan_events import notify_plans_changed
 from service.repo.home import add_away
 from service.repo.plans import PlanStep, save_plan

@@ -16,8 +16,8 @@ from fastapi import FastAPI
 
 from service.api.app import create_app
 from service.api.fast_action import ActionFastPath
+from service.core.settings import Settings
 from service.repo.keys import create_key
-from service.settings import Settings
 
 URL = "/v1/buildings/house-1/action"
 

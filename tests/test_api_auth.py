@@ -15,9 +15,9 @@ from sqlalchemy import text
 from starlette.testclient import TestClient
 
 from service.api.app import create_app
+from service.core.settings import Settings
 from service.repo.keys import create_key, revoke_key
 from service.repo.params import add_param_version
-from service.settings import Settings
 
 T = (int(time.time()) // 3600 - 3) * 3600
 _ids = itertools.count()

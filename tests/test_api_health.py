@@ -15,7 +15,7 @@ from fastapi import FastAPI
 from starlette.testclient import TestClient
 
 from service.api.app import create_app
-from service.settings import Settings
+from service.core.settings import Settings
 
 
 @dataclass

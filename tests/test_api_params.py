@@ -8,10 +8,10 @@ from conftest import auth
 from fastapi import FastAPI
 from starlette.testclient import TestClient
 
-from controller.params import STATE_NAMES, STATE_UNITS, ParamBounds
+from controller.model.params import STATE_NAMES, STATE_UNITS, ParamBounds
+from service.core.timeutil import iso
 from service.db.models import CycleRun, TelemetryHourly
 from service.repo.params import add_param_version, add_param_versions, version_row
-from service.timeutil import iso
 
 URL = "/v1/buildings/house-1/params"
 THETA = {"C": 5.0, "R_m": 1.0, "R_out": 8.0, "T_m": 20.0, "eta": 0.95, "alpha": 3.0}

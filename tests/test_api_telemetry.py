@@ -13,7 +13,7 @@ from conftest import auth
 from starlette.testclient import TestClient
 
 from service.api.app import create_app
-from service.settings import Settings
+from service.core.settings import Settings
 
 H = 3600
 T0 = (int(time.time()) // H - 48) * H  # two days ago, on the hour

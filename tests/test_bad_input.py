@@ -25,8 +25,8 @@ from sqlalchemy import func, select
 from starlette.testclient import TestClient
 
 from service.api.app import create_app
+from service.core.settings import Settings
 from service.db.models import Base, Building
-from service.settings import Settings
 
 H = 3600
 NOW = int(time.time())

@@ -17,13 +17,15 @@ import pytest
 from fastapi import FastAPI
 from numpy.testing import assert_allclose
 
-from controller.closed_loop import run_closed_loop
-from controller.house import House, load_house
 from controller.kpis import CostWeights, compute_kpis
-from controller.thermostat import ThermostatController
-from controller.weather import WeatherYear, load_weather
+from controller.sim.closed_loop import run_closed_loop
+from controller.sim.house import House, load_house
+from controller.sim.thermostat import ThermostatController
+from controller.sim.weather import WeatherYear, load_weather
 from service.api.app import create_app
-from service.clock import ManualClock
+from service.core.clock import ManualClock
+from service.core.settings import Settings
+from service.core.timeutil import iso
 from service.demo.counterfactual import Twin
 from service.demo.gateway_loop import GatewayError, VirtualGateway
 from service.demo.house import HOUR_S, SimulatedHouse, day_start_ts
@@ -31,8 +33,6 @@ from service.demo.replay import run_cycle_request, run_hourly_loop
 from service.demo.setup import create_demo_building, create_demo_keys, post_thermostat_history
 from service.demo.transport import in_process_client
 from service.repo.plans import PlanStep, save_plan
-from service.settings import Settings
-from service.timeutil import iso
 
 DAY_S = 86_400
 

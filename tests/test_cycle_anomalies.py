@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from test_learning_faults import F0, T0, TRUE, WEATHER, N, run_scenario, truth_mse
 
-from controller.model import simulate_hours
+from controller.model.thermal import simulate_hours
 from service.repo.telemetry import Sample
 
 __all__ = ["run_scenario"]

@@ -16,11 +16,11 @@ from fastapi import FastAPI
 from starlette.testclient import TestClient
 from test_cycle import FIT_H, H, fast_settings, fitted_template, new_building
 
-import service.cycle.batch as batch
+import service.cycle.scheduling.fleet_hour as batch
 from service.api.app import create_app
-from service.clock import ManualClock
+from service.core.clock import ManualClock
+from service.core.timeutil import iso
 from service.repo.keys import create_key
-from service.timeutil import iso
 
 URL = "/v1/buildings/h1/cycle"
 

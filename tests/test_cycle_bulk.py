@@ -20,15 +20,15 @@ from sqlalchemy.orm import Session, sessionmaker
 from test_cycle import FIT_H, H, fast_settings, new_building, thermostat_samples
 from test_fleet import _clone
 
-import service.cycle.store as store
+import service.cycle.storage.writes as store
 from controller.resample import HourlySeries, resample_hourly
 from service.actions import fallback_action, fallback_schedule
-from service.cycle.batch import run_batch
-from service.cycle.bulk import refresh_chunk
-from service.cycle.inputs import CycleInputs, load_inputs, load_inputs_many
-from service.cycle.readings import STUCK_S, stuck_hours
-from service.cycle.resample import stale_hours
-from service.cycle.runner import run_cycle
+from service.cycle.scheduling.fleet_hour import run_batch
+from service.cycle.scheduling.runner import run_cycle
+from service.cycle.storage.bulk_inputs import refresh_chunk
+from service.cycle.storage.inputs import CycleInputs, load_inputs, load_inputs_many
+from service.cycle.storage.late_samples import stale_hours
+from service.cycle.storage.readings import STUCK_S, stuck_hours
 from service.cycle.timing import PhaseTimer
 from service.db.engine import make_engine
 from service.db.models import Building, ParamVersion, Plan, Telemetry, TelemetryHourly

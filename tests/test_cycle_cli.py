@@ -12,10 +12,10 @@ from test_cycle import FAST, FIT_H, H, fitted_template
 from typer.testing import CliRunner
 
 from service.cli.main import _register, app
+from service.core.timeutil import iso
 from service.db.engine import make_engine
 from service.db.models import CycleRun
 from service.db.session import make_sessionmaker
-from service.timeutil import iso
 
 __all__ = ["fitted_template"]  # the fixture, shared with test_cycle
 

@@ -1,4 +1,4 @@
-"""The agent's learning steps (controller.agent) and the cycle's use of them: guarded online
+"""The agent's learning steps (controller.agent.hourly) and the cycle's use of them: guarded online
 updates and the rejection rule, the first fit, calibration problems, plan failures.
 
 The house of the rejection tests loses its backup heater's element halfway through the
@@ -17,13 +17,13 @@ from numpy.testing import assert_allclose
 from sqlalchemy.orm import Session, sessionmaker
 from test_cycle import building_row, fast_settings, versions
 
-from controller import agent
+from controller.agent import hourly as agent
 from controller.learning import HourlyData, RewardWeights, initial_cost_guess
 from controller.learning.synthetic import random_actions, random_weather, reactive_thermostat
-from controller.model import simulate_hours
-from controller.params import ParamBounds, ThermalParams
-from service.cycle.config import agent_config
-from service.cycle.runner import run_cycle
+from controller.model.params import ParamBounds, ThermalParams
+from controller.model.thermal import simulate_hours
+from service.cycle.planning.config import agent_config
+from service.cycle.scheduling.runner import run_cycle
 from service.db.engine import make_engine
 from service.db.migrate import upgrade_url
 from service.db.models import Building

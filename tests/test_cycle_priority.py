@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from service.cycle.priority import lower_this_thread
+from service.cycle.scheduling.priority import lower_this_thread
 
 linux_only = pytest.mark.skipif(
     not sys.platform.startswith("linux"), reason="niceness is per thread only on Linux"

@@ -10,8 +10,8 @@ from sqlalchemy.orm import Session
 
 from controller.resample import resample_hourly
 from service.cycle import timing
-from service.cycle.explain import explain_plan
-from service.cycle.resample import refresh_stale_hours, stale_hours
+from service.cycle.planning.explain import explain_plan
+from service.cycle.storage.late_samples import refresh_stale_hours, stale_hours
 from service.cycle.timing import PHASES, PhaseTimer
 from service.repo.buildings import create_building
 from service.repo.telemetry import Sample, add_samples, get_hourly, get_samples

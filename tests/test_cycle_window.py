@@ -1,4 +1,4 @@
-"""The history a building's cycle reads (service.cycle.window): a steady-state building
+"""The history a building's cycle reads (service.cycle.storage.window): a steady-state building
 reads only the newest hours its hour uses, and decides exactly as on the full history;
 a building that needs a first fit or an initial recalibration, or whose stuck-reading
 rule may depend on older hours, reads the full ``cycle_history_days``; the resample step
@@ -19,19 +19,19 @@ from test_cycle import START, H, fast_settings, new_building, thermostat_samples
 from test_cycle_bulk import _raw_insert
 from test_fleet import _clone
 
-import service.cycle.inputs as inputs_module
-from controller.resample import HOUR_S
-from service.cycle.batch_compute import compute_many
-from service.cycle.bulk import refresh_chunk
-from service.cycle.config import agent_config
-from service.cycle.inputs import CycleInputs, load_inputs_many
-from service.cycle.runner import run_cycle
+import service.cycle.storage.inputs as inputs_module
+from controller.units import HOUR_S
+from service.core.settings import Settings
+from service.cycle.planning.batch import compute_many
+from service.cycle.planning.config import agent_config
+from service.cycle.scheduling.runner import run_cycle
+from service.cycle.storage.bulk_inputs import refresh_chunk
+from service.cycle.storage.inputs import CycleInputs, load_inputs_many
+from service.cycle.storage.window import ambiguous_runs, steady_history_h
 from service.cycle.timing import PhaseTimer
-from service.cycle.window import ambiguous_runs, steady_history_h
 from service.db.engine import make_engine
 from service.db.models import Building, TelemetryHourly
 from service.db.session import make_sessionmaker
-from service.settings import Settings
 
 DAYS = 10  # cycle_history_days: 240 h, more than a steady-state hour's 168 h
 FIT = START + 96 * H

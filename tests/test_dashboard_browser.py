@@ -26,9 +26,9 @@ import uvicorn
 from test_dashboard_data import Seeded, seed_demo_like
 
 from service.api.app import create_app
+from service.core.settings import Settings
 from service.repo.buildings import create_building, get_building
 from service.repo.keys import create_key
-from service.settings import Settings
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_FLAGS = [

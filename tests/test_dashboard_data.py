@@ -24,20 +24,20 @@ from fastapi import FastAPI
 from numpy.testing import assert_allclose
 from sqlalchemy.orm import Session
 
-from controller.closed_loop import Environment
-from controller.house import load_house
-from controller.params import STATE_NAMES, ParamBounds
-from controller.schedule import ComfortSchedule
-from controller.simulator import TrueHouse
-from controller.thermostat import thermostat_history
-from controller.weather import WeatherYear
+from controller.model.params import STATE_NAMES, ParamBounds
+from controller.model.schedule import ComfortSchedule
+from controller.sim.closed_loop import Environment
+from controller.sim.house import load_house
+from controller.sim.simulator import TrueHouse
+from controller.sim.thermostat import thermostat_history
+from controller.sim.weather import WeatherYear
+from controller.units import HOUR_S
 from service.db.session import now_ts
 from service.repo.buildings import create_building
 from service.repo.params import add_param_version
 from service.repo.plans import PlanStep, save_plan
 from service.repo.telemetry import add_samples, get_hourly
 
-HOUR_S = 3600
 DAY_S = 86400
 ZONE = "America/New_York"
 FALLBACK_REASON = "MPC failed: the solver did not converge (seeded for the test)"

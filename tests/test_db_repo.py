@@ -10,7 +10,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 from sqlalchemy.orm import Session
 
 from controller.resample import resample_hourly
-from service.errors import ConflictError, InvalidError, NotFoundError
+from service.core.errors import ConflictError, InvalidError, NotFoundError
 from service.repo import buildings, forecasts, keys, params, plans, telemetry
 from service.repo.audit import list_audit
 

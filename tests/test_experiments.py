@@ -11,7 +11,7 @@ import torch
 from numpy.testing import assert_allclose
 from typer.testing import CliRunner
 
-from controller.agent import AgentConfig
+from controller.agent.hourly import AgentConfig
 from controller.experiments.calibration import (
     CalibrationExperimentConfig,
     run_calibration_experiment,
@@ -26,12 +26,12 @@ from controller.experiments.sysid import (
     run_sysid_experiment,
 )
 from controller.experiments.sysid_online import l_sysid
-from controller.house import load_house
-from controller.learned_controllers import LearnedOptions
 from controller.learning import ImitationConfig, InitialCalibrationConfig
 from controller.learning.shaping import ShapedCalibrationConfig
-from controller.params import ParamBounds, ThermalParams
-from controller.weather import load_weather
+from controller.model.params import ParamBounds, ThermalParams
+from controller.sim.house import load_house
+from controller.sim.learned import LearnedOptions
+from controller.sim.weather import load_weather
 from service.cli.main import _register, app
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -18,12 +18,12 @@ from sqlalchemy import Engine, inspect, select, text, update
 from sqlalchemy.orm import Session, sessionmaker
 from test_cycle import FIT_H, H, fast_settings, new_building, thermostat_samples
 
-import service.cycle.batch_compute as batch_compute
-from controller import agent
-from controller.params import ThermalParams
-from service.cycle.batch import run_batch
-from service.cycle.runner import run_cycle, run_due_cycles
-from service.cycle.stacking import stack, take
+import service.cycle.planning.batch as batch_compute
+from controller.agent import hourly as agent
+from controller.model.params import ThermalParams
+from service.cycle.planning.stacking import stack, take
+from service.cycle.scheduling.fleet_hour import run_batch
+from service.cycle.scheduling.runner import run_cycle, run_due_cycles
 from service.db.engine import make_engine
 from service.db.models import CycleRun, Plan, Telemetry
 from service.db.session import make_sessionmaker

@@ -12,10 +12,10 @@ from fastapi import FastAPI
 from starlette.testclient import TestClient
 
 from service.api.app import create_app
-from service.clock import ManualClock
+from service.core.clock import ManualClock
+from service.core.settings import Settings
+from service.core.timeutil import iso
 from service.repo.audit import list_audit
-from service.settings import Settings
-from service.timeutil import iso
 
 H = 3600
 DAY = 1_705_276_800  # 2024-01-15 00:00 UTC

@@ -11,7 +11,7 @@ import pytest
 from sqlalchemy.orm import Session, sessionmaker
 from test_cycle import FIT_H, H, fast_settings, fitted_template, plan_row
 
-from service.cycle.runner import run_cycle
+from service.cycle.scheduling.runner import run_cycle
 from service.db.models import Building
 from service.repo.home import add_away, start_hold, store_prices
 from service.repo.telemetry import add_samples
@@ -75,7 +75,7 @@ def test_away_ends_with_the_house_back_at_the_comfort_target(
     k_back = 13  # step 13 ends at the return
     assert x[:10].max() < 18.0  # the house is left to cool while away
     # Warmer than the away target costs nothing, so it is pre-heated over the last away
-    # hours (one-sided discomfort, controller.one_sided) and near 21 °C on return.
+    # hours (one-sided discomfort, controller.solver.one_sided) and near 21 °C on return.
     assert x[k_back - 3 : k_back].min() > x[:10].min() + 0.5
     assert x[k_back] > 20.5 and u[k_back - 3 : k_back + 1].sum() > 0
 

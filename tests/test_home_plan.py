@@ -1,4 +1,4 @@
-"""The home's rules in the plan (controller.agent_home through agent.plan): power cap,
+"""The home's rules in the plan (controller.agent.problem through agent.plan): power cap,
 minimum modulation, lockouts, the tariff term and κ, the comfort band; the readings check
 and the plan's reason."""
 
@@ -9,8 +9,8 @@ import pytest
 import torch
 from numpy.testing import assert_allclose
 
-from controller import agent
-from controller.agent_home import (
+from controller.agent import hourly as agent
+from controller.agent.problem import (
     KAPPA_GRID,
     choose_kappa,
     enforce_equipment,
@@ -18,10 +18,10 @@ from controller.agent_home import (
     price_linear_cost,
 )
 from controller.learning import CalibrationState, RewardWeights, initial_cost_guess
-from controller.model import simulate_hours
-from controller.params import ThermalParams
-from service.cycle.explain import explain_plan
-from service.cycle.readings import reading_problem
+from controller.model.params import ThermalParams
+from controller.model.thermal import simulate_hours
+from service.cycle.planning.explain import explain_plan
+from service.cycle.storage.readings import reading_problem
 
 T = 24
 F64 = torch.float64

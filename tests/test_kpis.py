@@ -9,8 +9,6 @@ import pytest
 from numpy.testing import assert_allclose
 from pythermalcomfort.models import pmv_ppd_ashrae
 
-from controller.closed_loop import Environment, run_closed_loop
-from controller.house import load_house
 from controller.kpis import (
     COMFORT_ASSUMPTIONS,
     CostWeights,
@@ -20,9 +18,11 @@ from controller.kpis import (
     kpis_from_series,
     ppd_percent,
 )
-from controller.simulator import TrueHouse
-from controller.thermostat import ThermostatController
-from controller.weather import WeatherYear
+from controller.sim.closed_loop import Environment, run_closed_loop
+from controller.sim.house import load_house
+from controller.sim.simulator import TrueHouse
+from controller.sim.thermostat import ThermostatController
+from controller.sim.weather import WeatherYear
 
 # Four half-hour steps from 23:00 on 1 January (clock 23 h) across midnight.
 T_H = np.array([23.0, 23.5, 24.0, 24.5, 25.0])

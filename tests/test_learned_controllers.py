@@ -13,22 +13,22 @@ import torch
 from numpy.testing import assert_allclose
 from typer.testing import CliRunner
 
-from controller.agent import AgentConfig
-from controller.closed_loop import ClosedLoopResult, Environment, run_closed_loop
-from controller.house import load_house
+from controller.agent.hourly import AgentConfig
 from controller.kpis import CostWeights, compute_kpis
-from controller.learned_controllers import (
+from controller.learning import ImitationConfig, InitialCalibrationConfig, SysIdConfig
+from controller.learning.shaping import ShapedCalibrationConfig
+from controller.model.params import COST_NAMES, STATE_NAMES
+from controller.sim.closed_loop import ClosedLoopResult, Environment, run_closed_loop
+from controller.sim.controllers import controller_names
+from controller.sim.house import load_house
+from controller.sim.learned import (
     LearnedMpcController,
     LearnedOptions,
     build_learned_controller,
     hourly_series,
 )
-from controller.learning import ImitationConfig, InitialCalibrationConfig, SysIdConfig
-from controller.learning.shaping import ShapedCalibrationConfig
-from controller.params import COST_NAMES, STATE_NAMES
-from controller.sim_controllers import controller_names
-from controller.simulator import TrueHouse
-from controller.weather import load_weather
+from controller.sim.simulator import TrueHouse
+from controller.sim.weather import load_weather
 from service.cli.main import _register, app
 
 HOUSE = load_house()
@@ -132,7 +132,7 @@ def test_discomfort_price_orders_discomfort_and_energy() -> None:
 def test_hourly_series_resamples_on_the_simulation_clock() -> None:
     truth = TrueHouse.from_houses([HOUSE])
     env = Environment(WEATHER, HOUSE.schedule)
-    from controller.thermostat import thermostat_history
+    from controller.sim.thermostat import thermostat_history
 
     telemetry = thermostat_history(truth, env, 1, 1.0)
     t_h = -5.0 + np.arange(telemetry.t_in_c.shape[1]) / 12.0  # a clock before 1 January

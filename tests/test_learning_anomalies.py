@@ -9,18 +9,18 @@ import numpy as np
 import pytest
 import torch
 
-from controller import agent
-from controller.agent_fit import warm_start
-from controller.closed_loop import Environment
-from controller.house import load_house
-from controller.learned_controllers import hourly_series
+from controller.agent import hourly as agent
+from controller.agent.fit import warm_start
 from controller.learning import HourlyData, LearningError, state_loss
 from controller.learning.anomalies import anomalous_hours, exclude_hours
 from controller.learning.synthetic import random_actions, random_weather, simulate_data
-from controller.params import ThermalParams
-from controller.simulator import SIM_DT_H, TrueHouse
-from controller.thermostat import thermostat_history
-from controller.weather import load_weather
+from controller.model.params import ThermalParams
+from controller.sim.closed_loop import Environment
+from controller.sim.house import load_house
+from controller.sim.learned import hourly_series
+from controller.sim.simulator import SIM_DT_H, TrueHouse
+from controller.sim.thermostat import thermostat_history
+from controller.sim.weather import load_weather
 
 TRUE = ThermalParams.create(
     C=[8.0, 4.0], R_m=[1.5, 3.0], R_out=[5.0, 8.0], T_m=[20.0, 18.0], eta=[0.95, 0.9],

@@ -13,8 +13,8 @@ from numpy.testing import assert_allclose
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
-from controller import agent
-from controller.agent_base import AgentModel
+from controller.agent import hourly as agent
+from controller.agent.config import AgentModel
 from controller.learning import (
     CalibrationState,
     InitialCalibrationConfig,
@@ -33,9 +33,9 @@ from controller.learning.shaping import (
     shaped_reward_gradient,
 )
 from controller.learning.synthetic import random_weather
-from controller.model import simulate_hours
-from controller.one_sided import one_sided_objective
-from controller.params import CostParams, ThermalParams
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import simulate_hours
+from controller.solver.one_sided import one_sided_objective
 
 F64 = torch.float64
 T = 24

@@ -21,8 +21,8 @@ from controller.learning import (
     plan_and_reward,
 )
 from controller.learning.synthetic import Weather, random_weather, reactive_thermostat
-from controller.model import simulate_hours
-from controller.params import CostParams, ThermalParams
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import simulate_hours
 from controller.reward import reward_eq7
 
 T = 24

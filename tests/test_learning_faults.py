@@ -31,11 +31,12 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from controller.learning import HourlyData, RewardWeights, initial_cost_guess, state_loss
 from controller.learning.synthetic import random_actions, random_weather
-from controller.model import simulate_hours
-from controller.params import ParamBounds, ThermalParams
-from service.cycle.config import agent_config
-from service.cycle.readings import stuck_hours
-from service.cycle.runner import CycleOutcome, run_cycle
+from controller.model.params import ParamBounds, ThermalParams
+from controller.model.thermal import simulate_hours
+from service.core.settings import Settings
+from service.cycle.planning.config import agent_config
+from service.cycle.scheduling.runner import CycleOutcome, run_cycle
+from service.cycle.storage.readings import stuck_hours
 from service.db.engine import make_engine
 from service.db.models import Building, ParamVersion
 from service.db.session import make_sessionmaker
@@ -43,7 +44,6 @@ from service.repo.buildings import create_building
 from service.repo.forecasts import store_forecast
 from service.repo.params import add_param_version
 from service.repo.telemetry import Sample, add_samples, get_hourly
-from service.settings import Settings
 
 H = 3600
 T0 = 1_700_000_000 // 86_400 * 86_400  # a UTC midnight

@@ -16,8 +16,8 @@ from controller.learning import (
 )
 from controller.learning.synthetic import random_weather, reactive_thermostat
 from controller.losses import imitation_loss
+from controller.model.params import CostParams, ParamBounds, ThermalParams
 from controller.mpc import mpc_plan
-from controller.params import CostParams, ParamBounds, ThermalParams
 
 DAYS = 4
 N = 24 * DAYS + 1

@@ -8,8 +8,8 @@ from numpy.testing import assert_allclose
 
 from controller.learning import HourlyData, LearningError, OnlineConfig, online_update
 from controller.learning.synthetic import Weather, random_actions, random_weather, simulate_data
-from controller.model import simulate_hours
-from controller.params import ThermalParams
+from controller.model.params import ThermalParams
+from controller.model.thermal import simulate_hours
 
 HOURS = 24 * 6
 TRUE = ThermalParams.create(C=8.0, R_m=1.5, R_out=5.0, T_m=20.0, eta=0.95, alpha=3.0)

@@ -18,8 +18,8 @@ from controller.learning.shaping import (
     shaped_reward_gradient,
 )
 from controller.learning.synthetic import random_weather
+from controller.model.params import CostParams, ThermalParams
 from controller.mpc import mpc_plan
-from controller.params import CostParams, ThermalParams
 
 T = 24
 TRUE = ThermalParams.create(C=3.0, R_m=1.5, R_out=4.0, T_m=20.0, eta=0.99, alpha=3.0)

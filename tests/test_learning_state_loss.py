@@ -9,10 +9,10 @@ import pytest
 import torch
 from numpy.testing import assert_allclose
 
-from controller.cop import ConstantCop
 from controller.learning import HourlyData, LearningError, predict, state_loss
 from controller.learning.synthetic import random_actions, random_weather, simulate_data
-from controller.params import ThermalParams
+from controller.model.cop import ConstantCop
+from controller.model.params import ThermalParams
 
 TRUE = ThermalParams.create(
     C=[8.0, 4.0],

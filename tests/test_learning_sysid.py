@@ -14,7 +14,7 @@ from controller.learning import (
     fit_state_multistart,
 )
 from controller.learning.synthetic import random_actions, random_weather, simulate_data
-from controller.params import BoundedParameterisation, ParamBounds, ThermalParams
+from controller.model.params import BoundedParameterisation, ParamBounds, ThermalParams
 
 TRUE = ThermalParams.create(
     C=[8.0, 4.0],

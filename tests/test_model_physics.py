@@ -1,4 +1,4 @@
-"""The 2R1C physics (controller/model.py) and its parameterisations.
+"""The 2R1C physics (controller/model/thermal.py) and its parameterisations.
 
 The exact ZOH discretisation is checked against a fine-step numerical integration of the
 continuous Eq. 3 with inputs held over each step, by scipy's adaptive integrator and by a

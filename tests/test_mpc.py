@@ -27,9 +27,7 @@ from controller import (
     rollout,
     solve_tracking_qp,
 )
-from controller import chain as chain_module
-from controller import newton as newton_module
-from controller import qp as qp_module
+from controller.solver import thresholds
 
 DT = torch.float64
 T = 24
@@ -273,10 +271,10 @@ def test_all_linear_algebra_paths_agree(B: int, monkeypatch: pytest.MonkeyPatch)
         return (sol.x.detach(), sol.u.detach(), *torch.autograd.grad(loss, (o_w, params.C)))
 
     default = solve_with_grad()
-    monkeypatch.setattr(newton_module, "SMALL_BATCH", 0)
+    monkeypatch.setattr(thresholds, "SMALL_BATCH", 0)
     structured = solve_with_grad()
-    monkeypatch.setattr(chain_module, "DENSE_MAX_BATCH", 0)
-    monkeypatch.setattr(qp_module, "_SHRINK_MIN_BATCH", 1)
+    monkeypatch.setattr(thresholds, "DENSE_CHAIN_MAX_BATCH", 0)
+    monkeypatch.setattr(thresholds, "SHRINK_MIN_BATCH", 1)
     recursive = solve_with_grad()
     for other in (structured, recursive):
         for a, b in zip(default, other, strict=True):

@@ -1,4 +1,4 @@
-"""Small MPC batches run their linear algebra with one intra-op thread (controller.threads):
+"""Small MPC batches run their linear algebra with one intra-op thread (controller.solver.threads):
 MKL's spinning worker threads made a B = 1 plan ~15× slower on a busy machine."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import torch
 from numpy.testing import assert_allclose
 from test_mpc import random_case, solve_case
 
-from controller import small_qp, threads
+from controller.solver import threads, thresholds
 
 
 @pytest.fixture
@@ -38,7 +38,7 @@ def _record_threads(monkeypatch: pytest.MonkeyPatch) -> list[int]:
 @pytest.mark.usefixtures("two_threads")
 def test_small_batch_forward_and_backward_use_one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
     # The torch path for a small batch (the NumPy path, below, makes no MKL call at all).
-    monkeypatch.setattr(small_qp, "MAX_BATCH", 0)
+    monkeypatch.setattr(thresholds, "NUMPY_MAX_BATCH", 0)
     case = random_case(1, seed=3)
     case.cost.O.requires_grad_(True)
     seen = _record_threads(monkeypatch)
@@ -66,14 +66,14 @@ def test_numpy_path_makes_no_torch_factorisation(monkeypatch: pytest.MonkeyPatch
 def test_thread_limit_does_not_change_the_plan(monkeypatch: pytest.MonkeyPatch) -> None:
     case = random_case(4, seed=5)
     limited = solve_case(case)
-    monkeypatch.setattr(threads, "SINGLE_THREAD_MAX_BATCH", 0)  # the same solve, 2 threads
+    monkeypatch.setattr(thresholds, "SINGLE_THREAD_MAX_BATCH", 0)  # the same solve, 2 threads
     free = solve_case(case)
     assert_allclose(limited.u.detach().numpy(), free.u.numpy(), atol=1e-10)
 
 
 @pytest.mark.usefixtures("two_threads")
 def test_large_batches_keep_the_process_setting() -> None:
-    with threads.single_thread_if_small(threads.SINGLE_THREAD_MAX_BATCH + 1):
+    with threads.single_thread_if_small(thresholds.SINGLE_THREAD_MAX_BATCH + 1):
         assert torch.get_num_threads() == 2
     with threads.single_thread_if_small(1):
         assert torch.get_num_threads() == 1

@@ -1,4 +1,4 @@
-"""One-sided discomfort on away hours (controller.one_sided, agent_home, reward_eq7):
+"""One-sided discomfort on away hours (controller.solver.one_sided, agent_home, reward_eq7):
 the plan against an independent solver of the convex problem, the Eq. 7 term, and the
 pre-heat for the return in the agent's plan."""
 
@@ -13,13 +13,13 @@ from numpy.testing import assert_allclose
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
-from controller import agent
+from controller.agent import hourly as agent
 from controller.learning import CalibrationState, RewardWeights, initial_cost_guess
-from controller.model import LinearDynamics, simulate_hours
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import LinearDynamics, simulate_hours
 from controller.mpc import solve_tracking_qp
-from controller.one_sided import TrackingSolve, one_sided_objective, solve_one_sided
-from controller.params import CostParams, ThermalParams
 from controller.reward import reward_eq7
+from controller.solver.one_sided import TrackingSolve, one_sided_objective, solve_one_sided
 
 F64 = torch.float64
 

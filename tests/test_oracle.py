@@ -10,16 +10,16 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.optimize import linprog
 
-from controller.closed_loop import Environment, run_closed_loop
-from controller.house import House, house_from_dict, load_house
 from controller.kpis import CostWeights, compute_kpis, cumulative_cost, kpis_from_series
-from controller.oracle import OracleController, away_at
-from controller.overrides import Equipment, Override, OverrideSchedule, home_feature_effects
-from controller.schedule import ComfortSchedule
-from controller.sim_controllers import build_controller
-from controller.simulator import HouseSimulator, TrueHouse
-from controller.thermostat import ThermostatController
-from controller.weather import WeatherYear, load_weather
+from controller.model.schedule import ComfortSchedule
+from controller.sim.closed_loop import Environment, run_closed_loop
+from controller.sim.controllers import build_controller
+from controller.sim.house import House, house_from_dict, load_house
+from controller.sim.oracle import OracleController, away_at
+from controller.sim.overrides import Equipment, Override, OverrideSchedule, home_feature_effects
+from controller.sim.simulator import HouseSimulator, TrueHouse
+from controller.sim.thermostat import ThermostatController
+from controller.sim.weather import WeatherYear, load_weather
 
 
 def _house(c_m: float | None, **state: float) -> House:

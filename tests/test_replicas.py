@@ -16,7 +16,8 @@ from sqlalchemy import func, select
 from typer.testing import CliRunner
 
 from service.cli.main import _register, app
-from service.cycle.leader import (
+from service.core.timeutil import iso
+from service.cycle.scheduling.leader import (
     LOCK_NAMESPACE,
     SchedulerFileLock,
     SchedulerLockedError,
@@ -28,7 +29,6 @@ from service.cycle.leader import (
 from service.db.engine import make_engine
 from service.db.models import CycleRun, ParamVersion
 from service.db.session import make_sessionmaker
-from service.timeutil import iso
 
 _register()
 

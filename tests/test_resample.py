@@ -10,7 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
 
-from controller.resample import CHANNELS, HOUR_S, ResampleError, resample_hourly
+from controller.resample import CHANNELS, ResampleError, resample_hourly
+from controller.units import HOUR_S
 
 T0 = 1_700_000_000 // HOUR_S * HOUR_S
 

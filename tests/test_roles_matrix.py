@@ -31,9 +31,9 @@ from starlette.testclient import TestClient
 
 import service.repo.keys as keys_repo
 from service.api.app import create_app
+from service.core.settings import Settings
 from service.db.models import ApiKey, Base
 from service.repo.keys import create_key, revoke_key, verify_key
-from service.settings import Settings
 
 H = 3600
 T = (int(time.time()) // H - 3) * H

@@ -15,7 +15,7 @@ from fastapi import FastAPI
 
 from service.api.runtime import freeze_after_startup, set_switch_interval, uvicorn_options
 from service.cli import serve
-from service.settings import Settings
+from service.core.settings import Settings
 
 
 def test_uvicorn_gets_the_fast_loop_and_parser_when_installed() -> None:

@@ -22,12 +22,12 @@ from starlette.testclient import TestClient
 from test_cycle import new_building
 
 from service.api.app import create_app
-from service.clock import ManualClock, SystemClock
-from service.cycle.scheduler import JOB_ID, HourlyScheduler, scheduler_hook
+from service.core.clock import ManualClock, SystemClock
+from service.core.settings import Settings
+from service.cycle.scheduling.scheduler import JOB_ID, HourlyScheduler, scheduler_hook
 from service.db.engine import make_engine
 from service.db.models import CycleRun
 from service.db.session import make_sessionmaker
-from service.settings import Settings
 
 H = 3600
 T = 1_700_000_000 // H * H

@@ -19,12 +19,12 @@ from test_cycle import new_building
 from test_scheduler import runs
 
 from service import plan_events
-from service.clock import ManualClock
-from service.cycle.scheduler import ChildProcessCycles, HourlyScheduler
+from service.core.clock import ManualClock
+from service.core.settings import Settings
+from service.cycle.scheduling.scheduler import ChildProcessCycles, HourlyScheduler
 from service.db.engine import make_engine
 from service.db.session import make_sessionmaker
 from service.repo.plans import get_plan
-from service.settings import Settings
 
 H = 3600
 T = 1_700_000_000 // H * H
@@ -137,8 +137,8 @@ def test_the_child_outlives_stop_signals_but_not_its_parent(tmp_path: Path) -> N
     # now leads.
     script = (
         "import sys\n"
-        "from service.cycle.scheduler import ChildProcessCycles\n"
-        "from service.settings import Settings\n"
+        "from service.cycle.scheduling.scheduler import ChildProcessCycles\n"
+        "from service.core.settings import Settings\n"
         f"c = ChildProcessCycles(Settings(database_url='sqlite:///{tmp_path / 'x.db'}'))\n"
         "print(c.pid(), flush=True)\n"
         "sys.stdin.read()\n"

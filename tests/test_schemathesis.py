@@ -25,8 +25,8 @@ from sqlalchemy import text
 from starlette.testclient import TestClient
 
 from service.api.app import create_app
+from service.core.settings import Settings
 from service.repo.keys import create_key
-from service.settings import Settings
 
 THETA = {"C": 5.0, "R_m": 1.0, "R_out": 8.0, "T_m": 20.0, "eta": 0.95, "alpha": 3.0}
 ROLES = ("operator", "operator-for-building", "gateway", "homeowner")

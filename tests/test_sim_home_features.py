@@ -9,10 +9,12 @@ import pytest
 from numpy.testing import assert_allclose
 from typer.testing import CliRunner
 
-from controller.closed_loop import ClosedLoopResult, Environment, run_closed_loop
-from controller.house import load_house
 from controller.kpis import CostWeights, compute_kpis
-from controller.overrides import (
+from controller.model.schedule import ComfortSchedule
+from controller.sim.closed_loop import ClosedLoopResult, Environment, run_closed_loop
+from controller.sim.controllers import build_controller
+from controller.sim.house import load_house
+from controller.sim.overrides import (
     Equipment,
     Override,
     OverrideSchedule,
@@ -20,10 +22,8 @@ from controller.overrides import (
     home_feature_effects,
     override_source,
 )
-from controller.schedule import ComfortSchedule
-from controller.sim_controllers import build_controller
-from controller.simulator import TrueHouse
-from controller.weather import load_weather
+from controller.sim.simulator import TrueHouse
+from controller.sim.weather import load_weather
 from service.cli.main import _register, app
 
 HOUSE = load_house(None)

@@ -11,9 +11,9 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.integrate import solve_ivp
 
-from controller.house import House, house_from_dict
-from controller.simulator import SIM_DT_H, TELEMETRY_COLUMNS, HouseSimulator, TrueHouse
-from controller.weather import WeatherYear
+from controller.sim.house import House, house_from_dict
+from controller.sim.simulator import SIM_DT_H, TELEMETRY_COLUMNS, HouseSimulator, TrueHouse
+from controller.sim.weather import WeatherYear
 
 
 def _house(c_m: float | None, noise: float = 0.0, seed: int = 0, **state: float) -> House:

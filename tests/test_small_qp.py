@@ -1,6 +1,6 @@
-"""The NumPy path for a handful of buildings (controller.small_qp, controller.small_kkt):
-taken for B ≤ 16 on the CPU, and the same plans, iterations, gradients and errors as the
-torch back-ends (Condensed and Structured)."""
+"""The NumPy path for a handful of buildings (controller.solver.box_qp_numpy,
+controller.solver.sensitivity_numpy): taken for B ≤ 16 on the CPU, and the same plans, iterations,
+gradients and errors as the torch back-ends (Condensed and Structured)."""
 
 from __future__ import annotations
 
@@ -17,12 +17,12 @@ from controller import (
     LinearDynamics,
     MpcConvergenceError,
     discretise,
-    small_kkt,
-    small_qp,
     solve_tracking_qp,
 )
-from controller import newton as newton_module
-from controller.newton import SMALL_BATCH
+from controller.solver import box_qp_numpy as small_qp
+from controller.solver import sensitivity_numpy as small_kkt
+from controller.solver import thresholds
+from controller.solver.thresholds import SMALL_BATCH
 
 
 def _spy(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
@@ -85,9 +85,9 @@ def test_same_results_as_the_torch_back_ends(
     results = []
     for seed in (2, 3):
         numpy_path = _solve_with_grads(B, seed, dtype)
-        monkeypatch.setattr(small_qp, "MAX_BATCH", 0)
+        monkeypatch.setattr(thresholds, "NUMPY_MAX_BATCH", 0)
         condensed = _solve_with_grads(B, seed, dtype)
-        monkeypatch.setattr(newton_module, "SMALL_BATCH", 0)
+        monkeypatch.setattr(thresholds, "SMALL_BATCH", 0)
         structured = _solve_with_grads(B, seed, dtype)
         monkeypatch.undo()
         results.append((numpy_path, condensed, structured))
@@ -111,7 +111,7 @@ def test_warm_start_matches_the_torch_path(monkeypatch: pytest.MonkeyPatch) -> N
     cold = solve_case(case)
     u_init = cold.u + 0.05 * torch.rand(cold.u.shape, dtype=cold.u.dtype)
     warm = solve_case(case, u_init=u_init)
-    monkeypatch.setattr(small_qp, "MAX_BATCH", 0)
+    monkeypatch.setattr(thresholds, "NUMPY_MAX_BATCH", 0)
     warm_torch = solve_case(case, u_init=u_init)
     assert warm.iterations == warm_torch.iterations
     assert_allclose(warm.u.numpy(), warm_torch.u.numpy(), atol=1e-10)
@@ -125,7 +125,7 @@ def test_too_few_iterations_raise_the_same_typed_error(monkeypatch: pytest.Monke
     assert needed >= 2
     errors = []
     for max_batch in (SMALL_BATCH, 0):
-        monkeypatch.setattr(small_qp, "MAX_BATCH", max_batch)
+        monkeypatch.setattr(thresholds, "NUMPY_MAX_BATCH", max_batch)
         with pytest.raises(MpcConvergenceError) as info:
             solve_case(case, max_iter=needed - 1)
         errors.append(info.value)
@@ -141,7 +141,7 @@ def test_overflowing_horizon_raises_the_typed_error(
     max_batch: int, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Dynamics so unstable that the horizon overflows float64: a typed error, not NaNs."""
-    monkeypatch.setattr(small_qp, "MAX_BATCH", max_batch)
+    monkeypatch.setattr(thresholds, "NUMPY_MAX_BATCH", max_batch)
     case = random_case(2, seed=8)
     dyn = discretise(case.params, case.t_out, case.q_sol)
     dyn = LinearDynamics(torch.full_like(dyn.A, 1e20), dyn.Bu, dyn.f)

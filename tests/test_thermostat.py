@@ -9,12 +9,12 @@ import pandas as pd
 import pytest
 from numpy.testing import assert_allclose
 
-from controller.closed_loop import Environment, Observation, run_closed_loop
-from controller.house import House, house_from_dict
-from controller.schedule import ComfortSchedule
-from controller.simulator import HouseSimulator, TrueHouse
-from controller.thermostat import ThermostatConfig, ThermostatController, thermostat_history
-from controller.weather import WeatherYear
+from controller.model.schedule import ComfortSchedule
+from controller.sim.closed_loop import Environment, Observation, run_closed_loop
+from controller.sim.house import House, house_from_dict
+from controller.sim.simulator import HouseSimulator, TrueHouse
+from controller.sim.thermostat import ThermostatConfig, ThermostatController, thermostat_history
+from controller.sim.weather import WeatherYear
 
 
 def _house(c_m: float | None = 15.0, **state: float) -> House:

@@ -9,7 +9,7 @@ import pytest
 from numpy.testing import assert_allclose
 from pvlib import iotools
 
-from controller.weather import (
+from controller.sim.weather import (
     BUILTIN_WEATHER,
     WeatherError,
     WeatherYear,

@@ -1,4 +1,4 @@
-"""The fused ZOH discretisation (controller.zoh), used by discretise for B ≤ 16 on the
+"""The fused ZOH discretisation (controller.model.zoh), used by discretise for B ≤ 16 on the
 CPU: the same values as the unfused torch graph, and its derivatives in reverse mode,
 forward mode and under torch.func (jvp, vmap)."""
 
@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from controller import ParamBounds, ThermalParams, discretise
-from controller import zoh as zoh_module
 from controller.learning.jacobian import batched_jacobian
+from controller.solver import thresholds
 
 DT = torch.float64
 
@@ -40,7 +40,7 @@ def test_same_values_as_the_unfused_graph(
     operations on them (seen: 2.4e-7 relative in float32 on one machine, 2.03 eps)."""
     inputs = _inputs(16, 24, dtype)
     fused = _dynamics(*inputs)
-    monkeypatch.setattr(zoh_module, "MAX_BATCH", 0)
+    monkeypatch.setattr(thresholds, "ZOH_FUSED_MAX_BATCH", 0)
     unfused = _dynamics(*inputs)
     assert fused.dtype == dtype
     eps = torch.finfo(dtype).eps
@@ -48,7 +48,7 @@ def test_same_values_as_the_unfused_graph(
 
 
 def test_taken_only_for_small_cpu_batches() -> None:
-    theta, t_out, q_sol = _inputs(zoh_module.MAX_BATCH + 1, 3)
+    theta, t_out, q_sol = _inputs(thresholds.ZOH_FUSED_MAX_BATCH + 1, 3)
     params = ThermalParams.from_tensor(theta.requires_grad_())
     small = ThermalParams.from_tensor(theta[:2])
     assert "Zoh" in type(discretise(small, t_out[:2], q_sol[:2]).Bu.grad_fn).__name__
@@ -76,7 +76,7 @@ def test_torch_func_jacobian_matches_the_unfused_graph(monkeypatch: pytest.Monke
         return _dynamics(th, t_out, q_sol)
 
     r_fused, j_fused = batched_jacobian(fn, theta)
-    monkeypatch.setattr(zoh_module, "MAX_BATCH", 0)
+    monkeypatch.setattr(thresholds, "ZOH_FUSED_MAX_BATCH", 0)
     r_plain, j_plain = batched_jacobian(fn, theta)
     torch.testing.assert_close(r_fused, r_plain, rtol=1e-15, atol=0.0)
     torch.testing.assert_close(j_fused, j_plain, rtol=1e-12, atol=1e-15)

@@ -1,12 +1,12 @@
 r"""Fig. 2 of the paper: imitation against initial and online calibration of θ_cost under a
 perfect model, and the response to the discomfort price.
 
-Every run is a closed loop of :func:`controller.closed_loop.run_closed_loop` on the house
+Every run is a closed loop of :func:`controller.sim.closed_loop.run_closed_loop` on the house
 simulator with 24 hours of warm-up, scored by :func:`controller.kpis.compute_kpis`:
 
 * the references ``thermostat`` (the existing controller) and ``oracle`` (the LP with the
   true house and a perfect forecast);
-* the learned controllers of :mod:`controller.learned_controllers` with
+* the learned controllers of :mod:`controller.sim.learned` with
   ``perfect_model=True``: ``imitation`` (the imitation θ_cost), ``mpc-initial`` (initial
   calibration) and ``mpc-online`` (one Eq. 7 step per hour from the imitation θ_cost),
   each optionally also with the hourly-shaped cost (:mod:`controller.learning.shaping`);
@@ -27,13 +27,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.closed_loop import ClosedLoopResult, Environment, run_closed_loop
-from controller.house import House, SimulatorOptions
 from controller.kpis import CostWeights, Kpis, compute_kpis, cumulative_cost
-from controller.learned_controllers import LearnedOptions, build_learned_controller
-from controller.sim_controllers import build_controller
-from controller.simulator import TrueHouse
-from controller.weather import WeatherYear
+from controller.sim.closed_loop import ClosedLoopResult, Environment, run_closed_loop
+from controller.sim.controllers import build_controller
+from controller.sim.house import House, SimulatorOptions
+from controller.sim.learned import LearnedOptions, build_learned_controller
+from controller.sim.simulator import TrueHouse
+from controller.sim.weather import WeatherYear
 
 FloatArray = NDArray[np.float64]
 ProgressCallback = Callable[[str], None]

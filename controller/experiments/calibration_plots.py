@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from controller.closed_loop import ClosedLoopResult
 from controller.experiments.calibration import CalibrationExperiment, Run
 from controller.experiments.figures import save_figure
 from controller.kpis import ppd_percent
+from controller.sim.closed_loop import ClosedLoopResult
 
 _DPI = 100
 _COLOURS = {

@@ -7,9 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.schedule import ComfortSchedule
-from controller.simulator import SIM_DT_H
-from controller.weather import WeatherYear
+from controller.model.schedule import ComfortSchedule
+from controller.sim.simulator import SIM_DT_H
+from controller.sim.weather import WeatherYear
 
 FloatArray = NDArray[np.float64]
 

@@ -1,9 +1,9 @@
 """Parameter trajectories of a learned controller: each θ_state parameter against its
 physical bounds (and, in simulation, its true value), and θ_cost on a log scale.
 
-Input is :meth:`controller.learned_controllers.LearnedMpcController.trajectory`: one row
-per hour with the columns of :data:`~controller.params.STATE_NAMES` and
-:data:`~controller.params.COST_NAMES`, ``<name>_low``/``<name>_high`` bounds and optional
+Input is :meth:`controller.sim.learned.LearnedMpcController.trajectory`: one row
+per hour with the columns of :data:`~controller.model.params.STATE_NAMES` and
+:data:`~controller.model.params.COST_NAMES`, ``<name>_low``/``<name>_high`` bounds and optional
 ``<name>_true`` values.
 """
 
@@ -16,7 +16,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from controller.experiments.figures import save_figure
-from controller.params import COST_NAMES, STATE_NAMES, STATE_UNITS
+from controller.model.params import COST_NAMES, STATE_NAMES, STATE_UNITS
 
 _DPI = 100
 _COST_UNITS = {"O": "1/°C²", "R1": "1/kW²", "R2": "1/kW²"}

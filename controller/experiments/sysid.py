@@ -19,7 +19,7 @@ exploration), ``imitation+exploration`` (the same plus decaying Gaussian noise o
 applied powers, :class:`~controller.learning.Exploration`) and ``seed k`` (θ_state drawn at
 random inside the bounds). Every condition is run under both parameterisations:
 ``unconstrained`` (the paper's: Adam on the physical values themselves) and ``bounded``
-(:class:`~controller.params.BoundedParameterisation`: Adam on logits, so no step can
+(:class:`~controller.model.params.BoundedParameterisation`: Adam on logits, so no step can
 leave the bounds).
 
 The SysID loss is measured on *range-normalised* parameters,
@@ -58,16 +58,16 @@ from controller.learning import (
     initial_cost_guess,
 )
 from controller.learning.synthetic import Weather, reactive_thermostat
-from controller.model import DEFAULT_COP, CopModel
-from controller.params import (
+from controller.model.params import (
     STATE_NAMES,
     BoundedParameterisation,
     CostParams,
     ParamBounds,
     ThermalParams,
 )
-from controller.schedule import ComfortSchedule
-from controller.weather import WeatherYear, day_start_h
+from controller.model.schedule import ComfortSchedule
+from controller.model.thermal import DEFAULT_COP, CopModel
+from controller.sim.weather import WeatherYear, day_start_h
 
 Kind = Literal["unconstrained", "bounded"]
 KINDS: tuple[Kind, ...] = ("unconstrained", "bounded")

@@ -16,9 +16,9 @@ from torch import Tensor
 
 from controller.experiments.common import HourlyInputs
 from controller.learning import Exploration, HourlyData, state_loss
-from controller.model import CopModel, discretise
+from controller.model.params import CostParams, ParamBounds, ThermalParams, parameterisation
+from controller.model.thermal import CopModel, discretise
 from controller.mpc import MpcConvergenceError, mpc_plan
-from controller.params import CostParams, ParamBounds, ThermalParams, parameterisation
 
 if TYPE_CHECKING:
     from controller.experiments.sysid import Kind, SysIdExperimentConfig

@@ -13,7 +13,7 @@ from matplotlib.figure import Figure
 
 from controller.experiments.figures import save_figure
 from controller.experiments.sysid import SysIdExperiment, SysIdRun
-from controller.params import STATE_NAMES, STATE_UNITS
+from controller.model.params import STATE_NAMES, STATE_UNITS
 
 _DPI = 100
 _STYLE = {

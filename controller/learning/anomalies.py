@@ -55,8 +55,8 @@ from torch import Tensor
 from controller.learning.data import HourlyData
 from controller.learning.errors import LearningError
 from controller.learning.state_loss import predict
-from controller.model import DEFAULT_COP, CopModel, discretise
-from controller.params import ThermalParams
+from controller.model.params import ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel, discretise
 
 THRESHOLD = 5.0
 DEFICIT_FRACTION = 0.5

@@ -1,15 +1,15 @@
 r"""Calibration plans with one-sided discomfort on away steps, as the hourly plan has.
 
-A home's hourly problem (:class:`controller.agent_home.HourProblem`) marks the steps that
+A home's hourly problem (:class:`controller.agent.problem.HourProblem`) marks the steps that
 end in an away period (``away_steps``): there only being colder than the target costs, in
 Eq. 7 (``below_only`` of :func:`controller.reward.reward_eq7`) and in the MPC's tracking
-cost (:mod:`controller.one_sided`). θ_cost calibration (paper and shaped form) plans and
+cost (:mod:`controller.solver.one_sided`). θ_cost calibration (paper and shaped form) plans and
 scores the same problem, so it must do the same: otherwise it tunes θ_cost for a plan
 that holds the away target both ways, which is not the plan the home gets.
 
 :func:`plan_tracking` solves the tracking MPC for P problems: problems without away steps
 in one solve, those with some (a sub-batch) by majorize–minimize
-(:func:`controller.one_sided.solve_one_sided`, a few re-solves). With gradients enabled
+(:func:`controller.solver.one_sided.solve_one_sided`, a few re-solves). With gradients enabled
 the one-sided plans carry them through a last solve at the final, detached MM targets:
 :math:`\partial x / \partial \theta_{cost}` with those targets held fixed, which on the
 away steps above their target (where the tracking term vanishes at the solution) is a
@@ -24,10 +24,10 @@ import torch
 from torch import Tensor
 
 from controller.learning.errors import LearningError
-from controller.model import DEFAULT_COP, CopModel
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.mpc import MpcSolution, mpc_plan
-from controller.one_sided import one_sided_objective, solve_one_sided
-from controller.params import CostParams, ThermalParams
+from controller.solver.one_sided import one_sided_objective, solve_one_sided
 
 if TYPE_CHECKING:  # planning imports this module
     from controller.learning.planning import PlanningProblems

@@ -49,8 +49,8 @@ from controller.learning.planning import (
     repeat_problems,
     reward_gradient,
 )
-from controller.model import DEFAULT_COP, CopModel
-from controller.params import CostParams, ThermalParams
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 
 
 @dataclass(frozen=True)

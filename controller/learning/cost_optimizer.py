@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from controller.learning.errors import LearningError
-from controller.params import COST_NAMES, CostParams
+from controller.model.params import COST_NAMES, CostParams
 
 # log θ_cost is kept within e^±25 (1e-11 … 7e10): far beyond any sensible weight, close
 # enough that the MPC's QP stays well conditioned.
@@ -27,7 +27,7 @@ class CalibrationState:
     Attributes
     ----------
     raw:
-        (B, 3) log θ_cost in :data:`~controller.params.COST_NAMES` order.
+        (B, 3) log θ_cost in :data:`~controller.model.params.COST_NAMES` order.
     m, v:
         (B, 3) first and second moment estimates of the reward gradient.
     step:

@@ -36,9 +36,9 @@ from controller.learning.errors import LearningError
 from controller.learning.state_loss import state_loss
 from controller.learning.sysid import broadcast_params
 from controller.learning.windows import Windows, cut_windows, per_building_mean
-from controller.model import DEFAULT_COP, CopModel
+from controller.model.params import CostParams, ParamBounds, ThermalParams, parameterisation
+from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.mpc import MpcConvergenceError, mpc_plan
-from controller.params import CostParams, ParamBounds, ThermalParams, parameterisation
 
 
 @dataclass(frozen=True)

@@ -44,8 +44,8 @@ from controller.learning.data import HourlyData
 from controller.learning.errors import LearningError
 from controller.learning.state_loss import state_loss
 from controller.learning.sysid import prior_penalty
-from controller.model import DEFAULT_COP, CopModel
-from controller.params import BoundedParameterisation, ParamBounds, ThermalParams
+from controller.model.params import BoundedParameterisation, ParamBounds, ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 A calibration step plans P problems at once (several start states and forecast days per
 building, batched as the MPC batch) and scores each plan with the Eq. 7 reward
 (:func:`problem_reward`, shared with :mod:`controller.learning.shaping`). Problems that
-carry away steps (a home's hourly problem, :class:`controller.agent_home.HourProblem`)
+carry away steps (a home's hourly problem, :class:`controller.agent.problem.HourProblem`)
 are planned and scored one-sidedly there, as the home's plan is
 (:mod:`controller.learning.away`).
 """
@@ -20,9 +20,9 @@ from torch import Tensor
 from controller.learning.away import away_steps_of, plan_tracking
 from controller.learning.errors import LearningError
 from controller.learning.windows import Windows, per_building_mean
-from controller.model import DEFAULT_COP, CopModel
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.mpc import MpcConvergenceError, MpcSolution
-from controller.params import CostParams, ThermalParams
 from controller.reward import reward_eq7
 
 

@@ -51,9 +51,9 @@ from controller.learning.planning import (
     repeat_problems,
 )
 from controller.learning.windows import per_building_mean
-from controller.model import DEFAULT_COP, CopModel
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.mpc import MpcConvergenceError, MpcSolution
-from controller.params import CostParams, ThermalParams
 
 N_SCALE = 5  # log O, log R1, log R2, log S1, log S2
 N_HOURS = 24

@@ -31,8 +31,8 @@ from torch import Tensor
 
 from controller.learning.data import HourlyData
 from controller.learning.errors import LearningError
-from controller.model import DEFAULT_COP, CopModel, discretise
-from controller.params import ThermalParams
+from controller.model.params import ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel, discretise
 
 
 @dataclass(frozen=True)

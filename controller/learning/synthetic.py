@@ -15,8 +15,8 @@ from torch import Tensor
 
 from controller.learning.data import HourlyData
 from controller.learning.errors import LearningError
-from controller.model import DEFAULT_COP, CopModel, discretise, simulate_hours
-from controller.params import ThermalParams
+from controller.model.params import ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel, discretise, simulate_hours
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ The objective of building b, in raw (parameterisation) space r, is
 
 with :math:`\mathcal{L}_{state}` the windowed rollout loss of
 :mod:`controller.learning.state_loss` (°C²). Under the default
-:class:`~controller.params.BoundedParameterisation` every iterate lies inside the physical
+:class:`~controller.model.params.BoundedParameterisation` every iterate lies inside the physical
 bounds by construction; the paper's unconstrained parameterisation is selectable to
 reproduce its failure (low loss, impossible physics) and is never to be published.
 
@@ -36,14 +36,14 @@ from controller.learning.data import HourlyData
 from controller.learning.errors import LearningError
 from controller.learning.jacobian import batched_jacobian
 from controller.learning.state_loss import Prediction, predict, state_loss
-from controller.model import DEFAULT_COP, CopModel
-from controller.params import (
+from controller.model.params import (
     BoundedParameterisation,
     ParamBounds,
     Parameterisation,
     ThermalParams,
     parameterisation,
 )
+from controller.model.thermal import DEFAULT_COP, CopModel
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ from starlette.concurrency import run_in_threadpool
 from service import plan_events
 from service.api.refresh_ahead import REFRESH_FRACTION, BackgroundRefresh
 from service.api.single_flight import SingleFlight
-from service.clock import hour_floor
+from service.core.clock import hour_floor
 
 Key = tuple[str, int, int]  # (building id, UTC hour start, carry-over hours)
 Reload = Callable[[str, int], "CachedAction"]  # (building id, carry-over h) → answer now

@@ -31,8 +31,8 @@ from starlette.types import Receive, Scope, Send
 from service.api.action_cache import ActionCache, CachedAction
 from service.api.auth import READ_ACTION, Principal
 from service.api.auth_cache import CHECKED_KEY, PrincipalCache
-from service.api.metrics import Metrics
 from service.api.routers.action import build_action_response, etag_matches
+from service.core.metrics import Metrics
 
 _PREFIX, _SUFFIX = "/v1/buildings/", "/action"
 _SCOPED_TEMPLATE = "/v1/buildings/{building_id}/action"

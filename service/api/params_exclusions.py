@@ -19,8 +19,8 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from service.core.timeutil import iso
 from service.db.models import CycleRun, ParamVersion, TelemetryHourly
-from service.timeutil import iso
 
 #: Newest run records searched for the last online update (a fallback hour has none).
 RUNS_SCANNED = 48

@@ -12,14 +12,13 @@ import json
 
 import typer
 
+from controller.units import HOUR_S
 from service.cli.common import fail, migrated_engine
 from service.cli.main import app
+from service.core.errors import NotFoundError
+from service.core.settings import Settings
+from service.core.timeutil import TimestampError, iso, parse_aware
 from service.db.session import make_sessionmaker
-from service.errors import NotFoundError
-from service.settings import Settings
-from service.timeutil import TimestampError, iso, parse_aware
-
-HOUR_S = 3600
 
 
 def _when(option: str, text: str) -> int:
@@ -37,8 +36,8 @@ def cycle_command(
     ),
 ) -> None:
     """Run the hourly cycle for one building and hour; print the outcome as JSON."""
-    from service.clock import SystemClock, hour_floor
-    from service.cycle.runner import run_cycle
+    from service.core.clock import SystemClock, hour_floor
+    from service.cycle.scheduling.runner import run_cycle
 
     at_ts = _when("--at", at) if at is not None else hour_floor(SystemClock().now_ts())
     settings = Settings()
@@ -69,8 +68,8 @@ def replay_command(
     to: str = typer.Option(..., "--to", help="End (exclusive), ISO 8601 with offset."),
 ) -> None:
     """Run the cycle for every hour of [from, to) in order; one line per hour."""
-    from service.clock import ManualClock, hour_floor
-    from service.cycle.runner import run_cycle
+    from service.core.clock import ManualClock, hour_floor
+    from service.cycle.scheduling.runner import run_cycle
 
     start = hour_floor(_when("--from", from_))
     end = _when("--to", to)

@@ -20,8 +20,8 @@ import typer
 from service.cli.main import app
 
 if TYPE_CHECKING:
-    from controller.house import House
-    from controller.weather import WeatherYear
+    from controller.sim.house import House
+    from controller.sim.weather import WeatherYear
 
 experiment_app = typer.Typer(
     help="Run the paper's experiments (Fig. 1 system identification, Fig. 2 calibration).",
@@ -55,8 +55,8 @@ def _float(option: str, text: str, low: float, high: float) -> float:
 
 
 def _inputs(weather: str, house_file: Path | None) -> tuple[WeatherYear, House]:
-    from controller.house import HouseError, load_house
-    from controller.weather import WeatherError, load_weather
+    from controller.sim.house import HouseError, load_house
+    from controller.sim.weather import WeatherError, load_weather
 
     try:
         year = load_weather(weather)
@@ -236,7 +236,7 @@ def calibration(
 
     from controller.experiments.calibration import CalibrationExperimentConfig
     from controller.kpis import CostWeights
-    from controller.learned_controllers import LearnedOptions
+    from controller.sim.learned import LearnedOptions
 
     try:
         n_days = _float("--days", days, 1 / 288, 366)

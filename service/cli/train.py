@@ -34,8 +34,8 @@ import numpy as np
 import typer
 
 from service.cli.main import app
-from service.timeutil import TimestampError, iso, parse_aware
-from service.units import INDOOR, OUTDOOR, TemperatureKind, fahrenheit_message
+from service.core.timeutil import TimestampError, iso, parse_aware
+from service.core.units import INDOOR, OUTDOOR, TemperatureKind, fahrenheit_message
 
 if TYPE_CHECKING:  # torch and the learning library load when the command runs
     from controller.learning import HourlyData
@@ -43,7 +43,7 @@ if TYPE_CHECKING:  # torch and the learning library load when the command runs
 COLUMNS = ("ts", "t_in_c", "t_out_c", "q_sol_wm2", "p_hp_kw", "p_bh_kw")
 EXIT_UNPUBLISHED = 3
 # Plausible ranges of one sample; outside them a value is a unit or wiring error. The
-# temperatures use the service's °C ranges and °F rule (service.units, as ingest does): a
+# temperatures use the service's °C ranges and °F rule (service.core.units, as ingest does): a
 # value that only makes sense in °F is rejected saying so.
 _TEMPERATURES: dict[str, TemperatureKind] = {"t_in_c": INDOOR, "t_out_c": OUTDOOR}
 _FAHRENHEIT_ACTION = "convert the column to °C"
@@ -231,8 +231,8 @@ def run_training(
         predict,
     )
     from controller.learning.planning import RewardWeights
-    from controller.params import STATE_UNITS, BoundedParameterisation
-    from controller.schedule import ComfortSchedule
+    from controller.model.params import STATE_UNITS, BoundedParameterisation
+    from controller.model.schedule import ComfortSchedule
 
     local_h = ((hour_ts + offset_s) % 86_400) / 3600.0
     schedule = ComfortSchedule.day_night(options["day_c"], options["night_c"])

@@ -1,6 +1,6 @@
 """``bldgctl worker``: the hourly scheduler without the HTTP API (split deployments).
 
-Live, it runs :class:`~service.cycle.scheduler.HourlyScheduler` on the wall clock and
+Live, it runs :class:`~service.cycle.scheduling.scheduler.HourlyScheduler` on the wall clock and
 writes a heartbeat file (the time, every ``--heartbeat-s`` seconds, while the scheduler
 runs and the database answers); ``bldgctl worker --check`` exits 0 only when that file is
 fresh, which is the container healthcheck. With ``--from``/``--to`` it replays the hours
@@ -23,11 +23,11 @@ from types import FrameType
 import typer
 from sqlalchemy import text
 
-from controller.resample import HOUR_S
+from controller.units import HOUR_S
 from service.cli.common import fail, migrated_engine
 from service.cli.main import app
-from service.settings import Settings
-from service.timeutil import TimestampError, iso, parse_aware
+from service.core.settings import Settings
+from service.core.timeutil import TimestampError, iso, parse_aware
 
 log = logging.getLogger("bldgctl.worker")
 DEFAULT_HEARTBEAT = Path("/tmp/bldgctl-worker.heartbeat")
@@ -76,7 +76,7 @@ def worker_command(
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    from service.cycle.leader import SchedulerLockedError, single_scheduler
+    from service.cycle.scheduling.leader import SchedulerLockedError, single_scheduler
 
     try:
         with single_scheduler(settings.database_url):
@@ -91,9 +91,9 @@ def worker_command(
 
 
 def _replay(settings: Settings, start: int, end: int) -> None:
-    from service.clock import ManualClock, hour_floor
-    from service.cycle.runner import building_ids
-    from service.cycle.scheduler import HourlyScheduler
+    from service.core.clock import ManualClock, hour_floor
+    from service.cycle.scheduling.runner import building_ids
+    from service.cycle.scheduling.scheduler import HourlyScheduler
     from service.db.session import make_sessionmaker
 
     start = hour_floor(start)
@@ -119,8 +119,8 @@ def _replay(settings: Settings, start: int, end: int) -> None:
 
 
 def _live(settings: Settings, heartbeat_file: Path, period_s: float) -> None:
-    from service.clock import SystemClock
-    from service.cycle.scheduler import HourlyScheduler
+    from service.core.clock import SystemClock
+    from service.cycle.scheduling.scheduler import HourlyScheduler
     from service.db.session import make_sessionmaker
 
     stop = threading.Event()

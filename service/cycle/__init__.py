@@ -1,6 +1,6 @@
 """The hourly cycle: telemetry becomes a plan, every hour, for every building.
 
-:func:`~service.cycle.runner.run_cycle` does the database I/O around the pure agent of
-:mod:`controller.agent`; :class:`~service.cycle.scheduler.HourlyScheduler` runs it every
-hour inside ``bldgctl serve``.
+``storage`` reads an hour's inputs and writes its results, ``planning`` computes on them
+with the pure agent of :mod:`controller.agent`, and ``scheduling`` runs it every hour
+(:class:`~service.cycle.scheduling.scheduler.HourlyScheduler`).
 """

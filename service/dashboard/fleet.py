@@ -12,11 +12,11 @@ from typing import Any
 from sqlalchemy import func, select, tuple_
 from sqlalchemy.orm import Session
 
-from controller.params import STATE_NAMES
-from controller.resample import HOUR_S
+from controller.model.params import STATE_NAMES
+from controller.units import HOUR_S
+from service.core.timeutil import iso
 from service.db.models import Building, ParamVersion, Plan, Telemetry
 from service.repo.params import check_theta_state
-from service.timeutil import iso
 
 #: Data count as fresh while the newest sample is at most this old (three 5-minute posts).
 FRESH_S = 900

@@ -1,6 +1,6 @@
 """The embedded demo: a simulated house behind a virtual gateway, driven through the API.
 
-* :mod:`service.demo.house` — the true house (``controller.simulator``) stepped 5 minutes
+* :mod:`service.demo.house` — the true house (``controller.sim.simulator``) stepped 5 minutes
   at a time on the epoch-seconds clock of the service, with a record for KPIs;
 * :mod:`service.demo.gateway_loop` — the virtual gateway: posts telemetry and forecasts,
   reads ``/action`` and applies it (planned powers, or a local thermostat on fallback);

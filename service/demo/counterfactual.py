@@ -2,14 +2,14 @@
 
 A :class:`Twin` is a fork of the :class:`~service.demo.house.SimulatedHouse` (same true
 state, air and mass) driven in-process by any simulated controller of
-:mod:`controller.closed_loop` — the thermostat that made the history, or the oracle — so
+:mod:`controller.sim.closed_loop` — the thermostat that made the history, or the oracle — so
 its KPIs are comparable step for step with the house the daemon controls.
 """
 
 from __future__ import annotations
 
-from controller.closed_loop import Controller
 from controller.kpis import CostWeights, Kpis
+from controller.sim.closed_loop import Controller
 from service.demo.house import STEP_S, SimulatedHouse
 
 

@@ -14,10 +14,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from service.clock import ManualClock
+from service.core.clock import ManualClock
+from service.core.timeutil import iso
 from service.demo.gateway_loop import GatewayError, VirtualGateway
 from service.demo.house import HOUR_S
-from service.timeutil import iso
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 from sqlalchemy import Engine, MetaData, delete, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from controller.house import House
-from controller.thermostat import ThermostatController
+from controller.sim.house import House
+from controller.sim.thermostat import ThermostatController
 from service.db.models import ApiKey, Building
 from service.db.session import now_ts, session_scope
 from service.demo.gateway_loop import VirtualGateway

@@ -9,8 +9,9 @@ hours by their start, [h, h + 1), so hour h gets
 
 Temperatures must be °C: a response whose ``hourly_units`` names another unit for
 ``temperature_2m`` (°F from a misconfigured mirror or proxy) is refused, and an hour whose
-temperature at either end is outside the plausible outdoor range (:data:`service.units.OUTDOOR`) is
-left out, as an hour with a null is: persistence fills it, nothing is invented.
+temperature at either end is outside the plausible outdoor range
+(:data:`service.core.units.OUTDOOR`) is left out, as an hour with a null is: persistence fills it,
+nothing is invented.
 """
 
 from __future__ import annotations
@@ -23,12 +24,12 @@ from datetime import UTC, datetime, timedelta
 from typing import Any
 from urllib.parse import urlencode
 
+from controller.units import HOUR_S
+from service.core.units import OUTDOOR
 from service.repo.forecasts import ForecastHour
-from service.units import OUTDOOR
 
 BASE_URL = "https://api.open-meteo.com/v1/forecast"
 HOURLY = ("temperature_2m", "shortwave_radiation")
-HOUR_S = 3600
 
 
 class OpenMeteoError(RuntimeError):

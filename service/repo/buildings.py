@@ -8,9 +8,9 @@ from dataclasses import dataclass
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from service.core.errors import ConflictError, NotFoundError
 from service.db.models import Building
 from service.db.session import now_ts
-from service.errors import ConflictError, NotFoundError
 from service.repo._sql import id_in, id_slices
 from service.repo.audit import add_audit
 

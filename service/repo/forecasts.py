@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 from sqlalchemy import Table, select
 from sqlalchemy.orm import Session
 
-from controller.resample import HOUR_S
+from controller.units import HOUR_S
 from service.db.models import Forecast, TelemetryHourly
 from service.db.session import now_ts
 from service.repo._sql import id_in, id_slices, plain_rows, upsert_rows

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 from sqlalchemy import Table, select
 from sqlalchemy.orm import Session
 
-from controller.resample import HOUR_S
+from controller.units import HOUR_S
 from service.db.models import AwayPeriod, Building, EnergyPrice, Hold
 from service.repo._sql import id_in, id_slices, upsert_rows
 from service.repo.audit import add_audit

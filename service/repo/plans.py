@@ -10,10 +10,10 @@ from typing import Any, cast
 from sqlalchemy import Table, select
 from sqlalchemy.orm import Session
 
-from controller.resample import HOUR_S
+from controller.units import HOUR_S
+from service.core.errors import InvalidError
 from service.db.models import Plan
 from service.db.session import now_ts
-from service.errors import InvalidError
 from service.repo._sql import id_in, id_slices, upsert_rows
 
 SOURCES = ("mpc", "fallback")

@@ -15,8 +15,9 @@ import numpy as np
 from sqlalchemy import Table, func, select, update
 from sqlalchemy.orm import Session
 
-from controller.resample import CHANNELS, DEFAULT_MIN_COVERAGE, HOUR_S, HourlySeries
+from controller.resample import CHANNELS, DEFAULT_MIN_COVERAGE, HourlySeries
 from controller.resample import resample_hourly as _resample
+from controller.units import HOUR_S
 from service.db.models import Building, Telemetry, TelemetryHourly
 from service.db.session import now_ts
 from service.repo._sql import id_in, id_slices, plain_rows, upsert_rows

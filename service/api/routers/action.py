@@ -18,14 +18,14 @@ from service.actions import current_action_span
 from service.api.action_cache import ActionCache, CachedAction
 from service.api.auth import READ_ACTION
 from service.api.deps import ScopedAccess, scoped_access
-from service.api.metrics import Metrics
 from service.api.problem import ProblemError
 from service.api.schemas import IsoDatetime
-from service.clock import Clock
-from service.errors import NotFoundError
+from service.core.clock import Clock
+from service.core.errors import NotFoundError
+from service.core.metrics import Metrics
+from service.core.settings import Settings
+from service.core.timeutil import to_epoch
 from service.repo.buildings import get_building
-from service.settings import Settings
-from service.timeutil import to_epoch
 
 
 def etag_matches(header: str | None, etag: str) -> bool:

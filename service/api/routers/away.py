@@ -4,16 +4,16 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Path, Response
 
-from controller.resample import HOUR_S
+from controller.units import HOUR_S
 from service.api.auth import PRICE
 from service.api.deps import Access, ClockDep, SessionDep, building_access
 from service.api.home_schemas import AWAY_MAX_DAYS, AwayIn, AwayOut
 from service.api.problem import ProblemError, problem_responses
+from service.core.errors import FieldError, InvalidError
+from service.core.timeutil import iso, to_epoch
 from service.db.models import AwayPeriod
-from service.errors import FieldError, InvalidError
 from service.plan_events import notify_plans_changed
 from service.repo.home import add_away, cancel_away, list_away
-from service.timeutil import iso, to_epoch
 
 
 def _out(row: AwayPeriod) -> AwayOut:

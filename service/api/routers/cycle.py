@@ -14,11 +14,11 @@ from service.api.auth import OPERATOR_ONLY
 from service.api.deps import Access, ClockDep, MetricsDep, SettingsDep, building_access
 from service.api.problem import problem_responses
 from service.api.schemas import IsoDatetime
-from service.clock import hour_floor
-from service.cycle.metrics import observe
-from service.cycle.runner import CycleOutcome, run_cycle
+from service.core.clock import hour_floor
+from service.core.timeutil import iso, to_epoch
+from service.cycle.scheduling.metrics import observe
+from service.cycle.scheduling.runner import CycleOutcome, run_cycle
 from service.plan_events import notify_plans_changed
-from service.timeutil import iso, to_epoch
 
 
 class CycleRequest(BaseModel):

@@ -8,9 +8,9 @@ from service.api.auth import POST_DATA
 from service.api.deps import Access, ClockDep, SessionDep, building_access
 from service.api.problem import problem_responses
 from service.api.schemas import ForecastIn, ForecastStored, IsoDatetime
+from service.core.timeutil import iso, to_epoch
 from service.plan_events import notify_plans_changed
 from service.repo.forecasts import forecast_window, store_forecast
-from service.timeutil import iso, to_epoch
 
 
 def make_router(*, single: bool) -> APIRouter:

@@ -4,17 +4,17 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Response
 
-from controller.resample import HOUR_S
+from controller.units import HOUR_S
 from service.actions import comfort_setpoint_c
 from service.api.auth import PRICE
 from service.api.deps import Access, ClockDep, SessionDep, building_access
 from service.api.home_schemas import HOLD_MAX_DAYS, HoldIn, HoldOut
 from service.api.problem import ProblemError, problem_responses
+from service.core.errors import FieldError, InvalidError
+from service.core.timeutil import iso, to_epoch
 from service.db.models import Building, Hold
-from service.errors import FieldError, InvalidError
 from service.plan_events import notify_plans_changed
 from service.repo.home import active_hold, end_hold, start_hold
-from service.timeutil import iso, to_epoch
 
 
 def next_schedule_change(building: Building, now_ts: int) -> int | None:

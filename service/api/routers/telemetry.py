@@ -9,6 +9,7 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel
 from sqlalchemy.orm import Session
 
+from controller.units import HOUR_S
 from service.api.auth import OPERATOR_ONLY, POST_DATA
 from service.api.deps import (
     Access,
@@ -20,12 +21,11 @@ from service.api.deps import (
 )
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import IsoDatetime
+from service.core.timeutil import iso, to_epoch
 from service.ingest import REQUIRED, ingest, parse_body
 from service.plan_events import notify_plans_changed
 from service.repo.telemetry import get_hourly, get_samples, sample_span
-from service.timeutil import iso, to_epoch
 
-HOUR_S = 3600
 SAMPLE_PROPS = {name: {"type": "number"} for name in REQUIRED[1:]}
 _SAMPLE_SCHEMA = {
     "type": "object",

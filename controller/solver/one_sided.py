@@ -1,0 +1,225 @@
+r"""One-sided discomfort for away hours, by majorize–minimize over the tracking QP.
+
+While the homeowner is away the house may be warmer than the away target at no cost;
+only being colder costs. Per building the plan then minimises
+
+.. math::
+
+    J(u) = \sum_{k \notin \mathcal A} \tfrac12 O\,(x_k - r_k)^2
+         + \sum_{k \in \mathcal A} \tfrac12 O\,\min(0,\ x_k - r_k)^2
+         + \sum_k \tfrac12 u_k^\top \mathrm{diag}(R)\,u_k + s_k^\top u_k,
+    \qquad l_k \le u_k \le h_k,
+
+with :math:`\mathcal A` the away steps (``below_only``) and x the model's response to u.
+J is convex and once continuously differentiable (a squared hinge), but the box QP of
+:mod:`controller.solver.box_qp` has one scalar weight O per building and a quadratic tracking term
+at every step, so it cannot drop the cost of an hour that is warm enough.
+
+Majorize–minimize. At the previous plan's states :math:`\hat x`,
+
+.. math::
+
+    \tfrac12 O\,\min(0,\ x - r)^2 \le \tfrac12 O\,(x - \hat r)^2, \qquad
+    \hat r = \max(r, \hat x),
+
+for every x, with equality at :math:`x = \hat x` (for :math:`\hat x \ge r`:
+:math:`|x - \hat x| \ge r - x` whenever x ≤ r; for :math:`\hat x < r` the two sides agree
+for x ≤ r). Solving the tracking QP with target :math:`\hat r` on the away steps (and r
+elsewhere) therefore minimises a surrogate that lies above J and touches it at the
+previous plan, so no pass increases J. At a fixed point :math:`\hat x = x^*` the
+surrogate's KKT conditions are J's: the tracking gradient
+:math:`O\,(x_k^* - \hat r_k) = O\,\min(0, x_k^* - r_k)` on every away step, so the plan is
+J's unique minimiser (R > 0 makes J strictly convex in u).
+
+Acceleration. Plain MM passes are a proximal-point iteration on the targets: on the
+steps above their target they converge at the rate of the largest eigenvalue of
+:math:`M = \partial x / \partial z` (the plan's response to its targets, symmetric with
+eigenvalues in [0, 1)), which is close to 1 when O is large against the cost of power,
+so they crawl. The passes instead take semismooth Newton steps on the fixed-point equation
+:math:`z = G(z) = \max(r, x(z))` on the away steps (z the targets solved for; z = r
+elsewhere): with :math:`S` the away steps at or above their target and :math:`N` the
+other away steps,
+
+.. math::
+
+    \delta_N = r_N - z_N, \qquad
+    (I - M_{SS})\,\delta_S = x_S - z_S + M_{SN}\,\delta_N, \qquad z \leftarrow z + \delta,
+
+projected onto z ≥ r. M comes from the solver's implicit differentiation (one backward
+pass per away step, batched over the buildings); :math:`I - M_{SS}` is SPD. Where the
+active sets of the bounds and of S no longer change G is affine and one step is exact,
+so a few passes suffice. A Newton pass is kept for a building only if J does not
+increase (``objective``); otherwise the plain MM pass from the current plan is taken, so
+J never increases from pass to pass.
+
+Passes stop once :math:`\max_k |G(z)_k - z_k| \le` ``tol_c``: on the away steps above
+their target the plan is within ``tol_c`` of the target it was solved for, and on the
+others that target was r within ``tol_c``; or after ``max_passes``. Each solve is
+warm-started with the previous plan's u. The passes run with their targets detached; when
+gradients are enabled by the caller, one last solve at the final targets (held fixed)
+carries them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+#: Solves the tracking problem for a target (B, T) °C from a warm start (B, T, 2) kW or
+#: None, returning the states x (B, T) °C, controls u (B, T, 2) kW and QP iterations.
+TrackingSolve = Callable[[Tensor, Tensor | None], tuple[Tensor, Tensor, int]]
+
+MAX_PASSES = 30
+TOL_C = 1e-6
+
+
+@dataclass(frozen=True)
+class OneSidedResult:
+    """The plan minimising J: x (B, T) °C, u (B, T, 2) kW; ``iterations`` (QP iterations of
+    all solves), ``passes`` (re-solves after the first), ``residual_c`` (the largest
+    :math:`|G(z) - z|` at the end, °C) and ``converged`` (it is at most ``tol_c``)."""
+
+    x: Tensor
+    u: Tensor
+    iterations: int
+    passes: int
+    residual_c: float
+    converged: bool
+
+
+def one_sided_objective(
+    x_c: Tensor, u_kw: Tensor, target_c: Tensor, below_only: Tensor,
+    O: Tensor, R: Tensor, s: Tensor | None = None,  # noqa: E741 (the paper's name)
+) -> Tensor:  # fmt: skip
+    """(B,) J of the module docstring for plans x (B, T), u (B, T, 2); O (B,), R (B, 2),
+    s (B, T, 2) or None."""
+    err = x_c - target_c
+    err = torch.where(below_only, torch.clamp(err, max=0.0), err)
+    value = 0.5 * O * (err**2).sum(1) + 0.5 * (R[:, None, :] * u_kw**2).sum((1, 2))
+    if s is not None:
+        value = value + (s * u_kw).sum((1, 2))
+    return value
+
+
+@dataclass(frozen=True)
+class _Point:
+    """A solve at targets z: states, controls and M = ∂x/∂z (B, T, T; rows of away steps)."""
+
+    z: Tensor
+    x: Tensor
+    u: Tensor
+    m: Tensor
+
+
+def _solve_at(
+    solve: TrackingSolve, z: Tensor, u_warm: Tensor | None, rows: list[int]
+) -> tuple[_Point, int]:
+    leaf = z.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        x, u, its = solve(leaf, u_warm)
+        m = torch.zeros(z.shape + z.shape[-1:], dtype=z.dtype, device=z.device)
+        if x.requires_grad:
+            for k in rows:  # problems are independent: one pass gives row k of each
+                (grad,) = torch.autograd.grad(
+                    x[:, k].sum(), leaf, retain_graph=k != rows[-1], allow_unused=True
+                )
+                if grad is not None:
+                    m[:, k] = grad
+    return _Point(z.detach(), x.detach(), u.detach(), m), its
+
+
+def _newton_targets(p: _Point, r: Tensor, away: Tensor) -> Tensor:
+    """The semismooth Newton step's targets (module docstring), projected onto z ≥ r."""
+    above = away & (p.x >= r)
+    delta_n = torch.where(away & ~above, r - p.z, torch.zeros_like(r))
+    s = above.to(r.dtype)
+    rhs = torch.where(above, p.x - p.z + (p.m @ delta_n[..., None])[..., 0], delta_n)
+    eye = torch.eye(r.shape[1], dtype=r.dtype, device=r.device)
+    system = eye - s[:, :, None] * p.m * s[:, None, :]
+    delta = torch.linalg.solve(system, rhs[..., None])[..., 0]
+    return torch.where(away, torch.maximum(p.z + delta, r), r)
+
+
+def _select(worse: Tensor, a: _Point, b: _Point) -> _Point:
+    """Per building: ``b`` where ``worse``, else ``a``."""
+    w2, w3 = worse[:, None], worse[:, None, None]
+    return _Point(
+        torch.where(w2, b.z, a.z), torch.where(w2, b.x, a.x), torch.where(w3, b.u, a.u),
+        torch.where(w3, b.m, a.m),
+    )  # fmt: skip
+
+
+def solve_one_sided(
+    solve: TrackingSolve,
+    target_c: Tensor,
+    below_only: Tensor,
+    *,
+    objective: Callable[[Tensor, Tensor], Tensor] | None = None,
+    u_init: Tensor | None = None,
+    max_passes: int = MAX_PASSES,
+    tol_c: float = TOL_C,
+) -> OneSidedResult:
+    """Minimise J (module docstring) with the tracking solver ``solve``.
+
+    Parameters
+    ----------
+    solve:
+        The tracking QP for a target, see :data:`TrackingSolve`; its x must be
+        differentiable with respect to the target (as :func:`controller.mpc.mpc_plan`'s is).
+    target_c:
+        (B, T) target r for the temperature at the end of each step, °C.
+    below_only:
+        (B, T) bool: steps where only being colder than the target costs (away hours).
+    objective:
+        J (B,) of a plan (x, u), e.g. :func:`one_sided_objective` with the QP's weights;
+        it safeguards the Newton passes (without it every Newton pass is kept).
+    u_init:
+        Optional (B, T, 2) warm start of the first solve, kW.
+    max_passes, tol_c:
+        Cap on the re-solves and the stopping tolerance, °C.
+
+    Returns
+    -------
+    OneSidedResult
+        Without away steps: the single tracking solve (``passes`` = 0).
+    """
+    if tuple(below_only.shape) != tuple(target_c.shape):
+        raise ValueError(
+            f"below_only: expected shape {tuple(target_c.shape)}, got {tuple(below_only.shape)}"
+        )
+    if max_passes < 0 or not tol_c > 0:
+        raise ValueError("max_passes must be ≥ 0 and tol_c > 0")
+    away = below_only.to(torch.bool)
+    if not bool(away.any()):
+        x, u, iterations = solve(target_c, u_init)
+        return OneSidedResult(x, u, iterations, 0, 0.0, True)
+    r = target_c.detach()
+    rows = [int(k) for k in torch.nonzero(away.any(0)).flatten()]
+    point, iterations = _solve_at(solve, r, u_init, rows)
+    value = objective(point.x, point.u) if objective is not None else None
+    passes, residual = 0, float("inf")
+    for passes in range(max_passes + 1):
+        mm = torch.where(away, torch.maximum(r, point.x), r)  # G(z): the plain MM targets
+        residual = float((mm - point.z).abs().amax())
+        if residual <= tol_c or passes == max_passes:
+            break
+        new, its = _solve_at(solve, _newton_targets(point, r, away), point.u, rows)
+        iterations += its
+        if objective is not None and value is not None:
+            new_value = objective(new.x, new.u)
+            worse = new_value > value + 1e-12 * value.abs().clamp(min=1.0)
+            if bool(worse.any()):  # the plain MM pass from the current plan never is
+                plain, its = _solve_at(solve, mm, point.u, rows)
+                iterations += its
+                new = _select(worse, new, plain)
+                new_value = torch.where(worse, objective(plain.x, plain.u), new_value)
+            value = new_value
+        point = new
+    x, u = point.x, point.u
+    if torch.is_grad_enabled():
+        x, u, its = solve(point.z, point.u)
+        iterations += its
+    return OneSidedResult(x, u, iterations, passes, residual, residual <= tol_c)
