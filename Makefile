@@ -31,10 +31,12 @@ chromium:
 
 test: $(STAMP) chromium
 	$(BIN)/ruff check controller service tests bench
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
 	$(BIN)/ruff check controller service tests bench
+	$(BIN)/lint-imports
 	$(BIN)/ruff format --check controller service tests bench
 
 typecheck: $(STAMP)

@@ -22,9 +22,10 @@ from starlette.testclient import TestClient
 from test_cycle import new_building
 
 from service.api.app import create_app
+from service.api.scheduler_hook import scheduler_hook
 from service.core.clock import ManualClock, SystemClock
 from service.core.settings import Settings
-from service.cycle.scheduling.scheduler import JOB_ID, HourlyScheduler, scheduler_hook
+from service.cycle.scheduling.scheduler import JOB_ID, HourlyScheduler
 from service.db.engine import make_engine
 from service.db.models import CycleRun
 from service.db.session import make_sessionmaker

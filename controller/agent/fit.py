@@ -64,7 +64,8 @@ def calibration_problems(
     )
     problems = PlanningProblems.from_windows(win, u_max_kw)
     fields = PlanningProblems.__dataclass_fields__
-    return PlanningProblems(*(getattr(problems, f)[keep] for f in fields))
+    kept = {f: None if (v := getattr(problems, f)) is None else v[keep] for f in fields}
+    return PlanningProblems(**kept)
 
 
 def _best_calibration(

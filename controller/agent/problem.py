@@ -92,8 +92,6 @@ class HourProblem(PlanningProblems):
         (B,) minimum heat-pump modulation, kW (0: none).
     power_cap_kw:
         (B,) household cap on P_HP + P_BH, kW (inf: none).
-    away_steps:
-        (B, T) bool: steps ending in an away period (one-sided discomfort).
     """
 
     comfort_target_c: Tensor | None = None
@@ -103,7 +101,6 @@ class HourProblem(PlanningProblems):
     w_d: Tensor | None = None
     hp_min_kw: Tensor | None = None
     power_cap_kw: Tensor | None = None
-    away_steps: Tensor | None = None
 
     @property
     def has_tariff(self) -> Tensor:
@@ -291,21 +288,28 @@ def enforce_equipment(
     return x, u, iterations
 
 
+def _cat(values: Sequence[Tensor | None]) -> Tensor | None:
+    """The batch of per-building values; None where any building has none."""
+    present = [v for v in values if v is not None]
+    return torch.cat(present) if len(present) == len(values) else None
+
+
 def stack_problems(problems: Sequence[PlanningProblems]) -> PlanningProblems:
     """One batch from per-building problems (each a batch of its own), keeping every home
     field; ``building`` is renumbered 0…B−1. Bounds are broadcast to (B, T, 2)."""
     if not problems:
         raise ValueError("problems: need at least one")
     if not all(isinstance(p, HourProblem) for p in problems):
-        base = [f.name for f in fields(PlanningProblems)]
-        parts = {n: torch.cat([getattr(p, n) for p in problems]) for n in base}
-        parts["building"] = torch.arange(parts["x0_c"].shape[0])
-        return PlanningProblems(**parts)
+        parts = {
+            f.name: _cat([getattr(p, f.name) for p in problems]) for f in fields(PlanningProblems)
+        }
+        parts["building"] = torch.arange(sum(p.count for p in problems))
+        return PlanningProblems(**parts)  # type: ignore[arg-type]
     out: dict[str, Tensor | None] = {}
     for f in fields(HourProblem):
         values = [getattr(p, f.name) for p in problems]
         if f.name in ("u_min_kw", "u_max_kw"):
             values = [_bounds3(p)[0 if f.name == "u_min_kw" else 1] for p in problems]
-        out[f.name] = None if any(v is None for v in values) else torch.cat(values)
+        out[f.name] = _cat(values)
     out["building"] = torch.arange(sum(p.count for p in problems))
     return HourProblem(**out)  # type: ignore[arg-type]

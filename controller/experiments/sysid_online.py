@@ -7,7 +7,6 @@ that runs one parameterisation's batch of conditions through the online hours.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -15,16 +14,13 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from controller.experiments.common import HourlyInputs
+from controller.experiments.sysid_config import Kind, ProgressCallback, SysIdExperimentConfig
 from controller.learning import Exploration, HourlyData, state_loss
 from controller.model.params import CostParams, ParamBounds, ThermalParams, parameterisation
 from controller.model.thermal import CopModel, discretise
 from controller.mpc import MpcConvergenceError, mpc_plan
 
-if TYPE_CHECKING:
-    from controller.experiments.sysid import Kind, SysIdExperimentConfig
-
 FloatArray = NDArray[np.float64]
-ProgressCallback = Callable[[str, int, int], None]
 
 
 def l_sysid(theta: Tensor, theta_true: Tensor, bounds: ParamBounds) -> Tensor:

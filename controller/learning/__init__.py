@@ -19,12 +19,8 @@ from controller.learning.exploration import Exploration
 from controller.learning.identifiability import Identifiability, identifiability, summarise
 from controller.learning.imitation import ImitationConfig, ImitationResult, imitate
 from controller.learning.online import OnlineConfig, OnlineResult, online_update
-from controller.learning.planning import (
-    PlanningProblems,
-    RewardWeights,
-    initial_cost_guess,
-    plan_and_reward,
-)
+from controller.learning.planning import RewardWeights, initial_cost_guess, plan_and_reward
+from controller.learning.problems import PlanningProblems
 from controller.learning.state_loss import Prediction, predict, state_loss
 from controller.learning.sysid import SysIdConfig, SysIdResult, fit_state, fit_state_multistart
 from controller.learning.windows import Windows, cut_windows

@@ -18,19 +18,15 @@ stiffer response than the exact one, an approximation that keeps one backward pa
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import torch
 from torch import Tensor
 
 from controller.learning.errors import LearningError
+from controller.learning.problems import PlanningProblems
 from controller.model.params import CostParams, ThermalParams
 from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.mpc import MpcSolution, mpc_plan
 from controller.solver.one_sided import one_sided_objective, solve_one_sided
-
-if TYPE_CHECKING:  # planning imports this module
-    from controller.learning.planning import PlanningProblems
 
 __all__ = ["away_steps_of", "plan_tracking"]
 
@@ -38,7 +34,7 @@ __all__ = ["away_steps_of", "plan_tracking"]
 def away_steps_of(problems: PlanningProblems) -> Tensor | None:
     """(P, T) bool away steps of a problem batch (``away_steps`` of a home problem), or
     None when it has none (a history problem, or no step away)."""
-    steps = getattr(problems, "away_steps", None)
+    steps = problems.away_steps
     if steps is None or not bool(steps.any()):
         return None
     target = problems.x_target_c

@@ -19,7 +19,8 @@ from torch import Tensor
 
 from controller.learning.away import away_steps_of, plan_tracking
 from controller.learning.errors import LearningError
-from controller.learning.windows import Windows, per_building_mean
+from controller.learning.problems import PlanningProblems
+from controller.learning.windows import per_building_mean
 from controller.model.params import CostParams, ThermalParams
 from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.mpc import MpcConvergenceError, MpcSolution
@@ -39,52 +40,6 @@ class RewardWeights:
         for name in ("w_c", "w_e", "w_d", "band_c"):
             if not getattr(self, name) >= 0:
                 raise LearningError(f"{name}: must be ≥ 0, got {getattr(self, name)}")
-
-
-@dataclass(frozen=True)
-class PlanningProblems:
-    """P planning problems (the MPC batch) and the building each belongs to.
-
-    Attributes
-    ----------
-    building:
-        (P,) int64 building index.
-    x0_c:
-        (P,) start temperature, °C.
-    t_out_c, q_sol_wm2, x_target_c:
-        (P, T) forecast and comfort target for the temperature after each step.
-    u_min_kw, u_max_kw:
-        (P, 2) power bounds, kW.
-    """
-
-    building: Tensor
-    x0_c: Tensor
-    t_out_c: Tensor
-    q_sol_wm2: Tensor
-    x_target_c: Tensor
-    u_min_kw: Tensor
-    u_max_kw: Tensor
-
-    @classmethod
-    def from_windows(cls, windows: Windows, u_max_kw: Tensor) -> PlanningProblems:
-        """Problems from history windows: observed start states and days as forecasts.
-
-        ``u_max_kw`` is (B, 2); the minimum is 0.
-        """
-        hi = torch.as_tensor(u_max_kw, dtype=windows.x0_c.dtype)[windows.building]
-        return cls(
-            building=windows.building,
-            x0_c=windows.x0_c,
-            t_out_c=windows.t_out_c,
-            q_sol_wm2=windows.q_sol_wm2,
-            x_target_c=windows.x_target_c,
-            u_min_kw=torch.zeros_like(hi),
-            u_max_kw=hi,
-        )
-
-    @property
-    def count(self) -> int:
-        return int(self.building.shape[0])
 
 
 def initial_cost_guess(weights: RewardWeights, u_max_kw: Tensor, horizon_h: int = 24) -> CostParams:

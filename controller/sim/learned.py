@@ -51,7 +51,7 @@ from controller.learning import (
     cut_windows,
     state_loss,
 )
-from controller.learning.planning import PlanningProblems
+from controller.learning.problems import PlanningProblems
 from controller.learning.shaping import (
     ShapedCalibrationConfig,
     ShapedCalibrationState,

@@ -42,7 +42,7 @@ a fraction of torch's; otherwise in torch (:func:`_iterate` with a back-end of
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import fields
 
 import torch
 from torch import Tensor
@@ -60,6 +60,7 @@ from controller.solver.convergence import (
     not_converged,
 )
 from controller.solver.newton import Backend, Centred, backend_for, dot2
+from controller.solver.problem import QpResult, TrackingQp
 from controller.solver.sensitivity import kkt_replay
 from controller.solver.state_chain import Chain
 from controller.solver.threads import single_thread_if_small
@@ -68,45 +69,6 @@ __all__ = ["MpcConvergenceError", "QpResult", "TrackingQp", "effective_tolerance
 
 # Drop converged buildings from the working set once this fraction of it has converged.
 _SHRINK_FRACTION = 0.125
-
-
-@dataclass(frozen=True)
-class TrackingQp:
-    """One tracking QP per building; all tensors share dtype and device.
-
-    Attributes
-    ----------
-    A, f, r:
-        (B, T) dynamics transition, affine drive (°C) and target (°C) of X_k.
-    b, s, lo, hi:
-        (B, T, 2) input gains (°C/kW), linear cost (1/kW) and bounds (kW).
-    x0:
-        (B,) initial temperature, °C.
-    O:
-        (B,) state weight (1/°C²).
-    R:
-        (B, 2) control weights (1/kW²).
-    """
-
-    A: Tensor
-    b: Tensor
-    f: Tensor
-    x0: Tensor
-    O: Tensor  # noqa: E741 (the paper's name)
-    R: Tensor
-    r: Tensor
-    s: Tensor
-    lo: Tensor
-    hi: Tensor
-
-
-@dataclass(frozen=True)
-class QpResult:
-    """Solution u (B, T, 2), states X (B, T) and the number of iterations taken."""
-
-    u: Tensor
-    x: Tensor
-    iterations: int
 
 
 def _natural_residual(u: Tensor, grad: Tensor, h_diag: Tensor, q: Centred) -> Tensor:

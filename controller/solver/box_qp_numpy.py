@@ -31,7 +31,6 @@ Shapes: controls (B, T, 2), flattened to (B, 2T) in that order for products with
 from __future__ import annotations
 
 import functools
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -48,10 +47,7 @@ from controller.solver.convergence import (
     non_finite,
     not_converged,
 )
-
-if TYPE_CHECKING:
-    from controller.solver.box_qp import TrackingQp
-
+from controller.solver.problem import TrackingQp
 
 Array = np.ndarray
 

@@ -10,12 +10,12 @@ from __future__ import annotations
 import logging
 import re
 from collections.abc import Collection, Mapping
-from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.api.auth_cache import UNKNOWN, PrincipalCache, Verified
+from service.api.principal import Principal
 from service.api.problem import ProblemError
 from service.repo.keys import split_token, verify_key
 
@@ -28,18 +28,6 @@ PRICE = frozenset({HOMEOWNER, OPERATOR})
 OPERATOR_ONLY = frozenset({OPERATOR})
 _CHALLENGE = 'Bearer realm="bldgctl"'
 _PUBLIC_ID = re.compile(r"[0-9a-f]{12}")
-
-
-@dataclass(frozen=True)
-class Principal:
-    """The authenticated caller: key id (public), role, building scope (None: all)."""
-
-    key_id: str
-    role: str
-    building_id: str | None
-
-    def may_access(self, building_id: str) -> bool:
-        return self.building_id is None or self.building_id == building_id
 
 
 def _unauthorized(detail: str, error: str) -> ProblemError:

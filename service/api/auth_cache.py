@@ -23,14 +23,12 @@ import weakref
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from service.api.principal import Principal
 from service.api.refresh_ahead import REFRESH_FRACTION, BackgroundRefresh
 from service.api.single_flight import SingleFlight
 from service.repo.keys import add_key_listener, key_hash, remove_key_listener, split_token
-
-if TYPE_CHECKING:
-    from service.api.auth import Principal
 
 
 @dataclass(frozen=True)

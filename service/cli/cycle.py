@@ -13,8 +13,8 @@ import json
 import typer
 
 from controller.units import HOUR_S
+from service.cli.app import app
 from service.cli.common import fail, migrated_engine
-from service.cli.main import app
 from service.core.errors import NotFoundError
 from service.core.settings import Settings
 from service.core.timeutil import TimestampError, iso, parse_aware

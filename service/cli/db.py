@@ -5,8 +5,8 @@ from __future__ import annotations
 import typer
 from sqlalchemy.exc import SQLAlchemyError
 
+from service.cli.app import app
 from service.cli.common import engine_or_exit, fail
-from service.cli.main import app
 from service.core.settings import Settings
 from service.db.migrate import MigrationError, current_revision, upgrade
 

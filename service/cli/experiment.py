@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
-from service.cli.main import app
+from service.cli.app import app
 
 if TYPE_CHECKING:
     from controller.sim.house import House

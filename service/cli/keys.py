@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import typer
 
+from service.cli.app import app
 from service.cli.common import fail, migrated_engine
-from service.cli.main import app
 from service.core.errors import InvalidError, NotFoundError
 from service.core.timeutil import iso
 from service.db.session import make_sessionmaker, session_scope

@@ -8,36 +8,11 @@ from __future__ import annotations
 
 import sys
 
-import typer
-
-from controller import __version__
-
-app = typer.Typer(
-    name="bldgctl",
-    help="Building-controller daemon: learning, physics-informed differentiable MPC.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
-
-
-def _version(value: bool) -> None:
-    if value:
-        typer.echo(f"bldgctl {__version__}")
-        raise typer.Exit()
-
-
-@app.callback()
-def root(
-    version: bool = typer.Option(
-        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
-    ),
-) -> None:
-    """bldgctl: plans heat-pump and backup-heater power for homes, every hour."""
+from service.cli.app import app
 
 
 def _register() -> None:
-    # Command modules register themselves on `app` when imported (one line each).
+    # Command modules register themselves on `app` (service.cli.app) when imported.
     # --- command registrations (keep one import per line) ---
     import service.cli.cycle
     import service.cli.db

@@ -14,8 +14,8 @@ import uvicorn
 
 from service.api.app import LifespanHook, create_app
 from service.api.runtime import freeze_after_startup, set_switch_interval, uvicorn_options
+from service.cli.app import app
 from service.cli.common import fail, migrate_or_exit
-from service.cli.main import app
 from service.core.settings import Settings
 
 log = logging.getLogger("bldgctl.serve")
@@ -77,8 +77,8 @@ def serve_command(
     if no_scheduler or not settings.cycle_scheduler_enabled:
         run_server(settings.model_copy(update={"cycle_scheduler_enabled": False}))
         return
+    from service.api.scheduler_hook import scheduler_hook
     from service.cycle.scheduling.leader import SchedulerLockedError, single_scheduler
-    from service.cycle.scheduling.scheduler import scheduler_hook
 
     try:
         # SQLite: one scheduler per database file, held for the life of the process.

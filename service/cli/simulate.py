@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
-from service.cli.main import app
+from service.cli.app import app
 
 if TYPE_CHECKING:  # the heavy imports (torch, matplotlib, pvlib) wait for the command
     import pandas as pd

@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import typer
 
-from service.cli.main import app
+from service.cli.app import app
 from service.core.timeutil import TimestampError, iso, parse_aware
 from service.core.units import INDOOR, OUTDOOR, TemperatureKind, fahrenheit_message
 

@@ -24,8 +24,8 @@ import typer
 from sqlalchemy import text
 
 from controller.units import HOUR_S
+from service.cli.app import app
 from service.cli.common import fail, migrated_engine
-from service.cli.main import app
 from service.core.settings import Settings
 from service.core.timeutil import TimestampError, iso, parse_aware
 

@@ -60,3 +60,9 @@ class UnexpectedError(CycleError):
     """Any other exception of a cycle step (a bug or a database problem), logged in full."""
 
     kind = "internal-error"
+
+
+class ImplausibleReadingError(CycleError):
+    """The indoor readings are stale (stuck) or jump in a way no house can."""
+
+    kind = "implausible-temperature"

@@ -37,11 +37,11 @@ from controller.sim.house import load_house
 from controller.sim.thermostat import ThermostatController
 from controller.sim.weather import load_weather
 from service.api.app import create_app
+from service.api.scheduler_hook import scheduler_hook
 from service.core.clock import AcceleratedClock, Clock, ManualClock
 from service.core.settings import Settings
 from service.core.timeutil import iso
 from service.cycle.scheduling.runner import run_cycle
-from service.cycle.scheduling.scheduler import scheduler_hook
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.db.models import Building

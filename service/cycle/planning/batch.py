@@ -40,6 +40,7 @@ from controller.learning import LearningError, PlanningProblems, RewardWeights, 
 from controller.units import HOUR_S
 from service.core.timeutil import iso
 from service.cycle.errors import CycleError, LearningRejectedError, SolverError, UnexpectedError
+from service.cycle.hour_inputs import CycleInputs
 from service.cycle.planning import learn
 from service.cycle.planning.compute import (
     check_plannable,
@@ -50,7 +51,6 @@ from service.cycle.planning.compute import (
 )
 from service.cycle.planning.decision import Decision, finish_version
 from service.cycle.planning.stacking import stack, take
-from service.cycle.storage.inputs import CycleInputs
 from service.cycle.timing import PhaseTimer
 
 log = logging.getLogger("bldgctl.cycle")

@@ -22,6 +22,7 @@ from service.core.timeutil import iso
 from service.cycle.errors import (
     CycleError,
     ForecastMissingError,
+    ImplausibleReadingError,
     LearningRejectedError,
     NoModelError,
     NotEnoughHistoryError,
@@ -29,10 +30,9 @@ from service.cycle.errors import (
     StaleTemperatureError,
     UnexpectedError,
 )
+from service.cycle.hour_inputs import CycleInputs, home_problem_options
 from service.cycle.planning import learn
 from service.cycle.planning.decision import Decision, finish_version
-from service.cycle.storage.inputs import CycleInputs, home_problem_options
-from service.cycle.storage.readings import ImplausibleReadingError
 from service.cycle.timing import PhaseTimer
 
 log = logging.getLogger("bldgctl.cycle")

@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from controller.agent import hourly as agent
 from service.cycle.errors import CycleError
-from service.cycle.storage.inputs import INITIAL_FIT, CycleInputs
+from service.cycle.hour_inputs import INITIAL_FIT, CycleInputs
 
 
 @dataclass

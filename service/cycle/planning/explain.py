@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.units import HOUR_S
-from service.cycle.storage.inputs import CycleInputs, lockouts
+from service.cycle.hour_inputs import CycleInputs, lockouts
 
 _ON_KW = 0.05  # below this a power counts as off in words
 _NEAR_C = 0.3  # within this the temperature counts as on target

@@ -24,8 +24,8 @@ from controller.learning import (
 from controller.model.params import CostParams, ThermalParams
 from controller.units import HOUR_S
 from service.cycle.errors import FitError
+from service.cycle.hour_inputs import INITIAL_FIT, CycleInputs, VersionState
 from service.cycle.planning.decision import Decision
-from service.cycle.storage.inputs import INITIAL_FIT, CycleInputs, VersionState
 
 log = logging.getLogger("bldgctl.cycle")
 

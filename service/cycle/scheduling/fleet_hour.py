@@ -36,12 +36,12 @@ from service.core.clock import Clock, SystemClock, hour_floor
 from service.core.errors import NotFoundError
 from service.core.settings import Settings
 from service.core.timeutil import iso
+from service.cycle.hour_inputs import CycleInputs
 from service.cycle.outcome import CycleOutcome
 from service.cycle.planning.batch import compute_many
 from service.cycle.planning.config import agent_config
 from service.cycle.planning.decision import Decision
 from service.cycle.storage.bulk_inputs import load_chunk, refresh_chunk
-from service.cycle.storage.inputs import CycleInputs
 from service.cycle.storage.writes import write_cycles
 from service.cycle.timing import PHASES, PhaseTimer
 from service.db.session import session_scope

@@ -33,18 +33,15 @@ import os
 import signal
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from datetime import UTC, datetime
 from typing import Any, TypeVar
 
 from apscheduler.schedulers.background import BackgroundScheduler
 from apscheduler.triggers.cron import CronTrigger
 from apscheduler.triggers.interval import IntervalTrigger
-from fastapi import FastAPI
-from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -61,7 +58,6 @@ from service.db.models import CycleRun
 from service.plan_events import notify_plans_changed
 
 log = logging.getLogger("bldgctl.scheduler")
-LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
 JOB_ID = "hourly-cycle"
 RETRY_JOB_ID = "hourly-cycle-retry"
 _T = TypeVar("_T")
@@ -339,32 +335,3 @@ def _child_run(at_ts: int, ids: list[str], now_ts: int | None) -> list[CycleOutc
     factory, settings = _CHILD
     clock: Clock = SystemClock() if now_ts is None else ManualClock(now_ts)
     return run_due_cycles(factory, at_ts=at_ts, settings=settings, clock=clock, only=ids)
-
-
-def scheduler_hook(clock: Clock | None = None) -> LifespanHook:
-    """A lifespan hook for ``create_app(..., lifespan_hooks=[...])`` that runs the
-    scheduler on the app's database and sets ``app.state.scheduler``.
-
-    ``clock`` defaults to ``app.state.clock``. With ``cycle_scheduler_enabled`` false the
-    hook does nothing.
-    """
-
-    @asynccontextmanager
-    async def hook(app: FastAPI) -> AsyncIterator[None]:
-        settings: Settings = app.state.settings
-        if not settings.cycle_scheduler_enabled:
-            yield
-            return
-        scheduler = HourlyScheduler(
-            app.state.sessionmaker, settings, clock or app.state.clock,
-            minute=settings.cycle_minute, catch_up_hours=settings.cycle_catch_up_hours,
-            metrics=app.state.metrics,
-        )  # fmt: skip
-        app.state.scheduler = scheduler
-        scheduler.start()
-        try:
-            yield
-        finally:
-            await run_in_threadpool(scheduler.shutdown)
-
-    return hook

@@ -20,7 +20,8 @@ from collections.abc import Sequence
 from sqlalchemy.orm import Session
 
 from service.core.settings import Settings
-from service.cycle.storage.inputs import INITIAL_FIT, CycleInputs, load_inputs_many
+from service.cycle.hour_inputs import INITIAL_FIT, CycleInputs
+from service.cycle.storage.inputs import load_inputs_many
 from service.cycle.storage.late_samples import refresh_stale_many, stale_candidates
 from service.cycle.storage.window import history_starts
 from service.cycle.timing import PhaseTimer

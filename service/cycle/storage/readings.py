@@ -25,7 +25,6 @@ from numpy.typing import NDArray
 
 from controller.resample import HourlySeries
 from service.core.timeutil import iso
-from service.cycle.errors import CycleError
 from service.repo.telemetry import Sample
 
 WINDOW_S = 6 * 3600
@@ -34,12 +33,6 @@ JUMP_C = 3.0
 RATE_C_PER_H = 8.0
 JUMP_WINDOW_S = 2 * 3600  # a jump older than this no longer affects the start state
 _GAP_S = 30 * 60
-
-
-class ImplausibleReadingError(CycleError):
-    """The indoor readings are stale (stuck) or jump in a way no house can."""
-
-    kind = "implausible-temperature"
 
 
 def stuck_hours(series: HourlySeries) -> NDArray[np.bool_]:

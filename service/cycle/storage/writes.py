@@ -26,9 +26,9 @@ from service.actions import (
 )
 from service.core.errors import InvalidError, NotFoundError
 from service.cycle.errors import FitError
+from service.cycle.hour_inputs import CycleInputs
 from service.cycle.planning.decision import Decision, NewVersion
 from service.cycle.planning.explain import explain_context, explain_plan
-from service.cycle.storage.inputs import CycleInputs
 from service.db.models import CycleRun, Plan
 from service.repo._sql import upsert_rows
 from service.repo.buildings import get_buildings, set_calibrated
