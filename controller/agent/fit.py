@@ -65,7 +65,7 @@ def calibration_problems(
     problems = PlanningProblems.from_windows(win, u_max_kw)
     fields = PlanningProblems.__dataclass_fields__
     kept = {f: None if (v := getattr(problems, f)) is None else v[keep] for f in fields}
-    return PlanningProblems(**kept)
+    return PlanningProblems(**kept)  # type: ignore[arg-type]  # only away_steps may be None
 
 
 def _best_calibration(
