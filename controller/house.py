@@ -16,7 +16,8 @@ Layout (see ``controller/data/example_house.json``)::
         "seed": 0
       },
       "theta_cost": {"O": 1.0, "R1": 0.1, "R2": 1.0},      # optional, for --controller mpc
-      "schedule": {"day_c": 21, "night_c": 18}             # optional, or {"hourly_c": [24 values]}
+      "schedule": {"day_c": 21, "night_c": 18}             # optional, or {"hourly_c": [24 values]},
+                                                           # or {"weekdays": [24], "weekend": [24]}
     }
 
 Units follow :mod:`controller.params`. With ``C_m`` set, the true house has a second state

@@ -111,7 +111,7 @@ class OverrideSchedule(ComfortSchedule):
         away: Sequence[Override] = (),
     ) -> OverrideSchedule:
         """``schedule`` with the overrides applied."""
-        return cls(schedule.hourly_c, tuple(holds), tuple(away))
+        return cls(schedule.hourly_c, schedule.weekly_c, holds=tuple(holds), away=tuple(away))
 
     def schedule_at_hours(self, t_h: ArrayLike) -> FloatArray:
         """The comfort schedule alone (no overrides), °C."""

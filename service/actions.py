@@ -20,6 +20,7 @@ from service.repo.forecasts import forecast_window
 from service.repo.home import Overrides, active_hold, overrides
 from service.repo.params import latest_param_version
 from service.repo.plans import PlanStep, get_plan, latest_plan_covering
+from service.schedule import schedule_value_c
 from service.timeutil import iso
 
 PLAN_HOURS = 24
@@ -80,9 +81,10 @@ class Action:
 
 
 def comfort_setpoint_c(building: Building, ts: int) -> float:
-    """The comfort-schedule setpoint (°C) at ``ts``, by local hour in the building's zone."""
+    """The comfort-schedule setpoint (°C) at ``ts``, by local weekday and hour in the
+    building's zone."""
     local = datetime.fromtimestamp(ts, UTC).astimezone(ZoneInfo(building.timezone))
-    return float(building.comfort_schedule_c[local.hour])
+    return schedule_value_c(building.comfort_schedule_c, local.weekday(), local.hour)
 
 
 def _setpoint(building: Building, ov: Overrides | None, ts: int) -> float:

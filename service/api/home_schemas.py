@@ -20,6 +20,7 @@ from service.api.schemas import (
     HpMinKw,
     IsoDatetime,
     PowerCapKw,
+    ScheduleIn,
     SetpointC,
     _Strict,
     distinct_hours,
@@ -95,9 +96,16 @@ class BuildingPatch(_Strict):
     hp_lockout_below_c: HpLockoutC | None = None
     hp_min_kw: HpMinKw | None = None
     comfort_band_c: ComfortBandC | None = None
+    comfort_schedule_c: ScheduleIn | None = Field(
+        None,
+        description=(
+            "Setpoint (°C) per local hour 0–23, every day; or an object of days "
+            '({"weekdays": [24], "weekend": [24]}, or "mon" … "sun"). Not null.'
+        ),
+    )
 
 
-HOMEOWNER_SETTINGS = frozenset({"comfort_band_c"})
+HOMEOWNER_SETTINGS = frozenset({"comfort_band_c", "comfort_schedule_c"})
 
 
 def settings_errors(values: dict[str, float | None], p_hp_max_kw: float) -> list[FieldError]:

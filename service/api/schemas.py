@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from datetime import datetime
 from functools import lru_cache
-from typing import Annotated, Any, Literal, Protocol, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Protocol, TypeVar
 from zoneinfo import available_timezones
 
 from pydantic import (
@@ -15,10 +15,14 @@ from pydantic import (
     BeforeValidator,
     ConfigDict,
     Field,
+    ValidatorFunctionWrapHandler,
+    WithJsonSchema,
+    WrapValidator,
     field_validator,
     model_validator,
 )
 
+from controller.schedule import DAY_GROUPS, WEEKDAYS, ComfortSchedule, ScheduleError
 from service.api.deps import BUILDING_ID_PATTERN
 from service.db.models import Building
 from service.repo.buildings import default_comfort_schedule
@@ -116,6 +120,58 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+#: One day of the comfort schedule: a setpoint (°C) per local hour 0–23.
+DaySchedule = Annotated[list[SetpointC], Field(min_length=24, max_length=24)]
+
+
+def _schedule(value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
+    # A list is one day (its errors keep their index, comfort_schedule_c[23]); an object
+    # is checked here, so an error names the field and the day rather than the branches
+    # of a pydantic union, and every value gets the °F check of SetpointC.
+    if not isinstance(value, dict):
+        return ComfortSchedule(tuple(handler(value))).to_wire()
+    for day, values in value.items():
+        if not isinstance(values, list):
+            continue  # the shape is checked by from_wire
+        for h, v in enumerate(values):
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise ValueError(f"{day}[{h}]: must be a number (°C)")
+            problem = celsius_problem(float(v), SETPOINT, "temperatures are °C")
+            if problem is not None:
+                raise ValueError(f"{day}[{h}]: {problem}")
+    try:
+        return ComfortSchedule.from_wire(value).to_wire()
+    except ScheduleError as exc:
+        raise ValueError(str(exc).removeprefix("schedule: ").replace("schedule.", "")) from None
+
+
+_DAY_SCHEMA = {"type": "array", "items": {"type": "number"}, "minItems": 24, "maxItems": 24}
+if TYPE_CHECKING:
+    ScheduleIn = list[float] | dict[str, list[float]]
+else:
+    #: A comfort schedule on the wire, validated to its stored form
+    #: (:meth:`controller.schedule.ComfortSchedule.to_wire`): 24 setpoints (°C, local
+    #: hours 0–23, every day), or an object of days by name (``"mon"`` … ``"sun"``) or
+    #: group (``"weekdays"``: Monday–Friday, ``"weekend"``); a day's own key wins over its
+    #: group's, and every day must be covered.
+    ScheduleIn = Annotated[
+        DaySchedule,
+        WrapValidator(_schedule),
+        WithJsonSchema(
+            {
+                "anyOf": [
+                    _DAY_SCHEMA,
+                    {
+                        "type": "object",
+                        "properties": {k: _DAY_SCHEMA for k in (*DAY_GROUPS, *WEEKDAYS)},
+                        "additionalProperties": False,
+                    },
+                ]
+            }
+        ),
+    ]
+
+
 class ThetaStateIn(_Strict):
     """θ_state (units: kWh/°C, °C/kW, °C/kW, °C, 1, m²); checked against ParamBounds."""
 
@@ -160,11 +216,13 @@ class BuildingCreate(HomeSettingsFields):
     timezone: str = Field(description="IANA time zone, e.g. Europe/Berlin.")
     p_hp_max_kw: float = number(gt=0, le=1000)
     p_bh_max_kw: float = number(ge=0, le=1000)
-    comfort_schedule_c: list[SetpointC] = Field(
+    comfort_schedule_c: ScheduleIn = Field(
         default_factory=default_comfort_schedule,
-        min_length=24,
-        max_length=24,
-        description="Setpoint (°C) per local hour 0–23; default 21 °C 06–22 h, else 18 °C.",
+        description=(
+            "Setpoint (°C) per local hour 0–23, every day; or an object of days "
+            '({"weekdays": [24], "weekend": [24]}, or "mon" … "sun"). Default 21 °C '
+            "06–22 h, else 18 °C."
+        ),
     )
     calibration_mode: Literal["online", "initial"] = "online"
     w_c_usd_per_degc_h: float = number(default=0.2, gt=0, le=100)
@@ -196,7 +254,7 @@ class BuildingOut(BaseModel):
     timezone: str
     p_hp_max_kw: float
     p_bh_max_kw: float
-    comfort_schedule_c: list[float]
+    comfort_schedule_c: list[float] | dict[str, list[float]]
     calibration_mode: str
     w_c_usd_per_degc_h: float
     w_e_usd_per_kwh: float
@@ -218,7 +276,7 @@ class BuildingOut(BaseModel):
     def of(cls, b: Building) -> BuildingOut:
         return cls(
             id=b.id, name=b.name, timezone=b.timezone, p_hp_max_kw=b.p_hp_max_kw,
-            p_bh_max_kw=b.p_bh_max_kw, comfort_schedule_c=list(b.comfort_schedule_c),
+            p_bh_max_kw=b.p_bh_max_kw, comfort_schedule_c=b.comfort_schedule_c,
             calibration_mode=b.calibration_mode, w_c_usd_per_degc_h=b.w_c,
             w_e_usd_per_kwh=b.w_e, w_d_usd_per_kw=b.w_d, latitude=b.latitude,
             longitude=b.longitude, forecast_provider=b.forecast_provider,

@@ -50,6 +50,7 @@ from service.repo.telemetry import (
     get_samples_many,
     newest_sample_ts_many,
 )
+from service.schedule import schedule_table_c
 from service.settings import Settings
 
 PLAN_HOURS = 24
@@ -176,11 +177,21 @@ def _local_hours(timezone: str, ts: bytes) -> NDArray[np.int64]:
     return np.asarray(hours, dtype=np.int64)
 
 
+@lru_cache(maxsize=128)
+def _local_weekdays(timezone: str, ts: bytes) -> NDArray[np.int64]:
+    zone = ZoneInfo(timezone)
+    stamps = np.frombuffer(ts, dtype=np.int64).tolist()
+    days = [datetime.fromtimestamp(t, UTC).astimezone(zone).weekday() for t in stamps]
+    return np.asarray(days, dtype=np.int64)
+
+
 def comfort_targets(building: Building, hour_ts: NDArray[np.int64]) -> NDArray[np.float64]:
-    """The comfort-schedule setpoint (°C) of each hour, by the building's local clock."""
+    """The comfort-schedule setpoint (°C) of each hour, by the building's local weekday
+    and hour."""
     ts = np.ascontiguousarray(hour_ts, dtype=np.int64)
     hours = _local_hours(building.timezone, ts.tobytes())
-    return np.asarray(building.comfort_schedule_c, dtype=np.float64)[hours]
+    days = _local_weekdays(building.timezone, ts.tobytes())
+    return schedule_table_c(building.comfort_schedule_c)[days, hours]
 
 
 def effective_targets(

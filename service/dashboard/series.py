@@ -33,6 +33,7 @@ from controller.kpis import CostWeights, kpis_from_series
 from controller.resample import CHANNELS, HOUR_S, HourlySeries
 from service.db.models import Building
 from service.repo.telemetry import get_hourly
+from service.schedule import schedule_value_c
 from service.timeutil import iso
 
 FloatArray = NDArray[np.float64]
@@ -55,7 +56,7 @@ def local_hours(building: Building, hour_ts: NDArray[np.int64]) -> LocalHours:
     for i, ts in enumerate(hour_ts.tolist()):
         moment = datetime.fromtimestamp(ts, UTC).astimezone(zone)
         offset = moment.utcoffset()
-        target[i] = float(schedule[moment.hour])
+        target[i] = schedule_value_c(schedule, moment.weekday(), moment.hour)
         local[i] = (ts + (offset.total_seconds() if offset else 0.0)) / HOUR_S
     return LocalHours(target_c=target, local_t_h=local)
 

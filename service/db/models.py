@@ -50,7 +50,8 @@ class Building(Base):
     timezone: Mapped[str] = mapped_column(String(64))
     p_hp_max_kw: Mapped[float] = mapped_column(Float)
     p_bh_max_kw: Mapped[float] = mapped_column(Float)
-    comfort_schedule_c: Mapped[list[float]] = mapped_column(JSON)  # 24 local-hour setpoints
+    # 24 local-hour setpoints, or {"mon": [24], …, "sun": [24]} (service.schedule)
+    comfort_schedule_c: Mapped[list[float] | dict[str, list[float]]] = mapped_column(JSON)
     calibration_mode: Mapped[str] = mapped_column(String(16))  # online | initial
     w_c: Mapped[float] = mapped_column(Float)  # $/°C/h, discomfort price
     w_e: Mapped[float] = mapped_column(Float)  # $/kWh, energy price

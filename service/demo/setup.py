@@ -77,7 +77,7 @@ def create_demo_building(
             timezone=timezone,
             p_hp_max_kw=house.p_hp_max_kw,
             p_bh_max_kw=house.p_bh_max_kw,
-            comfort_schedule_c=list(house.schedule.hourly_c),
+            comfort_schedule_c=house.schedule.to_wire(),
             calibration_mode=calibration_mode,
         )
 

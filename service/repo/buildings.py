@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from controller.schedule import ComfortSchedule
 from service.db.models import Building
 from service.db.session import now_ts
 from service.errors import ConflictError, NotFoundError
@@ -32,7 +33,7 @@ def create_building(
     timezone: str,
     p_hp_max_kw: float,
     p_bh_max_kw: float,
-    comfort_schedule_c: Sequence[float] | None = None,
+    comfort_schedule_c: Sequence[float] | Mapping[str, Sequence[float]] | None = None,
     calibration_mode: str = "online",
     w_c: float = 0.2,
     w_e: float = 0.15,
@@ -52,7 +53,9 @@ def create_building(
         timezone=timezone,
         p_hp_max_kw=float(p_hp_max_kw),
         p_bh_max_kw=float(p_bh_max_kw),
-        comfort_schedule_c=[float(v) for v in (comfort_schedule_c or default_comfort_schedule())],
+        comfort_schedule_c=ComfortSchedule.from_wire(
+            comfort_schedule_c or default_comfort_schedule()
+        ).to_wire(),
         calibration_mode=calibration_mode,
         w_c=float(w_c),
         w_e=float(w_e),
@@ -159,3 +162,26 @@ def set_calibrated(building: Building) -> None:
     building.calibrated_w_c = building.w_c
     building.calibrated_w_e = building.w_e
     building.calibrated_w_d = building.w_d
+
+
+def update_schedule(
+    session: Session,
+    *,
+    building: Building,
+    schedule_c: list[float] | dict[str, list[float]],
+    actor: str,
+    now_ts: int,
+) -> bool:
+    """Set the comfort schedule (the stored wire form of
+    :meth:`~controller.schedule.ComfortSchedule.to_wire`); audited. Whether it changed."""
+    old = building.comfort_schedule_c
+    if old == schedule_c:
+        return False
+    building.comfort_schedule_c = schedule_c
+    building.updated_ts = now_ts
+    add_audit(
+        session, building_id=building.id, actor=actor, setting="comfort_schedule_c", old=old,
+        new=schedule_c, at_ts=now_ts,
+    )  # fmt: skip
+    session.flush()
+    return True

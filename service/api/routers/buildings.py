@@ -1,5 +1,6 @@
 """``/v1/buildings``: create, list and read buildings (operators); change their equipment
-and comfort settings (PATCH: operators, and homeowners for the comfort band)."""
+and comfort settings (PATCH: operators, and homeowners for the comfort band and the
+comfort schedule)."""
 
 from __future__ import annotations
 
@@ -12,9 +13,9 @@ from service.api.deps import Access, ClockDep, SessionDep, building_access, role
 from service.api.home_schemas import HOMEOWNER_SETTINGS, BuildingPatch, settings_errors
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import BuildingCreate, BuildingOut
-from service.errors import InvalidError
+from service.errors import FieldError, InvalidError
 from service.plan_events import notify_plans_changed
-from service.repo.buildings import create_building, list_buildings
+from service.repo.buildings import create_building, list_buildings, update_schedule
 from service.repo.home import SETTING_COLUMNS, update_settings
 from service.repo.params import add_param_version, check_theta_state
 
@@ -42,7 +43,8 @@ def create(
     building = create_building(
         session, building_id=body.id, name=body.name, timezone=body.timezone,
         p_hp_max_kw=body.p_hp_max_kw, p_bh_max_kw=body.p_bh_max_kw,
-        comfort_schedule_c=body.comfort_schedule_c, calibration_mode=body.calibration_mode,
+        comfort_schedule_c=body.comfort_schedule_c,
+        calibration_mode=body.calibration_mode,
         w_c=body.w_c_usd_per_degc_h, w_e=body.w_e_usd_per_kwh, w_d=body.w_d_usd_per_kw,
         latitude=body.latitude, longitude=body.longitude,
         forecast_provider=body.forecast_provider,
@@ -78,7 +80,8 @@ def patch(
     clock: ClockDep,
 ) -> BuildingOut:
     """Change equipment and comfort settings (operators: all; homeowners: the comfort
-    band). Every change is audited; a field sent as null clears that limit."""
+    band and the comfort schedule). Every change is audited; a field sent as null clears
+    that limit (the schedule cannot be null)."""
     b = access.building
     sent = {n: getattr(body, n) for n in body.model_fields_set}
     if access.principal.role != "operator":
@@ -91,6 +94,12 @@ def patch(
             )  # fmt: skip
     if "comfort_band_c" in sent and sent["comfort_band_c"] is None:
         sent["comfort_band_c"] = 0.0
+    schedule = sent.pop("comfort_schedule_c", None)
+    if "comfort_schedule_c" in body.model_fields_set and schedule is None:
+        raise InvalidError(
+            "invalid comfort schedule",
+            [FieldError("comfort_schedule_c", "must be a schedule, not null")],
+        )
     merged = {n: getattr(b, n) for n in SETTING_COLUMNS} | sent
     errors = settings_errors(merged, float(b.p_hp_max_kw))
     if errors:
@@ -98,6 +107,11 @@ def patch(
     update_settings(
         session, building=b, changes=sent, actor=access.principal.key_id, now_ts=clock.now_ts()
     )
+    if schedule is not None:
+        update_schedule(
+            session, building=b, schedule_c=schedule,
+            actor=access.principal.key_id, now_ts=clock.now_ts(),
+        )  # fmt: skip
     session.commit()
     notify_plans_changed([b.id])
     return BuildingOut.of(b)
