@@ -81,7 +81,13 @@ class ThermostatController:
 
     def act(self, obs: Observation) -> tuple[FloatArray, FloatArray]:
         """Powers (kW) from the measured indoor temperature; updates the PI and stages."""
-        error = obs.target_c - obs.t_in_c
+        return self.act_on(obs.t_in_c, obs.target_c)
+
+    def act_on(
+        self, t_in_c: FloatArray, target_c: float | FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """:meth:`act` from the indoor temperatures (B,) and the target(s), °C."""
+        error = target_c - t_in_c
         hp_max = self.u_max_kw[:, 0]
         raw = self.kp * error + self.integral_kw
         p_hp = np.clip(raw, 0.0, hp_max)

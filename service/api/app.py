@@ -41,6 +41,7 @@ from service.api.routers import (
     hold,
     params,
     prices,
+    savings,
     telemetry,
 )
 from service.api.routers.dashboard import install as install_dashboard
@@ -52,7 +53,9 @@ from service.settings import Settings
 
 log = logging.getLogger("bldgctl.app")
 LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
-_PER_BUILDING = (telemetry, forecast, action, discomfort, params, cycle, hold, away, prices)
+_PER_BUILDING = (
+    telemetry, forecast, action, discomfort, params, cycle, hold, away, prices, savings,
+)  # fmt: skip
 # Documented errors (problem+json) of each group of routes; a route adds its own (415, 409).
 # Any request may be 413 (BodyLimitMiddleware), any authenticated one 401/403/422.
 _ANY = problem_responses(413)
