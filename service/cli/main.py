@@ -39,6 +39,7 @@ def root(
 def _register() -> None:
     # Command modules register themselves on `app` when imported (one line each).
     # --- command registrations (keep one import per line) ---
+    import service.cli.buildings
     import service.cli.cycle
     import service.cli.db
     import service.cli.experiment
