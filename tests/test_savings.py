@@ -261,3 +261,20 @@ def test_savings_refusals(client: TestClient, keys: dict[str, str]) -> None:
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "period"
     r = client.get(f"{BASE}/savings", params={"from": "2023-01-20"}, headers=home)
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "from"
+
+
+def test_simulate_reports_the_estimate_next_to_the_true_thermostat_run(tmp_path: Any) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from service.cli.main import _register, app
+
+    _register()
+    out = tmp_path / "cmp"
+    args = ["simulate", "--compare", "thermostat,mpc", "--days", "3", "--start-day", "19"]
+    result = CliRunner().invoke(app, [*args, "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    item = json.loads((out / "comparison.json").read_text())["savings_estimate"]["mpc"]
+    assert item["true_pct"] > 5 and abs(item["estimated_pct"] - item["true_pct"]) < 3.0
+    assert "savings of mpc's bill: estimated" in result.stderr

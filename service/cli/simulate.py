@@ -525,6 +525,43 @@ def simulate(
         raise typer.Exit(1) from None
 
 
+def _savings_estimates(
+    results: dict[str, ClosedLoopResult], weights: CostWeights, house: House
+) -> dict[str, dict[str, Any]]:
+    """Per controller other than the thermostat (when the thermostat ran too): the bill
+    saving the savings report would estimate from its telemetry (controller.savings, the
+    house's θ_state as the model) next to the true one, the thermostat run's bill."""
+    if "thermostat" not in results or any(r.t_h.shape[0] % 12 != 1 for r in results.values()):
+        return {}
+    import numpy as np
+
+    from controller.savings import figures
+    from controller.savings_sim import estimate_run, steps_of_run
+
+    steps = steps_of_run(results["thermostat"], weights)
+    every = np.ones(steps.n_steps, dtype=bool)
+    true_b = float(
+        figures(steps, steps.p_hp_kw, steps.p_bh_kw, steps.t_in_c, every, weights.w_d).bill_usd[0]
+    )
+    out: dict[str, dict[str, Any]] = {}
+    for name, result in results.items():
+        if name == "thermostat" or true_b <= 0:
+            continue
+        est = estimate_run(
+            result, weights, house.theta_state, (house.p_hp_max_kw, house.p_bh_max_kw)
+        )
+        actual = float(est.actual.bill_usd[0])
+        out[name] = {
+            "bill_usd": actual,
+            "true_baseline_bill_usd": true_b,
+            "estimated_baseline_bill_usd": float(est.baseline.bill_usd[0]),
+            "true_pct": 100.0 * (true_b - actual) / true_b,
+            "estimated_pct": est.savings_pct,
+            "estimated_pct_band": est.savings_pct_band,
+        }
+    return out
+
+
 def _run(
     names: list[str],
     year: WeatherYear,
@@ -633,7 +670,19 @@ def _run(
             "comfort_assumptions": COMFORT_ASSUMPTIONS,
             "controllers": {n: {**k.to_dict(), "wall_s": wall[n]} for n, k in kpis.items()},
         }
+        savings = _savings_estimates(results, weights, house)
+        if savings:
+            comparison["savings_estimate"] = savings
         (out / "comparison.json").write_text(json.dumps(comparison, indent=2) + "\n", "utf-8")
+        for name, item in savings.items():
+            band = item["estimated_pct_band"]
+            shown = "" if band is None else f" [{band[0]:.1f}, {band[1]:.1f}]"
+            status.print(
+                f"savings of {name}'s bill: estimated {item['estimated_pct']:.1f} %{shown} "
+                f"(controller.savings, from θ_state and {name}'s telemetry), true "
+                f"{item['true_pct']:.1f} % (the thermostat on the same weather)",
+                markup=False,
+            )
     console.print(_table(kpis, wall))
     for line in _tariff_lines(results, kpis, weights):
         console.print(line)
