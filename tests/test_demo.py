@@ -122,6 +122,10 @@ def test_serve_demo_plans_with_mpc_and_stops_on_ctrl_c(tmp_path: Path) -> None:
             lines, r"day 1 \(2023-01-11\): cost so far \$(\d+\.\d\d), thermostat", deadline, seen
         )
         assert float(cost) > 0
+        # ... and the savings report's estimate of the bill saving next to the true one.
+        assert re.search(r"bill saving: estimated -?\d+\.\d %.* true -?\d+\.\d %", seen[-1]), seen[
+            -1
+        ]
         server.send_signal(signal.SIGINT)
         code = server.wait(timeout=30)
     finally:

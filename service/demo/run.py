@@ -33,7 +33,7 @@ import uvicorn
 from fastapi import FastAPI
 
 from controller.house import load_house
-from controller.kpis import CostWeights
+from controller.kpis import CostWeights, Kpis
 from controller.thermostat import ThermostatController
 from controller.weather import load_weather
 from service.api.app import create_app
@@ -56,6 +56,7 @@ from service.demo.setup import (
     reset_building,
 )
 from service.demo.transport import in_process_client
+from service.savings import SavingsUnavailableError, savings_report
 from service.settings import Settings
 from service.timeutil import iso
 
@@ -254,7 +255,33 @@ class DemoGateway:
             f"${theirs.cost_usd:.2f} ({change:+.1f} %); energy {ours.energy_kwh:.0f} vs "
             f"{theirs.energy_kwh:.0f} kWh; discomfort {ours.discomfort_degch:.1f} vs "
             f"{theirs.discomfort_degch:.1f} °C·h; MPC plans {planned}/{len(hours)} h, local "
-            f"thermostat {local:.1f} % of the time (w_c ${weights.w_c:g}/°C·h)"
+            f"thermostat {local:.1f} % of the time (w_c ${weights.w_c:g}/°C·h); "
+            f"{self.savings_words(ours, theirs)}"
+        )
+
+    def savings_words(self, ours: Kpis, theirs: Kpis) -> str:
+        """The bill saving the savings report estimates (GET …/savings, from the daemon's
+        data alone) next to the true one (the thermostat twin on the same weather)."""
+        true_base = theirs.energy_cost_usd + theirs.peak_cost_usd
+        true_pct = 100.0 * (1.0 - (ours.energy_cost_usd + ours.peak_cost_usd) / true_base)
+        with self._factory() as session:
+            b = session.get(Building, self.building_id)
+            if b is None:
+                return "no savings report"
+            try:
+                report = savings_report(
+                    session, b, self.state.loop_start_ts, self.state.house.now_ts, "month"
+                )
+            except SavingsUnavailableError as exc:
+                return f"savings report: {exc}"
+        totals = report["totals"]
+        if totals["savings_pct"] is None:
+            return f"bill saving: not estimated yet, true {true_pct:.1f} %"
+        band = totals["savings_pct_band"]
+        shown = "" if band is None else f" [{band[0]:.1f}, {band[1]:.1f}]"
+        return (
+            f"bill saving: estimated {totals['savings_pct']:.1f} %{shown} by /savings, "
+            f"true {true_pct:.1f} %"
         )
 
 
