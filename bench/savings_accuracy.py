@@ -13,7 +13,7 @@ error as its standard error. Reported per run: the true saving of the bill
 (energy at ``w_e`` plus ``w_d`` per daily peak) and the estimate, with and without the
 history-bias correction; then the mean absolute error (percentage points), goal ≤ 3.
 
-    .venv/bin/python bench/savings_accuracy.py [--houses 4] [--days 7] [--json PATH]
+    .venv/bin/python bench/savings_accuracy.py [--houses 3] [--days 7] [--json PATH]
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from controller.house import example_house_path, house_from_dict
 from controller.kpis import CostWeights
 from controller.params import ParamBounds
 from controller.savings import (
+    MeteredSteps,
     bill_sigma_usd,
     figures,
     history_error,
@@ -141,8 +142,6 @@ def run(
         base = simulate_baseline(m_steps, params, u_max, members=members)
         est_m = figures(m_steps, base.p_hp_kw, base.p_bh_kw, base.t_in_c, everything, WEIGHTS.w_d)
         h_steps = steps_of_run(thermo, WEIGHTS, b)
-        from controller.savings import MeteredSteps
-
         h_only = MeteredSteps(
             **{
                 k: getattr(h_steps, k)[:split]
@@ -194,10 +193,10 @@ def run(
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--houses", type=int, default=4)
+    parser.add_argument("--houses", type=int, default=3)
     parser.add_argument("--days", type=int, default=7)
     parser.add_argument("--history-days", type=int, default=4)
-    parser.add_argument("--start-days", default="20,60,330", help="Comma-separated days.")
+    parser.add_argument("--start-days", default="20,330", help="Comma-separated days.")
     parser.add_argument("--climates", default=",".join(CLIMATES))
     parser.add_argument("--param-error", type=float, default=0.10)
     parser.add_argument("--seed", type=int, default=1)

@@ -246,16 +246,19 @@ def simulate_baseline(
     limits = np.broadcast_to(np.asarray(u_max_kw, dtype=float), (m, 2)).copy()
     thermostat = ThermostatController(limits, cfg)
     t = np.full(m, _boundary_temperatures(steps.t_in_c, steps.per_hour)[0])
-    p_hp, p_bh, temps = np.zeros((m, n)), np.zeros((m, n)), np.zeros((m, n))
-    target = steps.target_c
+    p_hp, p_bh, temps = np.zeros((n, m)), np.zeros((n, m)), np.zeros((n, m))
+    # Step-major copies: each step reads contiguous rows.
+    a_t, b_hp, b_bh = a.T.copy(), bu[..., 0].T.copy(), bu[..., 1].T.copy()
+    drive_t, target = drive.T.copy(), steps.target_c.tolist()
+    hp_max, bh_max = limits[:, 0], limits[:, 1]
     for k in range(n):
-        temps[:, k] = t
-        hp, bh = thermostat.act_on(t, float(target[k]))
-        hp, bh = np.clip(hp, 0.0, limits[:, 0]), np.clip(bh, 0.0, limits[:, 1])
-        p_hp[:, k], p_bh[:, k] = hp, bh
-        t = a[:, k] * t + bu[:, k, 0] * hp + bu[:, k, 1] * bh + drive[:, k]
+        temps[k] = t
+        hp, bh = thermostat.act_on(t, target[k])
+        hp, bh = np.minimum(hp, hp_max), np.minimum(bh, bh_max)  # act_on keeps them ≥ 0
+        p_hp[k], p_bh[k] = hp, bh
+        t = a_t[k] * t + b_hp[k] * hp + b_bh[k] * bh + drive_t[k]
     labels = members if members is not None else ("nominal",) + ("",) * (m - 1)
-    return Baseline(p_hp, p_bh, temps, q, labels)
+    return Baseline(p_hp.T.copy(), p_bh.T.copy(), temps.T.copy(), q, labels)
 
 
 @dataclass(frozen=True)
