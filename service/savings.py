@@ -173,7 +173,9 @@ def savings_report(
     params, members = parameter_members(dict(version.theta_state), _rel_se(version))
     u_max = (float(building.p_hp_max_kw), float(building.p_bh_max_kw))
     lo, hi = periods[0][0], min(periods[-1][1], end_ts)
-    grid = metered_grid(session, building, lo if taken is None else min(lo, taken - WARMUP_S), hi)
+    # The counterfactual starts WARMUP_S before the first controlled hour of the window.
+    first = lo if taken is None else min(lo, max(lo, taken) - WARMUP_S)
+    grid = metered_grid(session, building, first, hi)
     error: PredictionError | None = None
     base: Baseline | None = None
     if grid is not None and taken is not None and taken < hi:

@@ -243,6 +243,14 @@ def test_savings_report_phases_shape_and_roles(
                       headers=home).status_code == 200  # fmt: skip
     again = client.get(f"{BASE}/savings", params={"from": frm, "to": to}, headers=home).json()
     assert again["totals"] == totals
+    # A window after the takeover: controlled days only, the same figures per day.
+    later = client.get(f"{BASE}/savings", params={"from": "2023-01-20T00:00:00Z", "to": to},
+                       headers=home).json()  # fmt: skip
+    assert [p["phase"] for p in later["periods"]] == ["controlled"] * 2
+    assert later["periods"][0]["bill_usd"] == periods[5]["bill_usd"]
+    assert later["periods"][0]["baseline"]["bill_usd"] == pytest.approx(
+        periods[5]["baseline"]["bill_usd"], rel=0.03
+    )
     # Months: one period holding both phases.
     month = client.get(f"{BASE}/savings", params={"from": frm, "to": to, "period": "month"},
                        headers=auth(keys["operator"])).json()  # fmt: skip
