@@ -8,6 +8,7 @@ from fastapi import APIRouter, Depends, Query
 from service.api.auth import PRICE
 from service.api.deps import Access, ClockDep, SessionDep, building_access
 from service.api.problem import ProblemError, problem_responses
+from service.api.savings_schemas import SavingsReport
 from service.api.schemas import IsoDatetime
 from service.errors import FieldError, InvalidError
 from service.savings import SavingsUnavailableError, savings_report
@@ -24,7 +25,7 @@ def make_router(*, single: bool) -> APIRouter:
     router = APIRouter(tags=["short paths" if single else "savings"])
     access_dep = Annotated[Access, Depends(building_access(PRICE, single=single))]
 
-    @router.get("/savings", responses=problem_responses(400, 409))
+    @router.get("/savings", response_model=SavingsReport, responses=problem_responses(400, 409))
     def read_savings(
         access: access_dep,
         session: SessionDep,
