@@ -301,7 +301,8 @@ def _baseline_fields(
     baseline["bill_usd"] = round(float(est_bill[0]), 2)
     savings = float(est_bill[0]) - bill_usd
     pct = 100.0 * savings / float(est_bill[0]) if est_bill[0] > 0 else None
-    pct_band = savings_pct_band(float(est_bill[0]), bill_usd, sigma)
+    # No standard errors and no history to check against: no band, rather than a point.
+    pct_band = savings_pct_band(float(est_bill[0]), bill_usd, sigma) if sigma > 0 else None
     return {
         "baseline": baseline,
         "savings_usd": round(savings, 2),

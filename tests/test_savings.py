@@ -259,6 +259,22 @@ def test_savings_report_phases_shape_and_roles(
     assert month["totals"]["savings_usd"] == pytest.approx(totals["savings_usd"], abs=0.05)
 
 
+def test_no_band_without_standard_errors_or_history(
+    client: TestClient, app: FastAPI, keys: dict[str, str]
+) -> None:
+    _, mpc, _ = _runs()
+    _post(app, mpc)  # controlled days only: no thermostat history
+    with app.state.sessionmaker() as s:
+        add_param_version(s, building_id="house-1", theta_state=THETA, reason="operator")
+        save_plan(s, building_id="house-1", hour_ts=_ts(18 * 24), source="mpc", setpoint_c=21.0,
+                  p_hp_kw=1.0, p_bh_kw=0.0, steps=[], reason="test")  # fmt: skip
+        s.commit()
+    params = {"from": "2023-01-19T00:00:00Z", "to": "2023-01-22T00:00:00Z"}
+    body = client.get(f"{BASE}/savings", params=params, headers=auth(keys["homeowner"])).json()
+    assert not body["bias_corrected"] and body["history_error"] is None
+    assert body["totals"]["savings_pct"] is not None and body["totals"]["savings_pct_band"] is None
+
+
 def test_savings_refusals(client: TestClient, keys: dict[str, str]) -> None:
     home = auth(keys["homeowner"])
     assert client.get(f"{BASE}/savings", headers=auth(keys["gateway"])).status_code == 403

@@ -27,7 +27,10 @@ class SavingsRow(SavingsFigures):
     )
     savings_usd: float | None
     savings_pct: float | None
-    savings_pct_band: list[float] | None = Field(description="[lo, hi], 90 %.")
+    savings_pct_band: list[float] | None = Field(
+        description="[lo, hi], 90 %; null when the model has no standard errors and there "
+        "is no thermostat history to measure its error on."
+    )
 
 
 class SavingsPeriod(SavingsRow):
