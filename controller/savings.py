@@ -44,6 +44,7 @@ past.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -51,7 +52,9 @@ from numpy.typing import NDArray
 
 from controller.model import DEFAULT_COP, CopModel, discretise
 from controller.params import STATE_NAMES, ParamBounds, ThermalParams
-from controller.thermostat import ThermostatConfig, ThermostatController
+
+if TYPE_CHECKING:  # the thermostat module imports the simulator (pandas, pvlib)
+    from controller.thermostat import ThermostatConfig
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -235,6 +238,10 @@ def simulate_baseline(
 ) -> Baseline:
     """The counterfactual thermostat run of every member of ``params`` (M,) on ``steps``
     (steps 1 and 2 of the module docstring); ``u_max_kw``: heat-pump and backup limits."""
+    # Imported here: the daemon's API imports this module and must start without the
+    # simulator's dependencies (pvlib), which the thermostat module pulls in.
+    from controller.thermostat import ThermostatConfig, ThermostatController
+
     cfg = config or ThermostatConfig(period_h=steps.dt_h)
     if abs(cfg.period_h - steps.dt_h) > 1e-9:
         raise SavingsError(f"thermostat period {cfg.period_h} h differs from dt_h {steps.dt_h}")

@@ -302,3 +302,13 @@ def test_simulate_reports_the_estimate_next_to_the_true_thermostat_run(tmp_path:
     item = json.loads((out / "comparison.json").read_text())["savings_estimate"]["mpc"]
     assert item["true_pct"] > 5 and abs(item["estimated_pct"] - item["true_pct"]) < 3.0
     assert "savings of mpc's bill: estimated" in result.stderr
+
+
+def test_the_api_imports_no_simulator() -> None:
+    """The savings router keeps the daemon's start-up free of the simulator (pvlib)."""
+    import subprocess
+    import sys
+
+    code = "import sys, service.api.app; print('pvlib' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
