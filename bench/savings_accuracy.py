@@ -1,7 +1,7 @@
 """Accuracy of the savings estimate (controller.savings) against the true saving.
 
 For each climate and start day, a batch of houses drawn inside the physical bounds
-(:class:`controller.params.ParamBounds`; log-uniform in the part of them a 3 kW heat pump
+(:class:`controller.model.params.ParamBounds`; log-uniform in the part of them a 3 kW heat pump
 with 6 kW backup can heat, with a second thermal mass, internal gains and sensor noise
 the one-node model does not know) runs twice on the same weather: under the reactive
 thermostat for ``--history-days`` + ``--days`` days (the truth of the baseline), and under
@@ -26,11 +26,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from controller.model.params import ParamBounds
+from controller.sim.closed_loop import Environment, run_closed_loop
+from controller.sim.controllers import build_controller
+from controller.sim.house import example_house_path, house_from_dict
+from controller.sim.simulator import TrueHouse
+from controller.sim.thermostat import ThermostatController
+from controller.sim.weather import load_weather
 
-from controller.closed_loop import Environment, run_closed_loop
-from controller.house import example_house_path, house_from_dict
 from controller.kpis import CostWeights
-from controller.params import ParamBounds
 from controller.savings import (
     MeteredSteps,
     bill_sigma_usd,
@@ -41,10 +45,6 @@ from controller.savings import (
     simulate_baseline,
 )
 from controller.savings_sim import steps_of_run
-from controller.sim_controllers import build_controller
-from controller.simulator import TrueHouse
-from controller.thermostat import ThermostatController
-from controller.weather import load_weather
 
 WEATHER = Path("/work/shared/weather")
 CLIMATES = {

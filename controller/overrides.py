@@ -16,14 +16,14 @@ clock hours (hours since 00:00 on 1 January of the weather year). Like the servi
 target of a step is the target at its *end*: a plan's hour ending at the return time
 already tracks the comfort schedule, which is what makes the MPC pre-heat. Steps ending
 in an away period (:func:`away_steps`) have one-sided discomfort in the plan: being
-warmer than the away target costs nothing (:mod:`controller.one_sided`), so the house
+warmer than the away target costs nothing (:mod:`controller.solver.one_sided`), so the house
 coasts down from comfort and is heated back up in time for the return.
 
-:class:`OverrideSchedule` is a :class:`~controller.schedule.ComfortSchedule` whose
+:class:`OverrideSchedule` is a :class:`~controller.model.schedule.ComfortSchedule` whose
 ``at_hours`` applies the overrides, so every consumer of the environment's schedule (the
 thermostat, the oracle, the MPC's forecast and the KPIs) sees one effective target.
 
-:class:`Equipment` holds the limits of :func:`controller.agent.hour_problem` (power cap,
+:class:`Equipment` holds the limits of :func:`controller.agent.hourly.hour_problem` (power cap,
 lockouts, minimum modulation) as scalars for one simulated home, and
 :func:`home_feature_effects` says what each feature did in a closed-loop run.
 """
@@ -38,8 +38,8 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
 
-from controller.closed_loop import ClosedLoopResult
-from controller.schedule import ComfortSchedule
+from controller.model.schedule import ComfortSchedule
+from controller.sim.closed_loop import ClosedLoopResult
 
 FloatArray = NDArray[np.float64]
 _EPS_H = 1e-9  # the simulation clock is a float sum of 5-minute steps
@@ -129,7 +129,7 @@ class OverrideSchedule(ComfortSchedule):
 def away_steps(schedule: ComfortSchedule, t0_h: float, hours: int) -> NDArray[np.bool_]:
     """(hours,) whether each hourly step from clock time ``t0_h`` *ends* in an away period
     (the plan's targets are those at the end of a step; all False without overrides).
-    Those steps get one-sided discomfort in the plan (:mod:`controller.one_sided`)."""
+    Those steps get one-sided discomfort in the plan (:mod:`controller.solver.one_sided`)."""
     ends = t0_h + np.arange(1, hours + 1, dtype=np.float64)
     if isinstance(schedule, OverrideSchedule):
         return schedule.away_at_hours(ends)
@@ -168,7 +168,7 @@ class Equipment:
         )
 
     def hour_problem_options(self, batch: int) -> dict[str, torch.Tensor]:
-        """Keyword arguments of :func:`controller.agent.hour_problem`, each (batch,)."""
+        """Keyword arguments of :func:`controller.agent.hourly.hour_problem`, each (batch,)."""
         values = {
             "power_cap_kw": self.power_cap_kw,
             "hp_lockout_below_c": self.hp_lockout_below_c,

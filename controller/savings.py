@@ -1,11 +1,11 @@
 r"""Savings against the previous controller, by calibrated simulation (IPMVP Option D).
 
 The *baseline* is what the building's previous controller — the reactive PI thermostat
-of :mod:`controller.thermostat` on the same comfort targets — would have used on the same
+of :mod:`controller.sim.thermostat` on the same comfort targets — would have used on the same
 weather. It is estimated from the learned model, calibrated to the metered data:
 
 1. **Calibration.** Over each clock hour :math:`j` of N equal steps of Δt (5 minutes),
-   the learned 2R1C model of :func:`controller.model.discretise`,
+   the learned 2R1C model of :func:`controller.model.thermal.discretise`,
    :math:`T_{k+1} = A_k T_k + B_k u_k + f_k + g_k\,q_j`, is run from the measured indoor
    temperature at the hour's start under the metered powers :math:`u_k`. The unmodelled
    heat :math:`q_j` (kW: internal gains, occupants, model error) is the constant that
@@ -50,11 +50,11 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from controller.model import DEFAULT_COP, CopModel, discretise
-from controller.params import STATE_NAMES, ParamBounds, ThermalParams
+from controller.model.params import STATE_NAMES, ParamBounds, ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel, discretise
 
 if TYPE_CHECKING:  # the thermostat module imports the simulator (pandas, pvlib)
-    from controller.thermostat import ThermostatConfig
+    from controller.sim.thermostat import ThermostatConfig
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -240,7 +240,7 @@ def simulate_baseline(
     (steps 1 and 2 of the module docstring); ``u_max_kw``: heat-pump and backup limits."""
     # Imported here: the daemon's API imports this module and must start without the
     # simulator's dependencies (pvlib), which the thermostat module pulls in.
-    from controller.thermostat import ThermostatConfig, ThermostatController
+    from controller.sim.thermostat import ThermostatConfig, ThermostatController
 
     cfg = config or ThermostatConfig(period_h=steps.dt_h)
     if abs(cfg.period_h - steps.dt_h) > 1e-9:

@@ -13,9 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.closed_loop import ClosedLoopResult
 from controller.kpis import CostWeights
-from controller.model import DEFAULT_COP, CopModel
+from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.savings import (
     Figures,
     MeteredSteps,
@@ -25,6 +24,7 @@ from controller.savings import (
     savings_pct_band,
     simulate_baseline,
 )
+from controller.sim.closed_loop import ClosedLoopResult
 
 
 @dataclass(frozen=True)

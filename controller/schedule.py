@@ -12,7 +12,7 @@ compatible: a list of 24 values is the same every day; an object gives days by n
 Saturday and Sunday), a day's own key winning over its group's, and every day covered.
 
 The simulation clock ``t_h`` (:meth:`ComfortSchedule.at_hours`) is hours since 00:00 on
-1 January of :data:`controller.weather.NOMINAL_YEAR` (2023), a Sunday
+1 January of :data:`controller.sim.weather.NOMINAL_YEAR` (2023), a Sunday
 (:data:`CLOCK_EPOCH_WEEKDAY`); a schedule that is the same every day needs only the hour.
 """
 

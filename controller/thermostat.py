@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.closed_loop import Environment, Observation, run_closed_loop
-from controller.simulator import SIM_DT_H, Telemetry, TrueHouse
+from controller.sim.closed_loop import Environment, Observation, run_closed_loop
+from controller.sim.simulator import SIM_DT_H, Telemetry, TrueHouse
 
 FloatArray = NDArray[np.float64]
 

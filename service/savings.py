@@ -24,12 +24,12 @@ from typing import Any
 from zoneinfo import ZoneInfo
 
 import numpy as np
+from controller.model.params import ThermalParams
+from controller.units import HOUR_S
 from numpy.typing import NDArray
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from controller.params import ThermalParams
-from controller.resample import HOUR_S
 from controller.savings import (
     METHOD,
     Baseline,
@@ -43,12 +43,12 @@ from controller.savings import (
     savings_pct_band,
     simulate_baseline,
 )
+from service.core.timeutil import iso
 from service.db.models import Building, ParamVersion, Plan
 from service.repo.home import hourly_prices, overrides
 from service.repo.params import latest_param_version
 from service.repo.telemetry import get_samples
 from service.schedule import schedule_table_c
-from service.timeutil import iso
 
 STEP_S = 300
 HISTORY_DAYS = 7

@@ -1,10 +1,10 @@
 """A building's stored comfort schedule (``buildings.comfort_schedule_c``, JSON) read by
 local weekday and hour.
 
-The column holds the wire form of :meth:`controller.schedule.ComfortSchedule.to_wire`: a
+The column holds the wire form of :meth:`controller.model.schedule.ComfortSchedule.to_wire`: a
 list of 24 setpoints (every day the same, as before weekly schedules existed, so no
 migration is needed) or ``{"mon": [24], …, "sun": [24]}``. These helpers read it without
-building a :class:`~controller.schedule.ComfortSchedule` on the hot paths (``/action``,
+building a :class:`~controller.model.schedule.ComfortSchedule` on the hot paths (``/action``,
 the fallback, the plan's targets).
 """
 
@@ -14,9 +14,8 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from controller.model.schedule import WEEKDAYS, ComfortSchedule
 from numpy.typing import NDArray
-
-from controller.schedule import WEEKDAYS, ComfortSchedule
 
 
 def schedule_value_c(raw: Any, weekday: int, hour: int) -> float:
@@ -34,5 +33,5 @@ def schedule_table_c(raw: Any) -> NDArray[np.float64]:
 
 
 def schedule_of(raw: Any) -> ComfortSchedule:
-    """The stored schedule as a :class:`~controller.schedule.ComfortSchedule`."""
+    """The stored schedule as a :class:`~controller.model.schedule.ComfortSchedule`."""
     return ComfortSchedule.from_wire(raw)

@@ -17,9 +17,10 @@ from pathlib import Path
 
 import httpx
 import pytest
+from controller.sim.house import load_house
+from service.core.settings import Settings
 from sqlalchemy import func, select
 
-from controller.house import load_house
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.db.models import ApiKey, Building, Telemetry
@@ -27,7 +28,6 @@ from service.db.session import make_sessionmaker
 from service.demo.run import DEMO_DATABASE_URL, demo_settings
 from service.demo.setup import create_demo_building, create_demo_keys, reset_building
 from service.repo.telemetry import add_samples
-from service.settings import Settings
 
 BLDGCTL = "from service.cli.main import main; main()"
 # Small learning budgets: the demo's mechanics are under test here, not the model.

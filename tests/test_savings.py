@@ -12,14 +12,20 @@ import numpy as np
 import pytest
 import torch
 from conftest import BUILDING, auth
+from controller.model.params import ThermalParams
+from controller.model.thermal import DEFAULT_COP, discretise
+from controller.sim.closed_loop import ClosedLoopResult, Environment, run_closed_loop
+from controller.sim.controllers import build_controller
+from controller.sim.house import load_house
+from controller.sim.simulator import TrueHouse
+from controller.sim.thermostat import ThermostatController
+from controller.sim.weather import load_weather
 from fastapi import FastAPI
+from service.core.clock import ManualClock
+from service.core.settings import Settings
 from starlette.testclient import TestClient
 
-from controller.closed_loop import ClosedLoopResult, Environment, run_closed_loop
-from controller.house import load_house
 from controller.kpis import CostWeights
-from controller.model import DEFAULT_COP, discretise
-from controller.params import ThermalParams
 from controller.savings import (
     MeteredSteps,
     calibrate_heat,
@@ -29,16 +35,10 @@ from controller.savings import (
     simulate_baseline,
 )
 from controller.savings_sim import estimate_run, steps_of_run
-from controller.sim_controllers import build_controller
-from controller.simulator import TrueHouse
-from controller.thermostat import ThermostatController
-from controller.weather import load_weather
 from service.api.app import create_app
-from service.clock import ManualClock
 from service.repo.params import add_param_version
 from service.repo.plans import save_plan
 from service.repo.telemetry import add_samples
-from service.settings import Settings
 
 THETA = {"C": 3.0, "R_m": 1.5, "R_out": 4.0, "T_m": 20.0, "eta": 0.99, "alpha": 3.0}
 W = CostWeights(w_e=0.15, w_c=0.2, w_d=0.8)

@@ -9,19 +9,19 @@ from typing import Any
 import numpy as np
 import pytest
 from conftest import BUILDING, auth
+from controller.model.schedule import CLOCK_EPOCH_WEEKDAY, ComfortSchedule, ScheduleError
+from controller.sim.closed_loop import Environment
+from controller.sim.overrides import Override, OverrideSchedule
+from controller.sim.weather import NOMINAL_YEAR, load_weather
 from fastapi import FastAPI
+from service.core.clock import ManualClock
+from service.core.settings import Settings
+from service.cycle.storage.inputs import comfort_targets
 from starlette.testclient import TestClient
 
-from controller.closed_loop import Environment
-from controller.overrides import Override, OverrideSchedule
-from controller.schedule import CLOCK_EPOCH_WEEKDAY, ComfortSchedule, ScheduleError
-from controller.weather import NOMINAL_YEAR, load_weather
 from service.api.app import create_app
-from service.clock import ManualClock
-from service.cycle.inputs import comfort_targets
 from service.repo.audit import list_audit
 from service.repo.buildings import get_building
-from service.settings import Settings
 
 H = 3600
 DAY = 1_705_276_800  # Monday 2024-01-15 00:00 UTC
@@ -173,10 +173,10 @@ def test_create_with_a_weekly_schedule(client: TestClient, keys: dict[str, str])
 def test_closed_loop_and_house_files_take_a_weekly_schedule() -> None:
     import json
 
-    from controller.closed_loop import run_closed_loop
-    from controller.house import example_house_path, house_from_dict
-    from controller.simulator import TrueHouse
-    from controller.thermostat import ThermostatController
+    from controller.sim.closed_loop import run_closed_loop
+    from controller.sim.house import example_house_path, house_from_dict
+    from controller.sim.simulator import TrueHouse
+    from controller.sim.thermostat import ThermostatController
 
     raw = json.loads(example_house_path().read_text())
     raw["schedule"] = {"weekdays": WORK, "weekend": REST}

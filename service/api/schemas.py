@@ -8,6 +8,7 @@ from functools import lru_cache
 from typing import TYPE_CHECKING, Annotated, Any, Literal, Protocol, TypeVar
 from zoneinfo import available_timezones
 
+from controller.model.schedule import DAY_GROUPS, WEEKDAYS, ComfortSchedule, ScheduleError
 from pydantic import (
     AfterValidator,
     AwareDatetime,
@@ -22,12 +23,11 @@ from pydantic import (
     model_validator,
 )
 
-from controller.schedule import DAY_GROUPS, WEEKDAYS, ComfortSchedule, ScheduleError
 from service.api.deps import BUILDING_ID_PATTERN
+from service.core.timeutil import in_range, iso, to_epoch
+from service.core.units import OUTDOOR, SETPOINT, TemperatureKind, celsius_problem
 from service.db.models import Building
 from service.repo.buildings import default_comfort_schedule
-from service.timeutil import in_range, iso, to_epoch
-from service.units import OUTDOOR, SETPOINT, TemperatureKind, celsius_problem
 
 _ISO_DATE = re.compile(r"\d{4}-\d\d-\d\d[Tt ]")
 
@@ -47,7 +47,7 @@ def _within_range(value: datetime) -> datetime:
 
 
 #: An aware datetime given as an ISO 8601 string (JSON body or query parameter), within
-#: the years the API accepts (:data:`service.timeutil.LATEST_TS`).
+#: the years the API accepts (:data:`service.core.timeutil.LATEST_TS`).
 IsoDatetime = Annotated[AwareDatetime, BeforeValidator(_iso_string), AfterValidator(_within_range)]
 
 
@@ -150,7 +150,7 @@ if TYPE_CHECKING:
     ScheduleIn = list[float] | dict[str, list[float]]
 else:
     #: A comfort schedule on the wire, validated to its stored form
-    #: (:meth:`controller.schedule.ComfortSchedule.to_wire`): 24 setpoints (°C, local
+    #: (:meth:`controller.model.schedule.ComfortSchedule.to_wire`): 24 setpoints (°C, local
     #: hours 0–23, every day), or an object of days by name (``"mon"`` … ``"sun"``) or
     #: group (``"weekdays"``: Monday–Friday, ``"weekend"``); a day's own key wins over its
     #: group's, and every day must be covered.

@@ -16,10 +16,10 @@ from pydantic import BaseModel, ValidationError
 from service.api.home_schemas import BuildingPatch, settings_errors
 from service.api.problem import field_path
 from service.api.schemas import BuildingCreate, BuildingOut
+from service.cli.app import app
 from service.cli.common import fail, migrated_engine
-from service.cli.main import app
+from service.core.errors import ConflictError, FieldError, InvalidError, NotFoundError
 from service.db.session import make_sessionmaker, now_ts, session_scope
-from service.errors import ConflictError, FieldError, InvalidError, NotFoundError
 from service.repo.buildings import create_building, get_building, list_buildings, update_schedule
 from service.repo.home import SETTING_COLUMNS, update_settings
 from service.repo.params import add_param_version, check_theta_state

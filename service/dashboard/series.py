@@ -26,15 +26,16 @@ from typing import Any
 from zoneinfo import ZoneInfo
 
 import numpy as np
+from controller.units import HOUR_S
 from numpy.typing import NDArray
 from sqlalchemy.orm import Session
 
 from controller.kpis import CostWeights, kpis_from_series
-from controller.resample import CHANNELS, HOUR_S, HourlySeries
+from controller.resample import CHANNELS, HourlySeries
+from service.core.timeutil import iso
 from service.db.models import Building
 from service.repo.telemetry import get_hourly
 from service.schedule import schedule_value_c
-from service.timeutil import iso
 
 FloatArray = NDArray[np.float64]
 

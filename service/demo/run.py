@@ -6,7 +6,7 @@
    house, Greensboro weather) and post them through the telemetry ingest.
 3. Run the hourly cycle once for the first hour: its initial fit learns θ_state from that
    history, so the daemon plans from the start.
-4. Serve the API with an :class:`~service.clock.AcceleratedClock` (one simulated hour
+4. Serve the API with an :class:`~service.core.clock.AcceleratedClock` (one simulated hour
    every ``speed_s_per_hour`` seconds) driving both the app and the hourly scheduler,
    while the virtual gateway runs in a thread: telemetry every 5 simulated minutes,
    ``/action`` applied. Once per simulated day it reports the cost so far next to the
@@ -30,16 +30,18 @@ from types import FrameType
 
 import httpx
 import uvicorn
+from controller.sim.house import load_house
+from controller.sim.thermostat import ThermostatController
+from controller.sim.weather import load_weather
 from fastapi import FastAPI
 
-from controller.house import load_house
 from controller.kpis import CostWeights, Kpis
-from controller.thermostat import ThermostatController
-from controller.weather import load_weather
 from service.api.app import create_app
-from service.clock import AcceleratedClock, Clock, ManualClock
-from service.cycle.runner import run_cycle
-from service.cycle.scheduler import scheduler_hook
+from service.api.scheduler_hook import scheduler_hook
+from service.core.clock import AcceleratedClock, Clock, ManualClock
+from service.core.settings import Settings
+from service.core.timeutil import iso
+from service.cycle.scheduling.runner import run_cycle
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.db.models import Building
@@ -57,8 +59,6 @@ from service.demo.setup import (
 )
 from service.demo.transport import in_process_client
 from service.savings import SavingsUnavailableError, savings_report
-from service.settings import Settings
-from service.timeutil import iso
 
 log = logging.getLogger("bldgctl.demo")
 DAY_S = 86_400

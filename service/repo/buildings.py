@@ -5,13 +5,13 @@ from __future__ import annotations
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 
+from controller.model.schedule import ComfortSchedule
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from controller.schedule import ComfortSchedule
+from service.core.errors import ConflictError, NotFoundError
 from service.db.models import Building
 from service.db.session import now_ts
-from service.errors import ConflictError, NotFoundError
 from service.repo._sql import id_in, id_slices
 from service.repo.audit import add_audit
 
@@ -173,7 +173,7 @@ def update_schedule(
     now_ts: int,
 ) -> bool:
     """Set the comfort schedule (the stored wire form of
-    :meth:`~controller.schedule.ComfortSchedule.to_wire`); audited. Whether it changed."""
+    :meth:`~controller.model.schedule.ComfortSchedule.to_wire`); audited. Whether it changed."""
     old = building.comfort_schedule_c
     if old == schedule_c:
         return False

@@ -10,9 +10,9 @@ from service.api.deps import Access, ClockDep, SessionDep, building_access
 from service.api.problem import ProblemError, problem_responses
 from service.api.savings_schemas import SavingsReport
 from service.api.schemas import IsoDatetime
-from service.errors import FieldError, InvalidError
+from service.core.errors import FieldError, InvalidError
+from service.core.timeutil import to_epoch
 from service.savings import SavingsUnavailableError, savings_report
-from service.timeutil import to_epoch
 
 DAY_S = 86_400
 #: The longest window a report covers, days (a year of days, two years of months).
