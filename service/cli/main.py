@@ -14,6 +14,7 @@ from service.cli.app import app
 def _register() -> None:
     # Command modules register themselves on `app` (service.cli.app) when imported.
     # --- command registrations (keep one import per line) ---
+    import service.cli.buildings
     import service.cli.cycle
     import service.cli.db
     import service.cli.experiment

@@ -35,6 +35,7 @@ from controller.units import HOUR_S
 from service.core.timeutil import iso
 from service.db.models import Building
 from service.repo.telemetry import get_hourly
+from service.schedule import schedule_value_c
 
 FloatArray = NDArray[np.float64]
 
@@ -56,7 +57,7 @@ def local_hours(building: Building, hour_ts: NDArray[np.int64]) -> LocalHours:
     for i, ts in enumerate(hour_ts.tolist()):
         moment = datetime.fromtimestamp(ts, UTC).astimezone(zone)
         offset = moment.utcoffset()
-        target[i] = float(schedule[moment.hour])
+        target[i] = schedule_value_c(schedule, moment.weekday(), moment.hour)
         local[i] = (ts + (offset.total_seconds() if offset else 0.0)) / HOUR_S
     return LocalHours(target_c=target, local_t_h=local)
 
