@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 MIB = 1024 * 1024
@@ -37,6 +37,15 @@ class Settings(BaseSettings):
     )
     sqlite_busy_timeout_ms: int = Field(
         default=5000, ge=0, description="How long a SQLite writer waits for a lock before failing."
+    )
+    sqlite_synchronous: Literal["FULL", "NORMAL"] = Field(
+        default="FULL",
+        description=(
+            "SQLite's synchronous pragma. FULL: an acknowledged write survives a process "
+            "crash, an OS crash and a power loss. NORMAL (faster ingest): it survives a "
+            "process crash; an OS crash or power loss may roll back the newest "
+            "transactions (docs/reliability.md)."
+        ),
     )
     action_max_age_s: int = Field(
         default=60,
@@ -206,3 +215,59 @@ class Settings(BaseSettings):
             "predict the held-out day worse than this (24 h rollout MSE, °C²); 0: every one."
         ),
     )
+    # --- retention (service.retention); 0 keeps a kind of data for ever ---
+    retention_telemetry_days: int = Field(
+        default=90,
+        ge=0,
+        description="Days of raw 5-minute telemetry kept (at least the cycle's history).",
+    )
+    retention_hourly_days: int = Field(
+        default=3 * 365,
+        ge=0,
+        description=(
+            "Days of hourly rows kept: resampled telemetry, forecasts and prices (at least "
+            "the cycle's history)."
+        ),
+    )
+    retention_plans_days: int = Field(
+        default=365, ge=0, description="Days of hourly plans kept (at least the history)."
+    )
+    retention_cycle_runs_days: int = Field(
+        default=365,
+        ge=0,
+        description="Days of cycle-run records kept (more than the catch-up window).",
+    )
+    retention_audit_days: int = Field(
+        default=5 * 365, ge=0, description="Days of the settings audit log kept."
+    )
+    retention_params_all_days: int = Field(
+        default=7,
+        ge=1,
+        description=(
+            "Every parameter version of these newest days is kept; older ones are compacted "
+            "to the last of each UTC day, plus every version whose reason or structure "
+            "differs from the one before it, the first fit and the newest."
+        ),
+    )
+    retention_purge_enabled: bool = Field(
+        default=True, description="Run the daily purge inside the scheduler (serve, worker)."
+    )
+
+    @model_validator(mode="after")
+    def _retention_keeps_the_history(self) -> Settings:
+        """Retention never drops data the cycle, learning or catch-up still read."""
+        need = self.cycle_history_days + 1  # the look-back, and the hour being resampled
+        for name in ("telemetry", "hourly", "plans"):
+            days = getattr(self, f"retention_{name}_days")
+            if days and days < need:
+                raise ValueError(
+                    f"retention_{name}_days: must be 0 (keep for ever) or at least "
+                    f"cycle_history_days + 1 = {need}, got {days}"
+                )
+        runs = self.retention_cycle_runs_days
+        if runs and runs * 24 <= self.cycle_catch_up_hours + 24:
+            raise ValueError(
+                "retention_cycle_runs_days: must be 0 or longer than the catch-up window "
+                f"plus a day ({self.cycle_catch_up_hours} h + 24 h), got {runs} days"
+            )
+        return self

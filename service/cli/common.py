@@ -24,7 +24,10 @@ def fail(message: str, code: int = 1) -> typer.Exit:
 def engine_or_exit(settings: Settings) -> Engine:
     """An engine for the configured URL, or a one-line error for a bad URL."""
     try:
-        return make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+        return make_engine(
+            settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+            synchronous=settings.sqlite_synchronous,
+        )  # fmt: skip
     except (ArgumentError, ValueError, ImportError) as exc:
         raise fail(f"bad database URL: {exc}") from None
 

@@ -316,7 +316,10 @@ def _child_start(settings: Settings, nice: int, parent_pid: int) -> None:
     threading.Thread(
         target=_exit_with_parent, args=(parent_pid,), name="parent-watch", daemon=True
     ).start()
-    engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+    engine = make_engine(
+        settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+        synchronous=settings.sqlite_synchronous,
+    )  # fmt: skip
     _CHILD = (make_sessionmaker(engine), settings)
 
 
