@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
 from sqlalchemy import text
 
 from service.db.engine import is_sqlite, make_engine

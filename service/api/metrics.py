@@ -46,7 +46,9 @@ class Metrics:
             registry=reg,
         )  # fmt: skip
         self.param_versions = Gauge(
-            "bldgctl_parameter_versions", "Stored parameter versions per building.",
+            "bldgctl_parameter_versions",
+            "Parameter versions published per building (its newest version number; "
+            "compaction deletes old rows, not this count).",
             ["building"], registry=reg,
         )  # fmt: skip
 

@@ -27,3 +27,35 @@ def upgrade_command(
         raise fail(str(exc)) from None
     finally:
         engine.dispose()
+
+
+@db_app.command("purge")
+def purge_command(
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="Print what would be deleted; delete nothing."
+    ),
+    vacuum: bool = typer.Option(
+        False,
+        "--vacuum",
+        help="SQLite: first switch an older file to incremental auto-vacuum (one VACUUM, "
+        "which holds the write lock while it rewrites the file: stop the daemon first).",
+    ),
+) -> None:
+    """Delete what the BLDGCTL_RETENTION_* settings no longer keep, and print it."""
+    from service.db.session import now_ts
+    from service.retention import ensure_incremental_vacuum, purge
+
+    settings = Settings()
+    engine = engine_or_exit(settings)
+    try:
+        if vacuum and not dry_run and ensure_incremental_vacuum(engine):
+            typer.echo("database switched to incremental auto-vacuum")
+        report = purge(engine, settings, now_ts=now_ts(), dry_run=dry_run)
+    except SQLAlchemyError as exc:
+        raise fail(str(exc)) from None
+    finally:
+        engine.dispose()
+    for line in report.lines():
+        typer.echo(line)
+    if report.skipped:
+        raise typer.Exit(1)

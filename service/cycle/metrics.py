@@ -37,7 +37,9 @@ def observe(
     _runs_counter(metrics).labels(outcome.source).inc()
     if factory is not None:
         with factory() as session:
-            count = session.scalar(
-                select(func.count()).where(ParamVersion.building_id == outcome.building_id)
+            count = session.scalar(  # the newest version number: one index lookup
+                select(func.max(ParamVersion.version)).where(
+                    ParamVersion.building_id == outcome.building_id
+                )
             )
         metrics.param_versions.labels(outcome.building_id).set(int(count or 0))

@@ -57,6 +57,7 @@ from service.cycle.priority import lower_this_thread
 from service.cycle.runner import CycleOutcome, building_ids, run_due_cycles
 from service.db.models import CycleRun
 from service.plan_events import notify_plans_changed
+from service.retention import PurgeTask
 from service.settings import Settings
 from service.timeutil import iso
 
@@ -104,6 +105,8 @@ class HourlyScheduler:
         self.child: ChildProcessCycles | None = None
         if settings.cycle_in_child_process is True:
             self.child = ChildProcessCycles(settings, nice=settings.cycle_nice)
+        # The daily purge (service.retention), after the first run of each UTC day.
+        self.purge = PurgeTask(factory.kw["bind"], settings)
 
     @property
     def running(self) -> bool:
@@ -150,6 +153,7 @@ class HourlyScheduler:
         if self.settings.cycle_in_child_process is not True:
             lower_this_thread(self.settings.cycle_nice)
         self.run_pending()
+        self.purge.run_if_due(self.clock.now_ts())
 
     def run_hour(self, hour: int, todo: list[str]) -> tuple[list[CycleOutcome], int]:
         """Run the buildings of ``todo`` still without a run for ``hour``, shard by shard,

@@ -10,7 +10,7 @@ from sqlalchemy import func, insert, select
 from sqlalchemy.orm import Session
 
 from controller.params import COST_NAMES, STATE_NAMES, ParamBounds
-from service.db.models import ParamVersion
+from service.db.models import Building, ParamVersion
 from service.db.session import now_ts
 from service.errors import FieldError, InvalidError
 from service.repo._sql import id_in, id_slices
@@ -149,6 +149,18 @@ def count_param_versions(session: Session) -> dict[str, int]:
     """Number of parameter versions per building id."""
     stmt = select(ParamVersion.building_id, func.count()).group_by(ParamVersion.building_id)
     return {b: int(n) for b, n in session.execute(stmt)}
+
+
+def newest_version_numbers(session: Session) -> dict[str, int]:
+    """The highest version number of every building that has a version: one index lookup
+    per building (a correlated subquery on the (building, version) key), so the cost does
+    not grow with the number of versions stored."""
+    newest = (
+        select(func.max(ParamVersion.version))
+        .where(ParamVersion.building_id == Building.id)
+        .scalar_subquery()
+    )
+    return {b: int(v) for b, v in session.execute(select(Building.id, newest)) if v is not None}
 
 
 def usable_versions(

@@ -11,7 +11,7 @@ from sqlalchemy import text
 from sqlalchemy.exc import SQLAlchemyError
 
 from service.api.deps import MetricsDep, SessionDep
-from service.repo.params import count_param_versions
+from service.repo.params import newest_version_numbers
 
 router = APIRouter(tags=["health"])
 _READY_SCHEMA = {
@@ -55,6 +55,6 @@ def readyz(request: Request, session: SessionDep) -> JSONResponse:
 @router.get("/metrics", response_class=Response)
 def metrics(session: SessionDep, m: MetricsDep) -> Response:
     """Prometheus text exposition of this app's registry."""
-    for building, count in count_param_versions(session).items():
+    for building, count in newest_version_numbers(session).items():
         m.param_versions.labels(building).set(count)
     return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)
