@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 from sqlalchemy.exc import SQLAlchemyError
 
@@ -59,3 +61,44 @@ def purge_command(
         typer.echo(line)
     if report.skipped:
         raise typer.Exit(1)
+
+
+@db_app.command("backup")
+def backup_command(
+    path: Path = typer.Argument(..., help="The copy to write (must not exist yet)."),
+) -> None:
+    """Write a consistent copy of the SQLite database while the daemon serves and ingests
+    (PostgreSQL: prints the pg_dump command to use instead)."""
+    from service.db.backup import BackupError, backup
+
+    settings = Settings()
+    try:
+        info = backup(settings.database_url, path, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+    except BackupError as exc:
+        raise fail(str(exc)) from None
+    typer.echo(
+        f"backup written to {info.path}: schema revision {info.revision}, "
+        f"{info.size_bytes} bytes, {info.telemetry_rows} telemetry rows, integrity ok"
+    )
+
+
+@db_app.command("restore")
+def restore_command(
+    path: Path = typer.Argument(..., help="A copy written by `bldgctl db backup`."),
+) -> None:
+    """Replace the SQLite database by a backup (the daemon must be stopped; the database
+    it replaces is kept beside it)."""
+    from service.db.backup import BackupError, restore
+
+    settings = Settings()
+    try:
+        info, kept = restore(
+            settings.database_url, path, busy_timeout_ms=settings.sqlite_busy_timeout_ms
+        )
+    except BackupError as exc:
+        raise fail(str(exc)) from None
+    where = f"; the database it replaced is kept as {kept}" if kept else ""
+    typer.echo(
+        f"restored {path} to {info.path}: schema revision {info.revision}, "
+        f"{info.telemetry_rows} telemetry rows{where}"
+    )

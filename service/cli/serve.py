@@ -14,8 +14,9 @@ import uvicorn
 
 from service.api.app import LifespanHook, create_app
 from service.api.runtime import freeze_after_startup, set_switch_interval, uvicorn_options
-from service.cli.common import fail, migrate_or_exit
+from service.cli.common import fail, migrated_engine
 from service.cli.main import app
+from service.db.backup import daemon_lock
 from service.settings import Settings
 
 log = logging.getLogger("bldgctl.serve")
@@ -26,7 +27,32 @@ def run_server(settings: Settings, *, hooks: Sequence[LifespanHook] = ()) -> Non
     logging.basicConfig(
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    migrate_or_exit(settings)
+    with daemon_lock(settings.database_url):  # `bldgctl db restore` waits for no daemon
+        _prepare_database(settings)
+        _serve(settings, hooks)
+
+
+def _prepare_database(settings: Settings) -> None:
+    """Back a SQLite file up before a migration, migrate, and switch an older SQLite
+    file to incremental auto-vacuum (service.retention) before anything else writes."""
+    from service.db.backup import BackupError, backup_before_migration
+    from service.db.migrate import head_revision
+    from service.retention import ensure_incremental_vacuum
+
+    try:
+        copy = backup_before_migration(
+            settings.database_url, head_revision(),
+            busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+        )  # fmt: skip
+    except BackupError as exc:
+        raise fail(f"no migration without a backup first: {exc}") from None
+    if copy is not None:
+        log.info("backed the database up to %s before migrating it", copy)
+    with migrated_engine(settings) as engine:
+        ensure_incremental_vacuum(engine)
+
+
+def _serve(settings: Settings, hooks: Sequence[LifespanHook]) -> None:
     set_switch_interval(settings.gil_switch_interval_s)
     application = create_app(settings, lifespan_hooks=[*hooks, freeze_after_startup])
     options = uvicorn_options()
