@@ -23,6 +23,10 @@ child, started at the first such hour. A scheduler without an API in its process
 this thread. Either way the cycle runs ``cycle_nice`` below the API's CPU priority (the
 child process, or this thread alone on Linux), and this process announces the hour's
 plans (:mod:`service.plan_events`) once they are committed.
+
+After the first run of each UTC day the same job runs the daily purge
+(:class:`service.retention.PurgeTask`: the retention settings; one replica at a time on
+PostgreSQL).
 """
 
 from __future__ import annotations
