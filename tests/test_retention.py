@@ -346,6 +346,23 @@ def test_cli_purge_prints_what_it_deletes(tmp_path: Path, monkeypatch: pytest.Mo
     assert "total: deleted 0 row(s)" in CliRunner().invoke(app, ["db", "purge"]).stdout
 
 
+def test_cli_purge_vacuum_converts_an_older_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    url, engine = _bulk_db(tmp_path / "old.db", auto_vacuum=0)
+    engine.dispose()
+    monkeypatch.setenv("BLDGCTL_DATABASE_URL", url)
+    _register()
+    dry = CliRunner().invoke(app, ["db", "purge", "--dry-run", "--vacuum"])
+    assert dry.exit_code == 0 and "switched" not in dry.stdout  # a dry run changes nothing
+    real = CliRunner().invoke(app, ["db", "purge", "--vacuum"])
+    assert real.exit_code == 0, real.output
+    assert real.stdout.startswith("database switched to incremental auto-vacuum")
+    with sqlite3.connect(tmp_path / "old.db") as conn:
+        assert conn.execute("PRAGMA auto_vacuum").fetchone() == (2,)
+        assert conn.execute("PRAGMA freelist_count").fetchone() == (0,)
+
+
 def test_metrics_scrape_reads_one_index_entry_per_building(tmp_path: Path) -> None:
     """/metrics' version gauge looks up each building's newest version in the
     (building, version) index: no scan of the versions (its cost is flat in the history)."""
