@@ -162,7 +162,9 @@ def _delete_older(
                 total += int(conn.execute(stmt).scalar_one())
             continue
         while True:
-            with engine.begin() as conn:
+            # The chunk's bound is read first, the delete then opens the write transaction
+            # (on SQLite a read transaction that later writes can fail at once, not wait).
+            with engine.connect() as conn:
                 bound = conn.execute(
                     select(col)
                     .where(bcol == b, col < cutoff)
@@ -170,7 +172,8 @@ def _delete_older(
                     .offset(CHUNK_ROWS)
                     .limit(1)
                 ).scalar()
-                upper = cutoff if bound is None else int(bound)
+            upper = cutoff if bound is None else int(bound)
+            with engine.begin() as conn:
                 total += int(conn.execute(delete(table).where(bcol == b, col < upper)).rowcount)
             if bound is None:
                 break

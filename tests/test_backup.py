@@ -302,3 +302,35 @@ def test_pg_dump_under_concurrent_ingest_restores_every_acknowledged_sample(
             conn.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
         admin.dispose()
         drop_pg_schema(base, schema)
+
+
+def test_purge_under_concurrent_ingest(served: tuple[TestClient, str]) -> None:
+    """The daemon's purge deletes in short transactions: ingest goes on meanwhile, no
+    request fails, and no acknowledged sample is touched."""
+    from service.retention import cutoff_ts, purge
+
+    client, gw = served
+    url = os.environ["BLDGCTL_DATABASE_URL"]
+    ingest = Ingest(client, auth(gw))
+    ingest.start()
+    while len(ingest.acked) < 60 and ingest.is_alive():
+        time.sleep(0.01)
+    now = int(time.time())
+    engine = make_engine(url)
+    try:
+        report = purge(engine, Settings(database_url=url), now_ts=now)
+    finally:
+        engine.dispose()
+    ingest.stop.set()
+    ingest.join(30)
+    assert not ingest.errors, ingest.errors
+    cut = cutoff_ts(now, Settings().retention_telemetry_days)
+    assert cut is not None
+    expected = sum(1 for k in range(1, 150_001) if T0 - 300 * k < cut)
+    assert report.deleted["telemetry"] == expected > 20_000  # several chunks
+    with sqlite3.connect(url.removeprefix("sqlite:///")) as conn:
+        got = {int(r[0]) for r in conn.execute(
+            "SELECT ts FROM telemetry WHERE building_id = 'house-1'"
+        )}  # fmt: skip
+        assert conn.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
+    assert {T0 + 300 * i for _, i in ingest.acked} <= got
