@@ -124,9 +124,10 @@ def _cycle(url: str) -> dict[str, Any]:
 
 
 def _purge(url: str) -> dict[str, Any]:
+    from service.core.settings import Settings
+
     from service.db.engine import make_engine
     from service.retention import purge
-    from service.settings import Settings
 
     engine = make_engine(url)
     t0 = time.perf_counter()

@@ -2,7 +2,7 @@
 
 Each kind of data is kept for its ``BLDGCTL_RETENTION_*_DAYS`` (0: for ever); a row is
 deleted when its time (``ts``, ``hour_ts``, ``at_ts``) lies before the *cut-off*, the
-start of the hour ``days`` × 24 h before now. :class:`~service.settings.Settings` refuses
+start of the hour ``days`` × 24 h before now. :class:`~service.core.settings.Settings` refuses
 a retention shorter than what the cycle still reads (its history window, its catch-up
 window), so a purge never changes a plan.
 
@@ -39,10 +39,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from controller.units import HOUR_S
 from sqlalchemy import Column, Engine, Table, delete, func, select, text
 
-from controller.resample import HOUR_S
-from service.cycle.leader import lock_namespace, sqlite_path
+from service.core.settings import Settings
+from service.cycle.scheduling.leader import lock_namespace, sqlite_path
 from service.db.models import (
     AuditLog,
     Building,
@@ -54,7 +55,6 @@ from service.db.models import (
     Telemetry,
     TelemetryHourly,
 )
-from service.settings import Settings
 
 log = logging.getLogger("bldgctl.retention")
 
@@ -63,7 +63,7 @@ DAY_S = 24 * HOUR_S
 CHUNK_ROWS = 20_000
 #: Reasons of parameter versions that are always kept: a first fit, or a recalibration
 #: after a change of the building's weights or calibration mode.
-CALIBRATION_REASONS = ("initial-fit", "recalibration")  # service.cycle.inputs.INITIAL_FIT
+CALIBRATION_REASONS = ("initial-fit", "recalibration")  # service.cycle.storage.inputs.INITIAL_FIT
 
 
 @dataclass(frozen=True)
@@ -126,7 +126,7 @@ class PurgeReport:
 
     def lines(self) -> list[str]:
         """One line per table, then the space reclaimed (what ``bldgctl db purge`` prints)."""
-        from service.timeutil import iso
+        from service.core.timeutil import iso
 
         if self.skipped:
             return [f"purge skipped: {self.skipped}"]

@@ -16,6 +16,7 @@ from typing import Any
 
 import pytest
 from conftest import BUILDING, auth, postgres_url_or_skip
+from service.core.settings import Settings
 from sqlalchemy import create_engine, insert, text
 from sqlalchemy.engine import make_url
 from starlette.testclient import TestClient
@@ -28,7 +29,6 @@ from service.db.engine import make_engine
 from service.db.migrate import head_revision, upgrade
 from service.db.models import Telemetry
 from service.repo.keys import create_key
-from service.settings import Settings
 
 H = 3600
 T0 = (int(time.time()) // H - 24 * 20) * H  # twenty days ago
@@ -198,7 +198,7 @@ def test_restore_refusals(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
     with daemon_lock(f"sqlite:///{target}"):  # a `serve` runs on it
         r = _cli("db", "restore", str(good))
         assert r.exit_code == 1 and "a bldgctl daemon runs on" in r.output
-    from service.cycle.leader import single_scheduler
+    from service.cycle.scheduling.leader import single_scheduler
 
     with single_scheduler(f"sqlite:///{target}"):  # a worker runs on it
         r = _cli("db", "restore", str(good))

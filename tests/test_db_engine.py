@@ -27,8 +27,9 @@ def test_sqlite_pragmas_on_each_connection(tmp_path: Path) -> None:
 def test_synchronous_follows_the_setting(tmp_path: Path) -> None:
     """FULL by default (docs/reliability.md, "Durability"); NORMAL when asked for; the
     app's engine takes BLDGCTL_SQLITE_SYNCHRONOUS."""
+    from service.core.settings import Settings
+
     from service.api.app import create_app
-    from service.settings import Settings
 
     assert Settings().sqlite_synchronous == "FULL"
     url = f"sqlite:///{tmp_path / 's.db'}"

@@ -8,15 +8,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from controller.model.params import STATE_NAMES
+from service.core.clock import ManualClock
+from service.core.settings import Settings
+from service.cycle.scheduling.runner import run_cycle
+from service.cycle.storage.inputs import INITIAL_FIT
 from sqlalchemy import Engine, event, insert, select, text
 from test_cycle import FAST, H, fast_settings, new_building, thermostat_samples
 from typer.testing import CliRunner
 
-from controller.params import STATE_NAMES
 from service.cli.main import _register, app
-from service.clock import ManualClock
-from service.cycle.inputs import INITIAL_FIT
-from service.cycle.runner import run_cycle
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.db.models import (
@@ -43,7 +44,6 @@ from service.retention import (
     purge_lock,
     versions_to_keep,
 )
-from service.settings import Settings
 
 DAYS = 8
 SAMPLES = thermostat_samples(DAYS)
@@ -291,7 +291,7 @@ def test_an_older_sqlite_file_is_switched_to_incremental_vacuum(tmp_path: Path) 
 
 
 def test_the_scheduler_purges_once_a_day(db_url: str) -> None:
-    from service.cycle.scheduler import HourlyScheduler
+    from service.cycle.scheduling.scheduler import HourlyScheduler
 
     settings = Settings(database_url=db_url, **RETAIN)
     engine = make_engine(db_url)

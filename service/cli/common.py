@@ -9,9 +9,9 @@ import typer
 from sqlalchemy import Engine
 from sqlalchemy.exc import ArgumentError, SQLAlchemyError
 
+from service.core.settings import Settings
 from service.db.engine import make_engine
 from service.db.migrate import MigrationError, upgrade
-from service.settings import Settings
 
 
 def fail(message: str, code: int = 1) -> typer.Exit:

@@ -7,10 +7,10 @@ from pathlib import Path
 import typer
 from sqlalchemy.exc import SQLAlchemyError
 
+from service.cli.app import app
 from service.cli.common import engine_or_exit, fail
-from service.cli.main import app
+from service.core.settings import Settings
 from service.db.migrate import MigrationError, current_revision, upgrade
-from service.settings import Settings
 
 db_app = typer.Typer(help="Database maintenance.", no_args_is_help=True)
 app.add_typer(db_app, name="db")

@@ -14,10 +14,10 @@ import uvicorn
 
 from service.api.app import LifespanHook, create_app
 from service.api.runtime import freeze_after_startup, set_switch_interval, uvicorn_options
+from service.cli.app import app
 from service.cli.common import fail, migrated_engine
-from service.cli.main import app
+from service.core.settings import Settings
 from service.db.backup import daemon_lock
-from service.settings import Settings
 
 log = logging.getLogger("bldgctl.serve")
 
@@ -103,8 +103,8 @@ def serve_command(
     if no_scheduler or not settings.cycle_scheduler_enabled:
         run_server(settings.model_copy(update={"cycle_scheduler_enabled": False}))
         return
-    from service.cycle.leader import SchedulerLockedError, single_scheduler
-    from service.cycle.scheduler import scheduler_hook
+    from service.api.scheduler_hook import scheduler_hook
+    from service.cycle.scheduling.leader import SchedulerLockedError, single_scheduler
 
     try:
         # SQLite: one scheduler per database file, held for the life of the process.

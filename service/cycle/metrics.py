@@ -7,8 +7,8 @@ from prometheus_client import Counter
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.api.metrics import Metrics
-from service.cycle.runner import CycleOutcome
+from service.core.metrics import Metrics
+from service.cycle.scheduling.runner import CycleOutcome
 from service.db.models import ParamVersion
 
 _ATTR = "_cycle_runs"

@@ -5,7 +5,7 @@ runs the cycle of the hour that just started for every building. At start it fir
 catches up, in order, on the last ``catch_up_hours`` hours that have no run recorded in
 ``cycle_runs``; the same table makes sure no hour runs twice, across restarts too.
 
-It asks the injected :class:`~service.clock.Clock` what time it is. On the wall clock a
+It asks the injected :class:`~service.core.clock.Clock` what time it is. On the wall clock a
 cron trigger fires the job; under any other clock (the demo's accelerated one, a manual
 one in tests) an interval job polls the clock every ``poll_s`` seconds and runs each
 newly due hour. Both call :meth:`HourlyScheduler.run_pending`.
@@ -47,23 +47,23 @@ from typing import Any, TypeVar
 from apscheduler.schedulers.background import BackgroundScheduler
 from apscheduler.triggers.cron import CronTrigger
 from apscheduler.triggers.interval import IntervalTrigger
+from controller.units import HOUR_S
 from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from controller.resample import HOUR_S
-from service.api.metrics import Metrics
-from service.clock import Clock, ManualClock, SystemClock, hour_floor
-from service.cycle.leader import lead, shard_of
-from service.cycle.metrics import observe
-from service.cycle.priority import lower_this_thread
-from service.cycle.runner import CycleOutcome, building_ids, run_due_cycles
+from service.core.clock import Clock, ManualClock, SystemClock, hour_floor
+from service.core.metrics import Metrics
+from service.core.settings import Settings
+from service.core.timeutil import iso
+from service.cycle.scheduling.leader import lead, shard_of
+from service.cycle.scheduling.metrics import observe
+from service.cycle.scheduling.priority import lower_this_thread
+from service.cycle.scheduling.runner import CycleOutcome, building_ids, run_due_cycles
 from service.db.models import CycleRun
 from service.plan_events import notify_plans_changed
 from service.retention import PurgeTask
-from service.settings import Settings
-from service.timeutil import iso
 
 log = logging.getLogger("bldgctl.scheduler")
 LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
@@ -141,7 +141,7 @@ class HourlyScheduler:
         """Run every due hour without a recorded run, oldest first; none twice.
 
         With several replicas on PostgreSQL each (hour, shard) runs in the replica that
-        holds its advisory lock (:mod:`service.cycle.leader`); the others skip it and
+        holds its advisory lock (:mod:`service.cycle.scheduling.leader`); the others skip it and
         look again at their next poll, so a leader that dies is replaced.
         """
         outcomes: list[CycleOutcome] = []
@@ -153,7 +153,7 @@ class HourlyScheduler:
 
     def _scheduled_run(self) -> None:
         """The jobs' entry, in the scheduler's own thread: below the API's priority when
-        it computes the cycles itself (:mod:`service.cycle.priority`)."""
+        it computes the cycles itself (:mod:`service.cycle.scheduling.priority`)."""
         if self.settings.cycle_in_child_process is not True:
             lower_this_thread(self.settings.cycle_nice)
         self.run_pending()
@@ -259,7 +259,7 @@ def runs_in_child(settings: Settings, buildings: int, *, serves_api: bool = True
 
 
 class ChildProcessCycles:
-    """:func:`~service.cycle.runner.run_due_cycles` in one long-lived child process.
+    """:func:`~service.cycle.scheduling.runner.run_due_cycles` in one long-lived child process.
 
     The child (``spawn``: no state inherited from the API's threads) opens its own
     engine on ``settings.database_url``, lowers its CPU priority by ``nice`` (the API

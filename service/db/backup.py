@@ -10,7 +10,7 @@ then renamed into place: a crash mid-backup never leaves a partial file under th
 (a revision this version's migrations do not know), and refuses to run while a daemon
 uses the database: ``serve`` holds a shared lock on ``<database>.daemon.lock`` and every
 scheduler (``serve``, ``worker``) the exclusive ``<database>.scheduler.lock``
-(:mod:`service.cycle.leader`). The database it replaces is kept, renamed
+(:mod:`service.cycle.scheduling.leader`). The database it replaces is kept, renamed
 ``<database>.before-restore-<UTC time>``.
 
 PostgreSQL has its own tools: :data:`PG_DUMP_HINT`.
@@ -31,7 +31,7 @@ from typing import IO
 from alembic.script import ScriptDirectory
 from alembic.util.exc import CommandError
 
-from service.cycle.leader import sqlite_path
+from service.cycle.scheduling.leader import sqlite_path
 from service.db.migrate import alembic_config
 
 SQLITE_MAGIC = b"SQLite format 3\x00"
