@@ -24,9 +24,9 @@ from pathlib import Path
 from typing import IO
 
 from sqlalchemy import Engine, text
-from sqlalchemy.engine import make_url
 
 from controller.units import HOUR_S
+from service.db.engine import sqlite_path
 
 #: First key of every advisory lock of bldgctl ("bldg") in the schema ``public``, so
 #: other users of the same database do not collide with ours.
@@ -77,14 +77,6 @@ def lead(engine: Engine, hour_ts: int, shard: int = 0, shards: int = 1) -> Itera
             {"ns": lock_namespace(str(schema)), "key": lock_key(hour_ts, shard, shards)},
         ).scalar_one()
         yield bool(got)
-
-
-def sqlite_path(url: str) -> Path | None:
-    """The file of a SQLite URL (None for other databases and in-memory SQLite)."""
-    u = make_url(url)
-    if u.get_backend_name() != "sqlite" or u.database in (None, "", ":memory:"):
-        return None
-    return Path(u.database)
 
 
 class SchedulerFileLock:

@@ -23,6 +23,10 @@ child, started at the first such hour. A scheduler without an API in its process
 this thread. Either way the cycle runs ``cycle_nice`` below the API's CPU priority (the
 child process, or this thread alone on Linux), and this process announces the hour's
 plans (:mod:`service.plan_events`) once they are committed.
+
+After the first run of each UTC day the same job runs the daily purge
+(:class:`service.retention.PurgeTask`: the retention settings; one replica at a time on
+PostgreSQL).
 """
 
 from __future__ import annotations
@@ -56,6 +60,7 @@ from service.cycle.scheduling.priority import lower_this_thread
 from service.cycle.scheduling.runner import CycleOutcome, building_ids, run_due_cycles
 from service.db.models import CycleRun
 from service.plan_events import notify_plans_changed
+from service.retention import PurgeTask
 
 log = logging.getLogger("bldgctl.scheduler")
 JOB_ID = "hourly-cycle"
@@ -100,6 +105,8 @@ class HourlyScheduler:
         self.child: ChildProcessCycles | None = None
         if settings.cycle_in_child_process is True:
             self.child = ChildProcessCycles(settings, nice=settings.cycle_nice)
+        # The daily purge (service.retention), after the first run of each UTC day.
+        self.purge = PurgeTask(factory.kw["bind"], settings)
 
     @property
     def running(self) -> bool:
@@ -146,6 +153,7 @@ class HourlyScheduler:
         if self.settings.cycle_in_child_process is not True:
             lower_this_thread(self.settings.cycle_nice)
         self.run_pending()
+        self.purge.run_if_due(self.clock.now_ts())
 
     def run_hour(self, hour: int, todo: list[str]) -> tuple[list[CycleOutcome], int]:
         """Run the buildings of ``todo`` still without a run for ``hour``, shard by shard,
@@ -312,7 +320,10 @@ def _child_start(settings: Settings, nice: int, parent_pid: int) -> None:
     threading.Thread(
         target=_exit_with_parent, args=(parent_pid,), name="parent-watch", daemon=True
     ).start()
-    engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+    engine = make_engine(
+        settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+        synchronous=settings.sqlite_synchronous,
+    )  # fmt: skip
     _CHILD = (make_sessionmaker(engine), settings)
 
 
