@@ -111,13 +111,15 @@ def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: i
     from service.api.app import create_app
     from service.api.runtime import freeze_after_startup, set_switch_interval, uvicorn_options
     from service.core.clock import ManualClock
-    from service.core.settings import Settings
+    from service.core.settings import CycleSettings, Settings
     from service.cycle.scheduling.priority import lower_this_thread
     from service.cycle.scheduling.runner import building_ids, run_due_report
     from service.cycle.scheduling.scheduler import ChildProcessCycles
     from service.plan_events import notify_plans_changed
 
-    settings = Settings(database_url=url, cycle_history_days=5, cycle_scheduler_enabled=False)
+    settings = Settings(
+        database_url=url, cycle=CycleSettings(history_days=5, scheduler_enabled=False)
+    )
     set_switch_interval(switch_s or settings.gil_switch_interval_s)  # as `bldgctl serve`
     stop = threading.Event()
     done: list[float] = []
@@ -165,7 +167,7 @@ def _prepare(tmp: Path, fleet: int) -> tuple[str, str, str]:
     from fleet_cycle import HOUR, _steady_history_h, populate
 
     from service.core.clock import ManualClock
-    from service.core.settings import Settings
+    from service.core.settings import CycleSettings, Settings
     from service.cycle.scheduling.runner import run_due_report
     from service.db.engine import make_engine
     from service.db.migrate import upgrade_url
@@ -178,7 +180,7 @@ def _prepare(tmp: Path, fleet: int) -> tuple[str, str, str]:
     populate(url, fleet, 120, min(120, _steady_history_h(5)))
     engine = make_engine(url)
     factory = make_sessionmaker(engine)
-    settings = Settings(database_url=url, cycle_history_days=5)
+    settings = Settings(database_url=url, cycle=CycleSettings(history_days=5))
     run_due_report(factory, at_ts=HOUR + 120, settings=settings, clock=ManualClock(HOUR + 120))
     with factory() as s:
         _, token = create_key(s, role="gateway", building_id="b00000")

@@ -12,7 +12,7 @@ the daemon's ``cycle_history_days`` of 28 days), 5-minute telemetry for the newe
 then ``VACUUM (ANALYZE)``), and a first parameter version learned up to two hours before
 the measured hour, so that hour is a steady-state one: online update, one calibration step
 and the MPC for every building. The cycle runs with the daemon's defaults
-(``cycle_history_days`` 28 unless ``--history-days``).
+(the daemon's ``cycle_history_days`` unless ``--history-days``).
 
 The 5-minute samples default to the hours a steady-state hour resamples and reads
 (:func:`service.cycle.storage.window.steady_history_h`, 168 h): older samples are never read by
@@ -66,11 +66,11 @@ def _daemon_history_h() -> int:
 
 def _steady_history_h(history_days: int | None) -> int:
     """The hours a steady-state hour reads and resamples under these settings."""
-    from service.core.settings import Settings
+    from service.core.settings import CycleSettings, Settings
     from service.cycle.storage.window import steady_history_h
 
-    days: dict[str, Any] = {} if history_days is None else {"cycle_history_days": history_days}
-    return steady_history_h(Settings(database_url="sqlite://", **days))
+    days: dict[str, Any] = {} if history_days is None else {"history_days": history_days}
+    return steady_history_h(Settings(database_url="sqlite://", cycle=CycleSettings(**days)))
 
 
 def synthetic(n: int, hours: int, seed: int = 0) -> dict[str, Any]:
@@ -260,16 +260,16 @@ def measure(
     """Run the measured hour once (in this process) for the buildings of ``shard`` (k of
     n shards, :func:`service.cycle.scheduling.leader.shard_of`); phases, totals and peak memory."""
     from service.core.clock import ManualClock
-    from service.core.settings import Settings
+    from service.core.settings import CycleSettings, Settings
     from service.cycle.scheduling.leader import shard_of
     from service.cycle.scheduling.runner import building_ids, run_due_report
     from service.db.engine import make_engine
     from service.db.session import make_sessionmaker
 
-    # The daemon's settings (cycle_history_days 28 unless --history-days says otherwise).
-    days: dict[str, Any] = {} if history_days is None else {"cycle_history_days": history_days}
+    # The daemon's settings (its cycle_history_days unless --history-days says otherwise).
+    days: dict[str, Any] = {} if history_days is None else {"history_days": history_days}
     settings = Settings(
-        database_url=url, cycle_batch_size=batch_size, cycle_torch_threads=1, **days
+        database_url=url, cycle=CycleSettings(batch_size=batch_size, torch_threads=1, **days)
     )
     engine = make_engine(url)
     factory = make_sessionmaker(engine)
@@ -397,7 +397,7 @@ def main() -> None:
     )  # fmt: skip
     p.add_argument(
         "--history-days", type=int, default=None,
-        help="the cycle's cycle_history_days (default: the daemon's, 28)",
+        help="the cycle's cycle_history_days (default: the daemon's)",
     )  # fmt: skip
     p.add_argument("--batch-size", type=int, default=1000)
     p.add_argument("--skip", nargs="*", default=[], help="backend:N pairs not to run")

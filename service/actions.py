@@ -227,14 +227,15 @@ def carried_over_action(plan: Plan, *, hour_ts: int) -> Action | None:
 
 
 def current_action(
-    session: Session, *, building: Building, at_ts: int, carry_over_h: int = 3
+    session: Session, *, building: Building, at_ts: int, carry_over_h: int
 ) -> Action:
     """The stored plan's action for the hour holding ``at_ts``, else the fallback; either
     way with the 24-hour :func:`fallback_schedule`.
 
     Before the hour's own cycle has run (it runs a few minutes into the hour), the newest
-    MPC plan made within ``carry_over_h`` hours serves the hour from its later step, so a
-    gateway does not drop to the thermostat for those minutes of every hour.
+    MPC plan made within ``carry_over_h`` hours (``BLDGCTL_ACTION_CARRY_OVER_H``) serves
+    the hour from its later step, so a gateway does not drop to the thermostat for those
+    minutes of every hour.
 
     A hold set after the hour's plan was made applies at once (source ``hold``: the
     thermostat at the hold's setpoint) until the next cycle plans around it.
@@ -246,7 +247,7 @@ def current_action(
 
 
 def current_action_span(
-    session: Session, *, building: Building, at_ts: int, carry_over_h: int = 3
+    session: Session, *, building: Building, at_ts: int, carry_over_h: int
 ) -> tuple[Action, tuple[int, int]]:
     """:func:`current_action` and the span ``[lo, hi)`` (epoch s) holding ``at_ts`` over
     which, with the stored data unchanged, it returns exactly this action.

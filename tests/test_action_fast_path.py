@@ -16,7 +16,7 @@ from fastapi import FastAPI
 
 from service.api.app import create_app
 from service.api.fast_action import ActionFastPath
-from service.core.settings import Settings
+from service.core.settings import ActionSettings, Settings
 from service.repo.keys import create_key
 
 URL = "/v1/buildings/house-1/action"
@@ -25,7 +25,7 @@ URL = "/v1/buildings/house-1/action"
 @pytest.fixture
 def pair(db_url: str) -> Iterator[tuple[TestClient, TestClient, FastAPI]]:
     fast = create_app(Settings(database_url=db_url))
-    slow = create_app(Settings(database_url=db_url, action_fast_path=False))
+    slow = create_app(Settings(database_url=db_url, action=ActionSettings(fast_path=False)))
     with TestClient(fast) as f, TestClient(slow) as s:
         yield f, s, fast
     fast.state.engine.dispose()

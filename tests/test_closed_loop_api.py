@@ -24,7 +24,7 @@ from controller.sim.thermostat import ThermostatController
 from controller.sim.weather import WeatherYear, load_weather
 from service.api.app import create_app
 from service.core.clock import ManualClock
-from service.core.settings import Settings
+from service.core.settings import ActionSettings, CycleSettings, Settings
 from service.core.timeutil import iso
 from service.demo.counterfactual import Twin
 from service.demo.gateway_loop import GatewayError, VirtualGateway
@@ -132,7 +132,9 @@ def test_gateway_applies_plans_holds_them_then_falls_back(
     app: FastAPI, api: httpx.Client, house: House, weather: WeatherYear
 ) -> None:
     # The gateway's own holding is what is tested: the server must not carry plans over.
-    app.state.settings = app.state.settings.model_copy(update={"action_carry_over_h": 0})
+    app.state.settings = app.state.settings.model_copy(
+        update={"action": ActionSettings(carry_over_h=0)}
+    )
     create_demo_building(app.state.sessionmaker, house, building_id="b2")
     keys = create_demo_keys(app.state.sessionmaker, "b2")
     sim = _house_at(house, weather, 15)
@@ -189,12 +191,12 @@ def test_history_is_posted_through_ingest(
 # Small learning budgets: the loop through the API is under test, not the model quality
 # (bench/closed_loop.py measures that with the defaults).
 FAST_CYCLE: dict[str, Any] = {
-    "cycle_sysid_iter": 8,
-    "cycle_sysid_starts": 1,
-    "cycle_imitation_epochs": 3,
-    "cycle_calibration_iter": 10,
-    "cycle_calibration_windows": 2,
-    "cycle_online_steps": 2,
+    "sysid_iter": 8,
+    "sysid_starts": 1,
+    "imitation_epochs": 3,
+    "calibration_iter": 10,
+    "calibration_windows": 2,
+    "online_steps": 2,
 }
 
 
@@ -207,7 +209,7 @@ def test_closed_loop_through_the_api(
     daemon learns hour by hour, and a higher discomfort price changes the plan."""
     db = tmp_path / "loop.db"
     shutil.copyfile(sqlite_template, db)
-    settings = Settings(database_url=f"sqlite:///{db}", **FAST_CYCLE)
+    settings = Settings(database_url=f"sqlite:///{db}", cycle=CycleSettings(**FAST_CYCLE))
     sim = _house_at(house, weather, 15)
     loop_start = sim.start_ts + 4 * DAY_S
     clock = ManualClock(loop_start)

@@ -27,7 +27,7 @@ from controller.sim.house import load_house
 from controller.sim.simulator import TrueHouse
 from controller.sim.thermostat import thermostat_history
 from controller.sim.weather import load_weather
-from service.core.settings import Settings
+from service.core.settings import CycleSettings, Settings
 from service.cycle.scheduling.runner import run_cycle, run_due_cycles
 from service.db.engine import make_engine
 from service.db.models import Building, CycleRun, ParamVersion, Plan
@@ -41,11 +41,11 @@ TZ = "Etc/GMT+5"  # the weather file's fixed UTC-5, so local hours match the sim
 HOUSE = load_house()
 # Small iteration counts keep a first fit to about a second; the defaults are larger.
 FAST: dict[str, Any] = {
-    "cycle_sysid_iter": 10,
-    "cycle_sysid_starts": 2,
-    "cycle_imitation_epochs": 5,
-    "cycle_calibration_iter": 20,
-    "cycle_calibration_windows": 4,
+    "sysid_iter": 10,
+    "sysid_starts": 2,
+    "imitation_epochs": 5,
+    "calibration_iter": 20,
+    "calibration_windows": 4,
 }
 
 
@@ -64,7 +64,9 @@ def thermostat_samples(days: float, start_day: int = 15) -> tuple[Sample, ...]:
 
 
 def fast_settings(url: str, **overrides: Any) -> Settings:
-    return Settings(database_url=url, **{**FAST, **overrides})
+    """The daemon's settings on ``url`` with small learning budgets; ``overrides`` are
+    fields of :class:`~service.core.settings.CycleSettings`."""
+    return Settings(database_url=url, cycle=CycleSettings(**{**FAST, **overrides}))
 
 
 def new_building(

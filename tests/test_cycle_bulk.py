@@ -351,7 +351,7 @@ def test_the_chunks_refresh_finds_exactly_the_stale_hours(session: Session) -> N
     assert set(stale_hours(session, building_id="c", start_ts=t0, end_ts=t0 + 3 * H)) == {
         t0 + 2 * H
     }
-    settings = fast_settings("sqlite://", cycle_history_days=3)
+    settings = fast_settings("sqlite://", history_days=3)
     got = refresh_chunk(session, ["a", "b", "c"], hour_ts=t0 + 3 * H, settings=settings, now_ts=5)
     assert got == {"a": [t0], "b": [t0 + 2 * H]}
     row_c = session.get(TelemetryHourly, ("c", t0 + 2 * H))

@@ -41,7 +41,7 @@ FULL = ("h3", "h4", "h5")
 
 
 def _settings(url: str) -> Settings:
-    return fast_settings(url, cycle_history_days=DAYS)
+    return fast_settings(url, history_days=DAYS)
 
 
 def _freeze(engine: Engine, building_id: str, start: int, end: int) -> None:
@@ -132,8 +132,8 @@ def test_steady_buildings_read_the_recent_hours_and_decide_as_on_the_full_histor
     assert full["h6"].history.missing[-n_short:][:18].all()
     assert full["h3"].history.missing[-96:][:5].all()
     cfg = agent_config(settings)
-    kwargs = {"min_history_h": settings.cycle_min_history_h,
-              "online_window_h": settings.cycle_online_window_h}  # fmt: skip
+    kwargs = {"min_history_h": settings.cycle.min_history_h,
+              "online_window_h": settings.cycle.online_window_h}  # fmt: skip
     ids = list(STEADY)
     got = compute_many([short[b] for b in ids], cfg, PhaseTimer(), **kwargs)
     ref = compute_many([full[b] for b in ids], cfg, PhaseTimer(), **kwargs)

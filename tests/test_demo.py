@@ -20,7 +20,7 @@ import pytest
 from sqlalchemy import func, select
 
 from controller.sim.house import load_house
-from service.core.settings import Settings
+from service.core.settings import CycleSettings, Settings
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.db.models import ApiKey, Building, Telemetry
@@ -143,11 +143,13 @@ def test_demo_database_default_and_reset(tmp_path: Path, monkeypatch: pytest.Mon
     monkeypatch.delenv("BLDGCTL_DATABASE_URL", raising=False)
     monkeypatch.delenv("BLDGCTL_CYCLE_POLL_S", raising=False)
     defaults = demo_settings(Settings(), speed_s_per_hour=3.0)
-    assert defaults.database_url == DEMO_DATABASE_URL and defaults.cycle_poll_s == 0.25
-    assert defaults.cycle_catch_up_hours == 0
-    given = Settings(database_url=f"sqlite:///{tmp_path / 'x.db'}", cycle_catch_up_hours=5)
+    assert defaults.database_url == DEMO_DATABASE_URL and defaults.cycle.poll_s == 0.25
+    assert defaults.cycle.catch_up_hours == 0
+    given = Settings(
+        database_url=f"sqlite:///{tmp_path / 'x.db'}", cycle=CycleSettings(catch_up_hours=5)
+    )
     assert demo_settings(given).database_url == given.database_url
-    assert demo_settings(given).cycle_catch_up_hours == 5
+    assert demo_settings(given).cycle.catch_up_hours == 5
 
     engine = make_engine(given.database_url)
     upgrade(engine)

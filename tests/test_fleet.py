@@ -157,7 +157,7 @@ def test_bad_data_and_failed_solves_cost_only_their_building(
 
 def test_chunks_and_unknown_buildings(fleet: tuple[Engine, sessionmaker[Session], str]) -> None:
     _, factory, url = fleet
-    settings = fast_settings(url, cycle_batch_size=3)
+    settings = fast_settings(url, batch_size=3)
     report = run_batch(
         factory, building_ids=["h1", "h2", "nope", "h3", "h4"], at_ts=FIT_H + H, settings=settings
     )

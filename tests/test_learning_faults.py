@@ -215,7 +215,7 @@ def test_heater_that_does_nothing(run_scenario: Any) -> None:
     # A fault lasting longer than the held-out day looks like a lasting change, so the
     # model may follow it (within the bounds); once the online window holds only good
     # hours again, learning recovers: the MPC plans and the model describes the house.
-    recovered = dead.stop + SETTINGS.cycle_online_window_h + 24
+    recovered = dead.stop + SETTINGS.cycle.online_window_h + 24
     assert run.kinds(range(recovered, N)) == {"mpc"}
     assert truth_mse(run.versions()[-1].theta_state) < 0.1
 

@@ -23,7 +23,7 @@ from test_cycle import new_building
 
 from service.api.app import create_app
 from service.core.clock import ManualClock, SystemClock
-from service.core.settings import Settings
+from service.core.settings import CycleSettings, Settings
 from service.cycle.scheduling.scheduler import JOB_ID, HourlyScheduler, scheduler_hook
 from service.db.engine import make_engine
 from service.db.models import CycleRun
@@ -108,7 +108,7 @@ def test_the_polling_thread_runs_each_newly_due_hour(
 def test_on_the_wall_clock_a_cron_job_fires_at_the_minute(
     factory: sessionmaker[Session], db_url: str
 ) -> None:
-    settings = Settings(database_url=db_url, cycle_misfire_grace_s=300)
+    settings = Settings(database_url=db_url, cycle=CycleSettings(misfire_grace_s=300))
     sched = HourlyScheduler(factory, settings, SystemClock(), minute=7, catch_up_hours=0)
     assert isinstance(sched.trigger, CronTrigger)
     assert str(sched.trigger.fields[sched.trigger.FIELD_NAMES.index("minute")]) == "7"
@@ -134,7 +134,7 @@ def test_the_lifespan_hook_runs_the_scheduler_and_readyz_reports_it(db_url: str)
     finally:
         app.state.engine.dispose()
     disabled = create_app(
-        Settings(database_url=db_url, cycle_scheduler_enabled=False),
+        Settings(database_url=db_url, cycle=CycleSettings(scheduler_enabled=False)),
         lifespan_hooks=[scheduler_hook()],
     )
     try:
@@ -151,7 +151,7 @@ def test_the_scheduler_thread_runs_cycles_below_the_api_priority(
     """cycle_nice lowers the scheduler's own thread; the caller's thread is untouched."""
     seen: list[int] = []
     sched = HourlyScheduler(
-        factory, Settings(database_url=db_url, cycle_nice=7), ManualClock(T + 120),
+        factory, Settings(database_url=db_url, cycle=CycleSettings(nice=7)), ManualClock(T + 120),
         catch_up_hours=1, poll_s=0.02,
     )  # fmt: skip
     run = sched.run_pending

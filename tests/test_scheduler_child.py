@@ -20,7 +20,7 @@ from test_scheduler import runs
 
 from service import plan_events
 from service.core.clock import ManualClock
-from service.core.settings import Settings
+from service.core.settings import CycleSettings, Settings
 from service.cycle.scheduling.scheduler import ChildProcessCycles, HourlyScheduler
 from service.db.engine import make_engine
 from service.db.session import make_sessionmaker
@@ -45,7 +45,7 @@ def test_child_process_runs_the_hours_and_this_process_announces_them(
 ) -> None:
     heard: list[frozenset[str]] = []
     plan_events.add_listener(heard.append)
-    settings = Settings(database_url=db_url, cycle_in_child_process=True, cycle_nice=5)
+    settings = Settings(database_url=db_url, cycle=CycleSettings(in_child_process=True, nice=5))
     sched = HourlyScheduler(factory, settings, ManualClock(T + 2 * H + 180), catch_up_hours=2)
     try:
         assert sched.child is not None
@@ -68,8 +68,8 @@ def test_child_process_runs_the_hours_and_this_process_announces_them(
 def test_auto_keeps_small_hours_in_the_thread_and_sends_fleet_hours_to_the_child(
     factory: sessionmaker[Session], db_url: str
 ) -> None:
-    settings = Settings(database_url=db_url, cycle_child_min_buildings=2)
-    assert settings.cycle_in_child_process == "auto"
+    settings = Settings(database_url=db_url, cycle=CycleSettings(child_min_buildings=2))
+    assert settings.cycle.in_child_process == "auto"
     sched = HourlyScheduler(factory, settings, ManualClock(T + 2 * H + 180), catch_up_hours=2)
     try:
         assert (sched.in_child(1), sched.in_child(2)) == (False, True)
@@ -92,16 +92,14 @@ def test_auto_keeps_small_hours_in_the_thread_and_sends_fleet_hours_to_the_child
 def test_placement_follows_the_setting_and_whether_an_api_shares_the_process(
     db_url: str, placement: bool | str, serves_api: bool, fleet_hour_in_child: bool
 ) -> None:
-    settings = Settings.model_validate(
-        {"database_url": db_url, "cycle_in_child_process": placement}
-    )
+    settings = Settings(database_url=db_url, cycle=CycleSettings(in_child_process=placement))
     engine = make_engine(db_url)
     sched = HourlyScheduler(
         make_sessionmaker(engine), settings, ManualClock(T), serves_api=serves_api
     )
     try:
         assert sched.in_child(1) is (placement is True)
-        assert sched.in_child(settings.cycle_child_min_buildings) is fleet_hour_in_child
+        assert sched.in_child(settings.cycle.child_min_buildings) is fleet_hour_in_child
     finally:
         sched.shutdown()
         engine.dispose()
@@ -112,14 +110,14 @@ def test_the_placement_reads_from_the_environment(
     monkeypatch: pytest.MonkeyPatch, raw: str, value: bool | str
 ) -> None:
     monkeypatch.setenv("BLDGCTL_CYCLE_IN_CHILD_PROCESS", raw)
-    assert Settings().cycle_in_child_process == value
+    assert Settings().cycle.in_child_process == value
 
 
 def test_an_unknown_placement_is_refused_with_the_field_named(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     monkeypatch.setenv("BLDGCTL_CYCLE_IN_CHILD_PROCESS", "sometimes")
-    with pytest.raises(ValidationError, match="cycle_in_child_process"):
+    with pytest.raises(ValidationError, match=r"CycleSettings\s+in_child_process"):
         Settings()
 
 

@@ -36,7 +36,7 @@ from test_learning_faults import (
 
 from service.api.app import create_app
 from service.core.clock import ManualClock
-from service.core.settings import Settings
+from service.core.settings import CycleSettings, Settings
 from service.cycle.storage.inputs import load_inputs
 from service.cycle.timing import PhaseTimer
 from service.db.models import Building, Telemetry
@@ -134,7 +134,7 @@ def test_mpc_targets_follow_local_hours_across_dst(
     """The cycle's targets: for the temperature at the end of each planned step, and at
     the start of each history hour (the imitation and calibration targets)."""
     bid = zone.split("/")[1].lower().replace("_", "-")
-    settings = Settings(database_url="sqlite://", cycle_history_days=3)
+    settings = Settings(database_url="sqlite://", cycle=CycleSettings(history_days=3))
     instant = ZONES[zone][switch]
     for hour in range(instant - 3 * H, instant + 3 * H, H):
         with app.state.sessionmaker() as s:

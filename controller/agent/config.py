@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from controller import defaults
 from controller.learning import (
     AdamSettings,
     CalibrationState,
@@ -47,16 +48,20 @@ class AgentConfig:
         (:mod:`controller.learning.anomalies`; inf: off).
     """
 
-    sysid: SysIdConfig = field(default_factory=lambda: SysIdConfig(optimizer="lm", epochs=30))
-    sysid_starts: int = 4
-    imitation: ImitationConfig = field(default_factory=lambda: ImitationConfig(epochs=30))
+    sysid: SysIdConfig = field(
+        default_factory=lambda: SysIdConfig(optimizer="lm", epochs=defaults.SYSID_LM_ITER)
+    )
+    sysid_starts: int = defaults.SYSID_STARTS
+    imitation: ImitationConfig = field(
+        default_factory=lambda: ImitationConfig(epochs=defaults.IMITATION_EPOCHS)
+    )
     online: OnlineConfig = field(default_factory=OnlineConfig)
     calibration: InitialCalibrationConfig = field(default_factory=InitialCalibrationConfig)
     calibration_adam: AdamSettings = field(default_factory=AdamSettings)
-    calibration_windows: int = 8
+    calibration_windows: int = defaults.CALIBRATION_WINDOWS
     calibration_stride_h: int = 12
-    max_rejections: int = 2
-    rejection_max_mse_c2: float = 0.5
+    max_rejections: int = defaults.MAX_REJECTIONS
+    rejection_max_mse_c2: float = defaults.REJECTION_MAX_MSE_C2
     horizon_h: int = 24
     dt_h: float = 1.0
     anomaly_threshold: float = ANOMALY_THRESHOLD

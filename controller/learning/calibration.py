@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from controller.defaults import CALIBRATION_MAX_ITER
 from controller.learning.cost_optimizer import AdamSettings, CalibrationState, adam_ascent
 from controller.learning.errors import LearningError
 from controller.learning.planning import (
@@ -139,7 +140,7 @@ class InitialCalibrationConfig:
     lr: float = 0.1
     decay: float = 0.95
     tol: float = 1e-3
-    max_iter: int = 200
+    max_iter: int = CALIBRATION_MAX_ITER
     o_multipliers: tuple[float, ...] = (0.1, 1.0, 10.0)
     adam: AdamSettings = field(default_factory=AdamSettings)
 

@@ -40,6 +40,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from controller.defaults import ONLINE_STEPS
 from controller.learning.data import HourlyData
 from controller.learning.errors import LearningError
 from controller.learning.state_loss import state_loss
@@ -73,7 +74,7 @@ class OnlineConfig:
         not predict them worse either (0: no such check).
     """
 
-    steps: int = 5
+    steps: int = ONLINE_STEPS
     lr: float = 0.01
     rollout_h: int = 24
     holdout_h: int = 24

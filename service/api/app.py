@@ -191,17 +191,17 @@ def create_app(
     app.state.clock = clock or SystemClock()
     # Served from memory for up to the TTLs; this process's writes invalidate at once.
     app.state.action_cache = ActionCache(
-        ttl_s=settings.action_cache_ttl_s, max_entries=settings.action_cache_max_entries
+        ttl_s=settings.action.cache_ttl_s, max_entries=settings.action.cache_max_entries
     )
     app.state.action_cache.listen()
-    app.state.principal_cache = PrincipalCache(ttl_s=settings.auth_cache_ttl_s)
+    app.state.principal_cache = PrincipalCache(ttl_s=settings.auth.cache_ttl_s)
     app.state.principal_cache.listen()
     app.state.scheduler = None
     app.state.lifespan_hooks = [bootstrap_operator_key, redact_keys_in_logs, *lifespan_hooks]
 
     install_problem_handlers(app)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
-    if settings.action_fast_path:
+    if settings.action.fast_path:
         app.fast_path = ActionFastPath(app.state)
     app.add_middleware(RequestMetricsMiddleware, metrics=app.state.metrics)
     # Routes match in order of inclusion, one by one: the gateways' poll of /action,

@@ -86,7 +86,7 @@ class ActionFastPath:
         if not principal.may_access(building_id):
             return False
         settings = state.settings
-        found = cache.get(building_id, settings.action_carry_over_h, state.clock.now_ts())
+        found = cache.get(building_id, settings.action.carry_over_h, state.clock.now_ts())
         if found is None:
             return False
         metrics: Metrics = state.metrics

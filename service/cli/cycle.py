@@ -82,7 +82,7 @@ def replay_command(
         factory = make_sessionmaker(engine)
         for hour in range(start, end, HOUR_S):
             # The run is stamped as the live cycle would have been, at :minute past.
-            clock.set(hour + settings.cycle_minute * 60)
+            clock.set(hour + settings.cycle.minute * 60)
             try:
                 outcome = run_cycle(
                     factory, building_id=building, at_ts=hour, settings=settings, clock=clock

@@ -74,8 +74,9 @@ def serve_command(
         except DemoError as exc:
             raise fail(str(exc)) from None
         return
-    if no_scheduler or not settings.cycle_scheduler_enabled:
-        run_server(settings.model_copy(update={"cycle_scheduler_enabled": False}))
+    if no_scheduler or not settings.cycle.scheduler_enabled:
+        cycle = settings.cycle.model_copy(update={"scheduler_enabled": False})
+        run_server(settings.model_copy(update={"cycle": cycle}))
         return
     from service.cycle.scheduling.leader import SchedulerLockedError, single_scheduler
     from service.cycle.scheduling.scheduler import scheduler_hook

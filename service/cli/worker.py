@@ -103,16 +103,16 @@ def _replay(settings: Settings, start: int, end: int) -> None:
         factory = make_sessionmaker(engine)
         clock = ManualClock(start)
         sched = HourlyScheduler(
-            factory, settings, clock, minute=settings.cycle_minute, serves_api=False
+            factory, settings, clock, minute=settings.cycle.minute, serves_api=False
         )
         try:
             for hour in range(start, end, HOUR_S):
-                clock.set(hour + settings.cycle_minute * 60)
+                clock.set(hour + settings.cycle.minute * 60)
                 while True:
                     _, elsewhere = sched.run_hour(hour, building_ids(factory))
                     if not elsewhere:
                         break
-                    time.sleep(min(1.0, settings.cycle_poll_s))  # another replica leads
+                    time.sleep(min(1.0, settings.cycle.poll_s))  # another replica leads
                 typer.echo(f"{iso(hour)} done")
         finally:
             sched.shutdown()  # its child process, with cycle_in_child_process=true
@@ -133,8 +133,8 @@ def _live(settings: Settings, heartbeat_file: Path, period_s: float) -> None:
     with migrated_engine(settings) as engine:
         factory = make_sessionmaker(engine)
         sched = HourlyScheduler(
-            factory, settings, SystemClock(), minute=settings.cycle_minute,
-            catch_up_hours=settings.cycle_catch_up_hours, serves_api=False,
+            factory, settings, SystemClock(), minute=settings.cycle.minute,
+            catch_up_hours=settings.cycle.catch_up_hours, serves_api=False,
         )  # fmt: skip
         sched.start()
         log.info("worker running (database %s)", settings.database_url.split("@")[-1])

@@ -18,10 +18,13 @@ from service.dashboard.series import local_hours
 from service.db.models import Building
 
 
-def plan_view(session: Session, *, building: Building, at_ts: int) -> dict[str, Any]:
-    """Columnar plan valid at ``at_ts``: ``ts`` (hour starts, epoch s), ``t_in_c``,
-    ``target_c``, ``p_hp_kw``, ``p_bh_kw`` (kW; None: left to the thermostat)."""
-    action = current_action(session, building=building, at_ts=at_ts)
+def plan_view(
+    session: Session, *, building: Building, at_ts: int, carry_over_h: int
+) -> dict[str, Any]:
+    """Columnar plan valid at ``at_ts`` (as ``/action`` serves it, with the same
+    ``carry_over_h``): ``ts`` (hour starts, epoch s), ``t_in_c``, ``target_c``,
+    ``p_hp_kw``, ``p_bh_kw`` (kW; None: left to the thermostat)."""
+    action = current_action(session, building=building, at_ts=at_ts, carry_over_h=carry_over_h)
     ts = np.array([s.ts for s in action.plan], dtype=np.int64)
     targets = local_hours(building, ts).target_c.tolist()
     return {

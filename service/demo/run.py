@@ -27,10 +27,12 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
+from typing import Any
 
 import httpx
 import uvicorn
 from fastapi import FastAPI
+from pydantic_settings import BaseSettings
 
 from controller.kpis import CostWeights
 from controller.sim.house import load_house
@@ -110,13 +112,14 @@ def demo_settings(settings: Settings, speed_s_per_hour: float = 2.0) -> Settings
     """``settings`` for the demo, where not given explicitly: its own SQLite file; the
     scheduler polls the accelerated clock every 5 simulated minutes and runs only the
     newest due hour (a late plan for an hour that has passed would serve no one)."""
-    given = settings.model_fields_set
-    defaults = {
-        "database_url": DEMO_DATABASE_URL,
-        "cycle_poll_s": max(speed_s_per_hour / 12.0, 0.02),
-        "cycle_catch_up_hours": 0,
-    }
-    return settings.model_copy(update={k: v for k, v in defaults.items() if k not in given})
+
+    def unless_given(model: BaseSettings, defaults: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in defaults.items() if k not in model.model_fields_set}
+
+    cycle = {"poll_s": max(speed_s_per_hour / 12.0, 0.02), "catch_up_hours": 0}
+    update = unless_given(settings, {"database_url": DEMO_DATABASE_URL})
+    update["cycle"] = settings.cycle.model_copy(update=unless_given(settings.cycle, cycle))
+    return settings.model_copy(update=update)
 
 
 def prepare_demo(settings: Settings, options: DemoOptions, echo: Echo) -> DemoState:
@@ -160,7 +163,7 @@ def prepare_demo(settings: Settings, options: DemoOptions, echo: Echo) -> DemoSt
             building_id=options.building_id,
             at_ts=loop_start,
             settings=settings,
-            clock=ManualClock(loop_start + 60 * settings.cycle_minute),
+            clock=ManualClock(loop_start + 60 * settings.cycle.minute),
         )
     finally:
         app.state.engine.dispose()
@@ -276,7 +279,7 @@ def run_demo(settings: Settings, options: DemoOptions, echo: Echo) -> None:
     state = prepare_demo(settings, options, echo)
     # The clock starts when the scheduler would have run the first hour, which is done.
     clock = AcceleratedClock(
-        start_ts=state.loop_start_ts + 60 * settings.cycle_minute,
+        start_ts=state.loop_start_ts + 60 * settings.cycle.minute,
         speed=HOUR_S / options.speed_s_per_hour,
     )
     url = f"http://{settings.host}:{settings.port}"

@@ -70,7 +70,7 @@ def make_router(*, single: bool) -> APIRouter:
         state = request.app.state
         settings: Settings = state.settings
         clock: Clock = state.clock
-        carry = settings.action_carry_over_h
+        carry = settings.action.carry_over_h
         factory = state.sessionmaker
         bid = access.building_id
         if at is not None:  # a chosen time: always from the database
@@ -102,7 +102,7 @@ def build_action_response(found: CachedAction, settings: Settings, not_modified:
     The one place both the route and :mod:`service.api.fast_action` build it."""
     headers = {
         "ETag": found.etag,
-        "Cache-Control": f"private, max-age={settings.action_max_age_s}, must-revalidate",
+        "Cache-Control": f"private, max-age={settings.action.max_age_s}, must-revalidate",
         "Vary": "Authorization",
     }
     if not_modified:

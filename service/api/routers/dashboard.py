@@ -22,6 +22,7 @@ from service.api.deps import (
     ClockDep,
     PrincipalDep,
     SessionDep,
+    SettingsDep,
     building_access,
     role_access,
 )
@@ -153,9 +154,16 @@ def events(
 
 
 @router.get(_BUILDING + "/plan")
-def plan(access: PriceAccess, session: SessionDep, clock: ClockDep) -> dict[str, Any]:
+def plan(
+    access: PriceAccess, session: SessionDep, clock: ClockDep, settings: SettingsDep
+) -> dict[str, Any]:
     """The plan the gateway gets now, with the comfort target and the prices."""
-    return plan_view(session, building=access.building, at_ts=clock.now_ts())
+    return plan_view(
+        session,
+        building=access.building,
+        at_ts=clock.now_ts(),
+        carry_over_h=settings.action.carry_over_h,
+    )
 
 
 def _page() -> FileResponse:

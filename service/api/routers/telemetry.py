@@ -145,7 +145,7 @@ def make_router(*, single: bool) -> APIRouter:
         ``hourly`` gives the resampled hours on a dense grid with coverage (missing hours
         have null values). Follow ``next`` (also a ``Link`` header) for the next page.
         """
-        size = min(limit or settings.page_limit_default, settings.page_limit_max)
+        size = min(limit or settings.page.limit_default, settings.page.limit_max)
         bid = access.building.id
         span = sample_span(session, building_id=bid)
         start = to_epoch(from_) if from_ else (span[0] if span else 0)

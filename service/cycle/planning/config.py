@@ -15,12 +15,12 @@ from service.core.settings import Settings
 def agent_config(settings: Settings) -> AgentConfig:
     """An :class:`~controller.agent.hourly.AgentConfig` sized by the settings."""
     return AgentConfig(
-        sysid=SysIdConfig(optimizer="lm", epochs=settings.cycle_sysid_iter),
-        sysid_starts=settings.cycle_sysid_starts,
-        imitation=ImitationConfig(epochs=settings.cycle_imitation_epochs),
-        online=OnlineConfig(steps=settings.cycle_online_steps),
-        calibration=InitialCalibrationConfig(max_iter=settings.cycle_calibration_iter),
-        calibration_windows=settings.cycle_calibration_windows,
-        max_rejections=settings.cycle_max_rejections,
-        rejection_max_mse_c2=settings.cycle_rejection_max_mse_c2,
+        sysid=SysIdConfig(optimizer="lm", epochs=settings.cycle.sysid_iter),
+        sysid_starts=settings.cycle.sysid_starts,
+        imitation=ImitationConfig(epochs=settings.cycle.imitation_epochs),
+        online=OnlineConfig(steps=settings.cycle.online_steps),
+        calibration=InitialCalibrationConfig(max_iter=settings.cycle.calibration_iter),
+        calibration_windows=settings.cycle.calibration_windows,
+        max_rejections=settings.cycle.max_rejections,
+        rejection_max_mse_c2=settings.cycle.rejection_max_mse_c2,
     )

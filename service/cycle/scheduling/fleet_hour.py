@@ -1,6 +1,6 @@
 """The hourly cycle of a fleet: every building due in an hour, in chunks, batched.
 
-Per chunk of ``settings.cycle_batch_size`` buildings:
+Per chunk of ``settings.cycle.batch_size`` buildings:
 
 1. ``resample``: a few grouped statements find the buildings that may have stale hourly
    rows; only those are locked and resampled together
@@ -89,10 +89,10 @@ def run_batch(
     batch_size: int | None = None,
 ) -> BatchReport:
     """Run the hour holding ``at_ts`` for ``building_ids``, ``batch_size`` at a time
-    (default ``settings.cycle_batch_size``). Never raises for a building's data or its
+    (default ``settings.cycle.batch_size``). Never raises for a building's data or its
     solve; a building whose inputs cannot be read is logged and listed in ``skipped``."""
     hour = hour_floor(at_ts)
-    size = max(1, batch_size or settings.cycle_batch_size)
+    size = max(1, batch_size or settings.cycle.batch_size)
     report = BatchReport(hour_ts=hour)
     ids = list(dict.fromkeys(building_ids))
     for k in range(0, len(ids), size):
@@ -128,8 +128,8 @@ def _run_chunk(
             report.skipped[building_id] = exc
         todo = [inputs[b] for b in chunk if b in inputs]
         decisions = compute_many(
-            todo, cfg, timer, min_history_h=settings.cycle_min_history_h,
-            online_window_h=settings.cycle_online_window_h,
+            todo, cfg, timer, min_history_h=settings.cycle.min_history_h,
+            online_window_h=settings.cycle.online_window_h,
         )  # fmt: skip
         share = {k: v / max(1, len(todo)) for k, v in timer.seconds.items()}
         with timer.phase("write"):

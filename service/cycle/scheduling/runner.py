@@ -47,7 +47,7 @@ def run_cycle(
     plan (default: the wall clock). Raises NotFoundError for an unknown building and
     database errors; never for the building's data.
     """
-    _torch_threads(settings.cycle_torch_threads)
+    _torch_threads(settings.cycle.torch_threads)
     report = run_batch(
         factory, building_ids=[building_id], at_ts=at_ts, settings=settings, clock=clock
     )
@@ -72,7 +72,7 @@ def run_due_report(
     only: list[str] | None = None,
 ) -> BatchReport:
     """:func:`run_due_cycles` with the batch's phase totals and skipped buildings."""
-    _torch_threads(settings.cycle_torch_threads)
+    _torch_threads(settings.cycle.torch_threads)
     ids = only if only is not None else building_ids(factory)
     report = run_batch(factory, building_ids=ids, at_ts=at_ts, settings=settings, clock=clock)
     for building_id, exc in report.skipped.items():
@@ -89,7 +89,7 @@ def run_due_cycles(
     only: list[str] | None = None,
 ) -> list[CycleOutcome]:
     """Run the cycle of the hour holding ``at_ts`` for every building (or those in
-    ``only``), batched in chunks of ``settings.cycle_batch_size``; a building that fails
+    ``only``), batched in chunks of ``settings.cycle.batch_size``; a building that fails
     is logged and skips only itself."""
     report = run_due_report(factory, at_ts=at_ts, settings=settings, clock=clock, only=only)
     return report.outcomes

@@ -70,7 +70,9 @@ _T = TypeVar("_T")
 class HourlyScheduler:
     """Runs the hourly cycle of every building on schedule (see the module docstring).
 
-    ``trigger`` replaces the default trigger (cron on the wall clock, polling otherwise).
+    ``minute`` and ``catch_up_hours`` default to the settings' (``BLDGCTL_CYCLE_MINUTE``,
+    ``BLDGCTL_CYCLE_CATCH_UP_HOURS``). ``trigger`` replaces the default trigger (cron on
+    the wall clock, polling otherwise).
     ``serves_api``: whether an API shares this process (``auto`` placement then sends
     fleet-sized hours to the child process).
     """
@@ -81,13 +83,15 @@ class HourlyScheduler:
         settings: Settings,
         clock: Clock,
         *,
-        minute: int = 2,
-        catch_up_hours: int = 24,
+        minute: int | None = None,
+        catch_up_hours: int | None = None,
         trigger: Any = None,
         metrics: Metrics | None = None,
         poll_s: float | None = None,
         serves_api: bool = True,
     ) -> None:
+        minute = settings.cycle.minute if minute is None else minute
+        catch_up_hours = settings.cycle.catch_up_hours if catch_up_hours is None else catch_up_hours
         if not 0 <= minute <= 59 or catch_up_hours < 0:
             raise ValueError(f"minute: need 0–59 and catch_up_hours ≥ 0, got {minute}")
         self.factory, self.settings, self.clock = factory, settings, clock
@@ -96,14 +100,14 @@ class HourlyScheduler:
             if isinstance(clock, SystemClock):
                 trigger = CronTrigger(minute=minute, timezone=UTC)
             else:
-                trigger = IntervalTrigger(seconds=poll_s or settings.cycle_poll_s, timezone=UTC)
+                trigger = IntervalTrigger(seconds=poll_s or settings.cycle.poll_s, timezone=UTC)
         self.trigger = trigger
         self._scheduler = BackgroundScheduler(timezone=UTC)
         self._lock = threading.Lock()
         self.serves_api = serves_api
         self.child: ChildProcessCycles | None = None
-        if settings.cycle_in_child_process is True:
-            self.child = ChildProcessCycles(settings, nice=settings.cycle_nice)
+        if settings.cycle.in_child_process is True:
+            self.child = ChildProcessCycles(settings, nice=settings.cycle.nice)
 
     @property
     def running(self) -> bool:
@@ -147,15 +151,15 @@ class HourlyScheduler:
     def _scheduled_run(self) -> None:
         """The jobs' entry, in the scheduler's own thread: below the API's priority when
         it computes the cycles itself (:mod:`service.cycle.scheduling.priority`)."""
-        if self.settings.cycle_in_child_process is not True:
-            lower_this_thread(self.settings.cycle_nice)
+        if self.settings.cycle.in_child_process is not True:
+            lower_this_thread(self.settings.cycle.nice)
         self.run_pending()
 
     def run_hour(self, hour: int, todo: list[str]) -> tuple[list[CycleOutcome], int]:
         """Run the buildings of ``todo`` still without a run for ``hour``, shard by shard,
         in each shard this process leads. Returns (outcomes, shards led by another
         process, whose buildings are left to it)."""
-        shards = self.settings.cycle_shards
+        shards = self.settings.cycle.shards
         groups: dict[int, list[str]] = {}
         for b in todo:
             groups.setdefault(shard_of(b, shards), []).append(b)
@@ -192,7 +196,7 @@ class HourlyScheduler:
         if self.child is None:  # auto: the first fleet-sized hour; kept warm from then on
             log.info("%d buildings to run: fleet-sized hours go to a child process from now "
                      "on (cycle_in_child_process=auto)", len(ids))  # fmt: skip
-            self.child = ChildProcessCycles(self.settings, nice=self.settings.cycle_nice)
+            self.child = ChildProcessCycles(self.settings, nice=self.settings.cycle.nice)
         try:
             return self.child.run_due_cycles(hour, ids, self.clock)
         finally:
@@ -216,7 +220,7 @@ class HourlyScheduler:
             id=JOB_ID,
             coalesce=True,
             max_instances=1,
-            misfire_grace_time=self.settings.cycle_misfire_grace_s,
+            misfire_grace_time=self.settings.cycle.misfire_grace_s,
             next_run_time=datetime.now(UTC),
         )
         if isinstance(self.trigger, CronTrigger) and self._shared_database():
@@ -224,7 +228,7 @@ class HourlyScheduler:
             # hour is finished even if its leader dies.
             self._scheduler.add_job(
                 self._scheduled_run,
-                IntervalTrigger(seconds=self.settings.cycle_leader_retry_s),
+                IntervalTrigger(seconds=self.settings.cycle.leader_retry_s),
                 id=RETRY_JOB_ID, coalesce=True, max_instances=1,
             )  # fmt: skip
         self._scheduler.start()
@@ -244,9 +248,9 @@ def runs_in_child(settings: Settings, buildings: int, *, serves_api: bool = True
     """Whether a scheduler sends an hour with ``buildings`` to run to its child process:
     ``cycle_in_child_process``, where ``auto`` means fleet-sized hours
     (``cycle_child_min_buildings``) in a process that also serves the API."""
-    placement = settings.cycle_in_child_process
+    placement = settings.cycle.in_child_process
     if placement == "auto":
-        return serves_api and buildings >= settings.cycle_child_min_buildings
+        return serves_api and buildings >= settings.cycle.child_min_buildings
     return placement
 
 
@@ -254,7 +258,8 @@ class ChildProcessCycles:
     """:func:`~service.cycle.scheduling.runner.run_due_cycles` in one long-lived child process.
 
     The child (``spawn``: no state inherited from the API's threads) opens its own
-    engine on ``settings.database_url``, lowers its CPU priority by ``nice`` (the API
+    engine on ``settings.database_url``, lowers its CPU priority by ``nice`` (default
+    ``settings.cycle.nice``; the API
     answers first; an hour's cycle has the rest of the hour), and keeps torch and the
     solver warm between hours. It sees the wall clock when the caller's clock is the
     wall clock, else that clock's time when the run was asked for.
@@ -266,8 +271,9 @@ class ChildProcessCycles:
     starts a fresh child again.
     """
 
-    def __init__(self, settings: Settings, *, nice: int = 10) -> None:
-        self._settings, self._nice = settings, nice
+    def __init__(self, settings: Settings, *, nice: int | None = None) -> None:
+        self._settings = settings
+        self._nice = settings.cycle.nice if nice is None else nice
         self._pool = self._start()
 
     def _start(self) -> ProcessPoolExecutor:
@@ -352,12 +358,12 @@ def scheduler_hook(clock: Clock | None = None) -> LifespanHook:
     @asynccontextmanager
     async def hook(app: FastAPI) -> AsyncIterator[None]:
         settings: Settings = app.state.settings
-        if not settings.cycle_scheduler_enabled:
+        if not settings.cycle.scheduler_enabled:
             yield
             return
         scheduler = HourlyScheduler(
             app.state.sessionmaker, settings, clock or app.state.clock,
-            minute=settings.cycle_minute, catch_up_hours=settings.cycle_catch_up_hours,
+            minute=settings.cycle.minute, catch_up_hours=settings.cycle.catch_up_hours,
             metrics=app.state.metrics,
         )  # fmt: skip
         app.state.scheduler = scheduler

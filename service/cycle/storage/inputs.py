@@ -262,7 +262,7 @@ def load_inputs_many(
     fitted = buildings_with_reason(session, building_ids=ids, reason=INITIAL_FIT)
     starts = history_starts(buildings, ids, fitted=fitted, hour_ts=hour_ts, settings=settings)
     histories, past = _read_hourly(session, ids, starts, hour_ts, settings)
-    span = max(WINDOW_S, settings.cycle_x0_max_age_s)
+    span = max(WINDOW_S, settings.cycle.x0_max_age_s)
     samples = get_samples_many(session, building_ids=ids, start_ts=hour_ts - span, end_ts=hour_ts)
     without = [b for b in ids if not samples[b]]
     newest = (
@@ -285,7 +285,7 @@ def load_inputs_many(
     out: dict[str, CycleInputs] = {}
     for b in ids:
         try:
-            recent = [x for x in samples[b] if x[0] >= hour_ts - settings.cycle_x0_max_age_s]
+            recent = [x for x in samples[b] if x[0] >= hour_ts - settings.cycle.x0_max_age_s]
             out[b] = _assemble(
                 buildings[b], hour_ts=hour_ts, settings=settings, history=histories[b],
                 recent=recent, window=[x for x in samples[b] if x[0] >= hour_ts - WINDOW_S],
@@ -315,7 +315,7 @@ def _read_hourly(
     """
     past_lo, past_hi = persistence_span(hour_ts, PLAN_HOURS, PERSISTENCE_DAYS)
     full = hour_ts - full_history_h(settings) * HOUR_S
-    needed_h = settings.cycle_online_window_h + 1
+    needed_h = settings.cycle.online_window_h + 1
     histories: dict[str, HourlySeries] = {}
     weather: dict[str, tuple[Any, Any, Any]] = {}
     todo = dict(starts)
@@ -424,7 +424,7 @@ def _assemble(
         x0_c=None if last is None else float(last[1]),
         x0_ts=None if last is None else int(last[0]),
         newest_sample_ts=newest_ts,
-        x0_max_age_s=settings.cycle_x0_max_age_s,
+        x0_max_age_s=settings.cycle.x0_max_age_s,
         forecast=forecast,
         plan_target_c=plan_target,
         version=None if version is None else version_state(version),

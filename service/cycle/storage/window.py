@@ -56,12 +56,12 @@ def needs_full_history(b: Building, *, fitted: bool) -> bool:
 
 def full_history_h(settings: Settings) -> int:
     """Hours of the full look-back (``cycle_history_days``)."""
-    return settings.cycle_history_days * 24
+    return settings.cycle.history_days * 24
 
 
 def steady_history_h(settings: Settings) -> int:
     """Hours a steady-state hour reads (module docstring), at most the full look-back."""
-    need = max(settings.cycle_online_window_h + 1 + STUCK_MARGIN_H, PERSISTENCE_DAYS * 24)
+    need = max(settings.cycle.online_window_h + 1 + STUCK_MARGIN_H, PERSISTENCE_DAYS * 24)
     return min(full_history_h(settings), need)
 
 
