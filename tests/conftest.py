@@ -8,10 +8,6 @@ of their own (dropped at the end), so concurrent runs never collide.
 
 from __future__ import annotations
 
-import os
-import secrets
-import shutil
-import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -19,61 +15,25 @@ from typing import Any
 import pytest
 import torch
 from fastapi import FastAPI
-from sqlalchemy import Engine, create_engine, text
-from sqlalchemy.engine import make_url
+from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
 from service.core.settings import Settings
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
-from service.db.models import Base
 from service.db.session import make_sessionmaker
-
-with warnings.catch_warnings():
-    # Starlette 1.x prefers httpx2 for its test client; httpx (a dev dependency) still works.
-    from starlette.exceptions import StarletteDeprecationWarning
-
-    warnings.simplefilter("ignore", StarletteDeprecationWarning)
-    from starlette.testclient import TestClient
+from tests.helpers.api import BUILDING, TestClient, auth
+from tests.helpers.database import (
+    BACKENDS,
+    create_pg_schema,
+    drop_pg_schema,
+    fresh_db_url,
+    postgres_url_or_skip,
+)
 
 # The suite's problems are tiny: intra-op threads only add spin-wait overhead, which on a
 # busy 2-core machine made one MPC solve ~50x slower. Benchmarks set their own threads.
 torch.set_num_threads(1)
-
-POSTGRES_ENV = "TEST_DATABASE_URL"
-BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
-
-
-def postgres_url_or_skip() -> str:
-    url = os.environ.get(POSTGRES_ENV)
-    if not url:
-        pytest.skip(f"{POSTGRES_ENV} is unset: no PostgreSQL server to test against")
-    return url
-
-
-def _schema_url(base: str, schema: str) -> str:
-    return (
-        make_url(base)
-        .update_query_dict({"options": f"-csearch_path={schema}"})
-        .render_as_string(hide_password=False)
-    )
-
-
-def create_pg_schema(base: str) -> tuple[str, str]:
-    """(schema name, URL whose search_path is that new, empty schema)."""
-    schema = f"bldgctl_test_{os.getpid()}_{secrets.token_hex(4)}"
-    admin = create_engine(base)
-    with admin.begin() as conn:
-        conn.exec_driver_sql(f'CREATE SCHEMA "{schema}"')
-    admin.dispose()
-    return schema, _schema_url(base, schema)
-
-
-def drop_pg_schema(base: str, schema: str) -> None:
-    admin = create_engine(base)
-    with admin.begin() as conn:
-        conn.exec_driver_sql(f'DROP SCHEMA IF EXISTS "{schema}" CASCADE')
-    admin.dispose()
 
 
 @pytest.fixture(scope="session")
@@ -96,22 +56,6 @@ def postgres_migrated_url() -> Iterator[str]:
     engine.dispose()
     yield url
     drop_pg_schema(base, schema)
-
-
-def fresh_db_url(request: pytest.FixtureRequest, tmp: Path, name: str = "bldgctl") -> str:
-    """A migrated, empty database of the back-end ``request.param`` ("sqlite": a copy of
-    the migrated template in ``tmp``; "postgres": the session's schema, truncated)."""
-    if request.param == "sqlite":
-        target = tmp / f"{name}.db"
-        shutil.copyfile(request.getfixturevalue("sqlite_template"), target)
-        return f"sqlite:///{target}"
-    url: str = request.getfixturevalue("postgres_migrated_url")
-    engine = create_engine(url)
-    tables = ", ".join(f'"{t.name}"' for t in Base.metadata.sorted_tables)
-    with engine.begin() as conn:
-        conn.execute(text(f"TRUNCATE {tables} RESTART IDENTITY CASCADE"))
-    engine.dispose()
-    return url
 
 
 @pytest.fixture(params=BACKENDS)
@@ -179,19 +123,6 @@ def make_key(app: FastAPI) -> Callable[..., str]:
     return _make
 
 
-def auth(token: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {token}"}
-
-
-BUILDING: dict[str, Any] = {
-    "id": "house-1",
-    "name": "Test house",
-    "timezone": "Europe/Berlin",
-    "p_hp_max_kw": 3.0,
-    "p_bh_max_kw": 6.0,
-}
-
-
 @pytest.fixture
 def operator_key(make_key: Callable[..., str]) -> str:
     return make_key("operator")
@@ -204,3 +135,35 @@ def building(client: TestClient, operator_key: str) -> dict[str, Any]:
     assert response.status_code == 201, response.text
     body: dict[str, Any] = response.json()
     return body
+
+
+# --- fixtures built by tests.helpers (imported when first used: no torch otherwise) ---
+
+
+@pytest.fixture(scope="module")
+def fitted_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A database with one building after its first fit (:func:`~tests.helpers.cycle.
+    fitted_database`); tests work on copies."""
+    from tests.helpers.cycle import fitted_database
+
+    return fitted_database(tmp_path_factory.mktemp("fitted"))
+
+
+@pytest.fixture
+def run_scenario(db_url: str) -> Iterator[Any]:
+    """A fault scenario through the cycle (:func:`~tests.helpers.faults.scenario_runner`)."""
+    from tests.helpers.faults import scenario_runner
+
+    with scenario_runner(db_url) as run:
+        yield run
+
+
+@pytest.fixture
+def seeded_keys(
+    client: TestClient, building: dict[str, Any], make_key: Callable[..., str], operator_key: str
+) -> dict[str, dict[str, str]]:
+    """house-1 with telemetry and a forecast; the headers of its keys by role
+    (:func:`~tests.helpers.bad_input.seed_house`)."""
+    from tests.helpers.bad_input import role_keys, seed_house
+
+    return seed_house(client, role_keys(make_key, operator_key))

@@ -13,17 +13,17 @@ from datetime import UTC, datetime
 from typing import Any
 
 import pytest
-from conftest import BUILDING, auth
 from fastapi import FastAPI
 from starlette.testclient import TestClient
 
+from controller.units import HOUR_S
 from service.api.action_cache import ActionCache, CachedAction
 from service.core.clock import ManualClock
 from service.plan_events import notify_plans_changed
 from service.repo.home import add_away
 from service.repo.plans import PlanStep, save_plan
+from tests.helpers.api import BUILDING, auth
 
-H = 3600
 URL = "/v1/buildings/house-1/action"
 H0 = 1_705_298_400  # 2024-01-15 06:00 UTC: a whole hour
 # Asia/Kolkata is UTC+5:30: its local hours, and so the comfort schedule, turn at :30 UTC.
@@ -73,7 +73,7 @@ def _plan(app: FastAPI, hour: int, setpoint: float, generated: int, notify: bool
         save_plan(
             s, building_id="house-1", hour_ts=hour, source="mpc", setpoint_c=setpoint,
             p_hp_kw=1.0, p_bh_kw=0.0,
-            steps=[PlanStep(hour + k * H, 1.0, 0.0, setpoint) for k in range(24)],
+            steps=[PlanStep(hour + k * HOUR_S, 1.0, 0.0, setpoint) for k in range(24)],
             reason="mpc plan", generated_ts=generated, param_version=None,
         )  # fmt: skip
         s.commit()
@@ -97,13 +97,15 @@ def test_cached_answer_equals_uncached_over_two_simulated_hours(
         H0 + 900: lambda: client.post(
             "/v1/buildings/house-1/away",
             headers=house,
-            json={"start": iso(H0 + 2400), "end": iso(H0 + H + 1234), "setpoint_c": 15.0},
+            json={"start": iso(H0 + 2400), "end": iso(H0 + HOUR_S + 1234), "setpoint_c": 15.0},
         ),
-        H0 + H + 150: lambda: _plan(app, H0 + H, 19.0, H0 + H + 150),
+        H0 + HOUR_S + 150: lambda: _plan(app, H0 + HOUR_S, 19.0, H0 + HOUR_S + 150),
     }
-    edges = {H0 + d + e for d in (1500, 1800, 2400, H + 1234, H + 1800) for e in (-1, 0, 1)}
+    edges = {
+        H0 + d + e for d in (1500, 1800, 2400, HOUR_S + 1234, HOUR_S + 1800) for e in (-1, 0, 1)
+    }
     sources: set[str] = set()
-    instants = sorted(set(range(H0 + 60, H0 + 2 * H + 30, 41)) | edges | set(events))
+    instants = sorted(set(range(H0 + 60, H0 + 2 * HOUR_S + 30, 41)) | edges | set(events))
     etags: set[str] = set()
     first_hour: dict[int, float] = {}  # instant → fallback_schedule[0] setpoint
     for now in instants:
@@ -161,7 +163,7 @@ def test_plan_hold_and_prices_invalidate_at_once(
     _plan(app, H0, 22.0, H0 + 40, notify=False)
     assert client.get(URL, headers=house).json()["setpoint_c"] == 21.0  # still cached
     r = client.post("/v1/buildings/house-1/prices", headers=house,
-                    json={"hours": [{"ts": iso(H0 + H), "usd_per_kwh": 0.3}]})  # fmt: skip
+                    json={"hours": [{"ts": iso(H0 + HOUR_S), "usd_per_kwh": 0.3}]})  # fmt: skip
     assert r.status_code == 200, r.text
     assert client.get(URL, headers=house).json()["setpoint_c"] == 22.0
 
@@ -171,7 +173,7 @@ def test_away_in_this_process_applies_at_once_even_written_by_the_repository(
 ) -> None:
     before = client.get(URL, headers=house).json()
     with app.state.sessionmaker() as s:
-        add_away(s, building_id="house-1", setpoint_c=12.0, start_ts=H0, end_ts=H0 + 5 * H,
+        add_away(s, building_id="house-1", setpoint_c=12.0, start_ts=H0, end_ts=H0 + 5 * HOUR_S,
                  actor="test", now_ts=H0)  # fmt: skip
         s.commit()
     notify_plans_changed(["house-1"])
@@ -183,9 +185,9 @@ def test_hour_boundary_is_a_new_entry(
     client: TestClient, app: FastAPI, house: dict[str, str], clock: ManualClock
 ) -> None:
     a = client.get(URL, headers=house).json()
-    clock.set(H0 + H)  # no wall time passes: only the hour changes
+    clock.set(H0 + HOUR_S)  # no wall time passes: only the hour changes
     b = client.get(URL, headers=house).json()
-    assert a["valid_from"] == iso(H0) and b["valid_from"] == iso(H0 + H)
+    assert a["valid_from"] == iso(H0) and b["valid_from"] == iso(H0 + HOUR_S)
 
 
 def test_304_from_the_cache(client: TestClient, house: dict[str, str], app: FastAPI) -> None:
@@ -314,11 +316,11 @@ def test_a_notice_reloads_this_hours_entry_in_the_writers_thread(
     assert cache.misses == misses  # served from memory, already the new answer
     assert body == client.get(URL, headers=gw, params={"at": iso(H0 + 60)}).json()
     # Only the building's newest entry is read again; it is stored under the hour now.
-    clock.set(H0 + H + 10)
+    clock.set(H0 + HOUR_S + 10)
     client.get(URL, headers=gw)
     clock.set(H0 + 70)
-    _plan(app, H0 + H, 19.0, H0 + H + 5)
-    assert cache.get("house-1", 3, H0 + H + 10) is None
+    _plan(app, H0 + HOUR_S, 19.0, H0 + HOUR_S + 5)
+    assert cache.get("house-1", 3, H0 + HOUR_S + 10) is None
     assert cache.get("house-1", 3, H0 + 70) is not None and len(cache) == 1
 
 
@@ -357,10 +359,10 @@ def test_constant_span_against_the_schedule_second_by_second(zone: str, hour: in
     def state(t: int) -> tuple[float, float]:
         return comfort_setpoint_c(b, t), ov.target_at(t, -1.0)[0]
 
-    grid = list(range(hour, hour + H, 20))
+    grid = list(range(hour, hour + HOUR_S, 20))
     for at in grid:
         lo, hi = constant_span(b, ov, at)
-        assert hour <= lo <= at < hi <= hour + H
+        assert hour <= lo <= at < hi <= hour + HOUR_S
         for t in [*range(lo, hi, 20), hi - 1]:
             assert state(t) == state(at), (zone, at, t)
     changes = [t for t in grid[1:] if state(t) != state(t - 20)]
@@ -383,31 +385,32 @@ def test_a_hit_late_in_its_life_reloads_it_ahead_of_expiry() -> None:
 
     def reload(building_id: str, carry: int) -> CachedAction:
         reloads.append(building_id)
-        return _value(f"v{len(reloads)}", H0, H0 + H)
+        return _value(f"v{len(reloads)}", H0, H0 + HOUR_S)
 
     cache = ActionCache(ttl_s=10, max_entries=8, monotonic=mono, reload=reload)
 
     async def go() -> None:
-        cache.put(("b", H0, 3), _value("v0", H0, H0 + H), cache.generation())
+        cache.put(("b", H0, 3), _value("v0", H0, H0 + HOUR_S), cache.generation())
         mono.t += 7.0  # before 3/4 of the TTL: a plain hit
         assert (
-            cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + H) and cache.refreshes.started == 0
+            cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + HOUR_S)
+            and cache.refreshes.started == 0
         )
         mono.t += 1.0
         for _ in range(5):  # late in its life: still served, and reloaded once
-            assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + H)
+            assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + HOUR_S)
         assert cache.refreshes.started == 1
         await _settled(cache)
         assert reloads == ["b"]
         mono.t += 9.0  # past the old entry's expiry: the reloaded one lives on
-        assert cache.get("b", 3, H0 + 5) == _value("v1", H0, H0 + H)
+        assert cache.get("b", 3, H0 + 5) == _value("v1", H0, H0 + HOUR_S)
         assert cache.refreshes.started == 2  # itself late in its life by now
         await _settled(cache)
 
     asyncio.run(go())
     # No event loop in this thread (a sync route's worker): nothing starts, it expires.
     mono.t += 8.0
-    assert cache.get("b", 3, H0 + 5) == _value("v2", H0, H0 + H)
+    assert cache.get("b", 3, H0 + 5) == _value("v2", H0, H0 + HOUR_S)
     assert cache.refreshes.started == 2
     mono.t += 2.0
     assert cache.get("b", 3, H0 + 5) is None
@@ -422,12 +425,12 @@ def test_a_failed_reload_ahead_leaves_the_entry_to_expire() -> None:
     cache = ActionCache(ttl_s=10, max_entries=8, monotonic=mono, reload=broken)
 
     async def go() -> None:
-        cache.put(("b", H0, 3), _value("v0", H0, H0 + H), cache.generation())
+        cache.put(("b", H0, 3), _value("v0", H0, H0 + HOUR_S), cache.generation())
         mono.t += 8.0
-        assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + H)
+        assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + HOUR_S)
         await _settled(cache)
         assert cache.refreshes.started == 1
-        assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + H)  # still fresh: kept
+        assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + HOUR_S)  # still fresh: kept
         mono.t += 2.0
         assert cache.get("b", 3, H0 + 5) is None
 
@@ -449,7 +452,7 @@ class _Gated:
             n, self.calls = self.calls, self.calls + 1
         self.entered[n].set()
         assert self.gates[n].wait(5)
-        return _value(self.values[n], H0, H0 + H)
+        return _value(self.values[n], H0, H0 + HOUR_S)
 
 
 def test_a_refresh_landing_during_a_notices_reload_leaves_the_entry_to_it() -> None:
@@ -461,19 +464,19 @@ def test_a_refresh_landing_during_a_notices_reload_leaves_the_entry_to_it() -> N
     cache = ActionCache(ttl_s=10, max_entries=8, monotonic=mono, reload=reload)
 
     async def go() -> None:
-        cache.put(("b", H0, 3), _value("v0", H0, H0 + H), cache.generation())
+        cache.put(("b", H0, 3), _value("v0", H0, H0 + HOUR_S), cache.generation())
         mono.t += 8.0
-        assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + H)  # starts the refresh
+        assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + HOUR_S)  # starts the refresh
         assert await asyncio.to_thread(reload.entered[0].wait, 5)
         notice = threading.Thread(target=cache.invalidate, args=(["b"],))
         notice.start()
         assert await asyncio.to_thread(reload.entered[1].wait, 5)
         reload.gates[0].set()  # the refresh lands while the notice is still reading
         await _settled(cache)
-        assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + H)  # still served
+        assert cache.get("b", 3, H0 + 5) == _value("v0", H0, H0 + HOUR_S)  # still served
         reload.gates[1].set()
         await asyncio.to_thread(notice.join, 5)
-        assert cache.get("b", 3, H0 + 5) == _value("notice", H0, H0 + H)
+        assert cache.get("b", 3, H0 + 5) == _value("notice", H0, H0 + HOUR_S)
 
     asyncio.run(go())
 
@@ -483,7 +486,7 @@ def test_overlapping_notices_never_serve_an_answer_older_than_the_first() -> Non
     is gone; the later notice's answer stays, whichever reload lands last."""
     reload = _Gated("first", "second")
     cache = ActionCache(ttl_s=60, max_entries=8, reload=reload)
-    cache.put(("b", H0, 3), _value("v0", H0, H0 + H), cache.generation())
+    cache.put(("b", H0, 3), _value("v0", H0, H0 + HOUR_S), cache.generation())
     first = threading.Thread(target=cache.invalidate, args=(["b"],))
     first.start()
     assert reload.entered[0].wait(5)
@@ -494,10 +497,10 @@ def test_overlapping_notices_never_serve_an_answer_older_than_the_first() -> Non
     first.join(5)
     # The first writer has returned: its own read (after its commit) is served until the
     # second writer's read lands, never v0.
-    assert cache.get("b", 3, H0 + 5) == _value("first", H0, H0 + H)
+    assert cache.get("b", 3, H0 + 5) == _value("first", H0, H0 + HOUR_S)
     reload.gates[1].set()
     second.join(5)
-    assert cache.get("b", 3, H0 + 5) == _value("second", H0, H0 + H)
+    assert cache.get("b", 3, H0 + 5) == _value("second", H0, H0 + HOUR_S)
 
 
 def test_a_notice_for_another_building_does_not_discard_a_refresh() -> None:
@@ -506,13 +509,13 @@ def test_a_notice_for_another_building_does_not_discard_a_refresh() -> None:
     cache = ActionCache(ttl_s=10, max_entries=8, monotonic=mono, reload=reload)
 
     async def go() -> None:
-        cache.put(("b", H0, 3), _value("v0", H0, H0 + H), cache.generation())
+        cache.put(("b", H0, 3), _value("v0", H0, H0 + HOUR_S), cache.generation())
         mono.t += 8.0
         cache.get("b", 3, H0 + 5)
         assert await asyncio.to_thread(reload.entered[0].wait, 5)
         cache.invalidate(["other"])
         reload.gates[0].set()
         await _settled(cache)
-        assert cache.get("b", 3, H0 + 5) == _value("ahead", H0, H0 + H)
+        assert cache.get("b", 3, H0 + 5) == _value("ahead", H0, H0 + HOUR_S)
 
     asyncio.run(go())

@@ -11,13 +11,13 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from conftest import BUILDING, TestClient, auth
 from fastapi import FastAPI
 
 from service.api.app import create_app
 from service.api.fast_action import ActionFastPath
 from service.core.settings import ActionSettings, Settings
 from service.repo.keys import create_key
+from tests.helpers.api import BUILDING, TestClient, auth
 
 URL = "/v1/buildings/house-1/action"
 

@@ -8,19 +8,19 @@ from typing import Any
 from zoneinfo import ZoneInfo
 
 import pytest
-from conftest import auth
 from fastapi import FastAPI
 from starlette.testclient import TestClient
 
+from controller.units import HOUR_S
 from service.actions import comfort_setpoint_c, fallback_action
 from service.db.models import Building
 from service.plan_events import notify_plans_changed
 from service.repo.params import add_param_version
 from service.repo.plans import PlanStep, save_plan
+from tests.helpers.api import auth
 
-H = 3600
 URL = "/v1/buildings/house-1/action"
-NOW_H = int(time.time()) // H * H
+NOW_H = int(time.time()) // HOUR_S * HOUR_S
 
 
 def iso(ts: int) -> str:
@@ -37,7 +37,7 @@ def _store_plan(app: FastAPI, hour: int, setpoint: float, p_bh: float = 0.0) -> 
         save_plan(
             s, building_id="house-1", hour_ts=hour, source="mpc", setpoint_c=setpoint,
             p_hp_kw=1.2, p_bh_kw=p_bh,
-            steps=[PlanStep(hour + k * H, 1.2, p_bh, setpoint) for k in range(24)],
+            steps=[PlanStep(hour + k * HOUR_S, 1.2, p_bh, setpoint) for k in range(24)],
             reason="mpc plan", generated_ts=hour + 5, param_version=1,
         )  # fmt: skip
         s.commit()
@@ -71,7 +71,12 @@ def test_stored_plan_is_served_and_replaced(
     assert body["source"] == "mpc" and body["setpoint_c"] == 20.5
     assert body["p_hp_kw"] == 1.2 and body["backup_allowed"] is False
     assert body["generated_at"] == iso(NOW_H + 5) and body["param_version"] == 1
-    assert body["plan"][1] == {"ts": iso(NOW_H + H), "p_hp_kw": 1.2, "p_bh_kw": 0.0, "t_in_c": 20.5}
+    assert body["plan"][1] == {
+        "ts": iso(NOW_H + HOUR_S),
+        "p_hp_kw": 1.2,
+        "p_bh_kw": 0.0,
+        "t_in_c": 20.5,
+    }
     _store_plan(app, NOW_H, 22.0, p_bh=2.0)
     again = client.get(URL, headers=gw).json()
     assert again["setpoint_c"] == 22.0 and again["backup_allowed"] is True
@@ -82,7 +87,7 @@ def test_stored_plan_is_served_and_replaced(
         s.commit()
     # Beyond the carry-over window (3 h by default) no earlier plan serves: fallback, and
     # the reason says which hour.
-    late = NOW_H + 4 * H
+    late = NOW_H + 4 * HOUR_S
     nxt = client.get(URL, headers=gw, params={"at": iso(late)}).json()
     assert nxt["source"] == "fallback" and iso(late) in nxt["reason"]
 
@@ -93,23 +98,30 @@ def test_hour_without_its_own_plan_is_carried_over_from_the_last_plan(
     # The cycle for an hour runs a few minutes into it; until then the previous plan's
     # step for that hour serves, with the planned end-of-hour temperature as setpoint.
     with app.state.sessionmaker() as s:
-        steps = [PlanStep(NOW_H + k * H, 1.0 + 0.1 * k, 0.0, 20.0 + 0.1 * k) for k in range(24)]
+        steps = [
+            PlanStep(NOW_H + k * HOUR_S, 1.0 + 0.1 * k, 0.0, 20.0 + 0.1 * k) for k in range(24)
+        ]
         save_plan(
             s, building_id="house-1", hour_ts=NOW_H, source="mpc", setpoint_c=20.0,
             p_hp_kw=1.0, p_bh_kw=0.0, steps=steps, reason="pre-heating", generated_ts=NOW_H,
         )  # fmt: skip
         s.commit()
-    body = client.get(URL, headers=gw, params={"at": iso(NOW_H + 2 * H + 60)}).json()
+    body = client.get(URL, headers=gw, params={"at": iso(NOW_H + 2 * HOUR_S + 60)}).json()
     assert body["source"] == "mpc"
-    assert body["valid_from"] == iso(NOW_H + 2 * H) and body["valid_until"] == iso(NOW_H + 3 * H)
+    assert body["valid_from"] == iso(NOW_H + 2 * HOUR_S) and body["valid_until"] == iso(
+        NOW_H + 3 * HOUR_S
+    )
     assert body["setpoint_c"] == pytest.approx(20.2) and body["p_hp_kw"] == pytest.approx(1.2)
-    assert body["plan"][0]["ts"] == iso(NOW_H + 2 * H) and len(body["plan"]) == 22
+    assert body["plan"][0]["ts"] == iso(NOW_H + 2 * HOUR_S) and len(body["plan"]) == 22
     assert body["reason"].startswith(f"from the plan made for {iso(NOW_H)}")
     assert len(body["fallback_schedule"]) == 24
     # Three hours on is the last one carried over; four hours on falls back.
-    assert client.get(URL, headers=gw, params={"at": iso(NOW_H + 3 * H)}).json()["source"] == "mpc"
     assert (
-        client.get(URL, headers=gw, params={"at": iso(NOW_H + 4 * H)}).json()["source"]
+        client.get(URL, headers=gw, params={"at": iso(NOW_H + 3 * HOUR_S)}).json()["source"]
+        == "mpc"
+    )
+    assert (
+        client.get(URL, headers=gw, params={"at": iso(NOW_H + 4 * HOUR_S)}).json()["source"]
         == "fallback"
     )
 
@@ -137,7 +149,7 @@ def test_fallback_across_dst_uses_local_hours() -> None:
     # 2024-03-10 is the spring-forward day: 07:00 UTC is 03:00 EDT (02:00 does not exist).
     ts = int(datetime(2024, 3, 10, 7, tzinfo=UTC).timestamp())
     assert comfort_setpoint_c(b, ts) == 3.0
-    assert comfort_setpoint_c(b, ts - H) == 1.0
+    assert comfort_setpoint_c(b, ts - HOUR_S) == 1.0
     action = fallback_action(b, at_ts=ts + 1800, reason="r")
     local = [datetime.fromtimestamp(s.ts, ZoneInfo(b.timezone)).hour for s in action.plan]
     assert [s.t_in_c for s in action.plan] == [float(h) for h in local]

@@ -10,7 +10,6 @@ from datetime import UTC, datetime
 from typing import Any
 
 import pytest
-from conftest import BACKENDS, BUILDING, auth, fresh_db_url
 from sqlalchemy import text
 from starlette.testclient import TestClient
 
@@ -18,6 +17,8 @@ from service.api.app import create_app
 from service.core.settings import Settings
 from service.repo.keys import create_key, revoke_key
 from service.repo.params import add_param_version
+from tests.helpers.api import BUILDING, auth
+from tests.helpers.database import BACKENDS, fresh_db_url
 
 T = (int(time.time()) // 3600 - 3) * 3600
 _ids = itertools.count()

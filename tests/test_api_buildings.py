@@ -5,8 +5,9 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from conftest import BUILDING, auth
 from starlette.testclient import TestClient
+
+from tests.helpers.api import BUILDING, auth
 
 
 def _fields(response: Any) -> set[str]:

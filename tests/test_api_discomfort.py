@@ -6,12 +6,12 @@ import math
 from typing import Any
 
 import pytest
-from conftest import BUILDING, auth
 from fastapi import FastAPI
 from starlette.testclient import TestClient
 
 from service.repo.audit import list_audit
 from service.repo.buildings import mark_calibrated
+from tests.helpers.api import BUILDING, auth
 
 URL = "/v1/buildings/house-1/discomfort-price"
 

@@ -12,18 +12,18 @@ from typing import Any
 from urllib.parse import parse_qs, urlparse
 
 import pytest
-from conftest import auth
 from starlette.testclient import TestClient
 
+from controller.units import HOUR_S
 from service.forecast.open_meteo import (
     OpenMeteoError,
     build_url,
     fetch_forecast,
     parse_response,
 )
+from tests.helpers.api import auth
 
-H = 3600
-NOW_H = int(time.time()) // H * H
+NOW_H = int(time.time()) // HOUR_S * HOUR_S
 URL = "/v1/buildings/house-1/forecast"
 Z = "2024-01-01T00:00:00Z"
 DATA = Path(__file__).parent / "data" / "open_meteo_forecast.json"
@@ -39,7 +39,7 @@ def gw(make_key: Any, building: dict[str, Any]) -> dict[str, str]:
 
 
 def hours(start: int, n: int, t: float, q: float = 100.0) -> list[dict[str, Any]]:
-    return [{"ts": iso(start + k * H), "t_out_c": t, "q_sol_wm2": q} for k in range(n)]
+    return [{"ts": iso(start + k * HOUR_S), "t_out_c": t, "q_sol_wm2": q} for k in range(n)]
 
 
 def test_post_then_window_newest_issue_wins(client: TestClient, gw: dict[str, str]) -> None:
@@ -59,7 +59,7 @@ def test_post_then_window_newest_issue_wins(client: TestClient, gw: dict[str, st
 
 
 def test_window_falls_back_to_persistence(client: TestClient, gw: dict[str, str]) -> None:
-    start = NOW_H - 24 * H
+    start = NOW_H - 24 * HOUR_S
     samples = [
         {"ts": iso(start + 300 * k), "t_in_c": 20.0, "t_out_c": float(k // 12), "q_sol_wm2": 0.0,
          "p_hp_kw": 1.0, "p_bh_kw": 0.0}

@@ -10,12 +10,12 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
-from conftest import auth
 from fastapi import FastAPI
 from starlette.testclient import TestClient
 
 from service.api.app import create_app
 from service.core.settings import Settings
+from tests.helpers.api import auth
 
 
 @dataclass

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from conftest import auth
 from fastapi import FastAPI
 from starlette.testclient import TestClient
 
 from controller.model.params import STATE_NAMES, STATE_UNITS, ParamBounds
+from controller.units import HOUR_S
 from service.core.timeutil import iso
 from service.db.models import CycleRun, TelemetryHourly
 from service.repo.params import add_param_version, add_param_versions, version_row
+from tests.helpers.api import auth
 
 URL = "/v1/buildings/house-1/params"
 THETA = {"C": 5.0, "R_m": 1.0, "R_out": 8.0, "T_m": 20.0, "eta": 0.95, "alpha": 3.0}
@@ -65,8 +66,7 @@ def test_history_is_newest_first_and_paged(
     assert bad.status_code == 422 and bad.json()["errors"][0]["field"] == "limit"
 
 
-H = 3600
-FIT_UNTIL = 1_700_000_000 - 1_700_000_000 % H  # an hour start
+FIT_UNTIL = 1_700_000_000 - 1_700_000_000 % HOUR_S  # an hour start
 
 
 def _learned(
@@ -81,16 +81,16 @@ def _learned(
             version_row(building_id="house-1", version=1, theta_state=THETA, losses=fit,
                         reason="initial-fit", learned_until_ts=FIT_UNTIL),
             version_row(building_id="house-1", version=2, theta_state=THETA, losses={},
-                        reason="online-update", learned_until_ts=FIT_UNTIL + 5 * H),
+                        reason="online-update", learned_until_ts=FIT_UNTIL + 5 * HOUR_S),
         ]  # fmt: skip
         add_param_versions(s, rows=rows)
         for k, learning in runs:
-            s.add(CycleRun(building_id="house-1", hour_ts=FIT_UNTIL + k * H, started_ts=0,
+            s.add(CycleRun(building_id="house-1", hour_ts=FIT_UNTIL + k * HOUR_S, started_ts=0,
                            finished_ts=0, source="mpc", reason="", param_version=2,
                            phases={}, learning=learning))  # fmt: skip
         for k in range(-10, 8):
-            s.add(TelemetryHourly(building_id="house-1", hour_ts=FIT_UNTIL + k * H, t_in_c=20.0,
-                                  t_out_c=0.0, q_sol_wm2=0.0, p_hp_kw=1.0, p_bh_kw=0.0,
+            s.add(TelemetryHourly(building_id="house-1", hour_ts=FIT_UNTIL + k * HOUR_S,
+                                  t_in_c=20.0, t_out_c=0.0, q_sol_wm2=0.0, p_hp_kw=1.0, p_bh_kw=0.0,
                                   coverage=1.0, n_samples=12, missing=False, computed_ts=0,
                                   defrost=k in defrost))  # fmt: skip
         s.commit()
@@ -109,17 +109,17 @@ def test_params_tell_the_hours_left_out_of_learning(
     body = client.get(URL, headers=auth(operator_key)).json()
     assert body["excluded_hours"] == {
         "last_update": {
-            "hour": iso(FIT_UNTIL + 5 * H), "status": "rejected", "anomalous_hours": 1,
+            "hour": iso(FIT_UNTIL + 5 * HOUR_S), "status": "rejected", "anomalous_hours": 1,
         },
         "initial_fit": {"anomalous_hours": 2, "hours": 120},
         "defrost_hours": 3,
     }  # fmt: skip
     words = body["in_words"]["excluded_from_learning"]
     assert words == (
-        f"excluded from learning: the last update ({iso(FIT_UNTIL + 5 * H)}) left out 1 hour of "
-        "its window as COP anomalies (far less heat delivered than COP × heat-pump power); "
-        "the first fit left out 2 of 120 hours as anomalies; 3 hours with a defrost cycle in "
-        "the learned history were never learned from"
+        f"excluded from learning: the last update ({iso(FIT_UNTIL + 5 * HOUR_S)}) left out "
+        "1 hour of its window as COP anomalies (far less heat delivered than COP × heat-pump "
+        "power); the first fit left out 2 of 120 hours as anomalies; 3 hours with a defrost "
+        "cycle in the learned history were never learned from"
     )
 
 

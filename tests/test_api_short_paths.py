@@ -6,8 +6,9 @@ import time
 from datetime import UTC, datetime
 from typing import Any
 
-from conftest import BUILDING, auth
 from starlette.testclient import TestClient
+
+from tests.helpers.api import BUILDING, auth
 
 
 def test_short_paths_serve_the_only_building(

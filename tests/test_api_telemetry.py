@@ -9,14 +9,14 @@ from datetime import UTC, datetime
 from typing import Any
 
 import pytest
-from conftest import auth
 from starlette.testclient import TestClient
 
+from controller.units import HOUR_S
 from service.api.app import create_app
 from service.core.settings import Settings
+from tests.helpers.api import auth
 
-H = 3600
-T0 = (int(time.time()) // H - 48) * H  # two days ago, on the hour
+T0 = (int(time.time()) // HOUR_S - 48) * HOUR_S  # two days ago, on the hour
 URL = "/v1/buildings/house-1/telemetry"
 COLS = ["ts", "t_in_c", "t_out_c", "q_sol_wm2", "p_hp_kw", "p_bh_kw"]
 
@@ -231,7 +231,7 @@ def test_hourly_export_with_coverage_and_missing_hours(
     # Hour 0 full, hour 1 empty, hour 2 with 6 of 12 samples (below 75 %).
     samples = [sample(k) for k in range(12)] + [sample(24 + k) for k in range(6)]
     client.post(URL, json={"samples": samples}, headers=gw)
-    params = {"resolution": "hourly", "from": iso(T0), "to": iso(T0 + 3 * H)}
+    params = {"resolution": "hourly", "from": iso(T0), "to": iso(T0 + 3 * HOUR_S)}
     hours = client.get(URL, headers=op, params=params).json()["hours"]
     assert [h["coverage"] for h in hours] == [1.0, 0.0, 0.5]
     assert [h["missing"] for h in hours] == [False, True, True]

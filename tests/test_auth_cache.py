@@ -8,7 +8,6 @@ import time
 from typing import Any
 
 import pytest
-from conftest import auth
 from fastapi import FastAPI
 from sqlalchemy import update
 from starlette.testclient import TestClient
@@ -17,6 +16,7 @@ from service.api.auth import Principal, verify_in_database
 from service.api.auth_cache import UNKNOWN, PrincipalCache
 from service.db.models import ApiKey
 from service.repo.keys import create_key, key_hash, revoke_key
+from tests.helpers.api import auth
 
 URL = "/v1/buildings/house-1/action"
 

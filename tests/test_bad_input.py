@@ -15,104 +15,33 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Iterator
-from datetime import UTC, datetime
 from typing import Any
 
 import pytest
-from conftest import BUILDING, auth
 from fastapi import FastAPI
-from sqlalchemy import func, select
 from starlette.testclient import TestClient
 
+from controller.units import HOUR_S
 from service.api.app import create_app
 from service.core.settings import Settings
-from service.db.models import Base, Building
-
-H = 3600
-NOW = int(time.time())
-T0 = (NOW // H - 30) * H
-B = "/v1/buildings/house-1"
-TEL = f"{B}/telemetry"
-FC = f"{B}/forecast"
-PRICE = f"{B}/discomfort-price"
-COLS = ("ts", "t_in_c", "t_out_c", "q_sol_wm2", "p_hp_kw", "p_bh_kw")
-
-
-def iso(ts: int) -> str:
-    return datetime.fromtimestamp(ts, UTC).isoformat()
-
-
-def sample(k: int, **over: Any) -> dict[str, Any]:
-    row = {"ts": iso(T0 + 300 * k), "t_in_c": 20.5, "t_out_c": 3.0, "q_sol_wm2": 50.0,
-           "p_hp_kw": 1.2, "p_bh_kw": 0.0}  # fmt: skip
-    row.update(over)
-    return row
+from tests.helpers.api import BUILDING
+from tests.helpers.bad_input import (
+    COLS,
+    FC,
+    PRICE,
+    T0,
+    TEL,
+    B,
+    assert_all_rows_rejected,
+    assert_problem,
+    iso,
+    post_raw,
+    sample,
+    snapshot,
+)
 
 
-def snapshot(app: FastAPI) -> dict[str, Any]:
-    """Row count of every table, and the building's settings."""
-    with app.state.sessionmaker() as s:
-        counts = {
-            t.name: s.scalar(select(func.count()).select_from(t))
-            for t in Base.metadata.sorted_tables
-        }
-        b = s.get(Building, "house-1")
-        assert b is not None
-        counts["house-1"] = (b.w_c, b.calibration_needed, b.updated_ts, b.p_hp_max_kw)
-    return counts
-
-
-@pytest.fixture
-def keys(building: dict[str, Any], make_key: Any, operator_key: str) -> dict[str, dict[str, str]]:
-    return {
-        "gateway": auth(make_key("gateway", "house-1")),
-        "homeowner": auth(make_key("homeowner", "house-1")),
-        "operator": auth(operator_key),
-    }
-
-
-@pytest.fixture
-def seeded(client: TestClient, keys: dict[str, dict[str, str]]) -> dict[str, dict[str, str]]:
-    """house-1 with two hours of good telemetry and a forecast, so "unchanged" is not
-    trivially an empty database."""
-    out = client.post(
-        TEL, json={"samples": [sample(k) for k in range(24)]}, headers=keys["gateway"]
-    )
-    assert out.json()["accepted"] == 24
-    hours = [{"ts": iso(T0 + k * H), "t_out_c": 2.0, "q_sol_wm2": 0.0} for k in range(6)]
-    assert client.post(FC, json={"hours": hours}, headers=keys["gateway"]).status_code == 200
-    return keys
-
-
-def post_raw(client: TestClient, url: str, body: Any, headers: dict[str, str]) -> Any:
-    """POST JSON text that may hold NaN and ±Infinity (``json=`` cannot send them)."""
-    raw = json.dumps(body, allow_nan=True)
-    return client.post(url, content=raw, headers={**headers, "content-type": "application/json"})
-
-
-def assert_problem(response: Any, status: int, *fields: str) -> dict[str, Any]:
-    assert response.status_code == status, response.text
-    assert response.headers["content-type"].startswith("application/problem+json")
-    problem: dict[str, Any] = response.json()
-    assert problem["status"] == status and problem["detail"]
-    named = {e["field"] for e in problem.get("errors", [])}
-    for f in fields:
-        assert f in named, (f, problem)
-    return problem
-
-
-def assert_all_rows_rejected(response: Any, expected: list[tuple[str, str]]) -> None:
-    """The per-row design: 200, nothing accepted, each row's field and reason listed."""
-    assert response.status_code == 200, response.text
-    body = response.json()
-    assert (body["accepted"], body["duplicates"], body["rejected"]) == (0, 0, len(expected))
-    got = [(r["field"], r["reason"]) for r in body["rejections"]]
-    assert [g[0] for g in got] == [e[0] for e in expected]
-    for (_, reason), (_, want) in zip(got, expected, strict=True):
-        assert want in reason, (reason, want)
-
-
-def test_non_finite_numbers(client: TestClient, app: FastAPI, seeded: Any) -> None:
+def test_non_finite_numbers(client: TestClient, app: FastAPI, seeded_keys: Any) -> None:
     before = snapshot(app)
     bad = [
         sample(30, t_in_c=float("nan")),
@@ -121,29 +50,31 @@ def test_non_finite_numbers(client: TestClient, app: FastAPI, seeded: Any) -> No
         sample(33, p_hp_kw=float("nan")),
         sample(34, p_bh_kw=float("inf")),
     ]
-    out = post_raw(client, TEL, {"samples": bad}, seeded["gateway"])
+    out = post_raw(client, TEL, {"samples": bad}, seeded_keys["gateway"])
     names = ["t_in_c", "t_out_c", "q_sol_wm2", "p_hp_kw", "p_bh_kw"]
     assert_all_rows_rejected(out, [(f"samples[{i}].{n}", "finite") for i, n in enumerate(names)])
     csv_body = ",".join(COLS) + "\n" + f"{iso(T0 + 300 * 40)},nan,1,0,1,0\n"
     out = client.post(
-        TEL, content=csv_body, headers={**seeded["gateway"], "content-type": "text/csv"}
+        TEL, content=csv_body, headers={**seeded_keys["gateway"], "content-type": "text/csv"}
     )
     assert_all_rows_rejected(out, [("samples[0].t_in_c", "finite")])
-    fc = {"hours": [{"ts": iso(T0 + 8 * H), "t_out_c": float("nan"), "q_sol_wm2": 0.0}]}
-    assert_problem(post_raw(client, FC, fc, seeded["gateway"]), 422, "hours[0].t_out_c")
+    fc = {"hours": [{"ts": iso(T0 + 8 * HOUR_S), "t_out_c": float("nan"), "q_sol_wm2": 0.0}]}
+    assert_problem(post_raw(client, FC, fc, seeded_keys["gateway"]), 422, "hours[0].t_out_c")
     price = {"w_c_usd_per_degc_h": float("inf")}
     put = client.put(
-        PRICE, content=json.dumps(price), headers={**seeded["homeowner"],
+        PRICE, content=json.dumps(price), headers={**seeded_keys["homeowner"],
                                                    "content-type": "application/json"},
     )  # fmt: skip
     assert_problem(put, 422, "w_c_usd_per_degc_h")
     new = {**BUILDING, "id": "house-2", "p_hp_max_kw": float("inf")}
-    assert_problem(post_raw(client, "/v1/buildings", new, seeded["operator"]), 422, "p_hp_max_kw")
+    assert_problem(
+        post_raw(client, "/v1/buildings", new, seeded_keys["operator"]), 422, "p_hp_max_kw"
+    )
     assert snapshot(app) == before
 
 
 def test_out_of_range_temperatures_and_powers(
-    client: TestClient, app: FastAPI, seeded: Any
+    client: TestClient, app: FastAPI, seeded_keys: Any
 ) -> None:
     before = snapshot(app)
     bad = [
@@ -158,29 +89,31 @@ def test_out_of_range_temperatures_and_powers(
     ]
     fields = ["t_in_c", "t_out_c", "t_out_c", "q_sol_wm2", "q_sol_wm2", "p_hp_kw", "p_bh_kw",
               "t_in_c"]  # fmt: skip
-    out = client.post(TEL, json={"samples": bad}, headers=seeded["gateway"])
+    out = client.post(TEL, json={"samples": bad}, headers=seeded_keys["gateway"])
     assert_all_rows_rejected(
         out, [(f"samples[{i}].{f}", "must lie in") for i, f in enumerate(fields)]
     )
-    fc = {"hours": [{"ts": iso(T0 + 8 * H), "t_out_c": 61.0, "q_sol_wm2": 1600.0}]}
+    fc = {"hours": [{"ts": iso(T0 + 8 * HOUR_S), "t_out_c": 61.0, "q_sol_wm2": 1600.0}]}
     assert_problem(
-        client.post(FC, json=fc, headers=seeded["gateway"]), 422,
+        client.post(FC, json=fc, headers=seeded_keys["gateway"]), 422,
         "hours[0].t_out_c", "hours[0].q_sol_wm2",
     )  # fmt: skip
     for field, value in (("p_hp_max_kw", 0), ("p_hp_max_kw", 1001), ("p_bh_max_kw", -1)):
         new = {**BUILDING, "id": "house-2", field: value}
-        response = client.post("/v1/buildings", json=new, headers=seeded["operator"])
+        response = client.post("/v1/buildings", json=new, headers=seeded_keys["operator"])
         assert_problem(response, 422, field)
     schedule = {**BUILDING, "id": "house-2", "comfort_schedule_c": [21.0] * 23 + [40.0]}
-    response = client.post("/v1/buildings", json=schedule, headers=seeded["operator"])
+    response = client.post("/v1/buildings", json=schedule, headers=seeded_keys["operator"])
     assert_problem(response, 422, "comfort_schedule_c[23]")
     assert snapshot(app) == before
 
 
-def test_power_above_the_buildings_limits(client: TestClient, app: FastAPI, seeded: Any) -> None:
+def test_power_above_the_buildings_limits(
+    client: TestClient, app: FastAPI, seeded_keys: Any
+) -> None:
     before = snapshot(app)
     bad = [sample(30, p_hp_kw=3.001), sample(31, p_bh_kw=6.5), sample(32, p_hp_kw=40.0)]
-    out = client.post(TEL, json={"samples": bad}, headers=seeded["gateway"])
+    out = client.post(TEL, json={"samples": bad}, headers=seeded_keys["gateway"])
     assert_all_rows_rejected(
         out,
         [
@@ -192,18 +125,20 @@ def test_power_above_the_buildings_limits(client: TestClient, app: FastAPI, seed
     assert snapshot(app) == before
     # Exactly at the limits is a full-power hour, not an error.
     at_limit = client.post(
-        TEL, json={"samples": [sample(30, p_hp_kw=3.0, p_bh_kw=6.0)]}, headers=seeded["gateway"]
+        TEL,
+        json={"samples": [sample(30, p_hp_kw=3.0, p_bh_kw=6.0)]},
+        headers=seeded_keys["gateway"],
     )
     assert at_limit.json()["accepted"] == 1
 
 
 def test_indoor_temperature_in_fahrenheit_is_named(
-    client: TestClient, app: FastAPI, seeded: Any
+    client: TestClient, app: FastAPI, seeded_keys: Any
 ) -> None:
     before = snapshot(app)
     out = client.post(
         TEL, json={"samples": [sample(30, t_in_c=69.8), sample(31, t_in_c=50.0)]},
-        headers=seeded["gateway"],
+        headers=seeded_keys["gateway"],
     )  # fmt: skip
     assert_all_rows_rejected(
         out,
@@ -214,38 +149,42 @@ def test_indoor_temperature_in_fahrenheit_is_named(
     )
     csv_body = ",".join(COLS) + "\n" + f"{iso(T0 + 300 * 40)},71.6,35.6,0,1,0\n"
     out = client.post(
-        TEL, content=csv_body, headers={**seeded["gateway"], "content-type": "text/csv"}
+        TEL, content=csv_body, headers={**seeded_keys["gateway"], "content-type": "text/csv"}
     )
     assert_all_rows_rejected(out, [("samples[0].t_in_c", "71.6 °F = 22.0 °C")])
     assert snapshot(app) == before
-    ok = client.post(TEL, json={"samples": [sample(30, t_in_c=45.0)]}, headers=seeded["gateway"])
+    ok = client.post(
+        TEL, json={"samples": [sample(30, t_in_c=45.0)]}, headers=seeded_keys["gateway"]
+    )
     assert ok.json()["accepted"] == 1  # the top of the °C range is still a reading
 
 
 def test_timestamps_without_an_offset_or_not_iso(
-    client: TestClient, app: FastAPI, seeded: Any
+    client: TestClient, app: FastAPI, seeded_keys: Any
 ) -> None:
     before = snapshot(app)
     naive = "2024-01-15T06:00:00"
     rows = {"samples": [sample(30), sample(31, ts=naive)]}
-    assert_problem(client.post(TEL, json=rows, headers=seeded["gateway"]), 422, "samples[1].ts")
+    assert_problem(
+        client.post(TEL, json=rows, headers=seeded_keys["gateway"]), 422, "samples[1].ts"
+    )
     fc: dict[str, Any] = {"hours": [{"ts": naive, "t_out_c": 1.0, "q_sol_wm2": 0.0}]}
-    assert_problem(client.post(FC, json=fc, headers=seeded["gateway"]), 422, "hours[0].ts")
+    assert_problem(client.post(FC, json=fc, headers=seeded_keys["gateway"]), 422, "hours[0].ts")
     fc = {"issued_at": naive, "hours": [{"ts": iso(T0), "t_out_c": 1.0, "q_sol_wm2": 0.0}]}
-    assert_problem(client.post(FC, json=fc, headers=seeded["gateway"]), 422, "issued_at")
+    assert_problem(client.post(FC, json=fc, headers=seeded_keys["gateway"]), 422, "issued_at")
     # Epoch numbers are not ISO 8601 (they used to be read as seconds or milliseconds).
     for at in (naive, "1705298400", "1705298400000", "yesterday"):
-        response = client.get(f"{B}/action", params={"at": at}, headers=seeded["gateway"])
+        response = client.get(f"{B}/action", params={"at": at}, headers=seeded_keys["gateway"])
         assert_problem(response, 422, "at")
     fc = {"hours": [{"ts": T0, "t_out_c": 1.0, "q_sol_wm2": 0.0}]}
-    assert_problem(client.post(FC, json=fc, headers=seeded["gateway"]), 422, "hours[0].ts")
-    cycle = client.post(f"{B}/cycle", json={"at": 1705298400}, headers=seeded["operator"])
+    assert_problem(client.post(FC, json=fc, headers=seeded_keys["gateway"]), 422, "hours[0].ts")
+    cycle = client.post(f"{B}/cycle", json={"at": 1705298400}, headers=seeded_keys["operator"])
     assert_problem(cycle, 422, "at")
     assert snapshot(app) == before
 
 
 def test_timestamps_too_far_in_the_future_or_past(
-    client: TestClient, app: FastAPI, seeded: Any
+    client: TestClient, app: FastAPI, seeded_keys: Any
 ) -> None:
     before = snapshot(app)
     tolerance = Settings().future_tolerance_s
@@ -254,7 +193,7 @@ def test_timestamps_too_far_in_the_future_or_past(
         sample(0, ts="2099-12-31T23:55:00Z"),
         sample(0, ts="1969-12-31T23:55:00Z"),
     ]
-    out = client.post(TEL, json={"samples": rows}, headers=seeded["gateway"])
+    out = client.post(TEL, json={"samples": rows}, headers=seeded_keys["gateway"])
     assert_all_rows_rejected(
         out,
         [
@@ -267,31 +206,35 @@ def test_timestamps_too_far_in_the_future_or_past(
     # the calendar arithmetic of the fallback plan).
     for path in (f"{B}/action", f"{B}/forecast", "/action"):
         for at in ("9999-12-31T23:00:00Z", "0001-01-01T00:00:00+05:00", "2100-01-01T00:00:00Z"):
-            response = client.get(path, params={"at": at}, headers=seeded["gateway"])
+            response = client.get(path, params={"at": at}, headers=seeded_keys["gateway"])
             assert_problem(response, 422, "at")
     fc = {"hours": [{"ts": "2100-01-01T00:00:00Z", "t_out_c": 1.0, "q_sol_wm2": 0.0}]}
-    assert_problem(client.post(FC, json=fc, headers=seeded["gateway"]), 422, "hours[0].ts")
+    assert_problem(client.post(FC, json=fc, headers=seeded_keys["gateway"]), 422, "hours[0].ts")
     cycle = client.post(
-        f"{B}/cycle", json={"at": "9999-12-31T23:59:59Z"}, headers=seeded["operator"]
+        f"{B}/cycle", json={"at": "9999-12-31T23:59:59Z"}, headers=seeded_keys["operator"]
     )
     assert_problem(cycle, 422, "at")
     assert snapshot(app) == before
 
 
-def test_duplicates_with_different_values(client: TestClient, app: FastAPI, seeded: Any) -> None:
+def test_duplicates_with_different_values(
+    client: TestClient, app: FastAPI, seeded_keys: Any
+) -> None:
     before = snapshot(app)
     # Every row of this body contradicts a stored sample, or an earlier row of the body.
     body = {"samples": [sample(0, t_in_c=25.0), sample(1, p_hp_kw=2.5)]}
-    out = client.post(TEL, json=body, headers=seeded["gateway"])
+    out = client.post(TEL, json=body, headers=seeded_keys["gateway"])
     assert_all_rows_rejected(out, [("samples[0]", "conflict"), ("samples[1]", "conflict")])
-    exported = client.get(TEL, headers=seeded["operator"], params={"limit": 2}).json()["samples"]
+    exported = client.get(TEL, headers=seeded_keys["operator"], params={"limit": 2}).json()[
+        "samples"
+    ]
     assert [s["t_in_c"] for s in exported] == [20.5, 20.5]
     assert [s["p_hp_kw"] for s in exported] == [1.2, 1.2]
-    same_hour = [{"ts": iso(T0 + 9 * H), "t_out_c": t, "q_sol_wm2": 0.0} for t in (1.0, 4.0)]
-    response = client.post(FC, json={"hours": same_hour}, headers=seeded["gateway"])
+    same_hour = [{"ts": iso(T0 + 9 * HOUR_S), "t_out_c": t, "q_sol_wm2": 0.0} for t in (1.0, 4.0)]
+    response = client.post(FC, json={"hours": same_hour}, headers=seeded_keys["gateway"])
     problem = assert_problem(response, 422, "hours")
     assert "hours[1].ts is the same hour as hours[0].ts" in problem["errors"][0]["rule"]
-    taken = client.post("/v1/buildings", json=BUILDING, headers=seeded["operator"])
+    taken = client.post("/v1/buildings", json=BUILDING, headers=seeded_keys["operator"])
     assert_problem(taken, 409)
     assert snapshot(app) == before
 
@@ -306,11 +249,11 @@ def small_app(db_url: str) -> Iterator[tuple[TestClient, FastAPI]]:
 
 
 def test_oversized_bodies_declared_or_streamed(
-    small_app: tuple[TestClient, FastAPI], seeded: Any
+    small_app: tuple[TestClient, FastAPI], seeded_keys: Any
 ) -> None:
     client, app = small_app
     before = snapshot(app)
-    hours = [{"ts": iso(T0 + k * H), "t_out_c": 1.0, "q_sol_wm2": 0.0} for k in range(60)]
+    hours = [{"ts": iso(T0 + k * HOUR_S), "t_out_c": 1.0, "q_sol_wm2": 0.0} for k in range(60)]
     fc = json.dumps({"hours": hours}).encode()
     new = json.dumps({**BUILDING, "id": "house-2", "name": "x" * 3000}).encode()
     price = json.dumps({"w_c_usd_per_degc_h": 0.4, "pad": " " * 3000}).encode()
@@ -318,7 +261,7 @@ def test_oversized_bodies_declared_or_streamed(
              ("PUT", PRICE, price, "homeowner")]  # fmt: skip
     for method, url, body, role in cases:
         assert len(body) > 2048
-        headers = {**seeded[role], "content-type": "application/json"}
+        headers = {**seeded_keys[role], "content-type": "application/json"}
         declared = client.request(method, url, content=body, headers=headers)
         assert_problem(declared, 413)
 
@@ -332,9 +275,11 @@ def test_oversized_bodies_declared_or_streamed(
     assert snapshot(app) == before
 
 
-def test_wrong_content_type(client: TestClient, app: FastAPI, seeded: Any) -> None:
+def test_wrong_content_type(client: TestClient, app: FastAPI, seeded_keys: Any) -> None:
     before = snapshot(app)
-    good_fc = json.dumps({"hours": [{"ts": iso(T0 + 9 * H), "t_out_c": 1.0, "q_sol_wm2": 0.0}]})
+    good_fc = json.dumps(
+        {"hours": [{"ts": iso(T0 + 9 * HOUR_S), "t_out_c": 1.0, "q_sol_wm2": 0.0}]}
+    )
     good_tel = json.dumps({"samples": [sample(30)]})
     cases = [
         ("POST", TEL, good_tel, "text/plain", "gateway"),
@@ -348,7 +293,7 @@ def test_wrong_content_type(client: TestClient, app: FastAPI, seeded: Any) -> No
         ("POST", f"{B}/cycle", "{}", "text/plain", "operator"),
     ]
     for method, url, body, media, role in cases:
-        headers = dict(seeded[role])
+        headers = dict(seeded_keys[role])
         if media:
             headers["content-type"] = media
         response = client.request(method, url, content=body, headers=headers)
@@ -358,14 +303,14 @@ def test_wrong_content_type(client: TestClient, app: FastAPI, seeded: Any) -> No
     ok = client.post(
         FC,
         content=good_fc,
-        headers={**seeded["gateway"], "content-type": "application/json; charset=utf-8"},
+        headers={**seeded_keys["gateway"], "content-type": "application/json; charset=utf-8"},
     )
     assert ok.status_code == 200
 
 
-def test_unknown_or_malformed_building(client: TestClient, app: FastAPI, seeded: Any) -> None:
+def test_unknown_or_malformed_building(client: TestClient, app: FastAPI, seeded_keys: Any) -> None:
     before = snapshot(app)
-    op = seeded["operator"]
+    op = seeded_keys["operator"]
     ghost = "/v1/buildings/ghost"
     calls = [
         ("GET", ghost, None), ("GET", f"{ghost}/action", None), ("GET", f"{ghost}/telemetry", None),
@@ -384,21 +329,21 @@ def test_unknown_or_malformed_building(client: TestClient, app: FastAPI, seeded:
     assert snapshot(app) == before
 
 
-def test_w_c_outside_its_bounds(client: TestClient, app: FastAPI, seeded: Any) -> None:
+def test_w_c_outside_its_bounds(client: TestClient, app: FastAPI, seeded_keys: Any) -> None:
     before = snapshot(app)
     for path in (PRICE, "/discomfort-price"):  # the short path serves the only building
         for value in (0, -0.1, 100.0001, 1e308, "0.5", None, True):
             body = {"w_c_usd_per_degc_h": value}
-            response = client.put(path, json=body, headers=seeded["homeowner"])
+            response = client.put(path, json=body, headers=seeded_keys["homeowner"])
             assert_problem(response, 422, "w_c_usd_per_degc_h")
     new = {**BUILDING, "id": "house-2", "w_c_usd_per_degc_h": 0}
-    assert_problem(client.post("/v1/buildings", json=new, headers=seeded["operator"]), 422,
+    assert_problem(client.post("/v1/buildings", json=new, headers=seeded_keys["operator"]), 422,
                    "w_c_usd_per_degc_h")  # fmt: skip
     after = snapshot(app)
     assert after == before  # no new audit entry, no recalibration flag, same w_c
 
 
-def test_malformed_csv(client: TestClient, app: FastAPI, seeded: Any) -> None:
+def test_malformed_csv(client: TestClient, app: FastAPI, seeded_keys: Any) -> None:
     before = snapshot(app)
     header = ",".join(COLS)
     good = f"{iso(T0 + 300 * 40)},20.5,3,0,1,0"
@@ -416,12 +361,12 @@ def test_malformed_csv(client: TestClient, app: FastAPI, seeded: Any) -> None:
     ]
     for body, field in cases:
         response = client.post(
-            TEL, content=body, headers={**seeded["gateway"], "content-type": "text/csv"}
+            TEL, content=body, headers={**seeded_keys["gateway"], "content-type": "text/csv"}
         )
         assert_problem(response, 422, field)
     assert snapshot(app) == before
     # A header without rows is an empty, valid upload.
     empty = client.post(
-        TEL, content=header + "\n", headers={**seeded["gateway"], "content-type": "text/csv"}
+        TEL, content=header + "\n", headers={**seeded_keys["gateway"], "content-type": "text/csv"}
     )
     assert empty.json() == {"accepted": 0, "duplicates": 0, "rejected": 0, "rejections": []}

@@ -44,6 +44,7 @@ from numpy.testing import assert_allclose
 from sqlalchemy import text
 
 from controller.resample import CHANNELS, resample_hourly
+from controller.units import HOUR_S
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.db.session import make_sessionmaker
@@ -54,7 +55,6 @@ from service.repo.params import add_param_version
 SEED = 20240917
 KILLS = 4
 MAX_RESTART_S = 10.0
-H = 3600
 HISTORY_H = 30
 CATCH_UP_H = 3
 BUILDINGS = ("b0", "b1", "b2")
@@ -80,7 +80,7 @@ def make_samples(rng: random.Random, start: int, end: int) -> list[Row]:
     """Plausible 5-minute samples in [start, end): a slow indoor drift, cold outside."""
     out: list[Row] = []
     for ts in range(start, end, 300):
-        hour = (ts % 86400) / H
+        hour = (ts % 86400) / HOUR_S
         t_in = round(20.0 + 0.8 * math.sin(hour / 24 * 2 * math.pi) + rng.gauss(0, 0.05), 3)
         t_out = round(2.0 + 4.0 * math.sin((hour - 9) / 24 * 2 * math.pi), 3)
         q = round(max(0.0, 400.0 * math.sin((hour - 6) / 12 * math.pi)), 1)
@@ -145,8 +145,10 @@ class Gateway(threading.Thread):
 
     def _forecast(self, http: httpx.Client) -> None:
         """The next day's weather, until it is stored."""
-        first = self.samples[-1][0] // H * H
-        hours = [{"ts": _iso(first + k * H), "t_out_c": 1.0, "q_sol_wm2": 0.0} for k in range(26)]
+        first = self.samples[-1][0] // HOUR_S * HOUR_S
+        hours = [
+            {"ts": _iso(first + k * HOUR_S), "t_out_c": 1.0, "q_sol_wm2": 0.0} for k in range(26)
+        ]
         url = f"{self.base}/v1/buildings/{self.building}/forecast"
         while time.monotonic() < self.deadline:
             self.stats.add(requests=1)
@@ -166,7 +168,7 @@ class Gateway(threading.Thread):
     def run(self) -> None:
         # As a gateway back from an outage: the newest half hour first (the cycles plan
         # from it), then the history, oldest first.
-        since = self.samples[-1][0] // H * H - 1800
+        since = self.samples[-1][0] // HOUR_S * HOUR_S - 1800
         recent = [r for r in self.samples if r[0] >= since]
         order = recent + [r for r in self.samples if r[0] < since]
         with httpx.Client(timeout=5.0) as http:
@@ -376,9 +378,9 @@ def test_kill_9_under_load_loses_no_acknowledged_sample(tmp_path: Path) -> None:
     rng = random.Random(SEED)
     db = tmp_path / "crash.db"
     now = int(time.time())
-    start = (now // H - HISTORY_H) * H
+    start = (now // HOUR_S - HISTORY_H) * HOUR_S
     # Learned until 4 hours ago: the cycles of the last hours each have an hour to learn.
-    tokens = prepare(db, now // H * H - 5 * H)
+    tokens = prepare(db, now // HOUR_S * HOUR_S - 5 * HOUR_S)
     stats = Stats()
     server = Server(tmp_path, db, tokens["b0"])
     restarts: list[float] = []
@@ -413,8 +415,8 @@ def test_kill_9_under_load_loses_no_acknowledged_sample(tmp_path: Path) -> None:
         operator.stop.set()
         operator.join(timeout=60)
         # The scheduler catches up every hour of its window with no run recorded.
-        due = (int(time.time()) - 2 * 60) // H * H
-        window = [due - k * H for k in range(CATCH_UP_H)]
+        due = (int(time.time()) - 2 * 60) // HOUR_S * HOUR_S
+        window = [due - k * HOUR_S for k in range(CATCH_UP_H)]
         settle = time.monotonic() + 60
         while time.monotonic() < settle:
             with make_engine(f"sqlite:///{db}").connect() as conn:
@@ -452,20 +454,20 @@ def test_concurrent_writers_of_one_hour_leave_a_complete_hourly_row(engine: Any)
     from service.repo.telemetry import add_samples, get_hourly
 
     factory = make_sessionmaker(engine)
-    hour = 1_700_000_000 // H * H
+    hour = 1_700_000_000 // HOUR_S * HOUR_S
     rows = [(hour + 300 * k, 20.0 + k, 1.0, 0.0, 1.0, 0.0, False) for k in range(12)]
     with factory() as s:
         create_building(s, building_id="b", name="b", timezone="UTC", p_hp_max_kw=3.0,
                         p_bh_max_kw=6.0)  # fmt: skip
         s.commit()
     a = factory()
-    add_samples(a, building_id="b", samples=rows[0::2], received_ts=hour + H)
+    add_samples(a, building_id="b", samples=rows[0::2], received_ts=hour + HOUR_S)
     errors: list[BaseException] = []
 
     def writer_b() -> None:
         try:
             with factory() as b:
-                add_samples(b, building_id="b", samples=rows[1::2], received_ts=hour + H)
+                add_samples(b, building_id="b", samples=rows[1::2], received_ts=hour + HOUR_S)
                 b.commit()
         except BaseException as exc:  # reported below
             errors.append(exc)
@@ -478,6 +480,6 @@ def test_concurrent_writers_of_one_hour_leave_a_complete_hourly_row(engine: Any)
     thread.join(timeout=30)
     assert not thread.is_alive() and not errors, errors
     with factory() as s:
-        hourly = get_hourly(s, building_id="b", start_ts=hour, end_ts=hour + H)
+        hourly = get_hourly(s, building_id="b", start_ts=hour, end_ts=hour + HOUR_S)
     assert int(hourly.n_samples[0]) == 12
     assert_allclose(hourly.values[0, 0], np.mean([r[1] for r in rows]))

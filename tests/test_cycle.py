@@ -2,16 +2,14 @@
 
 The telemetry is a simulated house (the shipped example: second thermal-mass node,
 internal gains, sensor noise) under the reactive PI thermostat, 5-minute samples, with
-the pvlib-shipped TMY3 weather. The other cycle tests import the helpers below.
+the pvlib-shipped TMY3 weather (built by :mod:`tests.helpers.cycle`).
 """
 
 from __future__ import annotations
 
 import shutil
-from collections.abc import Iterator, Sequence
-from functools import lru_cache
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -22,109 +20,25 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from controller.model.params import ParamBounds, ThermalParams
 from controller.model.thermal import simulate_hours
-from controller.sim.closed_loop import Environment
-from controller.sim.house import load_house
-from controller.sim.simulator import TrueHouse
-from controller.sim.thermostat import thermostat_history
-from controller.sim.weather import load_weather
-from service.core.settings import CycleSettings, Settings
+from controller.units import HOUR_S
 from service.cycle.scheduling.runner import run_cycle, run_due_cycles
 from service.db.engine import make_engine
-from service.db.models import Building, CycleRun, ParamVersion, Plan
+from service.db.models import Building, CycleRun
 from service.db.session import make_sessionmaker
-from service.repo.buildings import create_building, set_discomfort_price
+from service.repo.buildings import set_discomfort_price
 from service.repo.forecasts import store_forecast
-from service.repo.telemetry import Sample, add_samples
-
-H = 3600
-TZ = "Etc/GMT+5"  # the weather file's fixed UTC-5, so local hours match the simulation
-HOUSE = load_house()
-# Small iteration counts keep a first fit to about a second; the defaults are larger.
-FAST: dict[str, Any] = {
-    "sysid_iter": 10,
-    "sysid_starts": 2,
-    "imitation_epochs": 5,
-    "calibration_iter": 20,
-    "calibration_windows": 4,
-}
-
-
-@lru_cache(maxsize=4)
-def thermostat_samples(days: float, start_day: int = 15) -> tuple[Sample, ...]:
-    """5-minute telemetry of the example house under the thermostat, from 00:00 local."""
-    truth = TrueHouse.from_houses([HOUSE])
-    env = Environment(load_weather(), HOUSE.schedule)
-    tel = thermostat_history(truth, env, start_day, days)
-    ts = (tel.ts.asi8 // 10**9).astype(np.int64)
-    cols = [tel.t_in_c[0], tel.t_out_c[0], tel.q_sol_wm2[0], tel.p_hp_kw[0], tel.p_bh_kw[0]]
-    return tuple(
-        (int(t), *(float(c[k]) for c in cols), False)  # type: ignore[misc]
-        for k, t in enumerate(ts)
-    )
-
-
-def fast_settings(url: str, **overrides: Any) -> Settings:
-    """The daemon's settings on ``url`` with small learning budgets; ``overrides`` are
-    fields of :class:`~service.core.settings.CycleSettings`."""
-    return Settings(database_url=url, cycle=CycleSettings(**{**FAST, **overrides}))
-
-
-def new_building(
-    factory: sessionmaker[Session],
-    building_id: str,
-    samples: Sequence[Sample] = (),
-    **options: Any,
-) -> None:
-    """A building with the example house's limits and schedule, and its telemetry."""
-    with factory() as s:
-        create_building(
-            s, building_id=building_id, name=building_id, timezone=TZ, p_hp_max_kw=3.0,
-            p_bh_max_kw=6.0, comfort_schedule_c=list(HOUSE.schedule.hourly_c), **options,
-        )  # fmt: skip
-        if samples:
-            add_samples(s, building_id=building_id, samples=list(samples), received_ts=0)
-        s.commit()
-
-
-def versions(factory: sessionmaker[Session], building_id: str) -> list[ParamVersion]:
-    with factory() as s:
-        stmt = select(ParamVersion).where(ParamVersion.building_id == building_id)
-        return list(s.scalars(stmt.order_by(ParamVersion.version)))
-
-
-def building_row(factory: sessionmaker[Session], building_id: str) -> Building:
-    with factory() as s:
-        b = s.get(Building, building_id)
-        assert b is not None
-        return b
-
-
-def plan_row(factory: sessionmaker[Session], building_id: str, hour: int) -> Plan:
-    with factory() as s:
-        p = s.get(Plan, (building_id, hour))
-        assert p is not None
-        return p
-
-
-START = thermostat_samples(5)[0][0]  # 00:00 local of the first day
-FIT_H = START + 96 * H  # the first cycle: four days of history
-
-
-@pytest.fixture(scope="module")
-def fitted_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A database whose building ``h1`` (online mode) had its first fit at FIT_H, with a
-    fifth day of telemetry after it; tests work on copies."""
-    from service.db.migrate import upgrade
-
-    path = tmp_path_factory.mktemp("fitted") / "fitted.db"
-    engine = make_engine(f"sqlite:///{path}")
-    upgrade(engine)
-    factory = make_sessionmaker(engine)
-    new_building(factory, "h1", thermostat_samples(5))
-    out = run_cycle(factory, building_id="h1", at_ts=FIT_H, settings=fast_settings("x"))
-    assert out.source == "mpc", out.reason
-    engine.dispose()
-    return path
+from service.repo.telemetry import add_samples
+from tests.helpers.cycle import (
+    FIT_H,
+    HOUSE,
+    START,
+    building_row,
+    fast_settings,
+    new_building,
+    plan_row,
+    thermostat_samples,
+    versions,
+)
 
 
 @pytest.fixture
@@ -147,14 +61,14 @@ def test_first_fit_publishes_plausible_parameters_and_an_mpc_plan(db_url: str) -
         )
         assert (out.source, out.hour_ts, out.param_version) == ("mpc", FIT_H, 1)
         (v,) = versions(factory, "h1")
-        assert v.reason == "initial-fit" and v.learned_until_ts == FIT_H - H
+        assert v.reason == "initial-fit" and v.learned_until_ts == FIT_H - HOUR_S
         theta = ThermalParams.from_dicts([v.theta_state])
         assert bool(ParamBounds().contains(theta)[0])
         assert v.theta_cost is not None and all(x > 0 for x in v.theta_cost.values())
         assert v.losses is not None and v.losses["state_multi_step_c2"] < 0.5
         assert v.identifiability is not None and "summary" in v.identifiability
         b = building_row(factory, "h1")
-        assert b.learned_until_ts == FIT_H - H and not b.calibration_needed
+        assert b.learned_until_ts == FIT_H - HOUR_S and not b.calibration_needed
         assert b.calibrated_w_c == b.w_c
 
         plan = plan_row(factory, "h1", FIT_H)
@@ -168,7 +82,7 @@ def test_first_fit_publishes_plausible_parameters_and_an_mpc_plan(db_url: str) -
         # same hours one day earlier) from the newest indoor sample.
         samples = thermostat_samples(5)
         x0 = [s for s in samples if s[0] < FIT_H][-1][1]
-        day = [s for s in samples if FIT_H - 24 * H <= s[0] < FIT_H]
+        day = [s for s in samples if FIT_H - 24 * HOUR_S <= s[0] < FIT_H]
         t_out = np.array([s[2] for s in day]).reshape(24, 12).mean(1)
         q_sol = np.array([s[3] for s in day]).reshape(24, 12).mean(1)
 
@@ -199,12 +113,12 @@ def test_too_little_history_falls_back_with_the_reason(tmp_path: Path) -> None:
     try:
         new_building(factory, "h1", thermostat_samples(5)[: 12 * 48])
         out = run_cycle(
-            factory, building_id="h1", at_ts=START + 48 * H, settings=fast_settings(url)
+            factory, building_id="h1", at_ts=START + 48 * HOUR_S, settings=fast_settings(url)
         )
         assert out.source == "fallback" and out.param_version is None
         assert "not enough history" in out.reason and "48 of 72 hours" in out.reason
         assert versions(factory, "h1") == []
-        plan = plan_row(factory, "h1", START + 48 * H)
+        plan = plan_row(factory, "h1", START + 48 * HOUR_S)
         assert plan.source == "fallback" and plan.reason == out.reason
         # The fallback is the comfort schedule: 21 °C from 06:00 local.
         assert [s["t_in_c"] for s in plan.steps][:7] == [18.0] * 6 + [21.0]
@@ -227,7 +141,7 @@ def test_no_fresh_temperature_falls_back_but_keeps_the_fit(tmp_path: Path) -> No
         out = run_cycle(factory, building_id="h1", at_ts=FIT_H, settings=fast_settings(url))
         assert out.source == "fallback" and "no fresh indoor temperature" in out.reason
         assert [v.reason for v in versions(factory, "h1")] == ["initial-fit"]
-        assert building_row(factory, "h1").learned_until_ts == FIT_H - H
+        assert building_row(factory, "h1").learned_until_ts == FIT_H - HOUR_S
     finally:
         engine.dispose()
 
@@ -237,25 +151,25 @@ def test_rerun_does_not_learn_again_and_replaces_the_plan(
 ) -> None:
     factory, url = fitted
     settings = fast_settings(url)
-    hour = FIT_H + H
+    hour = FIT_H + HOUR_S
     first = run_cycle(factory, building_id="h1", at_ts=hour, settings=settings)
     assert first.source == "mpc"
     assert first.learning["online_update"]["status"] in ("accepted", "rejected")
     assert first.learning["calibration"]["status"] == "stepped"  # online mode
     after_first = versions(factory, "h1")
     assert len(after_first) == 2 and "online-calibration" in after_first[-1].reason
-    assert building_row(factory, "h1").learned_until_ts == hour - H
+    assert building_row(factory, "h1").learned_until_ts == hour - HOUR_S
     old = plan_row(factory, "h1", hour)
     assert old.forecast_sources == ["persistence"] * 24
 
     with factory() as s:  # a forecast arrives; the re-run must plan with it
-        rows = [(hour + k * H, -5.0, 0.0) for k in range(24)]
+        rows = [(hour + k * HOUR_S, -5.0, 0.0) for k in range(24)]
         store_forecast(s, building_id="h1", hours=rows, issued_ts=hour)
         s.commit()
     again = run_cycle(factory, building_id="h1", at_ts=hour + 600, settings=settings)
     assert "online_update" not in again.learning and "calibration" not in again.learning
     assert len(versions(factory, "h1")) == 2 and again.param_version == first.param_version
-    assert building_row(factory, "h1").learned_until_ts == hour - H
+    assert building_row(factory, "h1").learned_until_ts == hour - HOUR_S
     new = plan_row(factory, "h1", hour)
     assert new.forecast_sources == ["forecast"] * 24
     # −5 °C all day instead of yesterday's weather: more heat is planned.
@@ -274,14 +188,14 @@ def test_a_price_change_in_initial_mode_recalibrates_exactly_once(
         assert b is not None
         b.calibration_mode = "initial"
         s.commit()
-    out = run_cycle(factory, building_id="h1", at_ts=FIT_H + H, settings=settings)
+    out = run_cycle(factory, building_id="h1", at_ts=FIT_H + HOUR_S, settings=settings)
     assert "calibration" not in out.learning  # no price change, no step in initial mode
     cost_before = versions(factory, "h1")[-1].theta_cost
     with factory() as s:
         set_discomfort_price(s, building_id="h1", w_c=2.0, actor="test")
         s.commit()
     assert building_row(factory, "h1").calibration_needed
-    out = run_cycle(factory, building_id="h1", at_ts=FIT_H + 2 * H, settings=settings)
+    out = run_cycle(factory, building_id="h1", at_ts=FIT_H + 2 * HOUR_S, settings=settings)
     assert out.learning["calibration"]["status"] == "recalibrated", out.learning
     assert out.learning["calibration"]["weights"][0] == 2.0
     b = building_row(factory, "h1")
@@ -289,7 +203,7 @@ def test_a_price_change_in_initial_mode_recalibrates_exactly_once(
     latest = versions(factory, "h1")[-1]
     assert "recalibration" in latest.reason and latest.theta_cost != cost_before
     for k in (3, 4):
-        out = run_cycle(factory, building_id="h1", at_ts=FIT_H + k * H, settings=settings)
+        out = run_cycle(factory, building_id="h1", at_ts=FIT_H + k * HOUR_S, settings=settings)
         assert "calibration" not in out.learning
     assert sum("recalibration" in v.reason for v in versions(factory, "h1")) == 1
 
@@ -307,10 +221,10 @@ def test_one_buildings_bad_data_does_not_touch_another(
         factory = make_sessionmaker(engine)
         if name == "neighbour":
             # Enough covered hours, but a gap every 20 hours: no 24-hour window to fit on.
-            gappy = [s for s in thermostat_samples(5) if (s[0] - START) // H % 20 != 19]
+            gappy = [s for s in thermostat_samples(5) if (s[0] - START) // HOUR_S % 20 != 19]
             new_building(factory, "bad", gappy)
         outs = {o.building_id: o for o in run_due_cycles(
-            factory, at_ts=FIT_H + H, settings=fast_settings(url)
+            factory, at_ts=FIT_H + HOUR_S, settings=fast_settings(url)
         )}  # fmt: skip
         engine.dispose()
         if name == "neighbour":
@@ -342,7 +256,7 @@ def test_an_operators_theta_plans_early_and_starts_the_first_fit(tmp_path: Path)
             )  # fmt: skip
             s.commit()
         early = run_cycle(
-            factory, building_id="h1", at_ts=START + 48 * H, settings=fast_settings(url)
+            factory, building_id="h1", at_ts=START + 48 * HOUR_S, settings=fast_settings(url)
         )
         assert early.source == "mpc" and early.param_version == 1
         assert early.learning["initial_fit"] == "waiting: 48 of 72 hours covered"
@@ -357,7 +271,9 @@ def test_an_operators_theta_plans_early_and_starts_the_first_fit(tmp_path: Path)
         assert [v.reason for v in versions(factory, "h1")][-1] == "initial-fit"
         # The fit started from the operator's θ_state (no warm start of its own).
         with factory() as s:
-            series = get_hourly(s, building_id="h1", start_ts=FIT_H - 28 * 24 * H, end_ts=FIT_H)
+            series = get_hourly(
+                s, building_id="h1", start_ts=FIT_H - 28 * 24 * HOUR_S, end_ts=FIT_H
+            )
         theta = ThermalParams.from_dicts([HOUSE.theta_state])
         ref = state_loss(theta, agent.data_from_series(series), 24)
         assert_allclose(out.learning["initial_fit"]["warm_start_state_c2"], float(ref[0]))

@@ -1,5 +1,5 @@
 """COP anomalies through the hourly cycle (``run_cycle``) on the fault scenarios' house and
-database set-up (tests/test_learning_faults.py): isolated hours in which the reported
+database set-up (:mod:`tests.helpers.faults`): isolated hours in which the reported
 heat-pump power heated nothing are counted in the run record's online update, and the
 models learned around them keep describing the true house.
 
@@ -16,12 +16,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from test_learning_faults import F0, T0, TRUE, WEATHER, N, run_scenario, truth_mse
 
 from controller.model.thermal import simulate_hours
 from service.repo.telemetry import Sample
-
-__all__ = ["run_scenario"]
+from tests.helpers.faults import F0, T0, TRUE, WEATHER, N, truth_mse
 
 
 def _heating() -> torch.Tensor:

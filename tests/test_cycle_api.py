@@ -11,23 +11,24 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import auth
 from fastapi import FastAPI
 from starlette.testclient import TestClient
-from test_cycle import FIT_H, H, fast_settings, fitted_template, new_building
 
 import service.cycle.scheduling.fleet_hour as batch
+from controller.units import HOUR_S
 from service.api.app import create_app
 from service.core.clock import ManualClock
 from service.core.timeutil import iso
 from service.repo.keys import create_key
+from tests.helpers.api import auth
+from tests.helpers.cycle import FIT_H, fast_settings, new_building
 
 URL = "/v1/buildings/h1/cycle"
 
 
 @pytest.fixture
 def clock() -> ManualClock:
-    return ManualClock(FIT_H + H + 125)  # 2 minutes past the hour after the first fit
+    return ManualClock(FIT_H + HOUR_S + 125)  # 2 minutes past the hour after the first fit
 
 
 @pytest.fixture
@@ -37,9 +38,6 @@ def app(fitted_template: Path, tmp_path: Path, clock: ManualClock) -> Iterator[F
     application = create_app(fast_settings(f"sqlite:///{target}"), clock=clock)
     yield application
     application.state.engine.dispose()
-
-
-__all__ = ["fitted_template"]  # the fixture, shared with test_cycle
 
 
 @pytest.fixture
@@ -68,7 +66,7 @@ def client(app: FastAPI) -> Iterator[TestClient]:
 def test_cycle_returns_the_action_and_phase_timings(
     client: TestClient, keys: dict[str, str]
 ) -> None:
-    hour = FIT_H + H
+    hour = FIT_H + HOUR_S
     r = client.post(URL, json={"at": iso(hour + 900)}, headers=auth(keys["operator"]))
     assert r.status_code == 200, r.text
     body = r.json()
@@ -93,13 +91,13 @@ def test_at_from_the_query_or_the_app_clock(
 ) -> None:
     op = auth(keys["operator"])
     by_clock = client.post(URL, headers=op).json()
-    assert by_clock["hour"] == iso(FIT_H + H)
-    by_query = client.post(URL, params={"at": iso(FIT_H + 2 * H)}, headers=op).json()
-    assert by_query["hour"] == iso(FIT_H + 2 * H)
+    assert by_clock["hour"] == iso(FIT_H + HOUR_S)
+    by_query = client.post(URL, params={"at": iso(FIT_H + 2 * HOUR_S)}, headers=op).json()
+    assert by_query["hour"] == iso(FIT_H + 2 * HOUR_S)
     # The clock is what the whole API calls now: /action's default hour follows it.
-    clock.set(FIT_H + 2 * H + 10)
+    clock.set(FIT_H + 2 * HOUR_S + 10)
     action = client.get("/v1/buildings/h1/action", headers=op).json()
-    assert action["valid_from"] == iso(FIT_H + 2 * H) and action == by_query["action"]
+    assert action["valid_from"] == iso(FIT_H + 2 * HOUR_S) and action == by_query["action"]
     bad = client.post(URL, json={"at": "2024-01-01T00:00:00"}, headers=op)
     assert bad.status_code == 422
 
@@ -111,7 +109,7 @@ def test_ingest_checks_for_future_samples_by_the_app_clock(
     rows = [
         {"ts": iso(t), "t_in_c": 20.0, "t_out_c": 0.0, "q_sol_wm2": 0.0, "p_hp_kw": 1.0,
          "p_bh_kw": 0.0}
-        for t in (now - 300, now + 2 * H)
+        for t in (now - 300, now + 2 * HOUR_S)
     ]  # fmt: skip
     r = client.post(
         "/v1/buildings/h1/telemetry", json={"samples": rows}, headers=auth(keys["gateway"])
@@ -130,7 +128,7 @@ def test_only_operators_of_the_building_may_run_a_cycle(
     client: TestClient, keys: dict[str, str], key: str | None, status: int
 ) -> None:
     headers = auth(keys[key]) if key else {}
-    r = client.post(URL, json={"at": iso(FIT_H + H)}, headers=headers)
+    r = client.post(URL, json={"at": iso(FIT_H + HOUR_S)}, headers=headers)
     assert r.status_code == status, r.text
     missing = client.post("/v1/buildings/nope/cycle", headers=auth(keys["operator"]))
     assert missing.status_code == 404
@@ -151,7 +149,9 @@ def test_action_answers_while_a_cycle_computes(
     result: dict[str, Any] = {}
 
     def post() -> None:
-        response = client.post(URL, json={"at": iso(FIT_H + H)}, headers=auth(keys["operator"]))
+        response = client.post(
+            URL, json={"at": iso(FIT_H + HOUR_S)}, headers=auth(keys["operator"])
+        )
         result["status"] = response.status_code
 
     worker = threading.Thread(target=post)

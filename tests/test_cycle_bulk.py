@@ -17,11 +17,10 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 from sqlalchemy import Engine, delete, event, select, text, update
 from sqlalchemy.orm import Session, sessionmaker
-from test_cycle import FIT_H, H, fast_settings, new_building, thermostat_samples
-from test_fleet import _clone
 
 import service.cycle.storage.writes as store
 from controller.resample import HourlySeries, resample_hourly
+from controller.units import HOUR_S
 from service.actions import fallback_action, fallback_schedule
 from service.cycle.scheduling.fleet_hour import run_batch
 from service.cycle.scheduling.runner import run_cycle
@@ -38,8 +37,10 @@ from service.repo.buildings import create_building
 from service.repo.forecasts import forecast_window, store_forecast
 from service.repo.home import add_away, overrides, start_hold, store_prices
 from service.repo.telemetry import add_samples, get_samples
+from tests.helpers.cycle import FIT_H, fast_settings, new_building, thermostat_samples
+from tests.helpers.database import clone_building, raw_insert
 
-HOUR = FIT_H + H  # the hour after the first fit
+HOUR = FIT_H + HOUR_S  # the hour after the first fit
 CLONES = ("h2", "h3", "h4", "h5", "h6")
 
 
@@ -52,7 +53,7 @@ def fleet(db_url: str) -> Iterator[tuple[Engine, sessionmaker[Session], str]]:
     first = run_cycle(factory, building_id="h1", at_ts=FIT_H, settings=fast_settings(db_url))
     assert first.source == "mpc", first.reason
     for b in CLONES:
-        _clone(engine, "h1", b)
+        clone_building(engine, "h1", b)
     yield engine, factory, db_url
     engine.dispose()
 
@@ -61,20 +62,24 @@ def _home_data(engine: Engine, factory: sessionmaker[Session]) -> None:
     """h2 a hold; h3 an away period and posted prices; h4 a partial stored forecast and a
     backup lockout; h5 no parameter version; h6 no samples in the last six hours."""
     with factory() as s:
-        start_hold(s, building_id="h2", setpoint_c=23.0, start_ts=HOUR - 2 * H,
-                   end_ts=HOUR + 5 * H, actor="t")  # fmt: skip
-        add_away(s, building_id="h3", setpoint_c=14.0, start_ts=HOUR + 3 * H,
-                 end_ts=HOUR + 10 * H, actor="t", now_ts=HOUR - H)  # fmt: skip
-        store_prices(s, building_id="h3", actor="t", now_ts=HOUR - H,
-                     prices=[(HOUR + k * H, 0.1 + 0.02 * k) for k in range(12)])  # fmt: skip
-        store_forecast(s, building_id="h4", issued_ts=HOUR - H,
-                       hours=[(HOUR + k * H, -3.0 + k, 10.0 * k) for k in range(6)])  # fmt: skip
+        start_hold(s, building_id="h2", setpoint_c=23.0, start_ts=HOUR - 2 * HOUR_S,
+                   end_ts=HOUR + 5 * HOUR_S, actor="t")  # fmt: skip
+        add_away(s, building_id="h3", setpoint_c=14.0, start_ts=HOUR + 3 * HOUR_S,
+                 end_ts=HOUR + 10 * HOUR_S, actor="t", now_ts=HOUR - HOUR_S)  # fmt: skip
+        store_prices(s, building_id="h3", actor="t", now_ts=HOUR - HOUR_S,
+                     prices=[(HOUR + k * HOUR_S, 0.1 + 0.02 * k) for k in range(12)])  # fmt: skip
+        store_forecast(
+            s, building_id="h4", issued_ts=HOUR - HOUR_S,
+            hours=[(HOUR + k * HOUR_S, -3.0 + k, 10.0 * k) for k in range(6)],
+        )  # fmt: skip
         b4 = s.get(Building, "h4")
         assert b4 is not None
         b4.bh_lockout_above_c = 2.0
         s.execute(delete(ParamVersion).where(ParamVersion.building_id == "h5"))
         s.execute(
-            delete(Telemetry).where(Telemetry.building_id == "h6", Telemetry.ts >= HOUR - 7 * H)
+            delete(Telemetry).where(
+                Telemetry.building_id == "h6", Telemetry.ts >= HOUR - 7 * HOUR_S
+            )
         )
         s.commit()
 
@@ -108,10 +113,10 @@ def test_a_chunks_inputs_equal_each_buildings_own_and_the_stored_data(
                 s, building_id=b, hour_ts=HOUR, settings=settings, timer=PhaseTimer()
             )
         _same(many[b], alone[b], b)
-    ends = HOUR + H * np.arange(1, 25)
+    ends = HOUR + HOUR_S * np.arange(1, 25)
     # Independent references, from the stored rows.
     src = many["h2"].plan_target_source
-    assert src == tuple("hold" if e < HOUR + 5 * H else "schedule" for e in ends)
+    assert src == tuple("hold" if e < HOUR + 5 * HOUR_S else "schedule" for e in ends)
     assert_allclose(many["h2"].plan_target_c[:4], 23.0)
     assert many["h3"].plan_target_source[2:9] == ("away",) * 7
     assert_allclose(many["h3"].plan_target_c[2:9], 14.0)
@@ -123,7 +128,7 @@ def test_a_chunks_inputs_equal_each_buildings_own_and_the_stored_data(
         w_e = s.scalar(select(Building.w_e).where(Building.id == "h3"))
         (hourly_t,) = s.execute(
             select(TelemetryHourly.t_out_c).where(
-                TelemetryHourly.building_id == "h1", TelemetryHourly.hour_ts == HOUR - 24 * H
+                TelemetryHourly.building_id == "h1", TelemetryHourly.hour_ts == HOUR - 24 * HOUR_S
             )
         ).one()
         newest = s.scalar(text("SELECT max(ts) FROM telemetry WHERE building_id = 'h6'"))
@@ -190,7 +195,7 @@ def test_bad_buildings_cost_only_themselves(
         # h2: a thermostat stuck at one value for the last seven hours.
         conn.execute(
             update(Telemetry)
-            .where(Telemetry.building_id == "h2", Telemetry.ts >= HOUR - 7 * H)
+            .where(Telemetry.building_id == "h2", Telemetry.ts >= HOUR - 7 * HOUR_S)
             .values(t_in_c=20.5)
         )
         # h3: a broken comfort schedule (no hour has a setpoint): its inputs fail.
@@ -288,7 +293,7 @@ def test_vectorised_stuck_hours_equal_the_run_by_run_rule() -> None:
         missing = rng.random(n) < (0.1 if trial % 4 else 0.0)
         vals[missing] = np.nan
         series = HourlySeries(
-            H * np.arange(n, dtype=np.int64), vals, np.ones(n), np.ones(n, dtype=np.int64),
+            HOUR_S * np.arange(n, dtype=np.int64), vals, np.ones(n), np.ones(n, dtype=np.int64),
             missing, np.zeros(n, dtype=bool),
         )  # fmt: skip
         ref = _stuck_reference(series)
@@ -304,14 +309,14 @@ def test_the_chunks_fallback_equals_the_action_modules(
     _home_data(engine, factory)
     with factory() as s:
         start_hold(s, building_id="h4", setpoint_c=22.5, start_ts=HOUR + 1800,
-                   end_ts=HOUR + 3 * H, actor="t")  # fmt: skip
+                   end_ts=HOUR + 3 * HOUR_S, actor="t")  # fmt: skip
         s.commit()
     with factory() as s:
         for b in ("h1", "h2", "h3", "h4"):
             building = s.get(Building, b)
             assert building is not None
             for at in (HOUR, HOUR + 2400):
-                ov = overrides(s, building_id=b, start_ts=HOUR, end_ts=HOUR + 24 * H)
+                ov = overrides(s, building_id=b, start_ts=HOUR, end_ts=HOUR + 24 * HOUR_S)
                 fc = forecast_window(s, building_id=b, at_ts=HOUR)
                 mine = fallback_action(building, at_ts=at, reason="r", ov=ov)
                 theirs = fallback_action(building, at_ts=at, reason="r", session=s)
@@ -321,18 +326,8 @@ def test_the_chunks_fallback_equals_the_action_modules(
     assert any(not step.backup_allowed for step in sched)  # h4's lockout mattered
 
 
-def _raw_insert(session: Session, building_id: str, samples: list[Any], received_ts: int) -> None:
-    conn = session.connection()
-    mark = "?" if conn.dialect.paramstyle == "qmark" else "%s"
-    columns = "building_id, ts, t_in_c, t_out_c, q_sol_wm2, p_hp_kw, p_bh_kw, defrost, received_ts"
-    conn.exec_driver_sql(
-        f"INSERT INTO telemetry ({columns}) VALUES ({', '.join([mark] * 9)})",
-        [(building_id, *x, received_ts) for x in samples],
-    )
-
-
 def test_the_chunks_refresh_finds_exactly_the_stale_hours(session: Session) -> None:
-    t0 = 1_700_000_000 // H * H
+    t0 = 1_700_000_000 // HOUR_S * HOUR_S
 
     def samples(hour: int, minutes: range, t_in: float) -> list[Any]:
         return [(hour + 60 * m, t_in + m / 100, 2.0, 0.0, 1.0, 0.0, False) for m in minutes]
@@ -341,33 +336,37 @@ def test_the_chunks_refresh_finds_exactly_the_stale_hours(session: Session) -> N
         create_building(session, building_id=b, name=b, timezone="UTC", p_hp_max_kw=3,
                         p_bh_max_kw=6)  # fmt: skip
         add_samples(session, building_id=b, samples=samples(t0, range(0, 30, 5), 20.0))
-        add_samples(session, building_id=b, samples=samples(t0 + H, range(0, 60, 5), 21.0))
-    _raw_insert(session, "a", samples(t0, range(30, 60, 5), 20.0), 4_000_000_000)  # late
-    _raw_insert(session, "b", samples(t0 + 2 * H, range(0, 60, 5), 22.0), 0)  # no row
+        add_samples(session, building_id=b, samples=samples(t0 + HOUR_S, range(0, 60, 5), 21.0))
+    raw_insert(session, "a", samples(t0, range(30, 60, 5), 20.0), 4_000_000_000)  # late
+    raw_insert(session, "b", samples(t0 + 2 * HOUR_S, range(0, 60, 5), 22.0), 0)  # no row
     # c: a receipt stamped ahead of the clock that computed its row; the row has every
     # sample, so resampling it would change nothing.
-    add_samples(session, building_id="c", samples=samples(t0 + 2 * H, range(0, 60, 5), 19.0),
+    add_samples(session, building_id="c", samples=samples(t0 + 2 * HOUR_S, range(0, 60, 5), 19.0),
                 received_ts=5_000_000_000)  # fmt: skip
-    assert set(stale_hours(session, building_id="c", start_ts=t0, end_ts=t0 + 3 * H)) == {
-        t0 + 2 * H
+    assert set(stale_hours(session, building_id="c", start_ts=t0, end_ts=t0 + 3 * HOUR_S)) == {
+        t0 + 2 * HOUR_S
     }
     settings = fast_settings("sqlite://", history_days=3)
-    got = refresh_chunk(session, ["a", "b", "c"], hour_ts=t0 + 3 * H, settings=settings, now_ts=5)
-    assert got == {"a": [t0], "b": [t0 + 2 * H]}
-    row_c = session.get(TelemetryHourly, ("c", t0 + 2 * H))
+    got = refresh_chunk(
+        session, ["a", "b", "c"], hour_ts=t0 + 3 * HOUR_S, settings=settings, now_ts=5
+    )
+    assert got == {"a": [t0], "b": [t0 + 2 * HOUR_S]}
+    row_c = session.get(TelemetryHourly, ("c", t0 + 2 * HOUR_S))
     assert row_c is not None and row_c.n_samples == 12 and row_c.t_in_c is not None
     assert_allclose(row_c.t_in_c, np.mean([19.0 + m / 100 for m in range(0, 60, 5)]))
-    for b, hour in (("a", t0), ("b", t0 + 2 * H)):
-        stored = get_samples(session, building_id=b, start_ts=hour, end_ts=hour + H)
+    for b, hour in (("a", t0), ("b", t0 + 2 * HOUR_S)):
+        stored = get_samples(session, building_id=b, start_ts=hour, end_ts=hour + HOUR_S)
         ref = resample_hourly(
             np.array([x[0] for x in stored]), np.array([x[1:6] for x in stored]),
-            start_hour_s=hour, end_hour_s=hour + H,
+            start_hour_s=hour, end_hour_s=hour + HOUR_S,
         )  # fmt: skip
         row = session.get(TelemetryHourly, (b, hour))
         assert row is not None and row.n_samples == 12 and row.t_in_c is not None
         assert_allclose(row.t_in_c, ref.values[0, 0])
         assert row.computed_ts == (4_000_000_000 if b == "a" else 5)
     assert (
-        refresh_chunk(session, ["a", "b", "c"], hour_ts=t0 + 3 * H, settings=settings, now_ts=6)
+        refresh_chunk(
+            session, ["a", "b", "c"], hour_ts=t0 + 3 * HOUR_S, settings=settings, now_ts=6
+        )
         == {}
     )

@@ -8,16 +8,15 @@ from pathlib import Path
 
 import pytest
 from sqlalchemy import select
-from test_cycle import FAST, FIT_H, H, fitted_template
 from typer.testing import CliRunner
 
+from controller.units import HOUR_S
 from service.cli.main import _register, app
 from service.core.timeutil import iso
 from service.db.engine import make_engine
 from service.db.models import CycleRun
 from service.db.session import make_sessionmaker
-
-__all__ = ["fitted_template"]  # the fixture, shared with test_cycle
+from tests.helpers.cycle import FAST, FIT_H
 
 
 @pytest.fixture
@@ -33,20 +32,29 @@ def db(fitted_template: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -
 
 
 def test_cycle_prints_the_outcome_as_json(db: str) -> None:
-    result = CliRunner().invoke(app, ["cycle", "--building", "h1", "--at", iso(FIT_H + H)])
+    result = CliRunner().invoke(app, ["cycle", "--building", "h1", "--at", iso(FIT_H + HOUR_S)])
     assert result.exit_code == 0, result.output
     body = json.loads(result.stdout)
-    assert body["hour"] == iso(FIT_H + H) and body["source"] == "mpc"
-    assert body["action"]["valid_from"] == iso(FIT_H + H) and body["phases_s"]["solve"] > 0
+    assert body["hour"] == iso(FIT_H + HOUR_S) and body["source"] == "mpc"
+    assert body["action"]["valid_from"] == iso(FIT_H + HOUR_S) and body["phases_s"]["solve"] > 0
 
 
 def test_replay_runs_each_hour_in_order(db: str) -> None:
     result = CliRunner().invoke(
-        app, ["replay", "--building", "h1", "--from", iso(FIT_H + H), "--to", iso(FIT_H + 4 * H)]
+        app,
+        [
+            "replay",
+            "--building",
+            "h1",
+            "--from",
+            iso(FIT_H + HOUR_S),
+            "--to",
+            iso(FIT_H + 4 * HOUR_S),
+        ],
     )
     assert result.exit_code == 0, result.output
     lines = result.stdout.strip().splitlines()
-    assert [line.split()[0] for line in lines[:-1]] == [iso(FIT_H + k * H) for k in (1, 2, 3)]
+    assert [line.split()[0] for line in lines[:-1]] == [iso(FIT_H + k * HOUR_S) for k in (1, 2, 3)]
     assert lines[-1] == "3 mpc, 0 fallback hour(s)"
     engine = make_engine(db)
     with make_sessionmaker(engine)() as s:
@@ -54,7 +62,7 @@ def test_replay_runs_each_hour_in_order(db: str) -> None:
         stamped = [(int(h), int(t)) for h, t in rows]
     engine.dispose()
     # Each replayed hour is stamped as the live scheduler would have run it, at :02.
-    assert stamped[1:] == [(FIT_H + k * H, FIT_H + k * H + 120) for k in (1, 2, 3)]
+    assert stamped[1:] == [(FIT_H + k * HOUR_S, FIT_H + k * HOUR_S + 120) for k in (1, 2, 3)]
 
 
 @pytest.mark.parametrize(

@@ -15,13 +15,13 @@ import pytest
 import torch
 from numpy.testing import assert_allclose
 from sqlalchemy.orm import Session, sessionmaker
-from test_cycle import building_row, fast_settings, versions
 
 from controller.agent import hourly as agent
 from controller.learning import HourlyData, RewardWeights, initial_cost_guess
 from controller.learning.synthetic import random_actions, random_weather, reactive_thermostat
 from controller.model.params import ParamBounds, ThermalParams
 from controller.model.thermal import simulate_hours
+from controller.units import HOUR_S
 from service.cycle.planning.config import agent_config
 from service.cycle.scheduling.runner import run_cycle
 from service.db.engine import make_engine
@@ -31,8 +31,8 @@ from service.db.session import make_sessionmaker
 from service.repo.buildings import create_building
 from service.repo.params import add_param_version
 from service.repo.telemetry import add_samples
+from tests.helpers.cycle import building_row, fast_settings, versions
 
-H = 3600
 T0 = 1_700_000_000 // 86_400 * 86_400  # a UTC midnight
 
 
@@ -186,10 +186,10 @@ def failing_db(tmp_path: Path) -> Iterator[sessionmaker[Session]]:
             s, building_id="b", theta_state=IN_USE.to_dicts()[0], theta_cost=cost.to_dicts()[0],
             reason="initial-fit",
         )  # fmt: skip
-        v.learned_until_ts = T0 + 96 * H
+        v.learned_until_ts = T0 + 96 * HOUR_S
         b = s.get(Building, "b")
         assert b is not None
-        b.learned_until_ts = T0 + 96 * H
+        b.learned_until_ts = T0 + 96 * HOUR_S
         b.calibration_needed = False
         s.commit()
     yield factory
@@ -201,18 +201,18 @@ def test_rejected_twice_while_predicting_badly_falls_back(
 ) -> None:
     factory = failing_db
     settings = fast_settings("sqlite://")
-    first = run_cycle(factory, building_id="b", at_ts=T0 + 98 * H, settings=settings)
+    first = run_cycle(factory, building_id="b", at_ts=T0 + 98 * HOUR_S, settings=settings)
     update = first.learning["online_update"]
     assert update["status"] == "rejected" and update["rejections_in_a_row"] == 1
     assert first.source == "mpc"  # one rejection is not yet a reason to stop
-    second = run_cycle(factory, building_id="b", at_ts=T0 + 99 * H, settings=settings)
+    second = run_cycle(factory, building_id="b", at_ts=T0 + 99 * HOUR_S, settings=settings)
     assert second.source == "fallback", second.reason
     assert "learning rejected 2 times in a row" in second.reason
     assert second.learning["fallback_kind"] == "learning-rejected"
     b = building_row(factory, "b")
-    assert (b.online_rejections, b.learned_until_ts) == (2, T0 + 98 * H)
+    assert (b.online_rejections, b.learned_until_ts) == (2, T0 + 98 * HOUR_S)
     # A re-run of the hour learns nothing and falls back again.
-    again = run_cycle(factory, building_id="b", at_ts=T0 + 99 * H, settings=settings)
+    again = run_cycle(factory, building_id="b", at_ts=T0 + 99 * HOUR_S, settings=settings)
     assert again.source == "fallback" and "online_update" not in again.learning
     # Only the first hour stepped θ_cost (online mode); the fallback hours changed nothing.
     assert [v.reason for v in versions(factory, "b")] == ["initial-fit", "online-calibration"]

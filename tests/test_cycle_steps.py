@@ -9,6 +9,7 @@ from numpy.testing import assert_allclose
 from sqlalchemy.orm import Session
 
 from controller.resample import resample_hourly
+from controller.units import HOUR_S
 from service.cycle import timing
 from service.cycle.planning.explain import explain_plan
 from service.cycle.storage.late_samples import refresh_stale_hours, stale_hours
@@ -16,8 +17,7 @@ from service.cycle.timing import PHASES, PhaseTimer
 from service.repo.buildings import create_building
 from service.repo.telemetry import Sample, add_samples, get_hourly, get_samples
 
-H = 3600
-T0 = 1_700_000_000 // H * H
+T0 = 1_700_000_000 // HOUR_S * HOUR_S
 
 
 def _samples(hour: int, minutes: range, t_in: float) -> list[Sample]:
@@ -40,35 +40,35 @@ def test_late_samples_are_folded_in_and_only_stale_hours_touched(session: Sessio
         session, building_id="b1", name="B", timezone="UTC", p_hp_max_kw=3, p_bh_max_kw=6
     )
     add_samples(session, building_id="b1", samples=_samples(T0, range(0, 30, 5), 20.0))
-    add_samples(session, building_id="b1", samples=_samples(T0 + H, range(0, 60, 5), 21.0))
-    before = get_hourly(session, building_id="b1", start_ts=T0, end_ts=T0 + 3 * H)
+    add_samples(session, building_id="b1", samples=_samples(T0 + HOUR_S, range(0, 60, 5), 21.0))
+    before = get_hourly(session, building_id="b1", start_ts=T0, end_ts=T0 + 3 * HOUR_S)
     assert before.n_samples.tolist() == [6, 12, 0]
     # The rest of the first hour arrives late; the third hour's samples only by bulk load.
     late = 4_000_000_000
     _raw_insert(session, _samples(T0, range(30, 60, 5), 20.0), late)
-    _raw_insert(session, _samples(T0 + 2 * H, range(0, 60, 5), 22.0), 0)
-    assert sorted(stale_hours(session, building_id="b1", start_ts=T0, end_ts=T0 + 3 * H)) == [
+    _raw_insert(session, _samples(T0 + 2 * HOUR_S, range(0, 60, 5), 22.0), 0)
+    assert sorted(stale_hours(session, building_id="b1", start_ts=T0, end_ts=T0 + 3 * HOUR_S)) == [
         T0,
-        T0 + 2 * H,
+        T0 + 2 * HOUR_S,
     ]
     # Only closed hours before the cycle's hour are looked at.
     assert refresh_stale_hours(
-        session, building_id="b1", start_ts=T0, end_ts=T0 + 2 * H, min_coverage=0.75, now_ts=0
+        session, building_id="b1", start_ts=T0, end_ts=T0 + 2 * HOUR_S, min_coverage=0.75, now_ts=0
     ) == [T0]
-    after = get_hourly(session, building_id="b1", start_ts=T0, end_ts=T0 + 3 * H)
+    after = get_hourly(session, building_id="b1", start_ts=T0, end_ts=T0 + 3 * HOUR_S)
     assert after.n_samples.tolist() == [12, 12, 0]
-    stored = get_samples(session, building_id="b1", start_ts=T0, end_ts=T0 + H)
+    stored = get_samples(session, building_id="b1", start_ts=T0, end_ts=T0 + HOUR_S)
     ref = resample_hourly(
         np.array([s[0] for s in stored]), np.array([s[1:6] for s in stored]), start_hour_s=T0
     )
     assert_allclose(after.values[0], ref.values[0])
     assert_allclose(after.values[1], before.values[1])  # untouched
     # Stamped with the newest receipt, the hour is not stale again.
-    assert stale_hours(session, building_id="b1", start_ts=T0, end_ts=T0 + 2 * H) == {}
+    assert stale_hours(session, building_id="b1", start_ts=T0, end_ts=T0 + 2 * HOUR_S) == {}
 
 
 def test_the_reason_describes_the_first_hour_of_the_plan() -> None:
-    hour = T0 - T0 % 86_400 + 4 * H  # 04:00 UTC
+    hour = T0 - T0 % 86_400 + 4 * HOUR_S  # 04:00 UTC
     target = np.array([18.0] * 1 + [21.0] * 16 + [18.0] * 7)  # steps end 05:00, 06:00, …
     x = np.full(24, 21.0)
     u = np.zeros((24, 2))

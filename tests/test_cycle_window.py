@@ -15,9 +15,6 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 from sqlalchemy import Engine, select, update
 from sqlalchemy.orm import Session, sessionmaker
-from test_cycle import START, H, fast_settings, new_building, thermostat_samples
-from test_cycle_bulk import _raw_insert
-from test_fleet import _clone
 
 import service.cycle.storage.inputs as inputs_module
 from controller.units import HOUR_S
@@ -32,10 +29,12 @@ from service.cycle.timing import PhaseTimer
 from service.db.engine import make_engine
 from service.db.models import Building, TelemetryHourly
 from service.db.session import make_sessionmaker
+from tests.helpers.cycle import START, fast_settings, new_building, thermostat_samples
+from tests.helpers.database import clone_building, raw_insert
 
 DAYS = 10  # cycle_history_days: 240 h, more than a steady-state hour's 168 h
-FIT = START + 96 * H
-HOUR = START + 216 * H  # five days of hours learned since the first fit
+FIT = START + 96 * HOUR_S
+HOUR = START + 216 * HOUR_S  # five days of hours learned since the first fit
 STEADY = ("h1", "h2", "h6")
 FULL = ("h3", "h4", "h5")
 
@@ -71,10 +70,10 @@ def fleet(db_url: str) -> Iterator[tuple[Engine, sessionmaker[Session], str]]:
     first = run_cycle(factory, building_id="h1", at_ts=FIT, settings=_settings(db_url))
     assert first.source == "mpc", first.reason
     for b in ("h2", "h3", "h4", "h6"):
-        _clone(engine, "h1", b)
+        clone_building(engine, "h1", b)
     new_building(factory, "h5", samples)
-    _freeze(engine, "h3", HOUR - 190 * H, HOUR - 90 * H)
-    _freeze(engine, "h6", HOUR - 190 * H, HOUR - 150 * H)
+    _freeze(engine, "h3", HOUR - 190 * HOUR_S, HOUR - 90 * HOUR_S)
+    _freeze(engine, "h6", HOUR - 190 * HOUR_S, HOUR - 150 * HOUR_S)
     with factory() as s:
         b4 = s.get(Building, "h4")
         assert b4 is not None
@@ -150,7 +149,7 @@ def test_steady_buildings_read_the_recent_hours_and_decide_as_on_the_full_histor
             assert a.keys() == e.keys()
             assert_allclose([a[k] for k in a], [e[k] for k in a], rtol=1e-9, err_msg=b)
         assert d.learning["online_update"] == r.learning["online_update"], b
-        assert d.new_version.learned_until_ts == r.new_version.learned_until_ts == HOUR - H
+        assert d.new_version.learned_until_ts == r.new_version.learned_until_ts == HOUR - HOUR_S
 
 
 def test_ambiguous_runs_are_the_runs_from_the_first_hour_into_the_needed_hours() -> None:
@@ -167,11 +166,11 @@ def test_the_resample_scans_the_look_back_each_building_reads(
 ) -> None:
     _, factory, url = fleet
     settings = _settings(url)
-    recent, old = HOUR - 100 * H, HOUR - 200 * H  # inside / outside the short read
+    recent, old = HOUR - 100 * HOUR_S, HOUR - 200 * HOUR_S  # inside / outside the short read
     with factory() as s:
         for b in ("h2", "h4"):
             for hour in (recent, old):
-                _raw_insert(s, b, [(hour + 150, 30.0, 0.0, 0.0, 0.0, 0.0, False)], 4_000_000_000)
+                raw_insert(s, b, [(hour + 150, 30.0, 0.0, 0.0, 0.0, 0.0, False)], 4_000_000_000)
         s.commit()
     with factory() as s:
         got = refresh_chunk(s, ["h2", "h4"], hour_ts=HOUR, settings=settings, now_ts=HOUR)

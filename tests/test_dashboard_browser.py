@@ -23,12 +23,12 @@ from typing import Any
 
 import pytest
 import uvicorn
-from test_dashboard_data import Seeded, seed_demo_like
 
 from service.api.app import create_app
 from service.core.settings import Settings
 from service.repo.buildings import create_building, get_building
 from service.repo.keys import create_key
+from tests.helpers.dashboard import Seeded, seed_demo_like
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_FLAGS = [

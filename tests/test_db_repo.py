@@ -10,12 +10,12 @@ from numpy.testing import assert_allclose, assert_array_equal
 from sqlalchemy.orm import Session
 
 from controller.resample import resample_hourly
+from controller.units import HOUR_S
 from service.core.errors import ConflictError, InvalidError, NotFoundError
 from service.repo import buildings, forecasts, keys, params, plans, telemetry
 from service.repo.audit import list_audit
 
-H = 3600
-T0 = 1_700_000_000 // H * H
+T0 = 1_700_000_000 // HOUR_S * HOUR_S
 
 
 def _building(session: Session, building_id: str = "b1") -> None:
@@ -33,7 +33,7 @@ def test_add_samples_classifies_and_refreshes_hourly(session: Session) -> None:
     first = [_sample(T0 + 300 * k, t_in=20 + k) for k in range(10)]
     res = telemetry.add_samples(session, building_id="b1", samples=first)
     assert (len(res.accepted), res.duplicates, res.conflicts) == (10, [], [])
-    hourly = telemetry.get_hourly(session, building_id="b1", start_ts=T0, end_ts=T0 + 2 * H)
+    hourly = telemetry.get_hourly(session, building_id="b1", start_ts=T0, end_ts=T0 + 2 * HOUR_S)
     assert_allclose(hourly.coverage, [10 / 12, 0.0])
     assert_allclose(hourly.channel("t_in_c")[0], np.mean([20 + k for k in range(10)]))
     assert_array_equal(hourly.missing, [False, True])
@@ -41,11 +41,11 @@ def test_add_samples_classifies_and_refreshes_hourly(session: Session) -> None:
     again = [first[0], _sample(T0, t_in=99.0), _sample(T0 + 3000), _sample(T0 + 3000)]
     res = telemetry.add_samples(session, building_id="b1", samples=again)
     assert (res.accepted, res.duplicates, res.conflicts) == ([2], [0, 3], [1])
-    stored = telemetry.get_samples(session, building_id="b1", start_ts=T0, end_ts=T0 + H)
+    stored = telemetry.get_samples(session, building_id="b1", start_ts=T0, end_ts=T0 + HOUR_S)
     assert len(stored) == 11 and stored[0][1] == 20.0
     ts = np.array([s[0] for s in stored])
     ref = resample_hourly(ts, np.array([s[1:6] for s in stored]))
-    hourly = telemetry.get_hourly(session, building_id="b1", start_ts=T0, end_ts=T0 + H)
+    hourly = telemetry.get_hourly(session, building_id="b1", start_ts=T0, end_ts=T0 + HOUR_S)
     assert_allclose(hourly.values, ref.values)
     assert telemetry.sample_span(session, building_id="b1") == (T0, T0 + 3000)
 
@@ -53,28 +53,29 @@ def test_add_samples_classifies_and_refreshes_hourly(session: Session) -> None:
 def test_forecast_window_prefers_forecasts_then_persistence(session: Session) -> None:
     _building(session)
     day = [
-        (T0 - 24 * H + 300 * k, 20.0, -3.0 + k / 100, 50.0, 1.0, 0.0, False) for k in range(24 * 12)
+        (T0 - 24 * HOUR_S + 300 * k, 20.0, -3.0 + k / 100, 50.0, 1.0, 0.0, False)
+        for k in range(24 * 12)
     ]
     telemetry.add_samples(session, building_id="b1", samples=[tuple(s) for s in day])  # type: ignore[misc]
     forecasts.store_forecast(
-        session, building_id="b1", hours=[(T0 + 2 * H, 7.0, 300.0)], issued_ts=T0 - 100
+        session, building_id="b1", hours=[(T0 + 2 * HOUR_S, 7.0, 300.0)], issued_ts=T0 - 100
     )
     # An older issue must not replace a newer one; a newer one does.
     forecasts.store_forecast(
-        session, building_id="b1", hours=[(T0 + 2 * H, 1.0, 1.0)], issued_ts=T0 - 200
+        session, building_id="b1", hours=[(T0 + 2 * HOUR_S, 1.0, 1.0)], issued_ts=T0 - 200
     )
     forecasts.store_forecast(
-        session, building_id="b1", hours=[(T0 + 3 * H, 8.0, 400.0)], issued_ts=T0 - 50
+        session, building_id="b1", hours=[(T0 + 3 * HOUR_S, 8.0, 400.0)], issued_ts=T0 - 50
     )
     win = forecasts.forecast_window(session, building_id="b1", at_ts=T0 + 10)
-    assert_array_equal(win.hour_ts, T0 + H * np.arange(24))
+    assert_array_equal(win.hour_ts, T0 + HOUR_S * np.arange(24))
     assert win.source[2:4] == ("forecast", "forecast")
     assert_allclose(win.t_out_c[2:4], [7.0, 8.0])
     assert win.source[0] == "persistence"
     expected = np.mean([-3.0 + k / 100 for k in range(12)])
     assert_allclose(win.t_out_c[0], expected)
     assert win.overall_source == "mixed" and win.complete
-    empty = forecasts.forecast_window(session, building_id="b1", at_ts=T0 + 30 * 24 * H)
+    empty = forecasts.forecast_window(session, building_id="b1", at_ts=T0 + 30 * 24 * HOUR_S)
     assert set(empty.source) == {"missing"} and not empty.complete
     assert np.isnan(empty.t_out_c).all()
 
@@ -108,7 +109,7 @@ def test_param_versions_are_appended_and_validated(session: Session) -> None:
 
 def test_plans_are_replaced_per_hour(session: Session) -> None:
     _building(session)
-    steps = [plans.PlanStep(T0 + H * k, 1.0, 0.0, 21.0) for k in range(24)]
+    steps = [plans.PlanStep(T0 + HOUR_S * k, 1.0, 0.0, 21.0) for k in range(24)]
     for setpoint in (20.0, 22.0):
         plans.save_plan(
             session,
@@ -123,7 +124,7 @@ def test_plans_are_replaced_per_hour(session: Session) -> None:
         )
     plan = plans.get_plan(session, building_id="b1", hour_ts=T0 + 1800)
     assert plan is not None and plan.setpoint_c == 22.0 and len(plan.steps) == 24
-    assert plans.get_plan(session, building_id="b1", hour_ts=T0 + H) is None
+    assert plans.get_plan(session, building_id="b1", hour_ts=T0 + HOUR_S) is None
     with pytest.raises(InvalidError):
         plans.save_plan(
             session, building_id="b1", hour_ts=T0 + 1, source="mpc", setpoint_c=20.0,

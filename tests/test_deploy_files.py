@@ -22,20 +22,18 @@ import yaml
 from packaging.specifiers import SpecifierSet
 
 from service.api.app import create_app
-from service.core.settings import Settings
+from service.core.settings import Settings, env_names
 from service.ingest import REQUIRED, parse_body
+from tests.helpers.homeassistant import Tagged, ha
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKERFILE = (ROOT / "Dockerfile").read_text()
 MAKEFILE = (ROOT / "Makefile").read_text()
 README = (ROOT / "README.md").read_text()
 UNIT = (ROOT / "deploy" / "bldgctl.service").read_text()
-HA = ROOT / "deploy" / "homeassistant"
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 TORCH_PIN = re.compile(r"torch==([0-9][0-9A-Za-z.+]*)")
 ENV_NAME = re.compile(r"\bBLDGCTL_[A-Z0-9_]+\b")
-# Flags and commands of the later fleet issue, named by compose.yaml before they exist.
-FUTURE = {"worker", "--no-scheduler"}
 
 
 def _instructions(text: str) -> list[tuple[str, str]]:
@@ -71,7 +69,7 @@ def _docker_env() -> dict[str, str]:
 
 
 def _settings_env_names() -> set[str]:
-    return {f"BLDGCTL_{name.upper()}" for name in Settings.model_fields}
+    return set(env_names())
 
 
 def test_torch_pin_and_extras_agree_everywhere() -> None:
@@ -116,18 +114,25 @@ def test_dockerfile_image_user_volume_entry_point(tmp_path: Path) -> None:
     entry, cmd = json.loads(_args("ENTRYPOINT")[0]), json.loads(_args("CMD")[0])
     assert entry == ["bldgctl"] and cmd == ["serve"]
     assert "bldgctl" in PYPROJECT["project"]["scripts"]
-    assert "serve" in _cli_commands()
+    assert "serve" in _cli_options()
     healthcheck = _args("HEALTHCHECK")[0]
     assert "/healthz" in healthcheck and "/healthz" in _app_paths(tmp_path)
 
 
-def _cli_commands() -> set[str]:
+def _cli_options() -> dict[str, set[str]]:
+    """Every top-level command of the CLI and its option flags."""
+    import click
+    import typer.main
+
     from service.cli.main import _register, app
 
     _register()
-    names = {c.name or (c.callback.__name__ if c.callback else "") for c in app.registered_commands}
-    names |= {g.name for g in app.registered_groups if g.name}
-    return names
+    group = typer.main.get_command(app)
+    assert isinstance(group, click.Group)
+    return {
+        name: {flag for p in command.params for flag in (*p.opts, *p.secondary_opts)}
+        for name, command in group.commands.items()
+    }
 
 
 def _app_paths(tmp_path: Path) -> set[str]:
@@ -148,12 +153,13 @@ def test_compose_file(tmp_path: Path) -> None:
     api, worker = services["api"], services["worker"]
     assert api["command"] == ["serve", "--no-scheduler"] and api["deploy"]["replicas"] == 2
     assert worker["command"] == ["worker"]
-    commands = _cli_commands() | FUTURE
+    options = _cli_options()
     for name, service in services.items():
         if name == "postgres":
             continue
         cmd = service["command"]
-        assert cmd[0] in commands and set(a for a in cmd if a.startswith("--")) <= FUTURE
+        assert cmd[0] in options, cmd
+        assert {a for a in cmd if a.startswith("--")} <= options[cmd[0]], cmd
         env = service["environment"]
         assert set(env) <= _settings_env_names()
         assert env["BLDGCTL_DATABASE_URL"].startswith("postgresql+psycopg://")
@@ -167,29 +173,8 @@ def test_compose_file(tmp_path: Path) -> None:
     assert api["depends_on"]["migrate"]["condition"] == "service_completed_successfully"
 
 
-class _Tagged:
-    """A Home Assistant tag such as ``!secret name``, kept for inspection."""
-
-    def __init__(self, tag: str, value: str) -> None:
-        self.tag, self.value = tag, value
-
-
-class _HaLoader(yaml.SafeLoader):
-    pass
-
-
-for _tag in ("!secret", "!include", "!include_dir_named", "!env_var"):
-    _HaLoader.add_constructor(
-        _tag, lambda loader, node, t=_tag: _Tagged(t, loader.construct_scalar(node))
-    )
-
-
-def _ha(name: str) -> Any:
-    return yaml.load((HA / name).read_text(), Loader=_HaLoader)
-
-
 def _secret(value: Any) -> str:
-    assert isinstance(value, _Tagged) and value.tag == "!secret", value
+    assert isinstance(value, Tagged) and value.tag == "!secret", value
     return value.value
 
 
@@ -214,8 +199,8 @@ def _render_payload(template: str) -> bytes:
 
 
 def test_home_assistant_package() -> None:
-    pkg = _ha("bldgctl.yaml")
-    secrets = _ha("secrets.example.yaml")
+    pkg = ha("bldgctl.yaml")
+    secrets = ha("secrets.example.yaml")
     (rest,) = pkg["rest"]
     assert secrets[_secret(rest["resource"])].endswith("/action")
     auth_secret = _secret(rest["headers"]["Authorization"])

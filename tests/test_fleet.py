@@ -14,42 +14,23 @@ import numpy as np
 import pytest
 import torch
 from numpy.testing import assert_allclose
-from sqlalchemy import Engine, inspect, select, text, update
+from sqlalchemy import Engine, select, text, update
 from sqlalchemy.orm import Session, sessionmaker
-from test_cycle import FIT_H, H, fast_settings, new_building, thermostat_samples
 
 import service.cycle.planning.batch as batch_compute
 from controller.agent import hourly as agent
 from controller.model.params import ThermalParams
+from controller.units import HOUR_S
 from service.cycle.planning.stacking import stack, take
 from service.cycle.scheduling.fleet_hour import run_batch
 from service.cycle.scheduling.runner import run_cycle, run_due_cycles
 from service.db.engine import make_engine
 from service.db.models import CycleRun, Plan, Telemetry
 from service.db.session import make_sessionmaker
+from tests.helpers.cycle import FIT_H, fast_settings, new_building, thermostat_samples
+from tests.helpers.database import clone_building
 
 CLONES = ("h2", "h3", "h4")
-_TABLES = ("telemetry", "telemetry_hourly", "param_versions", "plans", "cycle_runs")
-
-
-def _clone(engine: Engine, source: str, target: str) -> None:
-    """Copy a building and every row of it under a new id (portable INSERT … SELECT)."""
-    with engine.begin() as conn:
-        for table in ("buildings", *_TABLES):
-            key = "id" if table == "buildings" else "building_id"
-            cols = [
-                c["name"]
-                for c in inspect(conn).get_columns(table)
-                if not (table == "param_versions" and c["name"] == "id")  # autoincrement
-            ]
-            picked = ", ".join(":t" if c == key else c for c in cols)
-            conn.execute(
-                text(
-                    f"INSERT INTO {table} ({', '.join(cols)}) "
-                    f"SELECT {picked} FROM {table} WHERE {key} = :s"
-                ),
-                {"t": target, "s": source},
-            )
 
 
 @pytest.fixture
@@ -62,11 +43,11 @@ def fleet(db_url: str) -> Iterator[tuple[Engine, sessionmaker[Session], str]]:
     first = run_cycle(factory, building_id="h1", at_ts=FIT_H, settings=fast_settings(db_url))
     assert first.source == "mpc", first.reason
     for k, b in enumerate(CLONES, start=1):
-        _clone(engine, "h1", b)
+        clone_building(engine, "h1", b)
         with engine.begin() as conn:
             conn.execute(
                 update(Telemetry)
-                .where(Telemetry.building_id == b, Telemetry.ts >= FIT_H + H - 900)
+                .where(Telemetry.building_id == b, Telemetry.ts >= FIT_H + HOUR_S - 900)
                 .values(t_in_c=Telemetry.t_in_c + 0.4 * k)
             )
     yield engine, factory, db_url
@@ -87,7 +68,7 @@ def test_a_batch_plans_as_each_building_alone(
 ) -> None:
     engine, factory, url = fleet
     settings = fast_settings(url)
-    hour = FIT_H + H
+    hour = FIT_H + HOUR_S
     alone = {
         b: run_cycle(factory, building_id=b, at_ts=hour, settings=settings) for b in ("h1", "h3")
     }
@@ -120,7 +101,7 @@ def test_bad_data_and_failed_solves_cost_only_their_building(
     fleet: tuple[Engine, sessionmaker[Session], str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     engine, factory, url = fleet
-    hour = FIT_H + H
+    hour = FIT_H + HOUR_S
     with engine.begin() as conn:  # h2: no indoor reading in the last 15 minutes
         conn.execute(
             text("DELETE FROM telemetry WHERE building_id = 'h2' AND ts >= :t"), {"t": hour - 3000}
@@ -159,7 +140,10 @@ def test_chunks_and_unknown_buildings(fleet: tuple[Engine, sessionmaker[Session]
     _, factory, url = fleet
     settings = fast_settings(url, batch_size=3)
     report = run_batch(
-        factory, building_ids=["h1", "h2", "nope", "h3", "h4"], at_ts=FIT_H + H, settings=settings
+        factory,
+        building_ids=["h1", "h2", "nope", "h3", "h4"],
+        at_ts=FIT_H + HOUR_S,
+        settings=settings,
     )
     assert report.chunks == 2 and set(report.skipped) == {"nope"}
     assert sorted(o.building_id for o in report.outcomes) == ["h1", "h2", "h3", "h4"]

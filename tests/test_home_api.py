@@ -7,19 +7,19 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
-from conftest import BUILDING, auth
 from fastapi import FastAPI
 from starlette.testclient import TestClient
 
+from controller.units import HOUR_S
 from service.api.app import create_app
 from service.core.clock import ManualClock
 from service.core.settings import Settings
 from service.core.timeutil import iso
 from service.repo.audit import list_audit
+from tests.helpers.api import BUILDING, auth
 
-H = 3600
 DAY = 1_705_276_800  # 2024-01-15 00:00 UTC
-NOW = DAY + 10 * H + 600  # 2024-01-15 10:10 UTC = 11:10 in Berlin
+NOW = DAY + 10 * HOUR_S + 600  # 2024-01-15 10:10 UTC = 11:10 in Berlin
 BASE = "/v1/buildings/house-1"
 
 
@@ -59,7 +59,7 @@ def test_hold_until_the_next_schedule_change_then_delete(
     r = client.post(f"{BASE}/hold", json={"setpoint_c": 23.5}, headers=home)
     assert r.status_code == 201, r.text
     # Default schedule: 21 °C until 22:00 Berlin = 21:00 UTC.
-    assert r.json()["end"] == iso(DAY + 21 * H) and r.json()["active"]
+    assert r.json()["end"] == iso(DAY + 21 * HOUR_S) and r.json()["active"]
     action = client.get(f"{BASE}/action", headers=home).json()
     assert action["source"] == "hold" and action["setpoint_c"] == 23.5
     assert action["fallback_schedule"][0]["setpoint_c"] == 23.5
@@ -75,8 +75,8 @@ def test_hold_until_the_next_schedule_change_then_delete(
 @pytest.mark.parametrize(
     ("body", "field", "words"),
     [
-        ({"setpoint_c": 21, "end": iso(NOW + 8 * 24 * H)}, "end", "7 days"),
-        ({"setpoint_c": 21, "end": iso(NOW - H)}, "end", "after now"),
+        ({"setpoint_c": 21, "end": iso(NOW + 8 * 24 * HOUR_S)}, "end", "7 days"),
+        ({"setpoint_c": 21, "end": iso(NOW - HOUR_S)}, "end", "after now"),
         ({"setpoint_c": 69.8}, "setpoint_c", "°F"),
         ({"setpoint_c": 2.0}, "setpoint_c", "[5, 35]"),
     ],
@@ -98,18 +98,18 @@ def test_away_periods_apply_to_the_fallback_schedule(
     client: TestClient, keys: dict[str, str]
 ) -> None:
     home = auth(keys["homeowner"])
-    start, end = DAY + 12 * H, DAY + 16 * H  # 13:00–17:00 Berlin
+    start, end = DAY + 12 * HOUR_S, DAY + 16 * HOUR_S  # 13:00–17:00 Berlin
     body = {"start": iso(start), "end": iso(end), "setpoint_c": 15.0}
     r = client.post(f"{BASE}/away", json=body, headers=home)
     assert r.status_code == 201, r.text
     again = client.post(f"{BASE}/away", json=body, headers=home)
     assert again.status_code == 422 and fields(again) == ["start"]
-    bad = client.post(f"{BASE}/away", json={**body, "end": iso(start - H)}, headers=home)
+    bad = client.post(f"{BASE}/away", json={**body, "end": iso(start - HOUR_S)}, headers=home)
     assert bad.status_code == 422 and fields(bad) == ["end"]
     schedule = client.get(f"{BASE}/action", headers=home).json()["fallback_schedule"]
     assert len(schedule) == 24
     by_ts = {s["ts"]: s["setpoint_c"] for s in schedule}
-    assert by_ts[iso(start)] == 15.0 and by_ts[iso(end - H)] == 15.0
+    assert by_ts[iso(start)] == 15.0 and by_ts[iso(end - HOUR_S)] == 15.0
     assert by_ts[iso(end)] == 21.0  # back to the comfort schedule
     assert [a["id"] for a in client.get(f"{BASE}/away", headers=home).json()] == [r.json()["id"]]
     assert client.delete(f"{BASE}/away/{r.json()['id']}", headers=home).status_code == 204
@@ -117,8 +117,8 @@ def test_away_periods_apply_to_the_fallback_schedule(
 
 
 def test_backup_lockout_in_the_fallback_schedule(client: TestClient, keys: dict[str, str]) -> None:
-    hour = NOW // H * H
-    hours = [{"ts": iso(hour + k * H), "t_out_c": 10.0 if k < 6 else 0.0, "q_sol_wm2": 0.0}
+    hour = NOW // HOUR_S * HOUR_S
+    hours = [{"ts": iso(hour + k * HOUR_S), "t_out_c": 10.0 if k < 6 else 0.0, "q_sol_wm2": 0.0}
              for k in range(24)]  # fmt: skip
     op = auth(keys["operator"])
     assert client.post(f"{BASE}/forecast", json={"hours": hours}, headers=op).status_code < 300
@@ -127,8 +127,10 @@ def test_backup_lockout_in_the_fallback_schedule(client: TestClient, keys: dict[
 
 
 def test_prices_round_trip_and_validation(client: TestClient, keys: dict[str, str]) -> None:
-    hour = NOW // H * H
-    body = {"hours": [{"ts": iso(hour + k * H), "usd_per_kwh": 0.1 + 0.01 * k} for k in range(3)]}
+    hour = NOW // HOUR_S * HOUR_S
+    body = {
+        "hours": [{"ts": iso(hour + k * HOUR_S), "usd_per_kwh": 0.1 + 0.01 * k} for k in range(3)]
+    }
     r = client.post(f"{BASE}/prices", json=body, headers=auth(keys["homeowner"]))
     assert r.status_code == 200 and r.json()["stored"] == 3, r.text
     got = client.get(f"{BASE}/prices", headers=auth(keys["gateway"])).json()["hours"]

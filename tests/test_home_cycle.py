@@ -9,15 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 from sqlalchemy.orm import Session, sessionmaker
-from test_cycle import FIT_H, H, fast_settings, fitted_template, plan_row
 
+from controller.units import HOUR_S
 from service.cycle.scheduling.runner import run_cycle
 from service.db.models import Building
 from service.repo.home import add_away, start_hold, store_prices
 from service.repo.telemetry import add_samples
+from tests.helpers.cycle import FIT_H, fast_settings, plan_row
 
-__all__ = ["fitted_template"]
-AT = FIT_H + H + 120  # the hour after the first fit
+AT = FIT_H + HOUR_S + 120  # the hour after the first fit
 
 
 @pytest.fixture
@@ -39,7 +39,7 @@ def cycle(factory: sessionmaker[Session]):  # type: ignore[no-untyped-def]
 
 
 def steps(factory: sessionmaker[Session]) -> tuple[np.ndarray, np.ndarray]:
-    plan = plan_row(factory, "h1", FIT_H + H)
+    plan = plan_row(factory, "h1", FIT_H + HOUR_S)
     x = np.array([s["t_in_c"] for s in plan.steps])
     u = np.array([[s["p_hp_kw"], s["p_bh_kw"]] for s in plan.steps])
     return x, u
@@ -47,7 +47,7 @@ def steps(factory: sessionmaker[Session]) -> tuple[np.ndarray, np.ndarray]:
 
 def test_a_hold_is_the_target_for_its_window(fitted: sessionmaker[Session]) -> None:
     with fitted() as s:
-        start_hold(s, building_id="h1", setpoint_c=24.0, start_ts=FIT_H, end_ts=FIT_H + 7 * H,
+        start_hold(s, building_id="h1", setpoint_c=24.0, start_ts=FIT_H, end_ts=FIT_H + 7 * HOUR_S,
                    actor="test")  # fmt: skip
         s.commit()
     out = cycle(fitted)
@@ -61,13 +61,13 @@ def test_a_hold_is_the_target_for_its_window(fitted: sessionmaker[Session]) -> N
 def test_away_ends_with_the_house_back_at_the_comfort_target(
     fitted: sessionmaker[Session],
 ) -> None:
-    hour = FIT_H + H
+    hour = FIT_H + HOUR_S
     with fitted() as s:
         b = s.get(Building, "h1")
         assert b is not None
-        back = hour + 14 * H  # the schedule's day target by then
-        add_away(s, building_id="h1", setpoint_c=12.0, start_ts=hour - 48 * H, end_ts=back,
-                 actor="test", now_ts=hour - 48 * H)  # fmt: skip
+        back = hour + 14 * HOUR_S  # the schedule's day target by then
+        add_away(s, building_id="h1", setpoint_c=12.0, start_ts=hour - 48 * HOUR_S, end_ts=back,
+                 actor="test", now_ts=hour - 48 * HOUR_S)  # fmt: skip
         s.commit()
     out = cycle(fitted)
     assert out.source == "mpc" and out.reason.startswith("Away until"), out.reason
@@ -83,14 +83,14 @@ def test_away_ends_with_the_house_back_at_the_comfort_target(
 def test_a_day_night_tariff_shifts_heating_into_cheap_hours(
     fitted: sessionmaker[Session],
 ) -> None:
-    hour = FIT_H + H
+    hour = FIT_H + HOUR_S
     cycle(fitted)
     _, u_flat = steps(fitted)
     cheap = np.zeros(24, dtype=bool)
     cheap[:6] = True  # the next six hours are cheap
     with fitted() as s:
         store_prices(s, building_id="h1", now_ts=hour, actor="test", prices=[
-            (hour + k * H, 0.04 if cheap[k] else 0.45) for k in range(24)
+            (hour + k * HOUR_S, 0.04 if cheap[k] else 0.45) for k in range(24)
         ])  # fmt: skip
         s.commit()
     out = cycle(fitted)
@@ -116,16 +116,16 @@ def test_cap_and_backup_lockout_in_the_stored_plan(fitted: sessionmaker[Session]
 
 
 def test_stuck_indoor_readings_fall_back(fitted: sessionmaker[Session]) -> None:
-    hour = FIT_H + H
+    hour = FIT_H + HOUR_S
     with fitted() as s:
         rows = [(t, 20.25, -1.0 + 0.01 * i, 0.0, 1.0 * (i % 3 == 0), 0.0, False)
-                for i, t in enumerate(range(hour - 7 * H, hour, 300))]  # fmt: skip
+                for i, t in enumerate(range(hour - 7 * HOUR_S, hour, 300))]  # fmt: skip
         from sqlalchemy import delete
 
         from service.db.models import Telemetry
 
         s.execute(delete(Telemetry).where(Telemetry.building_id == "h1",
-                                          Telemetry.ts >= hour - 7 * H))  # fmt: skip
+                                          Telemetry.ts >= hour - 7 * HOUR_S))  # fmt: skip
         add_samples(s, building_id="h1", samples=rows, received_ts=0)
         s.commit()
     out = cycle(fitted)

@@ -6,13 +6,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import yaml
-from test_deploy_files import _ha
+
+from tests.helpers.homeassistant import ha
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_home_assistant_package_follows_the_fail_safe_contract() -> None:
-    pkg = _ha("bldgctl.yaml")
+    pkg = ha("bldgctl.yaml")
     (sensor,) = pkg["rest"][0]["sensor"]
     assert {"fallback_schedule", "valid_until"} <= set(sensor["json_attributes"])
     (kept,) = pkg["template"]

@@ -24,22 +24,22 @@ from typing import Any
 
 import httpx
 import pytest
-from conftest import BUILDING, auth
 from fastapi import FastAPI
 from starlette.testclient import TestClient
 
+from controller.units import HOUR_S
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.db.session import make_sessionmaker
 from service.repo.buildings import create_building
 from service.repo.keys import create_key, revoke_key
+from tests.helpers.api import BUILDING, auth
 
 BLDGCTL = "from service.cli.main import main; main()"
-H = 3600
 
 
 def _sample_body() -> dict[str, Any]:
-    ts = datetime.fromtimestamp((int(time.time()) // H - 1) * H, UTC).isoformat()
+    ts = datetime.fromtimestamp((int(time.time()) // HOUR_S - 1) * HOUR_S, UTC).isoformat()
     return {"samples": [{"ts": ts, "t_in_c": 20.0, "t_out_c": 1.0, "q_sol_wm2": 0.0,
                          "p_hp_kw": 1.0, "p_bh_kw": 0.0}]}  # fmt: skip
 

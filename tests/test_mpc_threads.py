@@ -9,9 +9,9 @@ from typing import Any
 import pytest
 import torch
 from numpy.testing import assert_allclose
-from test_mpc import random_case, solve_case
 
 from controller.solver import threads, thresholds
+from tests.helpers.mpc import random_case, solve_case
 
 
 @pytest.fixture

@@ -11,10 +11,10 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import create_pg_schema, drop_pg_schema, postgres_url_or_skip
 from sqlalchemy import func, select
 from typer.testing import CliRunner
 
+from controller.units import HOUR_S
 from service.cli.main import _register, app
 from service.core.timeutil import iso
 from service.cycle.scheduling.leader import (
@@ -29,6 +29,7 @@ from service.cycle.scheduling.leader import (
 from service.db.engine import make_engine
 from service.db.models import CycleRun, ParamVersion
 from service.db.session import make_sessionmaker
+from tests.helpers.database import create_pg_schema, drop_pg_schema, postgres_url_or_skip
 
 _register()
 
@@ -97,7 +98,7 @@ def test_deployments_in_two_schemas_do_not_share_leadership(db_url: str) -> None
 
 
 def _worker(url: str, start: int, end: int, log: Path) -> subprocess.Popen[bytes]:
-    from test_cycle import FAST
+    from tests.helpers.cycle import FAST
 
     env = {
         **os.environ,
@@ -118,16 +119,16 @@ def _worker(url: str, start: int, end: int, log: Path) -> subprocess.Popen[bytes
 def test_two_workers_run_each_building_hour_once_even_when_one_dies(
     db_url: str, tmp_path: Path
 ) -> None:
-    from test_cycle import FIT_H, H, new_building, thermostat_samples
+    from tests.helpers.cycle import FIT_H, new_building, thermostat_samples
 
     engine = make_engine(db_url)
     factory = make_sessionmaker(engine)
     buildings = [f"b{k}" for k in range(4)]
     for b in buildings:
         new_building(factory, b, thermostat_samples(5))
-    hours = [FIT_H + k * H for k in range(4)]  # the first: four first fits, ~1 s each
+    hours = [FIT_H + k * HOUR_S for k in range(4)]  # the first: four first fits, ~1 s each
     logs = [tmp_path / "a.log", tmp_path / "b.log"]
-    procs = [_worker(db_url, hours[0], hours[-1] + H, log) for log in logs]
+    procs = [_worker(db_url, hours[0], hours[-1] + HOUR_S, log) for log in logs]
 
     def runs(hour: int) -> int:
         with factory() as s:

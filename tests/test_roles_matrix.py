@@ -23,20 +23,21 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import BACKENDS, BUILDING, auth, fresh_db_url
 from fastapi.routing import iter_route_contexts
 from sqlalchemy import Engine, text
 from starlette.routing import Mount
 from starlette.testclient import TestClient
 
 import service.repo.keys as keys_repo
+from controller.units import HOUR_S
 from service.api.app import create_app
 from service.core.settings import Settings
 from service.db.models import ApiKey, Base
 from service.repo.keys import create_key, revoke_key, verify_key
+from tests.helpers.api import BUILDING, auth
+from tests.helpers.database import BACKENDS, fresh_db_url
 
-H = 3600
-T = (int(time.time()) // H - 3) * H
+T = (int(time.time()) // HOUR_S - 3) * HOUR_S
 THETA = {"C": 5.0, "R_m": 1.0, "R_out": 8.0, "T_m": 20.0, "eta": 0.95, "alpha": 3.0}
 KINDS = ("none", "gateway", "homeowner", "operator", "operator-for-building")
 _ids = itertools.count()
@@ -52,7 +53,7 @@ def _sample() -> dict[str, Any]:
 
 
 def _forecast() -> dict[str, Any]:
-    return {"hours": [{"ts": _iso(T + 2 * H), "t_out_c": 1, "q_sol_wm2": 0}]}
+    return {"hours": [{"ts": _iso(T + 2 * HOUR_S), "t_out_c": 1, "q_sol_wm2": 0}]}
 
 
 def _new_building() -> dict[str, Any]:
@@ -64,16 +65,16 @@ def _price() -> dict[str, Any]:
 
 
 def _prices() -> dict[str, Any]:
-    return {"hours": [{"ts": _iso(T + 5 * H), "usd_per_kwh": 0.21}]}
+    return {"hours": [{"ts": _iso(T + 5 * HOUR_S), "usd_per_kwh": 0.21}]}
 
 
 def _hold() -> dict[str, Any]:
-    return {"setpoint_c": 19.5, "end": _iso(int(time.time()) + 2 * H)}
+    return {"setpoint_c": 19.5, "end": _iso(int(time.time()) + 2 * HOUR_S)}
 
 
 def _away() -> dict[str, Any]:
-    start = (int(time.time()) // H + 48 * (1 + next(_ids))) * H  # never overlapping
-    return {"start": _iso(start), "end": _iso(start + 24 * H), "setpoint_c": 16.0}
+    start = (int(time.time()) // HOUR_S + 48 * (1 + next(_ids))) * HOUR_S  # never overlapping
+    return {"start": _iso(start), "end": _iso(start + 24 * HOUR_S), "setpoint_c": 16.0}
 
 
 def _settings() -> dict[str, Any]:

@@ -16,21 +16,19 @@ from typing import Any
 
 import pytest
 from apscheduler.triggers.cron import CronTrigger
-from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.testclient import TestClient
-from test_cycle import new_building
 
+from controller.units import HOUR_S
 from service.api.app import create_app
 from service.core.clock import ManualClock, SystemClock
 from service.core.settings import CycleSettings, Settings
 from service.cycle.scheduling.scheduler import JOB_ID, HourlyScheduler, scheduler_hook
 from service.db.engine import make_engine
-from service.db.models import CycleRun
 from service.db.session import make_sessionmaker
+from tests.helpers.cycle import new_building, runs
 
-H = 3600
-T = 1_700_000_000 // H * H
+T = 1_700_000_000 // HOUR_S * HOUR_S
 
 
 @pytest.fixture
@@ -43,40 +41,32 @@ def factory(db_url: str) -> Iterator[sessionmaker[Session]]:
     engine.dispose()
 
 
-def runs(factory: sessionmaker[Session]) -> list[tuple[str, int]]:
-    with factory() as s:
-        rows = [
-            (str(b), int(h)) for b, h in s.execute(select(CycleRun.building_id, CycleRun.hour_ts))
-        ]
-        return sorted(rows, key=lambda r: (r[1], r[0]))
-
-
 def test_catch_up_runs_missed_hours_in_order_and_never_twice(
     factory: sessionmaker[Session], db_url: str
 ) -> None:
-    clock = ManualClock(T + 5 * H + 180)
+    clock = ManualClock(T + 5 * HOUR_S + 180)
     sched = HourlyScheduler(factory, Settings(database_url=db_url), clock, catch_up_hours=3)
     done = sched.run_pending()
     assert [(o.hour_ts, o.building_id) for o in done] == [
-        (T + k * H, b) for k in (3, 4, 5) for b in ("a", "b")
+        (T + k * HOUR_S, b) for k in (3, 4, 5) for b in ("a", "b")
     ]
     assert all(o.source == "fallback" for o in done)
     assert sched.run_pending() == []  # nothing is due twice
-    clock.set(T + 6 * H + 60)  # before :02 the new hour is not due yet
+    clock.set(T + 6 * HOUR_S + 60)  # before :02 the new hour is not due yet
     assert sched.run_pending() == []
-    clock.set(T + 6 * H + 120)
+    clock.set(T + 6 * HOUR_S + 120)
     assert [(o.hour_ts, o.building_id) for o in sched.run_pending()] == [
-        (T + 6 * H, "a"),
-        (T + 6 * H, "b"),
+        (T + 6 * HOUR_S, "a"),
+        (T + 6 * HOUR_S, "b"),
     ]
     # A restart after two hours down: a second scheduler on the same database runs only
     # the hours without a recorded run.
-    clock.set(T + 8 * H + 150)
+    clock.set(T + 8 * HOUR_S + 150)
     again = HourlyScheduler(factory, Settings(database_url=db_url), clock, catch_up_hours=4)
     assert [(o.hour_ts, o.building_id) for o in again.run_pending()] == [
-        (T + k * H, b) for k in (7, 8) for b in ("a", "b")
+        (T + k * HOUR_S, b) for k in (7, 8) for b in ("a", "b")
     ]
-    assert runs(factory) == [(b, T + k * H) for k in range(3, 9) for b in ("a", "b")]
+    assert runs(factory) == [(b, T + k * HOUR_S) for k in range(3, 9) for b in ("a", "b")]
 
 
 def _wait(condition: Callable[[], bool], timeout_s: float = 30.0) -> None:
@@ -96,10 +86,10 @@ def test_the_polling_thread_runs_each_newly_due_hour(
     try:
         assert sched.running
         _wait(lambda: len(runs(factory)) == 2)
-        clock.advance(H)
+        clock.advance(HOUR_S)
         _wait(lambda: len(runs(factory)) == 4)
         time.sleep(0.2)  # several more polls in the same hour run nothing
-        assert runs(factory) == [(b, T + k * H) for k in (0, 1) for b in ("a", "b")]
+        assert runs(factory) == [(b, T + k * HOUR_S) for k in (0, 1) for b in ("a", "b")]
     finally:
         sched.shutdown()
     assert not sched.running

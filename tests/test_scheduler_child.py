@@ -15,9 +15,8 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 from sqlalchemy.orm import Session, sessionmaker
-from test_cycle import new_building
-from test_scheduler import runs
 
+from controller.units import HOUR_S
 from service import plan_events
 from service.core.clock import ManualClock
 from service.core.settings import CycleSettings, Settings
@@ -25,9 +24,9 @@ from service.cycle.scheduling.scheduler import ChildProcessCycles, HourlySchedul
 from service.db.engine import make_engine
 from service.db.session import make_sessionmaker
 from service.repo.plans import get_plan
+from tests.helpers.cycle import new_building, runs
 
-H = 3600
-T = 1_700_000_000 // H * H
+T = 1_700_000_000 // HOUR_S * HOUR_S
 
 
 @pytest.fixture
@@ -46,22 +45,22 @@ def test_child_process_runs_the_hours_and_this_process_announces_them(
     heard: list[frozenset[str]] = []
     plan_events.add_listener(heard.append)
     settings = Settings(database_url=db_url, cycle=CycleSettings(in_child_process=True, nice=5))
-    sched = HourlyScheduler(factory, settings, ManualClock(T + 2 * H + 180), catch_up_hours=2)
+    sched = HourlyScheduler(factory, settings, ManualClock(T + 2 * HOUR_S + 180), catch_up_hours=2)
     try:
         assert sched.child is not None
         done = sched.run_pending()
         assert [(o.hour_ts, o.building_id) for o in done] == [
-            (T + k * H, b) for k in (1, 2) for b in ("a", "b")
+            (T + k * HOUR_S, b) for k in (1, 2) for b in ("a", "b")
         ]
         assert sched.run_pending() == []  # recorded by the child: never twice
     finally:
         sched.shutdown()
         plan_events.remove_listener(heard.append)
-    assert runs(factory) == [(b, T + k * H) for k in (1, 2) for b in ("a", "b")]
+    assert runs(factory) == [(b, T + k * HOUR_S) for k in (1, 2) for b in ("a", "b")]
     with factory() as s:
-        plan = get_plan(s, building_id="a", hour_ts=T + 2 * H)
+        plan = get_plan(s, building_id="a", hour_ts=T + 2 * HOUR_S)
         assert plan is not None and plan.source == "fallback"
-        assert plan.generated_ts == T + 2 * H + 180  # the scheduler's clock, in the child
+        assert plan.generated_ts == T + 2 * HOUR_S + 180  # the scheduler's clock, in the child
     assert heard == [frozenset({"a", "b"})] * 2
 
 
@@ -70,19 +69,19 @@ def test_auto_keeps_small_hours_in_the_thread_and_sends_fleet_hours_to_the_child
 ) -> None:
     settings = Settings(database_url=db_url, cycle=CycleSettings(child_min_buildings=2))
     assert settings.cycle.in_child_process == "auto"
-    sched = HourlyScheduler(factory, settings, ManualClock(T + 2 * H + 180), catch_up_hours=2)
+    sched = HourlyScheduler(factory, settings, ManualClock(T + 2 * HOUR_S + 180), catch_up_hours=2)
     try:
         assert (sched.in_child(1), sched.in_child(2)) == (False, True)
-        sched.run_hour(T + H, ["a"])
+        sched.run_hour(T + HOUR_S, ["a"])
         assert sched.child is None  # one building: no second process was started
         done = sched.run_pending()  # hour 1: b alone (thread); hour 2: a and b (child)
         assert [(o.hour_ts, o.building_id) for o in done] == [
-            (T + H, "b"), (T + 2 * H, "a"), (T + 2 * H, "b")
+            (T + HOUR_S, "b"), (T + 2 * HOUR_S, "a"), (T + 2 * HOUR_S, "b")
         ]  # fmt: skip
         assert sched.child is not None
     finally:
         sched.shutdown()
-    assert runs(factory) == [(b, T + k * H) for k in (1, 2) for b in ("a", "b")]
+    assert runs(factory) == [(b, T + k * HOUR_S) for k in (1, 2) for b in ("a", "b")]
 
 
 @pytest.mark.parametrize(
@@ -177,10 +176,10 @@ def test_a_dead_child_is_replaced_and_the_hour_runs_in_the_new_one(
             assert time.monotonic() < deadline
             time.sleep(0.05)
         with caplog.at_level(logging.ERROR, logger="bldgctl.scheduler"):
-            done = child.run_due_cycles(T + H, ["a"], ManualClock(T + H + 180))
-        assert [(o.hour_ts, o.building_id) for o in done] == [(T + H, "a")]
+            done = child.run_due_cycles(T + HOUR_S, ["a"], ManualClock(T + HOUR_S + 180))
+        assert [(o.hour_ts, o.building_id) for o in done] == [(T + HOUR_S, "a")]
         assert "child process died" in caplog.text
         assert child.pid() != first
     finally:
         child.shutdown()
-    assert runs(factory) == [("a", T + H)]
+    assert runs(factory) == [("a", T + HOUR_S)]

@@ -11,9 +11,8 @@ from typing import Any
 
 import pytest
 from pydantic import ValidationError
-from pydantic_settings import BaseSettings
 
-from service.core.settings import CycleSettings, Settings
+from service.core.settings import CycleSettings, Settings, env_names
 
 # Every variable of the flat settings before the groups (one field each), the value a test
 # sets, and where that value must land.
@@ -79,15 +78,8 @@ def test_every_old_variable_still_sets_its_value(
     assert _get(Settings(), path) == value
 
 
-def test_the_list_covers_every_field_of_every_group() -> None:
-    paths = set()
-    for name, info in Settings.model_fields.items():
-        group = info.default_factory
-        if isinstance(group, type) and issubclass(group, BaseSettings):
-            paths |= {f"{name}.{field}" for field in group.model_fields}
-        else:
-            paths.add(name)
-    assert paths == {path for _, _, path, _ in OLD_VARIABLES}
+def test_the_list_covers_every_variable_of_the_settings() -> None:
+    assert env_names() == {variable: path for variable, _, path, _ in OLD_VARIABLES}
 
 
 def test_groups_are_given_explicitly_and_read_the_environment_for_the_rest(

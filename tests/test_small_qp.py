@@ -10,7 +10,6 @@ from typing import Any
 import pytest
 import torch
 from numpy.testing import assert_allclose
-from test_mpc import T, random_case, solve_case
 
 from controller import (
     CostParams,
@@ -23,6 +22,7 @@ from controller.solver import box_qp_numpy as small_qp
 from controller.solver import sensitivity_numpy as small_kkt
 from controller.solver import thresholds
 from controller.solver.thresholds import SMALL_BATCH
+from tests.helpers.mpc import T, random_case, solve_case
 
 
 def _spy(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:

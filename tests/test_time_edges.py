@@ -20,20 +20,11 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import BUILDING, auth
 from fastapi import FastAPI
 from sqlalchemy import select
 from starlette.testclient import TestClient
-from test_learning_faults import (
-    F0,
-    T0,
-    TRUE,
-    N,
-    run_scenario,  # noqa: F401 (a fixture)
-    samples,
-    simulate,
-)
 
+from controller.units import HOUR_S
 from service.api.app import create_app
 from service.core.clock import ManualClock
 from service.core.settings import CycleSettings, Settings
@@ -41,8 +32,9 @@ from service.cycle.storage.inputs import load_inputs
 from service.cycle.timing import PhaseTimer
 from service.db.models import Building, Telemetry
 from service.repo.telemetry import get_hourly
+from tests.helpers.api import BUILDING, auth
+from tests.helpers.faults import F0, T0, TRUE, N, samples, simulate
 
-H = 3600
 SCHEDULE = [10.0 + 0.5 * h for h in range(24)]  # a distinct setpoint for every local hour
 
 
@@ -76,11 +68,11 @@ SWITCH_DAY: dict[tuple[str, str], tuple[str, int]] = {
 def local_hour(zone: str, ts: int) -> int:
     z = ZONES[zone]
     offset = z["dst"] if z["spring"] <= ts < z["fall"] else z["std"]
-    return (ts + offset * H) // H % 24
+    return (ts + offset * HOUR_S) // HOUR_S % 24
 
 
 def expected_setpoints(zone: str, start: int, hours: int = 24) -> list[float]:
-    return [SCHEDULE[local_hour(zone, start + k * H)] for k in range(hours)]
+    return [SCHEDULE[local_hour(zone, start + k * HOUR_S)] for k in range(hours)]
 
 
 @pytest.fixture
@@ -100,7 +92,7 @@ def test_fallback_follows_local_hours_across_dst(
 ) -> None:
     bid = zone.split("/")[1].lower().replace("_", "-")
     instant = ZONES[zone][switch]
-    for start in range(instant - 4 * H, instant + 4 * H, H):
+    for start in range(instant - 4 * HOUR_S, instant + 4 * HOUR_S, HOUR_S):
         for at in (start, start + 1799):  # any time in the hour: the hour's setpoint
             body = client.get(
                 f"/v1/buildings/{bid}/action", params={"at": iso(at)}, headers=dst_buildings
@@ -111,7 +103,7 @@ def test_fallback_follows_local_hours_across_dst(
             assert [s["t_in_c"] for s in body["plan"]] == want
             assert [s["setpoint_c"] for s in body["fallback_schedule"]] == want
             assert [s["ts"] for s in body["fallback_schedule"]] == [
-                iso(start + k * H) for k in range(24)
+                iso(start + k * HOUR_S) for k in range(24)
             ]
     # The 24 hours from local midnight of the switch day: spring skips a local hour,
     # fall repeats one.
@@ -136,15 +128,15 @@ def test_mpc_targets_follow_local_hours_across_dst(
     bid = zone.split("/")[1].lower().replace("_", "-")
     settings = Settings(database_url="sqlite://", cycle=CycleSettings(history_days=3))
     instant = ZONES[zone][switch]
-    for hour in range(instant - 3 * H, instant + 3 * H, H):
+    for hour in range(instant - 3 * HOUR_S, instant + 3 * HOUR_S, HOUR_S):
         with app.state.sessionmaker() as s:
             inputs = load_inputs(
                 s, building_id=bid, hour_ts=hour, settings=settings, timer=PhaseTimer()
             )
-        ends = [hour + (k + 1) * H for k in range(24)]
+        ends = [hour + (k + 1) * HOUR_S for k in range(24)]
         assert inputs.plan_target_c.tolist() == [SCHEDULE[local_hour(zone, t)] for t in ends]
         starts = inputs.history.hour_ts.tolist()
-        assert starts[-1] == hour - H
+        assert starts[-1] == hour - HOUR_S
         assert inputs.history_target_c.tolist() == [SCHEDULE[local_hour(zone, t)] for t in starts]
 
 
@@ -174,7 +166,7 @@ def test_gateway_clock_skew_is_judged_by_the_servers_clock(db_url: str, make_key
         out = c.post(url, json={"samples": [_sample(t) for t in ahead]}, headers=gw).json()
         assert (out["accepted"], out["rejected"]) == (4, 0)
         # Beyond the tolerance by a second, or by hours: rejected, naming the field.
-        beyond = [now + tolerance + 1, now + 3 * H]
+        beyond = [now + tolerance + 1, now + 3 * HOUR_S]
         out = c.post(url, json={"samples": [_sample(t) for t in beyond]}, headers=gw).json()
         assert out["accepted"] == 0
         assert {(r["field"], r["reason"]) for r in out["rejections"]} == {
@@ -182,20 +174,22 @@ def test_gateway_clock_skew_is_judged_by_the_servers_clock(db_url: str, make_key
             ("samples[1].ts", "more than the allowed tolerance in the future"),
         }
         # The server's clock moves on: the same sample is now in the past and accepted.
-        clock.advance(3 * H)
-        late = c.post(url, json={"samples": [_sample(now + 3 * H)]}, headers=gw).json()
+        clock.advance(3 * HOUR_S)
+        late = c.post(url, json={"samples": [_sample(now + 3 * HOUR_S)]}, headers=gw).json()
         assert late["accepted"] == 1
         # /action's "now" is the server's, not the gateway's.
         action = c.get("/v1/buildings/house-1/action", headers=gw).json()
-        assert action["valid_from"] == iso((now + 3 * H) // H * H)
+        assert action["valid_from"] == iso((now + 3 * HOUR_S) // HOUR_S * HOUR_S)
         with app.state.sessionmaker() as s:
             received = {
                 int(t): int(r) for t, r in s.execute(select(Telemetry.ts, Telemetry.received_ts))
             }
-            assert received[now + tolerance] == now and received[now + 3 * H] == now + 3 * H
+            assert (
+                received[now + tolerance] == now and received[now + 3 * HOUR_S] == now + 3 * HOUR_S
+            )
             # The 11:00 cycle starts from the newest sample before 11:00 (10:55 from the
             # skewed gateway), never from one stamped after the hour began (13:50).
-            hour = (now + H) // H * H
+            hour = (now + HOUR_S) // HOUR_S * HOUR_S
             inputs = load_inputs(
                 s, building_id="house-1", hour_ts=hour, settings=app.state.settings,
                 timer=PhaseTimer(),
@@ -205,7 +199,7 @@ def test_gateway_clock_skew_is_judged_by_the_servers_clock(db_url: str, make_key
 
 
 def test_a_gap_of_days_falls_back_then_learning_resumes(
-    run_scenario: Any,  # noqa: F811 (the fixture imported above)
+    run_scenario: Any,
 ) -> None:
     gap = range(F0, F0 + 72)  # the gateway offline for three days
     x = simulate(((N, TRUE, 1.0),))
@@ -214,7 +208,7 @@ def test_a_gap_of_days_falls_back_then_learning_resumes(
     assert during and all(o.source == "fallback" for o in during)
     assert all("no fresh indoor temperature" in o.reason for o in during)
     # The reason names the newest sample there is: the last one before the gap.
-    assert all(iso(T0 + gap.start * H - 300) in o.reason for o in during)
+    assert all(iso(T0 + gap.start * HOUR_S - 300) in o.reason for o in during)
     after = {h: o for h, o in run.outcomes.items() if h > gap.stop}
     assert {o.source for o in after.values()} == {"mpc"}  # plans from the first hour back
     statuses = [o.learning.get("online_update", {}).get("status") for o in after.values()]
@@ -223,7 +217,7 @@ def test_a_gap_of_days_falls_back_then_learning_resumes(
     assert statuses[0] == "skipped"
     assert {"accepted", "rejected"} & set(statuses[-8:])
     with run.factory() as s:
-        history = get_hourly(s, building_id="b", start_ts=T0, end_ts=T0 + N * H)
+        history = get_hourly(s, building_id="b", start_ts=T0, end_ts=T0 + N * HOUR_S)
         b = s.get(Building, "b")
         assert b is not None
     assert history.missing[gap.start : gap.stop].all()  # the gap was never observed

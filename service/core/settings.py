@@ -215,6 +215,20 @@ class CycleSettings(BaseSettings):
     )
 
 
+def env_names() -> dict[str, str]:
+    """Every environment variable of :class:`Settings` and the attribute it sets
+    (``"BLDGCTL_CYCLE_SYSID_ITER"``: ``"cycle.sysid_iter"``)."""
+    out: dict[str, str] = {}
+    for name, info in Settings.model_fields.items():
+        group = info.default_factory
+        if isinstance(group, type) and issubclass(group, BaseSettings):
+            prefix = group.model_config.get("env_prefix", "")
+            out |= {f"{prefix}{field}".upper(): f"{name}.{field}" for field in group.model_fields}
+        else:
+            out[f"BLDGCTL_{name}".upper()] = name
+    return out
+
+
 class Settings(BaseSettings):
     """Every setting of the daemon; ``BLDGCTL_<NAME>`` overrides each field, and each
     group's own prefix (``BLDGCTL_CYCLE_<NAME>`` …) the fields of the group.
