@@ -121,14 +121,12 @@ def test_dockerfile_image_user_volume_entry_point(tmp_path: Path) -> None:
 
 def _cli_options() -> dict[str, set[str]]:
     """Every top-level command of the CLI and its option flags."""
-    import click
     import typer.main
 
     from service.cli.main import _register, app
 
     _register()
-    group = typer.main.get_command(app)
-    assert isinstance(group, click.Group)
+    group: Any = typer.main.get_command(app)  # a click group (typer's own click)
     return {
         name: {flag for p in command.params for flag in (*p.opts, *p.secondary_opts)}
         for name, command in group.commands.items()
