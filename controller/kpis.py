@@ -82,6 +82,7 @@ class CostWeights:
         return prices[np.mod(hour, prices.size)]
 
     def to_dict(self) -> dict[str, Any]:
+        """The weights as JSON-ready values, keyed with their units."""
         w_e = self.w_e if isinstance(self.w_e, float | int) else list(self.w_e)
         return {"w_e_usd_per_kwh": w_e, "w_c_usd_per_degch": self.w_c, "w_d_usd_per_kw": self.w_d}
 
@@ -107,6 +108,7 @@ class Kpis:
     extra: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, float]:
+        """The KPIs as one flat mapping, the ``extra`` entries merged in."""
         out = asdict(self)
         out.update(out.pop("extra"))
         return out

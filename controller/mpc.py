@@ -72,8 +72,8 @@ Host = np.ndarray | Tensor
 
 
 def _host(value: Tensor) -> Host:
-    """A CPU tensor's NumPy view (a check costs ~1 µs there against several in torch);
-    on another device the detached tensor itself."""
+    """A CPU tensor's NumPy view (a check costs less there than in torch); on another
+    device the detached tensor itself."""
     value = value.detach()
     return value.numpy() if value.device.type == "cpu" else value
 

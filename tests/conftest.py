@@ -32,7 +32,7 @@ from tests.helpers.database import (
 )
 
 # The suite's problems are tiny: intra-op threads only add spin-wait overhead, which on a
-# busy 2-core machine made one MPC solve ~50x slower. Benchmarks set their own threads.
+# busy machine slows an MPC solve down many times. Benchmarks set their own threads.
 torch.set_num_threads(1)
 
 

@@ -90,4 +90,5 @@ class AgentModel:
 
     @property
     def cost(self) -> CostParams:
+        """θ_cost of the B buildings (the calibration state's), each field (B,)."""
         return self.calibration.cost

@@ -103,6 +103,7 @@ class StateUpdate:
 
     @property
     def params(self) -> ThermalParams:
+        """θ_state after the update (the accepted candidate, else the previous), each field (B,)."""
         return self.result.params
 
 

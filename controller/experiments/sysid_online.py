@@ -34,8 +34,9 @@ def l_sysid(theta: Tensor, theta_true: Tensor, bounds: ParamBounds) -> Tensor:
 
 
 def thermostat_action(x_c: Tensor, target_c: Tensor, u_max: Tensor) -> Tensor:
-    # The reactive rule of the history: HP proportional (full power at 1 °C), backup at
-    # full power beyond 1 °C of error.
+    """The history's reactive rule: heat pump proportional to the error ``target_c - x_c``
+    (full power at 1 °C), backup at full power beyond 1 °C; (B, 2) kW within ``u_max``.
+    """
     err = target_c - x_c
     hp = torch.clamp(u_max[:, 0] * err, min=0.0)
     hp = torch.minimum(hp, u_max[:, 0])
@@ -51,6 +52,8 @@ def plannable(theta: Tensor) -> Tensor:
 
 
 def reporter(progress: ProgressCallback | None, kind: Kind, total: int) -> Callable[[int], None]:
+    """A ``done → progress(kind, done, total)`` callback; a no-op without ``progress``."""
+
     def report(done: int) -> None:
         if progress is not None:
             progress(kind, done, total)

@@ -181,10 +181,12 @@ class InitialCalibrationResult:
 
     @property
     def reward_initial(self) -> Tensor:
+        """(B,) reward of the first iterate, $."""
         return self.reward_history[0]
 
     @property
     def reward_best(self) -> Tensor:
+        """(B,) best reward over the iterations, $."""
         return self.reward_history.amax(0)
 
 

@@ -185,10 +185,12 @@ class HourlyData:
 
     @property
     def batch_size(self) -> int:
+        """Number of buildings B."""
         return int(self.t_in_c.shape[0])
 
     @property
     def hours(self) -> int:
+        """Number of hours N."""
         return int(self.t_in_c.shape[1])
 
     def valid_transitions(self) -> Tensor:

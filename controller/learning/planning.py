@@ -84,6 +84,7 @@ class PlanningProblems:
 
     @property
     def count(self) -> int:
+        """Number of planning problems (windows over all buildings)."""
         return int(self.building.shape[0])
 
 

@@ -202,6 +202,9 @@ class ShapedCalibrationState:
 
     @classmethod
     def start(cls, shaped: ShapedCost) -> ShapedCalibrationState:
+        """The Adam state at the start: zero moments and step counts for each building of
+        ``shaped``.
+        """
         zeros = torch.zeros_like(shaped.raw)
         B = shaped.raw.shape[0]
         return cls(shaped, zeros, zeros.clone(), torch.zeros(B, dtype=torch.int64))

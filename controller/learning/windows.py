@@ -51,6 +51,7 @@ class Windows:
 
     @property
     def count(self) -> int:
+        """Number of windows (over all buildings)."""
         return int(self.building.shape[0])
 
 

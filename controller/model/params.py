@@ -120,9 +120,11 @@ class ThermalParams:
         return [dict(zip(STATE_NAMES, row, strict=True)) for row in rows]
 
     def detach(self) -> ThermalParams:
+        """The parameters cut from the autograd graph."""
         return ThermalParams(*(getattr(self, n).detach() for n in STATE_NAMES))
 
     def to(self, dtype: torch.dtype) -> ThermalParams:
+        """The parameters in ``dtype``."""
         return ThermalParams(*(getattr(self, n).to(dtype) for n in STATE_NAMES))
 
     def select(self, index: Tensor | slice | Sequence[int]) -> ThermalParams:
@@ -140,6 +142,7 @@ class CostParams:
 
     @property
     def batch_size(self) -> int:
+        """Number of buildings B."""
         return int(self.O.shape[0])
 
     @classmethod
@@ -151,6 +154,18 @@ class CostParams:
         R2: float | Sequence[float] | Tensor,
         dtype: torch.dtype = torch.float64,
     ) -> CostParams:
+        """θ_cost of B buildings from scalars, sequences or (B,) tensors (a scalar or length-1
+        value is broadcast to the batch).
+
+        Parameters
+        ----------
+        O:
+            Comfort weight, 1/°C².
+        R1, R2:
+            Heat-pump and backup-heater power weights, 1/kW².
+        dtype:
+            Dtype of the tensors.
+        """
         values = [_as_batch(v, dtype) for v in (O, R1, R2)]
         batch = max(v.shape[0] for v in values)
         values = [v.expand(batch).clone() if v.shape[0] == 1 else v for v in values]
@@ -168,9 +183,11 @@ class CostParams:
         return torch.log(self.stack())
 
     def stack(self) -> Tensor:
+        """(B, 3) tensor of O, R1, R2."""
         return torch.stack([self.O, self.R1, self.R2], dim=1)
 
     def to_dicts(self) -> list[dict[str, float]]:
+        """One ``{"O", "R1", "R2"}`` mapping of floats per building."""
         rows = self.stack().detach().cpu().tolist()
         return [dict(zip(COST_NAMES, row, strict=True)) for row in rows]
 
@@ -178,13 +195,16 @@ class CostParams:
     def from_dicts(
         cls, rows: Sequence[Mapping[str, float]], dtype: torch.dtype = torch.float64
     ) -> CostParams:
+        """θ_cost from one ``{"O", "R1", "R2"}`` mapping per building."""
         data = [[float(row[n]) for n in COST_NAMES] for row in rows]
         return cls(*torch.tensor(data, dtype=dtype).unbind(dim=1))
 
     def detach(self) -> CostParams:
+        """The parameters cut from the autograd graph."""
         return CostParams(self.O.detach(), self.R1.detach(), self.R2.detach())
 
     def select(self, index: Tensor | slice | Sequence[int]) -> CostParams:
+        """The buildings ``index`` selects."""
         return CostParams(self.O[index], self.R1[index], self.R2[index])
 
 
@@ -250,15 +270,18 @@ class ParamBounds:
         return out
 
     def to_dict(self) -> dict[str, list[float]]:
+        """``[low, high]`` of every θ_state component, by name."""
         return {n: [float(self.ranges[n][0]), float(self.ranges[n][1])] for n in STATE_NAMES}
 
 
 class Parameterisation(Protocol):
     """A smooth map between unconstrained raw tensors (B, 6) and θ_state."""
 
-    def to_params(self, raw: Tensor) -> ThermalParams: ...
+    def to_params(self, raw: Tensor) -> ThermalParams:
+        """Physical θ_state from the (B, 6) raw vector."""
 
-    def to_raw(self, params: ThermalParams) -> Tensor: ...
+    def to_raw(self, params: ThermalParams) -> Tensor:
+        """The (B, 6) raw vector of physical θ_state (the inverse of :meth:`to_params`)."""
 
 
 @dataclass(frozen=True)
@@ -282,6 +305,9 @@ class BoundedParameterisation:
         return low_t, high_t, is_log
 
     def to_params(self, raw: Tensor) -> ThermalParams:
+        """Physical θ_state from (B, 6) logits: a sigmoid into each bound's range (in log space
+        for the log-scaled components), the closed bounds kept exact.
+        """
         low_t, high_t, is_log = self._limits(raw.dtype)
         scaled = low_t + (high_t - low_t) * torch.sigmoid(raw)
         values = torch.where(is_log, torch.exp(scaled), scaled)
@@ -291,6 +317,7 @@ class BoundedParameterisation:
         return ThermalParams.from_tensor(values)
 
     def to_raw(self, params: ThermalParams) -> Tensor:
+        """(B, 6) logits of θ_state (clamped ``eps`` inside the bounds)."""
         values = params.stack()
         low_t, high_t, is_log = self._limits(values.dtype)
         transformed = torch.where(is_log, torch.log(values.clamp_min(1e-300)), values)
@@ -307,9 +334,11 @@ class UnconstrainedParameterisation:
     """
 
     def to_params(self, raw: Tensor) -> ThermalParams:
+        """Physical θ_state from the (B, 6) raw vector, which holds it unchanged."""
         return ThermalParams.from_tensor(raw)
 
     def to_raw(self, params: ThermalParams) -> Tensor:
+        """The (B, 6) stacked θ_state."""
         return params.stack()
 
 

@@ -62,6 +62,7 @@ class LinearDynamics:
 
     @property
     def horizon(self) -> int:
+        """Number of steps T."""
         return int(self.A.shape[1])
 
 

@@ -12,10 +12,10 @@ With :math:`a = -(1/R_m + 1/R_{out})/C`, :math:`A = e^{a\Delta t}`,
 Unfused, these are some thirty torch operations, each an autograd node whose backward
 costs several µs: for a few buildings, a sizeable part of a plan's backward. The node
 evaluates the same formulas and differentiates them analytically. :class:`_Zoh` serves
-plain autograd: values and reverse mode in NumPy (a µs or two per operation; measured on
-2 cores, B = 1: discretise forward + backward 0.67 ms against 0.83 ms unfused; the values
-equal the unfused ones but for NumPy's and torch's exp possibly rounding differently in
-the last place). :class:`_ZohTransformable` (``setup_context``, generated vmap rule)
+plain autograd: values and reverse mode in NumPy, cheaper per operation than torch's
+for tensors this small (docs/scaling.md, "Figures behind the code"); the values equal
+the unfused ones but for NumPy's and torch's exp possibly rounding differently in the
+last place. :class:`_ZohTransformable` (``setup_context``, generated vmap rule)
 serves :func:`torch.func.jvp` and :func:`torch.func.vmap`, as in the system
 identification's Jacobians, with the unfused torch operations for the values and the
 forward mode (``jvp``) in torch. With δ a perturbation,
@@ -133,7 +133,7 @@ class _Zoh(torch.autograd.Function):
 
 class _ZohTransformable(torch.autograd.Function):
     """The node under torch.func transforms (jvp, vmap), which need setup_context; its
-    apply costs ~50 µs more (it binds the arguments to forward's signature)."""
+    apply costs more than :class:`_Zoh`'s (it binds the arguments to forward's signature)."""
 
     generate_vmap_rule = True
 

@@ -231,6 +231,7 @@ def controller_names() -> list[str]:
 
 
 def controller_help(name: str) -> str:
+    """One line on the registered controller ``name``."""
     return _REGISTRY[name].help
 
 

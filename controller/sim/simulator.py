@@ -99,10 +99,12 @@ class TrueHouse:
 
     @property
     def batch_size(self) -> int:
+        """Number of houses B."""
         return int(self.u_max_kw.shape[0])
 
     @property
     def n_states(self) -> int:
+        """Thermal nodes per house: 1, or 2 with a thermal-mass node."""
         return 1 if self.inv_c_m is None else 2
 
     def initial_state(self, t_in_c: FloatArray) -> FloatArray:
@@ -218,6 +220,7 @@ class HouseSimulator:
 
     @property
     def n_steps(self) -> int:
+        """Number of 5-minute steps simulated so far."""
         return int(self.u_kw.shape[1])
 
     @property

@@ -68,14 +68,29 @@ class Centred:
         lo: Tensor,
         hi: Tensor,
     ) -> Centred:
+        """The centred QP with its per-building constants.
+
+        Parameters
+        ----------
+        A, f:
+            (B, T) transitions and error drive.
+        b, s, lo, hi:
+            (B, T, 2) input gains (°C/kW), linear costs (1/kW) and centred bounds (kW).
+        o_w:
+            (B,) comfort weight O, 1/°C².
+        R:
+            (B, 1, 2) power weights, 1/kW².
+        """
         a_next = A[:, 1:]
         base_diag = torch.cat([torch.ones_like(A[:, :1]), 1.0 + a_next * a_next], dim=1)
         return cls(A, b, f, o_w, R, s, lo, hi, b / R, base_diag, -a_next)
 
     def select(self, idx: Tensor) -> Centred:
+        """The buildings at ``idx``."""
         return Centred(*(getattr(self, f.name).index_select(0, idx) for f in fields(self)))
 
     def clip(self, u: Tensor) -> Tensor:
+        """``u`` (B, T, 2) clipped to the box ``[lo, hi]``."""
         return torch.clamp(u, min=self.lo, max=self.hi)
 
 
@@ -96,6 +111,7 @@ class Structured:
         self.chain = Chain(q.A, self.dense)
 
     def select(self, keep: Tensor) -> Structured:
+        """The back-end for the buildings ``keep`` selects."""
         return Structured(self.q.select(keep))
 
     def _solve(self, free: Tensor, s: Tensor, drive: Tensor | None) -> Tensor:
@@ -160,6 +176,7 @@ class Condensed:
         self.c = q.O[:, None] * (G.mT @ self.free_err[:, :, None])[:, :, 0] + q.s.reshape(B, -1)
 
     def select(self, keep: Tensor) -> Condensed:
+        """The back-end for the buildings ``keep`` selects."""
         return Condensed(self.q.select(keep))
 
     def _flat(self, u: Tensor) -> Tensor:
@@ -173,24 +190,32 @@ class Condensed:
         return torch.cholesky_solve(torch.where(free, rhs, 0.0)[:, :, None], L)[:, :, 0]
 
     def unconstrained(self) -> Tensor:
+        """(B, T, 2) minimiser without bounds."""
         free = torch.ones_like(self.c, dtype=torch.bool)
         return self._newton_flat(free, -self.c).reshape(self.q.b.shape)
 
     def newton(self, free: Tensor, grad: Tensor) -> Tensor:
+        """(B, T, 2) Newton step on the ``free`` controls for the gradient ``grad`` (0 on
+        the others)."""
         step = self._newton_flat(self._flat(free), -self._flat(grad))
         return step.reshape(grad.shape)
 
     def gradient(self, u: Tensor) -> Tensor:
+        """(B, T, 2) gradient of the objective at ``u``."""
         g = (self.H @ self._flat(u)[:, :, None])[:, :, 0] + self.c
         return g.reshape(u.shape)
 
     def decrease(self, grad: Tensor, step: Tensor) -> tuple[Tensor, Tensor]:
+        """(B,) decrease of the objective along ``step`` from a point with gradient ``grad``, and
+        its linear part.
+        """
         d = self._flat(step)
         quad = (d * (self.H @ d[:, :, None])[:, :, 0]).sum(1)
         linear = -(self._flat(grad) * d).sum(1)
         return linear - 0.5 * quad, linear
 
     def hessian_diagonal(self) -> Tensor:
+        """(B, T, 2) diagonal of the Hessian."""
         return torch.diagonal(self.H, dim1=1, dim2=2).reshape(self.q.b.shape)
 
 

@@ -4,9 +4,9 @@ A plan for a handful of buildings is a few hundred tiny tensor operations. torch
 splits tensors that small across threads (its grain size is 32768 elements), but the
 small dense factorisations go to MKL, whose threads spin-wait after every call (Intel
 OpenMP's block time). On a busy machine those spinning threads compete with the caller
-for the cores: measured on 2 cores with two other busy processes, a B = 1 plan with two
-intra-op threads took ~45 ms instead of ~3 ms with one. Solving small batches with one
-thread removes that and loses nothing.
+for the cores, and a plan for one building takes many times longer with two intra-op
+threads than with one (docs/scaling.md, "Figures behind the code"). Solving small
+batches with one thread removes that and loses nothing.
 
 ``torch.set_num_threads`` sets the calling thread's OpenMP and MKL thread counts and the
 default that threads starting their first torch operation meanwhile inherit; the previous

@@ -1,9 +1,9 @@
 """A fast path for the gateways' poll of ``/action``, in front of the whole FastAPI app.
 
-Measured on 2 cores, FastAPI's per-request work — its telemetry check (three
-environment lookups a request), middleware, routing and dependency solving — costs
-about 150 µs even for an endpoint that does nothing, against about 20 µs for the
-``/action`` route's own work on a cached answer. :class:`ActionFastPath` answers a
+FastAPI's per-request work — its telemetry check (three environment lookups a
+request), middleware, routing and dependency solving — costs several times the
+``/action`` route's own work on a cached answer, even for an endpoint that does nothing
+(docs/scaling.md, "Figures behind the code"). :class:`ActionFastPath` answers a
 ``GET /action`` or ``GET /v1/buildings/{id}/action`` entirely from memory when every
 check can be made from memory: a well-formed bearer key the key cache knows to be
 valid, a role that may read actions, a building in the key's scope, and a cached

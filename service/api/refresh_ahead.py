@@ -1,10 +1,9 @@
 """Refresh-ahead for the API's in-process caches: renew a hot entry before it expires.
 
 An entry that expires under load sends every request in flight to the database at
-once: they wait for one load (single flight), but they all wait. Measured with
-``bench/api_load.py`` (64 connections, 2 cores), the two caches' expiries — the action
-every 5 s, the key every 10 s — set the p99 latency of ``/action``: 88 ms, against
-10 ms with the expiries pushed out of the run. So a cache hit in the last part of an
+once: they wait for one load (single flight), but they all wait. Under load the two
+caches' expiries set the p99 latency of ``/action`` (``bench/api_load.py``; the figures
+are in docs/scaling.md). So a cache hit in the last part of an
 entry's life (after :data:`REFRESH_FRACTION` of its TTL) also starts one background
 reload of it, in the threadpool; the entry is served, fresh, meanwhile, and replaced
 when the reload lands. Nothing older than the TTL is ever served: a reload that has not

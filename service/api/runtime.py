@@ -5,14 +5,14 @@ The event loop (uvloop) gives up the interpreter lock (GIL) between its callback
 takes it back for the next one; while another thread of the process computes — the
 hourly cycle, in ``serve``'s scheduler thread — each take waits until that thread hands
 the lock over, which Python forces only after the switch interval (5 ms by default). A
-request needs several callbacks, and they queue: measured with ``bench/api_load.py``
-(64 connections paced to 2000 requests/s, a 200-building cycle in a thread), p99 was
-110–230 ms at 5 ms and 12–66 ms at 1 ms (:func:`set_switch_interval`).
+request needs several callbacks, and they queue, so a shorter switch interval shortens
+``/action``'s tail latency while a cycle computes (:func:`set_switch_interval`;
+``bench/api_load.py``, figures in docs/scaling.md).
 
-Measured on 2 cores (bench/api_load.py): with torch, SQLAlchemy and the app loaded the
-heap holds about a million objects, and each full (generation-2) collection walked all
-of them: 60–190 ms pauses, a few per second under load, which set the p99 latency of
-``/action``. Objects alive once start-up is done live as long as the process, so
+With torch, SQLAlchemy and the app loaded the heap holds about a million objects, and
+each full (generation-2) collection walks all of them: pauses, a few per second under
+load, that set the p99 latency of ``/action`` (docs/scaling.md, "Figures behind the
+code"). Objects alive once start-up is done live as long as the process, so
 :func:`freeze_after_startup` moves them out of the collector's reach (``gc.freeze``);
 later collections walk only what was allocated since.
 """

@@ -2,9 +2,10 @@
 
 An hour's cycle has the rest of the hour; a gateway's poll has milliseconds. On 2 cores
 with the API, its load and a cycle all wanting CPU, a cycle thread at the API's priority
-took a core from the event loop for tens of milliseconds at a time (SQLite and torch
-run without the GIL, so the two threads compete for cores, not only for the GIL):
-`bench/api_load.py` saw p99 latencies of 50–100 ms from that alone. Lowering the
+took a core from the event loop for long stretches (SQLite and torch run without the
+GIL, so the two threads compete for cores, not only for the GIL), which alone raised
+``/action``'s p99 latency in `bench/api_load.py` (docs/scaling.md, "Figures behind the
+code"). Lowering the
 priority of just the thread that runs cycles — on Linux niceness is per thread — lets
 the loop preempt it.
 """

@@ -28,7 +28,7 @@ log = logging.getLogger("bldgctl.cycle")
 
 
 def _torch_threads(threads: int) -> None:
-    # Process-wide: measured on 2 busy cores, 2 threads made a first fit ~8× slower than 1.
+    # Process-wide; more threads than idle cores slow a first fit down (docs/scaling.md).
     if threads > 0 and torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
 

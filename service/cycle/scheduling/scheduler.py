@@ -13,9 +13,9 @@ newly due hour. Both call :meth:`HourlyScheduler.run_pending`.
 With ``cycle_in_child_process`` the cycle's computation runs in one long-lived child
 process (:class:`ChildProcessCycles`) instead of this thread. A thread of the API's
 process shares its GIL, which has no priorities: niceness orders the CPU, not the lock.
-Measured with bench/api_load.py (64 connections at saturation, a 200-building cycle
-re-run throughout), p99 of ``/action`` was 16–84 ms with the cycle in this thread and
-8.6–11.6 ms with it in the child (docs/scaling.md). ``auto`` (the default) keeps an
+With the cycle in the child, ``/action``'s tail latency under load stays far lower than
+with it in this thread (bench/api_load.py; the figures are in docs/scaling.md).
+``auto`` (the default) keeps an
 hour of a few buildings in this thread, which spares a gateway box a second process
 with torch, and sends a fleet's hour (``cycle_child_min_buildings`` or more) to the
 child, started at the first such hour. A scheduler without an API in its process
