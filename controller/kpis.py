@@ -173,9 +173,28 @@ def kpis_from_series(
     weights: CostWeights,
     below_only: ArrayLike | None = None,
 ) -> Kpis:
-    """KPIs of one house from step boundaries ``t_h``, ``t_in_c``, ``target_c`` (N+1,)
-    and the powers ``p_hp_kw``, ``p_bh_kw`` (N,) applied over each step; ``below_only``
-    (N+1,) bool marks boundaries in an away period (one-sided discomfort)."""
+    """KPIs of one house from its step boundaries and the powers applied over each step.
+
+    Parameters
+    ----------
+    t_h:
+        (N+1,) step boundaries, hours.
+    t_in_c, target_c:
+        (N+1,) indoor temperature and comfort target at the boundaries, °C.
+    p_hp_kw, p_bh_kw:
+        (N,) heat-pump and backup-heater powers over each step, kW.
+    dt_h:
+        Step length, hours.
+    weights:
+        The Eq. 7 prices.
+    below_only:
+        Optional (N+1,) bool: boundaries in an away period (one-sided discomfort).
+
+    Returns
+    -------
+    Kpis
+        Energy, cost, discomfort and peak of the run.
+    """
     t_h, t_in_c, target_c = (np.asarray(a, dtype=float) for a in (t_h, t_in_c, target_c))
     p_hp_kw, p_bh_kw = np.asarray(p_hp_kw, dtype=float), np.asarray(p_bh_kw, dtype=float)
     if not (t_h.shape == t_in_c.shape == target_c.shape == (p_hp_kw.shape[0] + 1,)):

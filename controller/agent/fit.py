@@ -158,6 +158,14 @@ def initial_fit(
     init, init_cost:
         Optional starting θ_state (e.g. an operator's estimate; replaces the warm start)
         and θ_cost (default: :func:`initial_cost_guess`).
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    InitialFit
+        The published model (θ_state, θ_cost, calibration state, each (B,)) and its fit
+        diagnostics.
 
     Raises
     ------
@@ -237,8 +245,31 @@ def recalibrate(
     cop: CopModel = DEFAULT_COP,
 ) -> tuple[AgentModel, dict[str, float]]:
     """Initial calibration of θ_cost anew (``initial`` mode, after a price change), from the
-    current θ_cost and from :func:`initial_cost_guess`; θ_state unchanged. For B = 1 the
-    info dict holds the rewards before and after ($)."""
+    current θ_cost and from :func:`initial_cost_guess`; θ_state unchanged.
+
+    Parameters
+    ----------
+    model:
+        The agent's current model of B buildings.
+    data:
+        (B, N) hourly history to plan over.
+    target_c:
+        (B, N) comfort target at the start of each hour, °C.
+    u_max_kw:
+        (B, 2) heat-pump and backup-heater limits, kW.
+    weights:
+        Eq. 7 prices shared by the batch.
+    config:
+        Options; defaults to :class:`AgentConfig`.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    tuple
+        The model with the new θ_cost, and an info dict that for B = 1 holds the rewards
+        before and after ($).
+    """
     cfg = config or AgentConfig()
     u_max = torch.as_tensor(u_max_kw, dtype=data.t_in_c.dtype)
     problems = calibration_problems(data, target_c, u_max, cfg)

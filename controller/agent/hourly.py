@@ -117,10 +117,27 @@ def update_state(
 ) -> StateUpdate:
     """One guarded online θ_state update on the recent ``window`` (B, N).
 
-    ``rejections`` (B,) int is the run of counted rejections before this hour (see
-    :class:`StateUpdate`). Heat-pump hours whose one-step innovation under ``last`` is a
-    robust outlier (COP anomalies, :func:`~controller.learning.anomalies.anomalous_hours`)
-    are excluded from the update and from its guard, as defrost hours are.
+    Heat-pump hours whose one-step innovation under ``last`` is a robust outlier (COP
+    anomalies, :func:`~controller.learning.anomalies.anomalous_hours`) are excluded from
+    the update and from its guard, as defrost hours are.
+
+    Parameters
+    ----------
+    last:
+        The last accepted θ_state, each field (B,).
+    window:
+        (B, N) recent hourly data.
+    rejections:
+        (B,) int: the run of counted rejections before this hour (see :class:`StateUpdate`).
+    config:
+        Options; defaults to :class:`AgentConfig`.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    StateUpdate
+        The new θ_state, the guard's verdict and the new run of rejections, per building.
     """
     cfg = config or AgentConfig()
     oc = cfg.online
@@ -162,13 +179,37 @@ def hour_problem(
     """This hour's planning problem per building, with the home's rules
     (:mod:`controller.agent.problem`).
 
-    x0 (B,), forecast and target (B, T) (target for the temperature at the end of each
-    step: hold, away or comfort schedule), limits (B, 2); optional per building:
-    ``price_usd_per_kwh`` (B, T) hourly tariff (default: flat ``0.15``), Eq. 7 prices
-    ``w_c``, ``w_d`` (B,), comfort ``band_c`` (B,) °C, lockout temperatures (B,) °C (NaN:
-    none), ``power_cap_kw`` (B,) (inf: none), ``hp_min_kw`` (B,) (0: none),
-    ``away_steps`` (B, T) bool: steps ending in an away period, where only being colder
-    than the target costs, so the plan pre-heats for the return (default: none).
+    Parameters
+    ----------
+    x0_c:
+        (B,) indoor temperature now, °C.
+    t_out_c, q_sol_wm2:
+        (B, T) forecast outdoor temperature (°C) and solar irradiance (W/m²).
+    x_target_c:
+        (B, T) target for the temperature at the end of each step (hold, away or comfort
+        schedule), °C.
+    u_max_kw:
+        (B, 2) heat-pump and backup-heater limits, kW.
+    price_usd_per_kwh:
+        (B, T) hourly tariff, $/kWh (default: flat 0.15).
+    w_c, w_d:
+        (B,) Eq. 7 comfort ($/°C·h) and demand ($/kW) prices.
+    band_c:
+        (B,) comfort band, °C.
+    hp_lockout_below_c, bh_lockout_above_c:
+        (B,) lockout temperatures of the heat pump and the backup heater, °C (NaN: none).
+    power_cap_kw:
+        (B,) cap on P_HP + P_BH, kW (inf: none).
+    hp_min_kw:
+        (B,) minimum modulation of the heat pump, kW (0: none).
+    away_steps:
+        (B, T) bool: steps ending in an away period, where only being colder than the
+        target costs, so the plan pre-heats for the return (default: none).
+
+    Returns
+    -------
+    HourProblem
+        The problem, one per building.
     """
     B, T = t_out_c.shape
     dtype = t_out_c.dtype
@@ -224,7 +265,23 @@ def calibrate_online(
 ) -> tuple[AgentModel, Tensor]:
     """One Adam ascent step of log θ_cost on this hour's Eq. 7 reward (``online`` mode).
 
-    Returns the model with the new θ_cost and the (B,) reward of the plan before the step.
+    Parameters
+    ----------
+    model:
+        The agent's model of B buildings.
+    problem:
+        This hour's planning problem, one per building.
+    weights:
+        Eq. 7 prices shared by the batch.
+    config:
+        Options; defaults to :class:`AgentConfig`.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    tuple
+        The model with the new θ_cost and the (B,) reward of the plan before the step, $.
     """
     cfg = config or AgentConfig()
     step = online_calibration_step(
@@ -257,6 +314,24 @@ def plan(
 
     For an :class:`HourProblem` the home's rules apply: κ is chosen against Eq. 7 when the
     price varies, and the power cap and minimum modulation hold in every planned hour.
+
+    Parameters
+    ----------
+    model:
+        The agent's model of B buildings.
+    problem:
+        This hour's problem, one per building.
+    config:
+        Options; defaults to :class:`AgentConfig`.
+    u_init:
+        Optional (B, T, 2) warm start, kW.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    HourPlan
+        x (B, T) °C and u (B, T, 2) kW with the solver's diagnostics.
 
     Raises
     ------

@@ -122,8 +122,24 @@ def equipment_bounds(
     bh_lockout_above_c: Tensor,
     power_cap_kw: Tensor,
 ) -> tuple[Tensor, Tensor]:
-    """(lo, hi), each (B, T, 2) kW, from the limits (B, 2), the forecast (B, T), the
-    lockout temperatures and the cap (B,) (NaN: no lockout; inf: no cap)."""
+    """The power bounds the equipment allows in each step.
+
+    Parameters
+    ----------
+    t_out_c:
+        (B, T) forecast outdoor temperature, °C.
+    u_max_kw:
+        (B, 2) heat-pump and backup-heater limits, kW.
+    hp_lockout_below_c, bh_lockout_above_c:
+        (B,) lockout temperatures, °C (NaN: no lockout).
+    power_cap_kw:
+        (B,) cap on P_HP + P_BH, kW (inf: no cap).
+
+    Returns
+    -------
+    tuple of Tensor
+        (lo, hi), each (B, T, 2) kW.
+    """
     B, T = t_out_c.shape
     hi = u_max_kw[:, None, :].expand(B, T, 2).clone()
     hp_off = t_out_c < hp_lockout_below_c[:, None]  # NaN compares False: no lockout
@@ -207,8 +223,29 @@ def choose_kappa(
     cop: CopModel = DEFAULT_COP,
     grid: Sequence[float] = KAPPA_GRID,
 ) -> tuple[Tensor, Tensor]:
-    """κ (B,) with the best Eq. 7 reward over ``grid`` and the (B, T, 2) linear cost it
-    gives (zeros where the price is flat). One MPC solve of K·B problems."""
+    """κ with the best Eq. 7 reward over ``grid`` and the linear cost it gives. One MPC solve of
+    K·B problems.
+
+    Parameters
+    ----------
+    params, cost:
+        θ_state and θ_cost, each field (B,).
+    problem:
+        This hour's problem, one per building.
+    u_init:
+        Optional (B, T, 2) warm start, kW.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+    grid:
+        The K candidate values of κ.
+
+    Returns
+    -------
+    tuple of Tensor
+        κ (B,) and the (B, T, 2) linear cost in 1/kW (zeros where the price is flat).
+    """
     B = problem.count
     assert problem.price_usd_per_kwh is not None
     lo, hi = _bounds3(problem)
@@ -256,7 +293,25 @@ def enforce_equipment(
 ) -> tuple[Tensor, Tensor, int]:
     """Plan with the cap and the minimum modulation holding in every hour.
 
-    Returns x (B, T) °C, u (B, T, 2) kW and the solver iterations of the last solve.
+    Parameters
+    ----------
+    params, cost:
+        θ_state and θ_cost, each field (B,).
+    problem:
+        This hour's problem, one per building.
+    u_lin:
+        Optional (B, T, 2) linear cost on the controls, 1/kW.
+    u_init:
+        Optional (B, T, 2) warm start, kW.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    tuple
+        x (B, T) °C, u (B, T, 2) kW and the solver iterations of the last solve.
     """
     B = problem.count
     lo, hi = _bounds3(problem)

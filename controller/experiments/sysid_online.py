@@ -75,7 +75,42 @@ def online_phase(
     cop: CopModel,
     progress: Callable[[int], None],
 ) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.int64]]:
-    """The online phase of one parameterisation; returns the per-hour records."""
+    """The online phase of one parameterisation: hourly guarded updates on the simulated
+    house, from the end of the history on.
+
+    Parameters
+    ----------
+    kind:
+        The parameterisation (``"bounded"`` or ``"unconstrained"``).
+    init:
+        (B, 6) raw θ_state the phase starts from.
+    cost:
+        θ_cost the house is planned with, each field (B,).
+    truth:
+        The simulated houses' true θ_state, each field (B,).
+    history:
+        (B, N) hourly history before the phase.
+    x_end:
+        (B,) indoor temperature at the end of the history, °C.
+    inputs:
+        The online hours' weather and targets.
+    u_max:
+        (B, 2) power limits, kW.
+    noise:
+        Sensor noise added to each hour's indoor temperature, °C (B, hours).
+    cfg:
+        The experiment's options.
+    cop:
+        COP model of the heat pump.
+    progress:
+        Called with the number of hours done.
+
+    Returns
+    -------
+    tuple of ndarray
+        Per hour: θ_state, its SysID loss against the truth, its state loss (NaN where it
+        cannot plan), whether it lies inside the bounds, and the per-hour fallback count.
+    """
     dtype = init.dtype
     B = init.shape[0]
     H_hist, H_on = history.hours, 24 * cfg.online_days

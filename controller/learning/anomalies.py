@@ -84,8 +84,34 @@ def anomalous_hours(
     dt_h: float = 1.0,
     cop: CopModel = DEFAULT_COP,
 ) -> Tensor:
-    """(B, N) bool: hour k's heat-pump input is anomalous (module docstring) under θ_state
-    ``params`` (B,). ``threshold`` = inf turns the rule off. Never flags the last hour."""
+    """Which heat-pump hours are anomalous (module docstring) under θ_state ``params``.
+
+    Never flags the last hour.
+
+    Parameters
+    ----------
+    params:
+        θ_state, each field (B,).
+    data:
+        (B, N) hourly data.
+    threshold:
+        Robust z-score above which an hour is anomalous (inf turns the rule off).
+    sigma_floor_c:
+        Floor of the robust scale of the innovations, °C.
+    deficit_fraction:
+        Fraction of the expected heat-pump heating that must be missing.
+    hp_on_kw:
+        Heat-pump power above which an hour is a heat-pump hour, kW.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    Tensor
+        (B, N) bool, true for an anomalous hour.
+    """
     B, N = data.batch_size, data.hours
     flagged = torch.zeros(B, N, dtype=torch.bool)
     if N < 2 or not threshold < float("inf"):

@@ -67,9 +67,34 @@ def plan_tracking(
 ) -> MpcSolution:
     """The MPC plan of P problems (θ already one per problem), one-sided on ``away``.
 
-    Shapes as :func:`controller.mpc.mpc_plan` (x0 (P,), forecast and target (P, T), bounds
-    (P, 2) or (P, T, 2), ``u_lin`` (P, T, 2)); ``away`` (P, T) bool or None. Raises what
-    ``mpc_plan`` raises (the callers turn it into :class:`LearningError`).
+    Parameters
+    ----------
+    params, cost:
+        θ_state and θ_cost, each field (P,).
+    x0_c:
+        (P,) indoor temperature at the start, °C.
+    t_out_c, q_sol_wm2:
+        (P, T) forecast outdoor temperature (°C) and solar irradiance (W/m²).
+    target_c:
+        (P, T) target for the temperature at the end of each step, °C.
+    u_min_kw, u_max_kw:
+        (P, 2) or (P, T, 2) power bounds, kW.
+    away:
+        (P, T) bool: steps where only being colder than the target costs; None: none.
+    u_lin:
+        Optional (P, T, 2) linear cost on the controls, 1/kW.
+    u_init:
+        Optional (P, T, 2) warm start, kW.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    MpcSolution
+        As :func:`controller.mpc.mpc_plan`; raises what it raises (the callers turn it
+        into :class:`LearningError`).
     """
 
     def rows(index: Tensor, one_sided: bool) -> tuple[Tensor, Tensor, int]:

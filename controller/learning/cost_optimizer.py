@@ -115,8 +115,23 @@ def adam_ascent(
 ) -> CalibrationState:
     """One projected Adam *ascent* step on r = log θ_cost; see the module docstring.
 
-    ``grad`` is (B, 3) ∂reward/∂r; ``active`` (B,) bool selects the buildings that step
-    (others keep their state); ``lr`` overrides ``settings.lr`` (float or (B,)).
+    Parameters
+    ----------
+    state:
+        The calibration state of B buildings.
+    grad:
+        (B, 3) ∂reward/∂r.
+    settings:
+        The Adam options.
+    lr:
+        Overrides ``settings.lr`` (float or (B,)).
+    active:
+        (B,) bool: the buildings that step (the others keep their state).
+
+    Returns
+    -------
+    CalibrationState
+        The state after the step.
     """
     grad = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
     act = torch.ones(grad.shape[0], dtype=torch.bool) if active is None else active

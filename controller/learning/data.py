@@ -69,15 +69,28 @@ class HourlyData:
     ) -> HourlyData:
         """Check shapes and values and zero the masked entries.
 
-        One-dimensional series (N,) are taken as a batch of one; ``u_kw`` may then be
-        (N, 2). Non-finite values are allowed only where ``mask`` is false; with no
-        mask, every row with a non-finite value is masked out.
+        One-dimensional series (N,) are taken as a batch of one; ``u_kw`` may then be (N, 2).
+        Non-finite values are allowed only where ``mask`` is false; with no mask, every row
+        with a non-finite value is masked out.
+
+        Parameters
+        ----------
+        t_in_c:
+            (B, N) indoor temperature at the start of each hour, °C.
+        t_out_c, q_sol_wm2:
+            (B, N) outdoor temperature (°C) and solar irradiance (W/m²), hour means.
+        u_kw:
+            (B, N, 2) heat-pump and backup-heater powers, kW, hour means.
+        mask:
+            Optional (B, N) bool: observed hours.
+        dtype:
+            Dtype of the tensors.
 
         Raises
         ------
         LearningError
-            Naming the field, for a wrong shape, an out-of-range temperature, a negative
-            power or a non-finite value in an observed hour.
+            Naming the field, for a wrong shape, an out-of-range temperature, a negative power
+            or a non-finite value in an observed hour.
         """
         t_in = _as_2d("t_in_c", t_in_c, dtype)
         t_out = _as_2d("t_out_c", t_out_c, dtype)
@@ -146,14 +159,24 @@ class HourlyData:
     ) -> HourlyData:
         r"""From hourly *means* (as resampled telemetry gives), (N,) or (B, N) each.
 
-        Powers and disturbances are hour means already, as the zero-order hold wants.
-        The indoor temperature is needed at the hour boundaries instead; the boundary
-        value at the start of hour k is estimated as the mean of the two adjacent hourly
-        means, :math:`x_k \approx (\bar x_{k-1} + \bar x_k)/2` (exact for a trend
-        that is linear over the two hours), and hour k counts as observed only when
-        hours k−1 and k both are. Hour 0 therefore is never observed: the first
-        boundary value needs the hour before it. Using the means directly instead would
-        shift the state by half an hour against the inputs.
+        Powers and disturbances are hour means already, as the zero-order hold wants. The
+        indoor temperature at the start of hour k is estimated as the mean of the two adjacent
+        hourly means, :math:`x_k \approx (\bar x_{k-1} + \bar x_k)/2` (exact for a trend that
+        is linear over the two hours), and hour k counts as observed only when hours k−1 and k
+        both are, so hour 0 never is (docs/model.md, "The 2R1C model").
+
+        Parameters
+        ----------
+        t_in_mean_c:
+            Hourly mean indoor temperature, °C.
+        t_out_c, q_sol_wm2:
+            Hourly mean outdoor temperature (°C) and solar irradiance (W/m²).
+        p_hp_kw, p_bh_kw:
+            Hourly mean heat-pump and backup-heater powers, kW.
+        observed:
+            Bool: hours with enough samples.
+        dtype:
+            Dtype of the tensors.
 
         Raises
         ------

@@ -129,6 +129,19 @@ def plan_and_reward(
 ) -> tuple[MpcSolution, Tensor]:
     """Plan every problem with its building's θ and score it by Eq. 7.
 
+    Parameters
+    ----------
+    params, cost:
+        θ_state and θ_cost, each field (B,).
+    problems:
+        P planning problems over the B buildings.
+    weights:
+        Eq. 7 prices.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+
     Returns
     -------
     tuple
@@ -203,8 +216,29 @@ def reward_gradient(
     dt_h: float = 1.0,
     cop: CopModel = DEFAULT_COP,
 ) -> tuple[Tensor, Tensor]:
-    """(B,) mean Eq. 7 reward over each building's problems and its (B, 3) gradient
-    with respect to r = log θ_cost (θ_state is held fixed)."""
+    """The mean Eq. 7 reward over each building's problems and its gradient with respect to
+    r = log θ_cost (θ_state is held fixed).
+
+    Parameters
+    ----------
+    params:
+        θ_state, each field (B,).
+    raw:
+        (B, 3) r = log θ_cost.
+    problems:
+        P planning problems over the B buildings.
+    weights:
+        Eq. 7 prices.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    tuple of Tensor
+        (B,) reward in $ and its (B, 3) gradient.
+    """
     leaf = raw.detach().clone().requires_grad_(True)
     _, reward = plan_and_reward(
         params.detach(), CostParams.from_raw(leaf), problems, weights, dt_h=dt_h, cop=cop

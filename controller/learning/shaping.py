@@ -129,11 +129,32 @@ def plan_shaped(
     cop: CopModel = DEFAULT_COP,
     u_init: Tensor | None = None,
 ) -> MpcSolution:
-    """The MPC plan of every problem with its building's shaped cost ``raw`` (B, 29).
+    """The MPC plan of every problem with its building's shaped cost ``raw``.
 
-    ``hour_of_step`` (P, T) is the local hour in which each step ends. Problems with away
-    steps are planned one-sidedly there, about the shifted target
+    Problems with away steps are planned one-sidedly there, about the shifted target
     (:mod:`controller.learning.away`).
+
+    Parameters
+    ----------
+    params:
+        θ_state, each field (B,).
+    raw:
+        (B, 29) shaped cost.
+    problems:
+        P planning problems over the B buildings.
+    hour_of_step:
+        (P, T) local hour in which each step ends.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+    u_init:
+        Optional (P, T, 2) warm start, kW.
+
+    Returns
+    -------
+    MpcSolution
+        The plans, (P, T).
 
     Raises
     ------
@@ -180,9 +201,31 @@ def shaped_reward_gradient(
     dt_h: float = 1.0,
     cop: CopModel = DEFAULT_COP,
 ) -> tuple[Tensor, Tensor]:
-    """(B,) mean Eq. 7 reward over each building's problems and its (B, 29) gradient with
-    respect to ``raw``; the reward is scored against the unshifted comfort target, one-sided
-    on away steps."""
+    """The mean Eq. 7 reward over each building's problems and its gradient with respect to
+    ``raw``; scored against the unshifted comfort target, one-sided on away steps.
+
+    Parameters
+    ----------
+    params:
+        θ_state, each field (B,).
+    raw:
+        (B, 29) shaped cost.
+    problems:
+        P planning problems over the B buildings.
+    hour_of_step:
+        (P, T) local hour in which each step ends.
+    weights:
+        Eq. 7 prices.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    tuple of Tensor
+        (B,) reward in $ and its (B, 29) gradient.
+    """
     leaf = raw.detach().clone().requires_grad_(True)
     plan = plan_shaped(params.detach(), leaf, problems, hour_of_step, dt_h=dt_h, cop=cop)
     reward = problem_reward(plan, problems, weights, dt_h=dt_h)
@@ -219,7 +262,28 @@ def shaped_ascent(
     offset_limit_c: float = 5.0,
     active: Tensor | None = None,
 ) -> ShapedCalibrationState:
-    """One Adam ascent step on ``raw``; the five log weights' step keeps their mean."""
+    """One Adam ascent step on ``raw``; the five log weights' step keeps their mean.
+
+    Parameters
+    ----------
+    state:
+        The shaped calibration state of B buildings.
+    grad:
+        (B, 29) ∂reward/∂raw.
+    settings:
+        The Adam options.
+    lr:
+        Overrides ``settings.lr``.
+    offset_limit_c:
+        Largest target offset, °C.
+    active:
+        (B,) bool: the buildings that step (the others keep their state).
+
+    Returns
+    -------
+    ShapedCalibrationState
+        The state after the step.
+    """
     grad = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
     B = grad.shape[0]
     act = torch.ones(B, dtype=torch.bool) if active is None else active
@@ -316,6 +380,12 @@ def shaped_initial_calibration(
     init_cost:
         θ_cost (B,) to start from (e.g. a calibrated θ_cost of the paper's form), with
         zero offsets.
+    config:
+        Options; defaults to :class:`ShapedCalibrationConfig`.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
     """
     cfg = config or ShapedCalibrationConfig()
     B = params.batch_size
@@ -367,7 +437,34 @@ def shaped_online_step(
     cop: CopModel = DEFAULT_COP,
 ) -> tuple[ShapedCalibrationState, Tensor]:
     """One Adam ascent step on this hour's Eq. 7 reward (online calibration of the shaped
-    cost); returns the new state and the (B,) reward before the step."""
+    cost).
+
+    Parameters
+    ----------
+    state:
+        The shaped calibration state of B buildings.
+    params:
+        θ_state, each field (B,).
+    problem:
+        This hour's planning problem, one per building.
+    hour_of_step:
+        (B, T) local hour in which each step ends.
+    weights:
+        Eq. 7 prices.
+    settings:
+        The Adam options (default :class:`AdamSettings`).
+    offset_limit_c:
+        Largest target offset, °C.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    tuple
+        The new state and the (B,) reward before the step, $.
+    """
     reward, grad = shaped_reward_gradient(
         params, state.shaped.raw, problem, hour_of_step, weights, dt_h=dt_h, cop=cop
     )

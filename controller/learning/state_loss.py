@@ -133,5 +133,19 @@ def state_loss(
     dt_h: float = 1.0,
     cop: CopModel = DEFAULT_COP,
 ) -> Tensor:
-    """(B,) :math:`\\mathcal{L}_{state}` in °C²; see :func:`predict` for the arguments."""
+    r"""(B,) :math:`\mathcal{L}_{state}` in °C²; see :func:`predict` for the arguments.
+
+    Parameters
+    ----------
+    params:
+        θ_state, each field (B,).
+    data:
+        (B, N) hourly data.
+    window_h:
+        Rollout window in transitions (1: one-step).
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+    """
     return predict(params, data, window_h, dt_h=dt_h, cop=cop).mse()

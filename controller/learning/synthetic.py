@@ -41,6 +41,24 @@ def random_weather(
 
     T_out = mean + amplitude·sin(2π(h − 9)/24) + a random walk (σ 0.3 °C/h, mean-reverting);
     Q_sol = peak·max(0, sin(π(h mod 24 − 6)/12))·cloudiness, cloudiness ~ U(0.2, 1) per day.
+
+    Parameters
+    ----------
+    batch, hours:
+        B buildings and N hours.
+    seed:
+        Seed of the generator.
+    mean_c, daily_amplitude_c:
+        Mean outdoor temperature and amplitude of its daily cycle, °C.
+    peak_wm2:
+        Clear-sky solar peak, W/m².
+    dtype:
+        Dtype of the tensors.
+
+    Returns
+    -------
+    Weather
+        (B, N) outdoor temperature (°C) and solar irradiance (W/m²).
     """
     if batch < 1 or hours < 1:
         raise LearningError(f"hours: need batch ≥ 1 and hours ≥ 1, got {batch}, {hours}")
@@ -68,8 +86,22 @@ def random_actions(
     p_bh_on: float = 0.15,
     dtype: torch.dtype = torch.float64,
 ) -> Tensor:
-    """(B, N, 2) well-exciting random powers: HP ~ U(0, max) each hour, backup heater on
-    with probability ``p_bh_on`` at U(0, max)."""
+    """(B, N, 2) well-exciting random powers: HP ~ U(0, max) each hour, backup heater on with
+    probability ``p_bh_on`` at U(0, max).
+
+    Parameters
+    ----------
+    batch, hours:
+        B buildings and N hours.
+    seed:
+        Seed of the generator.
+    p_hp_max_kw, p_bh_max_kw:
+        Heat-pump and backup-heater maxima, kW.
+    p_bh_on:
+        Probability that the backup heater runs in an hour.
+    dtype:
+        Dtype of the tensor.
+    """
     gen = torch.Generator().manual_seed(seed + 7919)
     hp = p_hp_max_kw * torch.rand(batch, hours, generator=gen, dtype=dtype)
     bh_on = torch.rand(batch, hours, generator=gen, dtype=dtype) < p_bh_on
@@ -87,9 +119,29 @@ def simulate_data(
     seed: int = 0,
     cop: CopModel = DEFAULT_COP,
 ) -> HourlyData:
-    """Hourly data from the model with optional Gaussian sensor noise (°C) on t_in.
+    """Hourly data from the model with optional Gaussian sensor noise on t_in.
 
-    Returns N hours whose row k holds the temperature at the start of hour k.
+    Parameters
+    ----------
+    params:
+        θ_state, each field (B,).
+    weather:
+        (B, N) weather.
+    u_kw:
+        (B, N, 2) applied powers, kW.
+    x0_c:
+        Initial indoor temperature, °C (scalar or (B,)).
+    noise_c:
+        Standard deviation of the sensor noise, °C.
+    seed:
+        Seed of the noise.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    HourlyData
+        N hours whose row k holds the temperature at the start of hour k.
     """
     batch, hours = weather.t_out_c.shape
     x0 = torch.as_tensor(x0_c, dtype=weather.t_out_c.dtype).expand(batch).clone()
@@ -124,9 +176,27 @@ def reactive_thermostat(
 ) -> tuple[Tensor, Tensor]:
     """Simulate a reactive (proportional, no look-ahead) thermostat on the model.
 
-    Each hour the heat pump runs at ``gain·(setpoint − x)`` clipped to [0, max]; the
-    backup heater adds full power when the room is more than ``backup_below_c`` below the
-    setpoint. ``setpoint_c`` is (B, N).
+    Each hour the heat pump runs at ``gain·(setpoint − x)`` clipped to [0, max]; the backup
+    heater adds full power when the room is more than ``backup_below_c`` below the setpoint.
+
+    Parameters
+    ----------
+    params:
+        θ_state, each field (B,).
+    weather:
+        (B, N) weather.
+    setpoint_c:
+        (B, N) setpoint, °C.
+    x0_c:
+        Initial indoor temperature, °C (scalar or (B,)).
+    p_hp_max_kw, p_bh_max_kw:
+        Heat-pump and backup-heater maxima, kW.
+    gain_kw_per_c:
+        Proportional gain of the heat pump, kW/°C.
+    backup_below_c:
+        Error beyond which the backup heater runs, °C.
+    cop:
+        COP model of the heat pump.
 
     Returns
     -------

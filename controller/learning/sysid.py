@@ -313,6 +313,8 @@ def fit_state_multistart(
         K ≥ 1 starting points per building.
     seed:
         Seed of the Sobol scrambling, so the result is reproducible.
+    cop:
+        COP model of the heat pump.
     """
     cfg = config or SysIdConfig()
     if starts < 1:

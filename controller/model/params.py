@@ -86,7 +86,23 @@ class ThermalParams:
         alpha: float | Sequence[float] | Tensor,
         dtype: torch.dtype = torch.float64,
     ) -> ThermalParams:
-        """Build from scalars (a batch of one) or equal-length sequences."""
+        """Build from scalars (a batch of one) or equal-length sequences.
+
+        Parameters
+        ----------
+        C:
+            Thermal capacitance, kWh/°C.
+        R_m, R_out:
+            Resistances to the thermal mass and to outdoors, °C/kW.
+        T_m:
+            Thermal-mass temperature, °C.
+        eta:
+            Backup-heater efficiency.
+        alpha:
+            Solar aperture, m² (kW of gain per kW/m² of irradiance).
+        dtype:
+            Dtype of the tensors.
+        """
         values = [_as_batch(v, dtype) for v in (C, R_m, R_out, T_m, eta, alpha)]
         batch = max(v.shape[0] for v in values)
         values = [v.expand(batch).clone() if v.shape[0] == 1 else v for v in values]

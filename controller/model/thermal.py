@@ -139,5 +139,26 @@ def simulate_hours(
     dt_h: float = 1.0,
     cop: CopModel = DEFAULT_COP,
 ) -> Tensor:
-    """Discretise and roll out in one call; shapes as in :func:`rollout`."""
+    """Discretise and roll out in one call; shapes as in :func:`rollout`.
+
+    Parameters
+    ----------
+    params:
+        θ_state, each field (B,).
+    x0_c:
+        (B,) indoor temperature at the start, °C.
+    u_kw:
+        (B, T, 2) heat-pump and backup-heater powers, kW.
+    t_out_c, q_sol_wm2:
+        (B, T) outdoor temperature (°C) and solar irradiance (W/m²).
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    Tensor
+        (B, T+1) indoor temperature, °C, x0 first.
+    """
     return rollout(discretise(params, t_out_c, q_sol_wm2, dt_h, cop), x0_c, u_kw)

@@ -55,9 +55,27 @@ def zoh_values(
     cop_k: Tensor,
     dt_h: float,
 ) -> tuple[Tensor, ...]:
-    """A (B, T), Bu (B, T, 2), f (B, T) and the intermediates a, A_d, g, γ (B, 1), h (B, T),
-    in plain torch operations: :func:`controller.model.thermal.discretise`'s values (and, where
-    the fused node does not apply, its autograd graph)."""
+    """The discretisation's values and intermediates in plain torch operations:
+    :func:`controller.model.thermal.discretise`'s values (and, where the fused node does not
+    apply, its autograd graph).
+
+    Parameters
+    ----------
+    C, R_m, R_out, T_m, alpha, eta:
+        θ_state, each (B, 1) (kWh/°C, °C/kW, °C/kW, °C, m², 1).
+    t_out, q_sol:
+        (B, T) outdoor temperature (°C) and solar irradiance (W/m²).
+    cop_k:
+        (B, T) COP of each step.
+    dt_h:
+        Step length, hours.
+
+    Returns
+    -------
+    tuple of Tensor
+        A (B, T), Bu (B, T, 2) in °C/kW, f (B, T) in °C and the intermediates a, A_d, g,
+        γ (B, 1) and h (B, T).
+    """
     C_, R_m_, R_out_ = C[:, None], R_m[:, None], R_out[:, None]
     a = -(1.0 / R_m_ + 1.0 / R_out_) / C_  # (B, 1), 1/h
     adt = a * dt_h

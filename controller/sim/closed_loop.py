@@ -133,12 +133,32 @@ def run_closed_loop(
     progress: ProgressCallback | None = None,
     warmup_h: float = 0.0,
 ) -> ClosedLoopResult:
-    """Run ``controller`` on the houses ``truth`` for ``days`` days from 00:00 of ``start_day``.
+    """Run ``controller`` on the houses ``truth`` for ``days`` days from 00:00 of
+    ``start_day``.
 
-    The indoor air starts at the comfort target unless ``t_in0_c`` is given. With
-    ``warmup_h`` > 0 (a whole number of steps) the loop starts that much earlier, so the
-    controller and the house are settled at 00:00 of ``start_day``; the warm-up is then
-    dropped from the result (its telemetry stays in ``Observation.history``).
+    Parameters
+    ----------
+    truth:
+        The simulated houses (B).
+    env:
+        Weather and comfort schedule.
+    controller:
+        What decides the powers every step.
+    start_day, days:
+        First day of the year (0-based) and length of the run, days.
+    t_in0_c:
+        Initial indoor air temperature, °C (default: the comfort target).
+    progress:
+        Called as the run advances.
+    warmup_h:
+        Hours (a whole number of steps) run before 00:00 of ``start_day`` so that the
+        controller and the house are settled; dropped from the result (its telemetry
+        stays in ``Observation.history``).
+
+    Returns
+    -------
+    ClosedLoopResult
+        The run's 5-minute records and telemetry.
     """
     dt_h = env.dt_h
     t_steps = step_times_h(start_day, days, dt_h)

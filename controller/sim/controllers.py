@@ -243,8 +243,28 @@ def build_controller(
     weights: CostWeights,
     equipment: Equipment | None = None,
 ) -> Controller:
-    """The controller registered as ``name`` for the houses, planning within
-    ``equipment``'s limits where it plans (mpc, oracle, learned); ``KeyError`` if unknown."""
+    """The controller registered as ``name`` for the houses.
+
+    Parameters
+    ----------
+    name:
+        A registered controller's name (``KeyError`` if unknown).
+    houses:
+        The B houses.
+    truth:
+        Their simulated physics.
+    env:
+        Weather and comfort schedule.
+    weights:
+        The Eq. 7 prices.
+    equipment:
+        Limits within which the controllers that plan (mpc, oracle, learned) plan.
+
+    Returns
+    -------
+    Controller
+        The controller.
+    """
     if name not in _REGISTRY:
         raise KeyError(f"unknown controller {name!r}; expected one of {controller_names()}")
     return _REGISTRY[name].factory(houses, truth, env, weights, equipment)
@@ -263,6 +283,26 @@ def simulate_controller(
 
     Score it with :func:`controller.kpis.compute_kpis`; ``.telemetry`` is what the gateway
     would have posted (e.g. the thermostat's history for imitation learning).
+
+    Parameters
+    ----------
+    name:
+        A registered controller's name.
+    house:
+        The house.
+    weather:
+        The weather year.
+    start_day, days:
+        First day of the year (0-based) and length of the run, days.
+    weights:
+        The Eq. 7 prices (default :class:`~controller.kpis.CostWeights`).
+    warmup_h:
+        Warm-up hours before ``start_day`` (see :func:`run_closed_loop`).
+
+    Returns
+    -------
+    ClosedLoopResult
+        The run.
     """
     weights = weights or CostWeights()
     truth = TrueHouse.from_houses([house])

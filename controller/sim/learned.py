@@ -465,13 +465,29 @@ def heldout_losses(
     days: float = 7.0,
     cost: CostParams | None = None,
 ) -> dict[str, float]:
-    """State losses (°C²) of θ_state on ``days`` days of telemetry from 00:00 of
-    ``start_day`` (wrapping over the year end) that no learned controller trained on.
+    """State losses of θ_state on telemetry that no learned controller trained on.
 
-    The house is run by the thermostat, or, given ``cost``, by the MPC with ``params``
-    and ``cost`` held fixed (the learned controller's own regime, learning frozen). The
-    telemetry goes through the service's path (resampling, boundary estimate); the keys
-    are ``one_step_mse_c2`` and ``multi_step_24h_mse_c2``.
+    The house is run by the thermostat, or, given ``cost``, by the MPC with ``params`` and
+    ``cost`` held fixed (the learned controller's own regime, learning frozen). The
+    telemetry goes through the service's path (resampling, boundary estimate).
+
+    Parameters
+    ----------
+    params:
+        θ_state of the house (B = 1).
+    house:
+        The house.
+    env:
+        Weather and comfort schedule.
+    start_day, days:
+        First day (from 00:00, wrapping over the year end) and length, days.
+    cost:
+        Optional θ_cost: run the MPC instead of the thermostat.
+
+    Returns
+    -------
+    dict
+        ``one_step_mse_c2`` and ``multi_step_24h_mse_c2``, °C².
     """
     truth = TrueHouse.from_houses([house])
     year_days = round(env.weather.hours / 24)
@@ -500,8 +516,30 @@ def build_learned_controller(
     options: LearnedOptions | None = None,
     equipment: Equipment | None = None,
 ) -> LearnedMpcController:
-    """A learned controller by ``name`` (one of :data:`LEARNED`) with ``options``, planning
-    within ``equipment``'s limits."""
+    """A learned controller by ``name`` (one of :data:`LEARNED`).
+
+    Parameters
+    ----------
+    name:
+        One of :data:`LEARNED`.
+    houses:
+        The B houses.
+    truth:
+        Their simulated physics.
+    env:
+        Weather and comfort schedule.
+    weights:
+        The Eq. 7 prices.
+    options:
+        Learning options (default :class:`LearnedOptions`).
+    equipment:
+        Limits within which it plans.
+
+    Returns
+    -------
+    LearnedMpcController
+        The controller.
+    """
     if name not in LEARNED:
         raise KeyError(f"unknown learned controller {name!r}; expected one of {list(LEARNED)}")
     if len(houses) != 1:

@@ -210,11 +210,22 @@ def home_feature_effects(
     with ``power_cap_kw``; ``backup_kwh_in_lockout`` (backup energy in hours whose mean
     outdoor temperature is above the balance point); ``hp_kwh_in_lockout`` (heat-pump energy
     in hours below its minimum operating temperature); ``hp_below_min_hours`` (hours with a
-    heat-pump power in (0, P_min)); per away period i: ``away{i}_mean_c`` (mean indoor
-    temperature over steps ending in it), ``away{i}_kwh`` (P_HP + P_BH energy of the steps
-    starting in it), ``away{i}_return_c`` (the temperature at its end)
-    and ``away{i}_comfort_c`` (the comfort schedule there); per hold i: ``hold{i}_mean_c``
-    and ``hold{i}_setpoint_c``. ``schedule`` is the comfort schedule without overrides.
+    heat-pump power in (0, P_min)); per away period i: ``away{i}_mean_c``, ``away{i}_kwh``,
+    ``away{i}_return_c``, ``away{i}_comfort_c``; per hold i: ``hold{i}_mean_c`` and
+    ``hold{i}_setpoint_c`` (docs/model.md).
+
+    Parameters
+    ----------
+    result:
+        The closed-loop run.
+    equipment:
+        The limits and rules that were active.
+    schedule:
+        The comfort schedule without overrides.
+    holds, away:
+        The holds and away periods of the run.
+    house:
+        Index of the house in the run.
     """
     t_h = np.asarray(result.t_h, dtype=np.float64)
     dt = result.dt_h

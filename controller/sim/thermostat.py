@@ -105,7 +105,23 @@ def thermostat_history(
 ) -> Telemetry:
     """Telemetry of the thermostat running the houses: the historical data a utility has.
 
-    Covers ``days`` days from 00:00 of ``start_day`` (after ``warmup_h`` hours of warm-up).
+    Parameters
+    ----------
+    truth:
+        The simulated houses (B).
+    env:
+        Weather and comfort schedule.
+    start_day, days:
+        First day of the year (0-based, from 00:00) and length, days.
+    config:
+        The thermostat's options (default :class:`ThermostatConfig`).
+    warmup_h:
+        Warm-up hours before ``start_day``, dropped from the telemetry.
+
+    Returns
+    -------
+    Telemetry
+        5-minute telemetry of the B houses.
     """
     controller = ThermostatController(truth.u_max_kw, config)
     return run_closed_loop(truth, env, controller, start_day, days, warmup_h=warmup_h).telemetry

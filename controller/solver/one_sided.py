@@ -94,8 +94,30 @@ def one_sided_objective(
     x_c: Tensor, u_kw: Tensor, target_c: Tensor, below_only: Tensor,
     O: Tensor, R: Tensor, s: Tensor | None = None,  # noqa: E741 (the paper's name)
 ) -> Tensor:  # fmt: skip
-    """(B,) J of the module docstring for plans x (B, T), u (B, T, 2); O (B,), R (B, 2),
-    s (B, T, 2) or None."""
+    """The objective J of the module docstring for given plans.
+
+    Parameters
+    ----------
+    x_c:
+        (B, T) temperatures at the end of each step, °C.
+    u_kw:
+        (B, T, 2) powers, kW.
+    target_c:
+        (B, T) target, °C.
+    below_only:
+        (B, T) bool: steps where only being colder than the target costs.
+    O:
+        (B,) comfort weight, 1/°C².
+    R:
+        (B, 2) power weights, 1/kW².
+    s:
+        Optional (B, T, 2) linear cost, 1/kW.
+
+    Returns
+    -------
+    Tensor
+        (B,) J.
+    """
     err = x_c - target_c
     err = torch.where(below_only, torch.clamp(err, max=0.0), err)
     value = 0.5 * O * (err**2).sum(1) + 0.5 * (R[:, None, :] * u_kw**2).sum((1, 2))

@@ -165,6 +165,15 @@ def kkt_replay(
         ``free`` at their upper bound) and the free controls.
     dense:
         Use the dense (small-batch) tridiagonal factorisation in the torch backward.
+    u_value, e_value, mu_value:
+        The converged solve's controls (B, T, 2) kW, tracking error e (B, T) °C and
+        multipliers μ = Mᵀe (B, T), taken as the node's values.
+
+    Returns
+    -------
+    tuple of Tensor
+        u (B, T, 2) kW and X (B, T) °C, differentiable with respect to the problem's
+        tensors.
     """
     u, x = _KktReplay.apply(
         A, b, f, x0, o_w, R, r, s, lo, hi, at_lo, free, dense, u_value, e_value, mu_value
