@@ -1,24 +1,6 @@
 r"""Key performance indicators of a closed-loop run, and its cost in the units of Eq. 7.
 
-Over N steps of Δt hours (5 minutes) with electrical powers :math:`P_k = P_{HP,k} + P_{BH,k}`
-and true indoor temperatures :math:`T_k` at the step boundaries,
-
-* ``energy_kwh`` :math:`= \sum_k P_k \Delta t` (``hp_kwh`` and ``backup_kwh`` split it);
-* ``discomfort_degch`` :math:`= \sum_{k=1}^{N} d_k\,\Delta t` (°C·h), the temperature after
-  each step against the target at that instant, as in Eq. 7: :math:`d_k = |T_k -
-  x_{target}(t_k)|`, or :math:`d_k = \max(0, x_{target}(t_k) - T_k)` where :math:`t_k` lies
-  in an away period (one-sided, as the MPC and the oracle plan it: a house warmer than the
-  away target costs nothing);
-* hourly-mean power :math:`\bar P_h` per clock hour; ``peak_kw`` is its maximum and
-  ``daily_peak_sum_kw`` the sum over calendar days of each day's maximum;
-* ``cost_usd`` :math:`= \sum_k w_e(t_k) P_k \Delta t + w_c\,\mathrm{discomfort}
-  + w_d \sum_{days} \max_h \bar P_h` — Eq. 7 read in closed loop, its 24-hour peak term
-  charged once per calendar day;
-* ``ppd_mean`` and ``ppd_max`` (%): ASHRAE 55 PMV/PPD of :math:`T_k` from
-  ``pythermalcomfort.models.pmv_ppd_ashrae`` under :data:`COMFORT_ASSUMPTIONS` (relative
-  humidity 50 %, still air 0.1 m/s, 1.2 met, 1.0 clo winter clothing, mean radiant
-  temperature equal to the air temperature; applicability limits not enforced);
-* ``t_min_c`` and ``t_max_c`` over :math:`T_1 \ldots T_N`.
+Derivations and details: docs/model.md, "KPIs".
 """
 
 from __future__ import annotations
@@ -89,7 +71,7 @@ class CostWeights:
 
 @dataclass(frozen=True)
 class Kpis:
-    """The KPIs of the module docstring for one house."""
+    """The KPIs of docs/model.md for one house."""
 
     energy_kwh: float
     hp_kwh: float

@@ -1,22 +1,6 @@
 r"""Box-constrained, batched, differentiable MPC of Eq. 2 over the 2R1C model.
 
-For each building the plan minimises, over a horizon of T steps,
-
-.. math::
-
-    \sum_{k=1}^{T} \tfrac12 O\,(x_k - x_{target,k})^2
-    + \sum_{k=0}^{T-1} \tfrac12 u_k^\top \mathrm{diag}(R_1, R_2)\,u_k + s_k^\top u_k
-
-subject to :math:`x_{k+1} = A_k x_k + B_{u,k} u_k + f_k` and
-:math:`u_{min} \le u_k \le u_{max}` (p = −O·x_target as in the paper, s = 0 unless
-``u_lin`` is given). The forward pass is the exact constrained optimum
-(:func:`controller.solver.box_qp.solve_box_qp`); gradients of x*, u* with respect to θ_cost,
-θ_state, x0, the disturbances, targets and bounds follow by implicit differentiation of
-the KKT conditions of the final active set (Amos et al. 2018), not through iterations.
-For up to 16 buildings on the CPU the discretisation, the iterations and the backward run
-largely in NumPy (:mod:`controller.model.zoh`, :mod:`controller.solver.box_qp_numpy`,
-:mod:`controller.solver.sensitivity_numpy`), where a plan is otherwise per-operation overhead; the
-inputs' values are checked there too, in one pass over NumPy views of the tensors.
+Derivations and details: docs/model.md, "The MPC (Eq. 2)".
 """
 
 from __future__ import annotations

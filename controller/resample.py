@@ -3,19 +3,7 @@
 The service calls this on ingest and the training CLI calls it on CSV files, so both see
 exactly the same hours.
 
-For the hour :math:`[h, h + 1)` with samples :math:`s_1 … s_n` (timestamps in that hour):
-
-* temperatures (°C) and irradiance (W/m²) are the sample means;
-* power is the mean of the sampled powers in kW, which equals the energy in kWh of that
-  hour when the samples are evenly spread;
-* coverage is the number of distinct 5-minute slots with a sample divided by 12 (at most
-  1, so jittered timestamps never push it above one);
-* an hour whose coverage is below ``min_coverage`` is marked missing and its values are
-  NaN: a gap is never filled in, and learning skips it.
-
-Samples are first de-duplicated by timestamp (where one timestamp carries different
-values, the lexicographically smallest row wins), so the order and repetition of arrival
-never change the result.
+Derivations and details: docs/model.md, "Resampling".
 """
 
 from __future__ import annotations

@@ -1,19 +1,6 @@
 r"""The non-quadratic reward of Eq. 7 used to calibrate θ_cost.
 
-For a planned trajectory over L steps,
-
-.. math::
-
-    R = -w_d \max_{\ell} (P_{HP,\ell} + P_{BH,\ell})
-        - \Delta t \sum_{\ell=0}^{L-1} \left[ w_e (P_{HP,\ell} + P_{BH,\ell})
-        + w_c \max(|x_{\ell+1} - x_{target,\ell+1}| - b,\ 0) \right]
-
-with w_d the peak-demand price ($/kW), w_e the energy price ($/kWh), w_c the discomfort
-price ($/°C/h), Δt the step in hours and b an optional comfort band half-width (°C,
-0 in the paper). It is differentiable almost everywhere (max and |·| have kinks).
-
-On steps marked ``below_only`` (a home's away hours) discomfort is one-sided: being
-warmer than the target costs nothing, the term is :math:`w_c \max(x_{target} - x - b,\ 0)`.
+Derivations and details: docs/model.md, "The reward (Eq. 7)".
 """
 
 from __future__ import annotations

@@ -39,7 +39,7 @@ class AgentConfig:
         Planning problems of the initial calibration: the most recent ``calibration_windows``
         fully observed 24-hour windows of the history, one every ``calibration_stride_h``.
     max_rejections, rejection_max_mse_c2:
-        When a run of guard rejections asks for the fallback (module docstring).
+        When a run of guard rejections asks for the fallback (docs/learning.md, "The hourly agent").
     horizon_h, dt_h:
         Planning horizon (steps) and step length (hours).
     anomaly_threshold:

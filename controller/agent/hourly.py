@@ -3,33 +3,7 @@ r"""The hourly learn-and-plan agent of bldgctl, without any I/O, batched over bu
 The service's hourly cycle and the simulator's learned controllers call exactly these
 functions; they differ only in where the data come from and where the results go.
 
-Per building and hour the agent
-
-1. fits a first model once enough history exists (:func:`initial_fit`): a system
-   identification warm start (or a given θ_state), imitation of the existing controller
-   (Eq. 6), then initial calibration of θ_cost against the Eq. 7 reward over several
-   start states and forecast days of the history. Imitation may bend θ_state toward
-   whatever makes the MPC mimic a reactive controller (the paper's finding), so its
-   θ_state is kept only if it predicts the history no worse than the warm start;
-   either way θ_state lies inside the physical bounds or nothing is returned;
-2. updates θ_state online from the newest hours, accepted only by the held-out guard of
-   :func:`~controller.learning.online_update` (:func:`update_state`);
-3. calibrates θ_cost: one gradient-ascent step on Eq. 7 per hour (``online`` mode,
-   :func:`calibrate_online`) or a full recalibration when the prices change
-   (``initial`` mode, :func:`recalibrate`);
-4. plans the next 24 hours with the box-constrained MPC of Eq. 2 (:func:`plan`).
-
-Consecutive rejections. The guard rejects every candidate that does not predict the
-newest day better than the parameters in use, which happens in most hours once the model
-has converged; that alone is no reason to stop planning. :func:`update_state` therefore
-counts only rejections made while the parameters in use predict the held-out day badly
-(24-hour rollout MSE above ``rejection_max_mse_c2``): the model no longer describes the
-house and learning cannot repair it. ``max_rejections`` of those in a row ask for the
-fallback. With ``rejection_max_mse_c2 = 0`` every rejection counts.
-
-This module is the entry point; the options and the model live in
-:mod:`controller.agent.config`, the first fit and recalibration in
-:mod:`controller.agent.fit`, and all of them are importable from here.
+Derivations and details: docs/learning.md, "The hourly agent".
 """
 
 from __future__ import annotations

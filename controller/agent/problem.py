@@ -10,43 +10,7 @@ Lockouts (time-varying bounds). From the forecast outdoor temperature
 the heat pump's minimum operating temperature) and :math:`\bar u_{k,BH} = 0` where
 :math:`T_{out,k} > T_{bal}` (above the balance point the heat pump covers the load).
 
-Hourly prices. The MPC's quadratic cost has no notion of *when* energy is cheap; the
-time-varying linear control cost
-
-.. math::
-
-    s_{k,j} = \kappa\,\sigma_j\,(w_{e,k} - \bar w_e), \qquad
-    \sigma_j = \frac{R_j\,P_j^{max}}{2\,(\bar w_e + w_d / L)}
-
-gives it one. :math:`\bar w_e` is the horizon's mean price, so s only moves energy in time
-and leaves the calibrated level of θ_cost alone; σ_j converts $/kWh into the MPC's cost
-units so that at :func:`~controller.learning.initial_cost_guess`'s θ_cost and κ = 1 the
-marginal cost of power at half the limit, :math:`R_j P_j/2 + s_{k,j}`, is
-:math:`2(\bar w_e + w_d/L) + 2(w_{e,k} - \bar w_e)`, i.e. it follows the hour's price. κ
-is calibrated against Eq. 7 every hour: the plan is solved for each κ of a small grid
-(one batched MPC solve, κ = 0 included, so a tariff never makes the planned Eq. 7 reward
-worse than ignoring it) and the κ whose plan has the best Eq. 7 reward under the hourly
-prices is kept (:func:`choose_kappa`).
-
-Comfort band. Eq. 7 charges no discomfort within ±b of the target; the MPC tracks the
-band's lower edge plus a margin, :math:`x_{target} - \max(b - 0.2, 0)`, and κ is chosen
-by Eq. 7 with the band. The band is a shifted target and a reward term, never a
-constraint, so it cannot make the problem infeasible.
-
-Power cap and minimum modulation (:func:`enforce_equipment`). After a solve, hours with
-:math:`P_{HP} + P_{BH} >` cap get the backup bound :math:`\min(\bar u_{BH}, cap - P_{HP})`,
-and heat-pump powers in :math:`(0, P_{min})` are fixed to 0 or :math:`P_{min}` (whichever
-is nearer); the plan is solved again with those bounds, a few times, and a final
-projection (heat pump rounded, backup cut to cap − P_HP) followed by a roll-out of the
-model makes both rules hold exactly in every planned hour.
-
-Away hours (``away_steps``). While the homeowner is away only being colder than the away
-target costs, in Eq. 7 (``below_only`` of :func:`~controller.reward.reward_eq7`) and in
-the MPC's tracking cost, which every solve here minimises one-sidedly on those steps by
-majorize–minimize over the tracking QP (:mod:`controller.solver.one_sided`). The comfort target
-of the hour ending at the return is no away hour, so the plan pre-heats to reach it: the
-house may coast freely above the away target, and the heating needed for the return
-target is bought when it is cheapest within the horizon.
+Derivations and details: docs/learning.md, "The hour's problem".
 """
 
 from __future__ import annotations
@@ -158,7 +122,7 @@ def band_target(target_c: Tensor, band_c: Tensor) -> Tensor:
 def price_linear_cost(
     price_usd_per_kwh: Tensor, cost: CostParams, u_max_kw: Tensor, w_d: Tensor
 ) -> Tensor:
-    """(B, T, 2) linear control cost s for κ = 1 (module docstring); ``u_max_kw`` (B, 2)."""
+    """(B, T, 2) linear control cost s for κ = 1 (docs/learning.md); ``u_max_kw`` (B, 2)."""
     T = price_usd_per_kwh.shape[1]
     mean = price_usd_per_kwh.mean(1)
     level = torch.clamp(mean.abs() + w_d / T, min=1e-6)

@@ -12,10 +12,7 @@ simulator with 24 hours of warm-up, scored by :func:`controller.kpis.compute_kpi
   each optionally also with the hourly-shaped cost (:mod:`controller.learning.shaping`);
 * the sweep: ``mpc-initial`` at each discomfort price w_c of ``w_c_sweep``.
 
-"Perfect model" means the controller plans with the house file's true θ_state. The house
-simulator may still depart from the one-node model (thermal mass, internal gains, sensor
-noise); ``ideal_house=True`` removes those departures, as in the paper's simulated 2R1C
-environment.
+Derivations and details: docs/simulation.md, "Experiment: calibration of θ_cost (Fig. 2)".
 """
 
 from __future__ import annotations
@@ -57,7 +54,7 @@ class CalibrationExperimentConfig:
     references:
         Also run the thermostat and the oracle.
     ideal_house:
-        Remove the simulator's departures from the 2R1C model (see the module docstring).
+        Remove the simulator's departures from the 2R1C model (see docs/simulation.md).
     history_days:
         Days of thermostat history for the learned controllers' imitation.
     learned:
@@ -205,7 +202,7 @@ def run_calibration_experiment(
     *,
     progress: ProgressCallback | None = None,
 ) -> CalibrationExperiment:
-    """Run the comparison and the sweep (see the module docstring)."""
+    """Run the comparison and the sweep (see docs/simulation.md)."""
     cfg = config or CalibrationExperimentConfig()
     house = ideal(house) if cfg.ideal_house else house
     truth = TrueHouse.from_houses([house])

@@ -1,40 +1,6 @@
 r"""Fig. 1 of the paper: online system identification in a simulated 2R1C house.
 
-The true house is the controller's own model (Eq. 3–5, hourly zero-order hold) with known
-parameters :math:`\theta_{true}`, so there is no structural mismatch; it is driven by the
-hourly weather of a real typical year. The experiment then follows the paper:
-
-1. *History*: a reactive proportional thermostat (the "existing controller",
-   :func:`controller.learning.synthetic.reactive_thermostat`) runs the true house for
-   ``history_days`` days before ``start_day``.
-2. *Imitation*: :func:`controller.learning.imitate` fits θ_state and θ_cost jointly on
-   that history (Eq. 6), from the centre of the physical bounds.
-3. *Online*: for ``online_days`` days the agent plans every hour with the MPC on its
-   current θ_state and the imitation θ_cost, applies the first hour, and takes
-   ``steps_per_hour`` Adam steps on the multi-step :math:`\mathcal{L}_{state}` of its most
-   recent ``window_h`` hours (the paper's online fine-tuning, no guard).
-
-Conditions, run as one batch: ``imitation`` (start at the imitation θ_state, no
-exploration), ``imitation+exploration`` (the same plus decaying Gaussian noise on the
-applied powers, :class:`~controller.learning.Exploration`) and ``seed k`` (θ_state drawn at
-random inside the bounds). Every condition is run under both parameterisations:
-``unconstrained`` (the paper's: Adam on the physical values themselves) and ``bounded``
-(:class:`~controller.model.params.BoundedParameterisation`: Adam on logits, so no step can
-leave the bounds).
-
-The SysID loss is measured on *range-normalised* parameters,
-
-.. math::
-
-    \mathcal{L}_{SysID} = \sum_{j=1}^{6}
-        \left(\frac{\theta_{true,j} - \theta_{pred,j}}{h_j - l_j}\right)^2,
-
-with :math:`[l_j, h_j]` the physical bounds, so every parameter counts on the scale of
-its plausible range (1 means "off by one whole range") whatever its unit.
-
-Where an unconstrained θ_state cannot be planned with (non-finite, or C, R_m or R_out
-not positive: the model is then not a passive house), that condition's action for the
-hour is the thermostat's, so the house stays heated and the run goes on.
+Derivations and details: docs/simulation.md, "Experiment: online system identification (Fig. 1)".
 """
 
 from __future__ import annotations
@@ -143,7 +109,7 @@ class SysIdRun:
     theta:
         (H + 1, C, 6) θ_state after each hour's update, columns in STATE_NAMES order.
     l_sysid:
-        (H + 1, C) range-normalised SysID loss (module docstring).
+        (H + 1, C) range-normalised SysID loss (docs/simulation.md).
     l_state:
         (H + 1, C) one-step :math:`\\mathcal{L}_{state}` (°C²) of the current θ_state on
         the most recent ``window_h`` hours (NaN where it cannot predict).

@@ -1,50 +1,6 @@
 r"""Anomalous heat-pump hours, found by a robust rule on the model's one-step innovations.
 
-A heat-pump hour whose delivered heat is far from :math:`\mathrm{COP}(T_{out})\,P_{HP}`
-(a defrost cycle nobody flagged, a tripped compressor still drawing power, a meter
-glitch) shows up as a one-step innovation (Eq. 5, from the observed temperature)
-
-.. math::
-
-    e_k = \hat x_{k+1} - x_{k+1}^{obs}, \qquad
-    \hat x_{k+1} = A_k x_k^{obs} + B_{u,k} u_k + f_k,
-
-far outside the spread of the other hours' innovations. Per building, over its valid
-transitions,
-
-.. math::
-
-    m = \mathrm{median}(e), \qquad
-    \hat\sigma = \max\big(1.4826\,\mathrm{median}(|e - m|),\ \sigma_{min}\big),
-
-and transition k is a candidate when the heat pump was the only heater in hour k
-(:math:`P_{HP,k} >` ``hp_on_kw`` ≥ :math:`P_{BH,k}`; with the backup on, a deficit cannot
-be told from the backup's), its innovation is a robust outlier on the cold side,
-:math:`e_k - m > c\,\hat\sigma`, and the missing heat is a large share of what the heat
-pump should have delivered,
-:math:`e_{k-1} + e_k + e_{k+1} \ge \phi\,B_{u,k,HP}\,P_{HP,k}` (φ = ½: less than half
-of COP·P_HP arrived; the neighbours count because boundary temperatures estimated from
-hourly means spread one hour's deficit over three transitions, about ¼, ½, ¼, while the
-smear of a ramp is a +/− pair that cancels). A candidate is an anomalous hour only where
-it is rare: at most :data:`MAX_PER_DAY` candidates within ±12 hours of it. A defrost
-cycle or a glitch is a short event (hourly means may make one bad hour two), whereas a
-house that keeps behaving unlike its model for hours (an open
-window, a dead compressor) has changed: that is for the online guard and its fallback to
-see, not to be hidden from them here.
-
-1.4826·MAD estimates the standard deviation of Gaussian innovations whatever the
-outliers (up to half the hours), so the rule adapts to each house's own noise;
-c = :data:`THRESHOLD` (5: a Gaussian hour exceeds it with probability 3·10⁻⁷),
-φ = :data:`DEFICIT_FRACTION` and :data:`MAX_PER_DAY` are properties of the rule, not of any
-house; :math:`\sigma_{min}` (:data:`SIGMA_FLOOR_C`) only keeps a noise-free series
-(MAD = 0) from flagging rounding errors. The share test is what tells a COP anomaly from
-the heavy tails a one-node model of hourly means has anyway (the morning ramp of a
-thermostat with staged backup is a 5–10 σ innovation with the heat pump running, but
-most of its heat did arrive). Warm-side outliers (more heat than COP·P_HP: sun, people)
-and hours without the heat pump are never flagged.
-
-:func:`exclude_hours` masks the input hour of each anomalous transition, which removes
-it (and the transition into that hour) from every loss, as a flagged defrost hour is.
+Derivations and details: docs/learning.md, "Anomalous heat-pump hours".
 """
 
 from __future__ import annotations
@@ -84,7 +40,7 @@ def anomalous_hours(
     dt_h: float = 1.0,
     cop: CopModel = DEFAULT_COP,
 ) -> Tensor:
-    """Which heat-pump hours are anomalous (module docstring) under θ_state ``params``.
+    """Which heat-pump hours are anomalous (docs/learning.md) under θ_state ``params``.
 
     Never flags the last hour.
 

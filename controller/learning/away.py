@@ -7,13 +7,7 @@ cost (:mod:`controller.solver.one_sided`). θ_cost calibration (paper and shaped
 scores the same problem, so it must do the same: otherwise it tunes θ_cost for a plan
 that holds the away target both ways, which is not the plan the home gets.
 
-:func:`plan_tracking` solves the tracking MPC for P problems: problems without away steps
-in one solve, those with some (a sub-batch) by majorize–minimize
-(:func:`controller.solver.one_sided.solve_one_sided`, a few re-solves). With gradients enabled
-the one-sided plans carry them through a last solve at the final, detached MM targets:
-:math:`\partial x / \partial \theta_{cost}` with those targets held fixed, which on the
-away steps above their target (where the tracking term vanishes at the solution) is a
-stiffer response than the exact one, an approximation that keeps one backward pass.
+Derivations and details: docs/learning.md, "Away hours in calibration".
 """
 
 from __future__ import annotations

@@ -1,36 +1,6 @@
 r"""Calibration of θ_cost against the Eq. 7 reward through the differentiable MPC.
 
-The MPC (Eq. 2) minimises a quadratic tracking cost; the user's objective is the
-piecewise-linear reward of Eq. 7 (energy price w_e, peak price w_d, discomfort price
-w_c). Calibration adjusts θ_cost = (O, R1, R2) so that the MPC's *planned* trajectory
-maximises Eq. 7, by gradient ascent through the MPC (implicit KKT gradients):
-
-.. math::
-
-    g = \frac{\partial}{\partial \log\theta_{cost}}
-        \frac{1}{|S_b|}\sum_{s\in S_b} R_{7}\big(x^*_s(\theta), u^*_s(\theta)\big),
-
-averaged over the planning problems S_b of building b (several start states and
-forecast days, batched as the MPC batch). The step is Adam on :math:`r = \log\theta_{cost}`
-(so θ_cost > 0 by construction, and the step length is independent of the scale of the
-reward, which differs by orders of magnitude across houses and across w_c from 0.02 to
-2 $/°C/h).
-
-Scale. The plan is unchanged when O, R1 and R2 are multiplied by a common factor, so
-the reward is flat along :math:`(1,1,1)` in r. Adam's per-coordinate normalisation
-would still drift along it; each step is therefore projected onto the zero-mean
-subspace, which keeps the geometric mean of θ_cost fixed at its initial value.
-
-Away steps. Problems that carry them (a home's hourly problem in ``online`` mode) are
-planned one-sidedly and scored with Eq. 7's ``below_only`` there
-(:func:`~controller.learning.planning.plan_and_reward`, :mod:`controller.learning.away`),
-as the home's plan is; history problems have none.
-
-Piecewise linearity. Where the planned controls sit on their bounds the plan does not
-react to θ_cost, and the gradient passes only through the free controls. A start where
-the plan saturates everywhere (heater always full, or always off) gives no gradient at
-all; :func:`initial_cost_guess` starts from a quadratic cost that matches Eq. 7's prices
-at typical operating points (1 °C of error, half power), where the plan is interior.
+Derivations and details: docs/learning.md, "Calibration of θ_cost (Eq. 7)".
 """
 
 from __future__ import annotations

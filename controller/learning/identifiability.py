@@ -1,30 +1,6 @@
 r"""How well the data determine each θ_state parameter (Gauss–Newton / Fisher approximation).
 
-For building b with the multi-step residuals :math:`r \in \mathbb{R}^N` of the windowed
-rollout (N valid transitions, see :mod:`controller.learning.state_loss`) and their
-Jacobian :math:`J = \partial r/\partial\theta` (N × 6, physical units),
-
-.. math::
-
-    \hat\sigma^2 = \max\!\Big(\frac{\lVert r\rVert^2}{N - 6},\ \sigma_{floor}^2\Big), \qquad
-    \mathrm{Cov}(\hat\theta) \approx \hat\sigma^2 (J^\top J)^{-1}, \qquad
-    \mathrm{rel\_se}_j = \frac{\sqrt{\mathrm{Cov}_{jj}}}{s_j}, \qquad
-    s_j = \max\big(|\theta_j|,\ 0.01\,(h_j - l_j)\big),
-
-The floor :math:`\sigma_{floor}` (default 0.01 °C, below any thermostat's resolution)
-keeps noiseless or over-fitted data from claiming perfect identification. The scale
-:math:`s_j` is :math:`|\theta_j|` except near 0, where 1 % of the bound range
-:math:`[l_j, h_j]` stands in (α = 0 of a shaded house, determined to ±0.1 m², is
-identified, not infinitely uncertain). The inverse is taken in the scaled coordinates
-:math:`\theta_j / s_j` by an eigen-decomposition :math:`V\Lambda V^\top` of the scaled
-:math:`J^\top J`: directions with :math:`\lambda_i \le \mathrm{rtol}\cdot\lambda_{max}` are
-the null space, and every parameter with a component in it gets an infinite standard
-error instead of a number from a near-singular inverse.
-
-A parameter is *identified* when its rel_se is at most ``threshold`` (default 0.5).
-Independently, a parameter *at a bound* (within 0.1 % of the range) is reported: the
-data push it toward physically impossible values, so its value is a limit, not an
-estimate.
+Derivations and details: docs/learning.md, "Identifiability".
 """
 
 from __future__ import annotations
@@ -58,7 +34,7 @@ class Identifiability:
     rel_se:
         ``se / max(|θ|, 1 % of the bound range)`` (dimensionless; inf where not determined).
     identified, at_bound:
-        bool flags, see the module docstring.
+        bool flags, see docs/learning.md.
     sigma2_c2:
         (B,) residual variance σ̂² used, °C².
     n_transitions:

@@ -1,25 +1,6 @@
 r"""Imitation learning (Eq. 6): fit θ_state and θ_cost jointly to an existing controller.
 
-For building b with windows :math:`w \in W_b` (24-hour, fully observed; see
-:mod:`controller.learning.windows`),
-
-.. math::
-
-    \mathcal{L}_b = \mathcal{L}_{state,b} + \lambda\,\mathcal{L}_{action,b}, \qquad
-    \mathcal{L}_{action,b} = \frac{1}{|W_b| L}\sum_{w\in W_b}\sum_{k<L}
-        \lVert u^*_{w,k}(\theta_{state}, \theta_{cost}) - u_{w,k}\rVert^2 \quad [kW^2],
-
-where :math:`\mathcal{L}_{state,b}` (°C²) is the multi-step rollout loss of the model
-under the *observed* actions (:mod:`controller.learning.state_loss`, the system
-identification term) and :math:`u^*_w` the actions the differentiable MPC plans for
-window w from its observed start temperature, its observed disturbances as the
-forecast and the comfort schedule as the target. Adam minimises
-:math:`\sum_b \mathcal{L}_b` over raw θ_state (bounded by default) and
-:math:`\log\theta_{cost}` (positive by construction).
-
-The paper's warning applies: a low action loss does not mean the MPC will *behave* like
-the reactive controller it imitates (Section 3.2, Appendix C.2); imitation gives a
-starting point, and calibration against Eq. 7 sets the behaviour.
+Derivations and details: docs/learning.md, "Imitation learning (Eq. 6)".
 """
 
 from __future__ import annotations

@@ -8,28 +8,7 @@ is split in time:
 * **held-out part**: the last H hours (``holdout_h``), i.e. the H transitions from hour
   N−H−1 onward, rolled out in one window from the observed temperature at its start.
 
-A few Adam steps minimise, in raw space of the bounded parameterisation,
-
-.. math::
-
-    \mathcal{L}_{state}^{train}(\theta(r)) + w_{prior}\,\tfrac{1}{6}\lVert r - r_{last}\rVert^2,
-
-where :math:`r_{last}` are the last *accepted* parameters. The held-out loss is then
-compared: with :math:`\ell_0 = \mathcal{L}^{held}(\theta_{last})` and
-:math:`\ell_1 = \mathcal{L}^{held}(\theta_{new})`, the update is accepted for building b
-only if :math:`\theta_{new}` is finite and inside the bounds and
-
-.. math:: \ell_1 \le \ell_0\,(1 + \mathrm{rel\_tol}) + \mathrm{abs\_tol}.
-
-Why this is sound: the held-out hours never enter the gradient steps, so the comparison
-is an honest out-of-sample test of the candidate on the newest behaviour of the house.
-A transient anomaly in the training part (a window left open, a stuck sensor, a
-heater that failed for a day) pulls the candidate away from the house's dynamics, and
-the candidate then predicts the recent normal hours worse: it is rejected. A genuine,
-lasting change of the house persists into the held-out hours, where the candidate
-predicts better: it is accepted. The limitation is the converse: an anomaly that has
-lasted through the whole held-out part looks like a lasting change; the bounds and the
-prior still keep the parameters physical and move them only a little per hour.
+Derivations and details: docs/learning.md, "Online updates of θ_state and their guard".
 """
 
 from __future__ import annotations

@@ -10,28 +10,7 @@ The paper fixes :math:`p_k = -O\,x_{target,k}` and :math:`s_k = 0` in Eq. 2, lea
   error (the morning step of the comfort schedule) with a burst of power, where Eq. 7
   prefers a slower ramp on the heat pump and a lower daily peak.
 
-Eq. 2 allows both in its general form. The *shape* adds, per building,
-
-.. math::
-
-    p_k = -O\,(x_{target,k} + \delta_{h(k)}), \qquad s_k = (S_1, S_2) \ge 0,
-
-with :math:`\delta_h` (°C) a tracking-target offset for each of the 24 local hours of the
-day (:math:`h(k)` is the hour in which step k ends) and :math:`S_j` a linear weight on
-each channel (same scale as θ_cost). The reward is still scored against the *true*
-comfort target: δ changes only what the MPC tracks, e.g. a lower target for the first
-morning hours lets the room warm up on the heat pump alone.
-
-Calibration treats :math:`z = (\log O, \log R_1, \log R_2, \log S_1, \log S_2, \delta_0,
-\ldots, \delta_{23})` like :mod:`controller.learning.calibration` treats log θ_cost:
-Adam ascent on the mean Eq. 7 reward of the planned trajectories, gradients through the
-MPC. The plan is unchanged when O, R and S are scaled together, so the step of the five
-log weights is projected onto their zero-mean subspace; the offsets are in °C and kept
-within ±``offset_limit_c``.
-
-Away steps (a home's hourly problem) are planned one-sidedly about the shifted target and
-scored one-sidedly against the true one, as in the paper's form
-(:mod:`controller.learning.away`).
+Derivations and details: docs/learning.md, "The hourly-shaped cost".
 """
 
 from __future__ import annotations

@@ -1,25 +1,6 @@
 r"""Multi-step state-prediction loss :math:`\mathcal{L}_{state}` over windows with restarts.
 
-The series of N hours has N−1 transitions. They are cut into consecutive windows of
-``window_h`` transitions. In each window the model (Eq. 5) is rolled out from the
-*observed* temperature at the window start under the observed actions and disturbances,
-
-.. math::
-
-    \hat x_{k+1} = A_k \hat x_k + B_{u,k} u_k + f_k, \qquad
-    \hat x_k = x_k^{obs} \ \text{at a restart},
-
-and restarted (again from the observation) after every invalid transition, i.e. after
-every masked hour. The loss of building b is the mean squared error over its valid
-transitions,
-
-.. math::
-
-    \mathcal{L}_{state,b} = \frac{1}{|V_b|}\sum_{k \in V_b} (\hat x_{k+1} - x^{obs}_{k+1})^2
-    \quad [°C^2].
-
-``window_h = 1`` gives the one-step (next-state) error; a long window tests what an MPC
-needs, the model's accuracy over its 24-hour horizon.
+Derivations and details: docs/learning.md, "The state loss".
 """
 
 from __future__ import annotations

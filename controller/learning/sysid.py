@@ -1,26 +1,7 @@
 r"""Offline system identification: fit θ_state by minimising the multi-step
 :math:`\mathcal{L}_{state}` with Adam.
 
-The objective of building b, in raw (parameterisation) space r, is
-
-.. math::
-
-    J_b(r) = \mathcal{L}_{state,b}(\theta(r)) + w_{prior}\,\frac{1}{6}\lVert r - r_{ref}\rVert^2
-
-with :math:`\mathcal{L}_{state}` the windowed rollout loss of
-:mod:`controller.learning.state_loss` (°C²). Under the default
-:class:`~controller.model.params.BoundedParameterisation` every iterate lies inside the physical
-bounds by construction; the paper's unconstrained parameterisation is selectable to
-reproduce its failure (low loss, impossible physics) and is never to be published.
-
-Two optimisers are offered. ``"adam"`` is the paper's: full-batch Adam steps on the
-summed objective; buildings are independent (each has its own gradient, Adam acts
-element-wise), so a batch of B fits equals B separate fits. It is slow along the
-ill-conditioned valleys of the thermal model (the T_m/R_out trade-off needs thousands
-of steps). ``"lm"`` is a per-building Levenberg–Marquardt (damped Gauss–Newton) on the
-residual vector :math:`[\,\rho/\sqrt{|V_b|},\ \sqrt{w_{prior}/6}\,(r-r_{ref})\,]`, whose
-squared norm is exactly :math:`J_b`; it uses the forward-mode Jacobian of
-:mod:`controller.learning.jacobian` and typically converges in tens of iterations.
+Derivations and details: docs/learning.md, "System identification".
 """
 
 from __future__ import annotations

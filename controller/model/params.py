@@ -2,21 +2,7 @@
 
 Every tensor has the building as its first dimension: a fleet of one is a batch of one.
 
-θ_state (Eq. 3 of the paper) and its units:
-
-========  =========  ==================================================
-name      unit       meaning
-========  =========  ==================================================
-C         kWh/°C     thermal capacitance of the indoor air node
-R_m       °C/kW      resistance between indoor air and thermal mass
-R_out     °C/kW      resistance between indoor air and outdoors
-T_m       °C         effective thermal-mass temperature (constant)
-eta       1          backup-heater efficiency
-alpha     m²         effective solar aperture (gain α·Q_sol/1000 kW)
-========  =========  ==================================================
-
-θ_cost (Eq. 2): O (1/°C², state weight), R1 and R2 (1/kW², control weights of the heat
-pump and backup heater). All three are positive by construction (log parameterisation).
+Derivations and details: docs/model.md, "Parameters".
 """
 
 from __future__ import annotations

@@ -1,29 +1,6 @@
 r"""The 2R1C thermal model of the paper (Appendix B.1, Eq. 3–5), batched over buildings.
 
-Continuous energy balance for the indoor temperature T (°C), time in hours:
-
-.. math::
-
-    C \frac{dT}{dt} = \frac{T_m - T}{R_m} + \frac{T_{out} - T}{R_{out}}
-        + \mathrm{COP}(T_{out}) P_{HP} + \eta P_{BH} + \alpha Q_{sol}/1000
-
-with powers in kW, C in kWh/°C, resistances in °C/kW, Q_sol in W/m² and α in m².
-With :math:`a = -(1/R_m + 1/R_{out})/C` (1/h), the exact zero-order-hold solution over
-Δt hours, inputs held constant, is
-
-.. math::
-
-    T_{k+1} = A T_k + B_{u,k} u_k + f_k, \qquad A = e^{a\Delta t}, \qquad
-    g = \frac{e^{a\Delta t} - 1}{a},
-
-    B_{u,k} = \frac{g}{C}\,[\mathrm{COP}(T_{out,k}),\ \eta], \qquad
-    f_k = \frac{g}{C}\left(\frac{T_m}{R_m} + \frac{T_{out,k}}{R_{out}}
-          + \frac{\alpha Q_{sol,k}}{1000}\right),
-
-which is Eq. 5 with B_d d_k collected into the affine term f_k. B_u is recomputed at
-every step from the outdoor-temperature forecast since the COP depends on it. For up to
-16 buildings on the CPU the discretisation is one autograd node with its analytic
-derivative (:mod:`controller.model.zoh`), the same values to the last place.
+Derivations and details: docs/model.md, "The 2R1C model".
 """
 
 from __future__ import annotations

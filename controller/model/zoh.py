@@ -1,35 +1,7 @@
 r"""The zero-order-hold discretisation of :mod:`controller.model.thermal` as one autograd node,
 for a handful of buildings on the CPU.
 
-With :math:`a = -(1/R_m + 1/R_{out})/C`, :math:`A = e^{a\Delta t}`,
-:math:`g = (e^{a\Delta t} - 1)/a` and :math:`\gamma = g/C`,
-
-.. math::
-
-    B_{u,k} = \gamma\,[\mathrm{COP}_k,\ \eta],\qquad
-    f_k = \gamma\,h_k,\quad h_k = T_m/R_m + T_{out,k}/R_{out} + \alpha Q_{sol,k}/1000.
-
-Unfused, these are some thirty torch operations, each an autograd node whose backward
-costs several µs: for a few buildings, a sizeable part of a plan's backward. The node
-evaluates the same formulas and differentiates them analytically. :class:`_Zoh` serves
-plain autograd: values and reverse mode in NumPy, cheaper per operation than torch's
-for tensors this small (docs/scaling.md, "Figures behind the code"); the values equal
-the unfused ones but for NumPy's and torch's exp possibly rounding differently in the
-last place. :class:`_ZohTransformable` (``setup_context``, generated vmap rule)
-serves :func:`torch.func.jvp` and :func:`torch.func.vmap`, as in the system
-identification's Jacobians, with the unfused torch operations for the values and the
-forward mode (``jvp``) in torch. With δ a perturbation,
-
-.. math::
-
-    \delta a = \frac{\delta R_m}{R_m^2 C} + \frac{\delta R_{out}}{R_{out}^2 C}
-        - \frac{a\,\delta C}{C},\quad
-    \delta A = \Delta t\,A\,\delta a,\quad
-    \delta g = \frac{\Delta t\,A - g}{a}\,\delta a,\quad
-    \delta\gamma = \frac{\delta g - \gamma\,\delta C}{C}.
-
-The COP is an input (computed by the caller's model, with its own graph). Second
-derivatives are not provided (``once_differentiable``: a double backward raises).
+Derivations and details: docs/model.md, "Discretisation: the fused zero-order hold".
 """
 
 from __future__ import annotations

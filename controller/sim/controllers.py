@@ -4,16 +4,7 @@
 learned controller (imitation, mpc-initial, mpc-online) registers a factory with
 :func:`register_controller` and is then available to ``bldgctl simulate`` by name.
 
-The MPC plans 24 hours every hour with :func:`controller.mpc.mpc_plan` on the house's
-θ_state (its one-node model: constant T_m, no internal gains) from the *measured* indoor
-temperature and a perfect hourly weather forecast, and applies the first hour. Under an
-hourly tariff, or with equipment limits (:class:`controller.sim.overrides.Equipment`: power
-cap, lockouts, minimum modulation), it plans with the agent's hourly problem
-(:func:`controller.agent.hourly.hour_problem`, :mod:`controller.agent.problem`), as the service
-does. Holds and away periods reach every controller through the environment's schedule
-(:class:`controller.sim.overrides.OverrideSchedule`); with away hours in the horizon the MPC
-plans with the agent's problem too, whose discomfort is one-sided on those hours
-(:func:`controller.sim.overrides.away_steps`, :mod:`controller.solver.one_sided`).
+Derivations and details: docs/simulation.md, "Simulated controllers".
 """
 
 from __future__ import annotations
@@ -69,7 +60,7 @@ def default_cost_params(house: House, weights: CostWeights) -> CostParams:
 
 
 class MpcController:
-    """Hourly 24-hour MPC on the 2R1C model (see the module docstring)."""
+    """Hourly 24-hour MPC on the 2R1C model (see docs/simulation.md)."""
 
     name = "mpc"
     period_h = 1.0

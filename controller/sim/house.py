@@ -1,27 +1,6 @@
 """A simulated house described by a JSON file: true θ_state, equipment and simulator options.
 
-Layout (see ``controller/data/example_house.json``)::
-
-    {
-      "name": "example",
-      "theta_state": {"C": 3.0, "R_m": 1.5, "R_out": 4.0, "T_m": 20.0, "eta": 0.99,
-                      "alpha": 3.0},
-      "p_hp_max_kw": 3.0,            # heat-pump electrical power limit, kW
-      "p_bh_max_kw": 6.0,            # backup-heater electrical power limit, kW
-      "cop": {"model": "staffell", "t_sink_c": 35.0},      # or {"model": "constant", "value": 3}
-      "simulator": {
-        "sensor_noise_std_c": 0.1,   # Gaussian noise on the reported indoor temperature, °C
-        "internal_gains_kw": 0.3,    # unmodelled gains, kW: one value or 24 (local hour of day)
-        "C_m": 20.0,                 # thermal-mass capacitance, kWh/°C; null: constant T_m
-        "seed": 0
-      },
-      "theta_cost": {"O": 1.0, "R1": 0.1, "R2": 1.0},      # optional, for --controller mpc
-      "schedule": {"day_c": 21, "night_c": 18}             # optional, or {"hourly_c": [24 values]}
-    }
-
-Units follow :mod:`controller.model.params`. With ``C_m`` set, the true house has a second state
-node: the thermal mass starts at ``T_m`` and evolves (see :mod:`controller.sim.simulator`),
-which the controller's one-node model cannot represent — a deliberate model mismatch.
+Derivations and details: docs/simulation.md, "Simulated houses".
 """
 
 from __future__ import annotations

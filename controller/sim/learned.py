@@ -10,24 +10,7 @@ Three controllers are registered with :func:`controller.sim.controllers.register
 * ``mpc-online`` — starts from the imitation θ_cost and takes one Eq. 7 gradient step on
   each hour's plan (online calibration).
 
-Every step is the service's own code, :mod:`controller.agent.hourly`: the first call fits the
-model on ``history_days`` days of telemetry that the reactive thermostat
-(:func:`controller.sim.thermostat.thermostat_history`) posts from the same house and weather
-in the days *before* the run (warm-up included); every hour it then resamples the
-telemetry posted so far (:func:`controller.resample.resample_hourly`, as the service does
-on ingest), updates θ_state with the held-out guard (:func:`controller.agent.hourly.update_state`),
-calibrates θ_cost in ``online`` mode, plans 24 hours and applies the first.
-
-With ``perfect_model`` θ_state is the house file's true θ_state and is never updated
-(θ_cost still comes from the chosen calibration, computed with that θ_state). With
-``explore_sigma_kw`` > 0 the applied heat-pump power carries decaying Gaussian noise
-(:class:`~controller.learning.Exploration`, the backup heater none: its noise would buy
-identifiability of η with daily peaks).
-
-History and run are two simulations: the run starts from its own initial state, so the
-hour where they meet is marked missing and no transition spans the join.
-
-Every hour's θ_state, θ_cost and guard outcome is kept (:meth:`LearnedMpcController.trajectory`).
+Derivations and details: docs/simulation.md, "Learned controllers in the simulator".
 """
 
 from __future__ import annotations
@@ -90,7 +73,7 @@ class LearnedOptions:
     Attributes
     ----------
     calibration:
-        Where θ_cost comes from: ``imitation``, ``initial`` or ``online`` (module docstring).
+        Where θ_cost comes from: ``imitation``, ``initial`` or ``online`` (docs/simulation.md).
     perfect_model:
         Plan with the true θ_state and never update it.
     explore_sigma_kw:

@@ -1,43 +1,6 @@
 r"""The oracle: receding-horizon linear programme of Eq. 7 with the true house and weather.
 
-Every hour it solves, for each house, over the next H = 24 hours with hourly decisions
-:math:`u_k = (P_{HP,k}, P_{BH,k})` held over 12 five-minute sub-steps :math:`j`,
-
-.. math::
-
-    \min \sum_{k} w_{e,k} (P_{HP,k} + P_{BH,k})\,\Delta t_k
-         + w_c \sum_{j} e_j\, \Delta t_j + w_d \sum_{d} p_d
-
-    \text{s.t.}\quad z_{j+1} = A_d z_j + G_j u_{k(j)} + h_j, \quad
-    e_j \ge x_{target,j+1} - T_{j+1}, \quad
-    e_j \ge T_{j+1} - x_{target,j+1} \ (j \notin \mathcal{A}), \quad
-    p_{d(k)} \ge P_{HP,k} + P_{BH,k}, \quad p_{today} \ge \hat p_{today},
-    \quad 0 \le u_k \le \bar u_k, \quad P_{HP,k} + P_{BH,k} \le P_{cap},
-
-where :math:`z` is the simulator's true state (air, and the mass node if the house has
-one), :math:`A_d, G_j, h_j` its exact 5-minute dynamics including the internal gains, and
-the absolute value and maxima are written with epigraph variables :math:`e_j` and
-:math:`p_d`. On the sub-steps :math:`\mathcal{A}` ending in an away period
-(:meth:`controller.sim.overrides.OverrideSchedule.away_at_hours`) discomfort is one-sided, as
-in Eq. 7 with ``below_only`` and the MPC (:mod:`controller.solver.one_sided`): only the lower
-row is kept, so :math:`e_j = \max(0, x_{target,j+1} - T_{j+1})` and a house warmer than
-the away target costs nothing — the LP coasts and pre-heats for the return.
-The peak is charged per calendar day :math:`d`, as the KPIs do; today's peak
-so far :math:`\hat p_{today}` is sunk, so only raising it costs anything. The first hour
-is applied and the problem is solved again an hour later. With a perfect model and
-forecast, this is the best any hourly controller can do, up to the receding horizon.
-
-The home's equipment limits (:class:`controller.sim.overrides.Equipment`) enter as the
-per-hour bounds :math:`\bar u_k` (the limits, zeroed by a lockout where the hour's mean
-outdoor temperature is below the heat pump's minimum or above the backup's balance point,
-and at most the cap) and, with a finite cap :math:`P_{cap}`, one cap row per hour. The
-minimum heat-pump modulation (0 or at least :math:`P_{min}`) is not convex and is not
-modelled: the LP may plan heat-pump powers below it. The target is the environment's
-effective one (holds and away periods applied, :mod:`controller.sim.overrides`).
-
-Decisions are clock hours when the oracle acts on whole hours, as it does in runs that
-start at midnight with whole-hour warm-ups. The LP is sparse and solved with HiGHS
-(``scipy.optimize.linprog(method="highs")``).
+Derivations and details: docs/simulation.md, "The oracle".
 """
 
 from __future__ import annotations

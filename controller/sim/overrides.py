@@ -1,31 +1,6 @@
 r"""A home's target overrides (holds, away periods) and equipment limits, for simulation.
 
-Effective target (the service's rule, ``service.repo.home.Overrides.target_at``): at a
-time t,
-
-.. math::
-
-    x_{target}(t) = \begin{cases}
-      s_h & \text{if a hold } [a_h, e_h) \ni t \text{ (the first listed wins)} \\
-      s_a & \text{else if an away period } [a_a, e_a) \ni t \\
-      x_{schedule}(t) & \text{otherwise,}
-    \end{cases}
-
-so after a hold or an away period ends the comfort schedule applies again. Times are
-clock hours (hours since 00:00 on 1 January of the weather year). Like the service, the
-target of a step is the target at its *end*: a plan's hour ending at the return time
-already tracks the comfort schedule, which is what makes the MPC pre-heat. Steps ending
-in an away period (:func:`away_steps`) have one-sided discomfort in the plan: being
-warmer than the away target costs nothing (:mod:`controller.solver.one_sided`), so the house
-coasts down from comfort and is heated back up in time for the return.
-
-:class:`OverrideSchedule` is a :class:`~controller.model.schedule.ComfortSchedule` whose
-``at_hours`` applies the overrides, so every consumer of the environment's schedule (the
-thermostat, the oracle, the MPC's forecast and the KPIs) sees one effective target.
-
-:class:`Equipment` holds the limits of :func:`controller.agent.hourly.hour_problem` (power cap,
-lockouts, minimum modulation) as scalars for one simulated home, and
-:func:`home_feature_effects` says what each feature did in a closed-loop run.
+Derivations and details: docs/simulation.md, "Overrides and equipment limits in simulation".
 """
 
 from __future__ import annotations
@@ -98,7 +73,7 @@ def override_source(
 
 @dataclass(frozen=True)
 class OverrideSchedule(ComfortSchedule):
-    """A comfort schedule with holds and away periods on top (module docstring)."""
+    """A comfort schedule with holds and away periods on top (docs/simulation.md)."""
 
     holds: tuple[Override, ...] = ()
     away: tuple[Override, ...] = ()

@@ -1,28 +1,6 @@
 r"""Ground-truth house simulator: exact zero-order-hold steps of 5 minutes, batched.
 
-The true house obeys the 2R1C energy balance of :mod:`controller.model.thermal` with two departures
-the controller's model does not know about:
-
-* unmodelled internal gains :math:`Q_{int}` (kW) into the air node, and optionally
-* a time-varying thermal mass: a second node :math:`T_m` with capacitance :math:`C_m`,
-
-.. math::
-
-    C \dot T = \frac{T_m - T}{R_m} + \frac{T_{out} - T}{R_{out}} + \mathrm{COP}\,P_{HP}
-        + \eta P_{BH} + \frac{\alpha Q_{sol}}{1000} + Q_{int}, \qquad
-    C_m \dot T_m = \frac{T - T_m}{R_m}.
-
-Without :math:`C_m` the mass temperature is the constant θ_state ``T_m`` and the step is
-:func:`controller.model.thermal.discretise` at ``dt_h = 5/60``. With it, the state is
-:math:`z = (T, T_m)` and :math:`\dot z = A_c z + b\,(\ldots)/C` is discretised exactly:
-:math:`A_d = e^{A_c \Delta t}` and :math:`\Gamma = \int_0^{\Delta t} e^{A_c s} ds`, both read
-off one matrix exponential of :math:`\begin{bmatrix}A_c & I\\ 0 & 0\end{bmatrix}\Delta t`.
-A house without :math:`C_m` in a batch with one is given :math:`1/C_m = 0`, which is the
-constant-T_m case exactly.
-
-Telemetry row ``k`` is what a gateway posts at ``ts[k]``: the (noisy) indoor temperature
-measured at ``ts[k]``, the outdoor temperature and irradiance at ``ts[k]`` (held over the
-step), and the heat-pump and backup powers applied over ``[ts[k], ts[k] + 5 min)``.
+Derivations and details: docs/simulation.md, "The ground-truth simulator".
 """
 
 from __future__ import annotations
@@ -155,7 +133,7 @@ class TrueHouse:
 
 @dataclass(frozen=True)
 class Telemetry:
-    """The rows a gateway posts, for B houses over N steps (see the module docstring)."""
+    """The rows a gateway posts, for B houses over N steps (see docs/simulation.md)."""
 
     ts: pd.DatetimeIndex  # (N,)
     t_in_c: FloatArray  # (B, N) measured, with sensor noise

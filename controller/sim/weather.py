@@ -4,17 +4,7 @@ A typical meteorological year is spliced from different calendar years, so it is
 by position only: row ``i`` (0-based) of an 8760-row file is the hour that *ends* at
 ``t = i + 1`` hours after 00:00 on 1 January (local standard time of the file, no DST).
 
-The simulation clock ``t_h`` is hours since that instant and wraps around the year end,
-so a period may start in late December and run into January. Following the TMY3 and EPW
-conventions,
-
-* dry-bulb temperature is an instantaneous reading at the end of its hour, i.e. known at
-  ``t = i + 1``;
-* global horizontal irradiance (GHI) is the energy received over the hour, i.e. its mean
-  over ``[i, i + 1)``, which is placed at the hour's midpoint ``t = i + 0.5``.
-
-Both are interpolated linearly (and periodically over the year) to any time, in
-particular to the 5-minute steps of the simulator.
+Derivations and details: docs/simulation.md, "Weather".
 """
 
 from __future__ import annotations

@@ -1,43 +1,6 @@
 r"""Batched box-constrained tracking QP for scalar-state LTV dynamics: the MPC's kernel.
 
-For every building (first dimension B) it solves
-
-.. math::
-
-    \min_{u}\ \sum_{k=0}^{T-1} \tfrac12 O\,(X_k - r_k)^2
-        + \tfrac12 u_k^\top \mathrm{diag}(R)\,u_k + s_k^\top u_k
-    \quad \text{s.t.}\quad X_k = A_k X_{k-1} + b_k^\top u_k + f_k,\ X_{-1} = x_0,
-    \quad l_k \le u_k \le h_k,
-
-where :math:`X_k` is the temperature at the end of step k (``x[k+1]`` in Eq. 2), u_k has
-two components (heat pump, backup heater), R > 0 and O ≥ 0: a strictly convex QP in the
-2T controls. It is solved in the tracking error :math:`e_k = X_k - r_k`, whose drive is
-:math:`f'_k = f_k + A_k r_{k-1} - r_k` (:math:`r_{-1} = x_0`).
-
-Structure used. With the controls of a free set F unknown and the others fixed, the
-stationarity conditions :math:`R_c u_{kc} + s_{kc} + b_{kc}\lambda_k = 0` (λ the costate)
-and the dynamics reduce to one SPD *tridiagonal* system in μ = λ/O,
-
-.. math::
-
-    (L L^\top + O\,\mathrm{diag}\,\beta)\,\mu = c - \sigma,\qquad
-    \beta_k = \sum_{c\in F} b_{kc}^2/R_c,\quad \sigma_k = \sum_{c\in F} b_{kc}s_{kc}/R_c,
-
-with L the bidiagonal inverse of the dynamics (:math:`L_{k,k-1} = -A_k`) and c the drive
-of the fixed controls plus f'. The free controls are
-:math:`u_{kc} = -(s_{kc} + O b_{kc}\mu_k)/R_c`. A Newton step of the projected Newton
-method (Bertsekas 1982) therefore costs O(T) per building.
-
-Differentiation is implicit: the iterations run without autograd; with the final active
-set fixed, the KKT system of that active set is differentiated as one autograd node
-(:func:`controller.solver.sensitivity.kkt_replay`), which takes the problem's own tensors.
-
-Two implementations of the same iterations (constants and errors in
-:mod:`controller.solver.convergence`): for B ≤ 16 buildings on the CPU they run in NumPy
-(:mod:`controller.solver.box_qp_numpy`, and the backward in
-:mod:`controller.solver.sensitivity_numpy`), where a solve is per-operation overhead and NumPy's is
-a fraction of torch's; otherwise in torch (:func:`_iterate` with a back-end of
-:mod:`controller.solver.newton`), on any device.
+Derivations and details: docs/solver.md, "The box QP".
 """
 
 from __future__ import annotations

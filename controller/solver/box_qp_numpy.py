@@ -1,31 +1,6 @@
 r"""The MPC's projected Newton iterations for a handful of buildings, in NumPy.
 
-For B ≤ :data:`~controller.solver.thresholds.NUMPY_MAX_BATCH` buildings on the CPU,
-:func:`controller.solver.box_qp.solve_box_qp` runs its iterations here instead of in torch: the
-algorithm of :func:`controller.solver.box_qp._iterate` — the same tolerance, ε-active set, Newton
-step on the free set, Armijo line search along the projected arc, iteration count and typed errors —
-on the same float dtype. The linear algebra is that of the torch back-ends
-(:mod:`controller.solver.newton`): the condensed Hessian :math:`H = O\,G^\top G + \mathrm{diag}(R)`
-(G = M·diag(b), M the transition matrix of :mod:`controller.solver.state_chain`) and :math:`c =
-O\,G^\top M f' + s`, built once, give the gradient Hu + c, the diagonal scaling and the exact
-decrease :math:`-g^\top\Delta - \tfrac12\Delta^\top H\Delta`; the Newton step on a free set F is
-Structured's: one SPD tridiagonal system
-
-.. math::
-
-    (LL^\top + O\,\mathrm{diag}\,\beta)\,\mu = -\textstyle\sum_{c\in F} b_c g_c/R_c,\qquad
-    d_{kc} = -(g_{kc} + O\,b_{kc}\mu_k)/R_c\ (c\in F),
-
-solved by LAPACK's ``?ptsv`` (a few µs), where a dense 2T × 2T factorisation costs tens.
-
-Why. At this size a solve is a few hundred operations on arrays of ≤ 48 × 48 elements,
-and the time is per-operation overhead: a NumPy operation costs one or two µs, a torch
-one several (dispatch, autograd bookkeeping); the whole forward + backward of a B = 1
-plan is about half as long. The arrays share memory with the tensors
-(``Tensor.numpy`` / ``torch.from_numpy``). OpenBLAS runs calls this small on the calling
-thread, so none of MKL's spinning threads (:mod:`controller.solver.threads`) is involved.
-
-Shapes: controls (B, T, 2), flattened to (B, 2T) in that order for products with H.
+Derivations and details: docs/solver.md, "Projected Newton in NumPy (small batches)".
 """
 
 from __future__ import annotations

@@ -1,28 +1,6 @@
 r"""The linear algebra of the MPC's projected Newton iterations, in two back-ends.
 
-Both work on the QP in the tracking error e = X − r (see :mod:`controller.solver.box_qp`),
-
-.. math::
-
-    J(u) = \tfrac12 O\,\lVert e\rVert^2 + \tfrac12 u^\top R u + s^\top u,\qquad
-    e = M(\textstyle\sum_c b_c u_c + f'),
-
-and answer the same questions — the gradient, the diagonal of the Hessian, the Newton
-step on a free set, the exact decrease along a step — with the same results:
-
-* :class:`Structured`, O(T) per building: with the controls outside the free set F
-  fixed, stationarity reduces to one SPD tridiagonal system
-  :math:`(LL^\top + O\,\mathrm{diag}\,\beta)\mu = c - \sigma` with
-  :math:`\beta_k = \sum_{c\in F} b_{kc}^2/R_c`, :math:`\sigma_k = \sum_{c\in F} b_{kc}s_{kc}/R_c`
-  and :math:`u_{kc} = -(s_{kc} + O b_{kc}\mu_k)/R_c` (L the bidiagonal inverse of M).
-* :class:`Condensed`, for a handful of buildings, where per-call overhead dominates: the
-  dense 2T × 2T Hessian :math:`H = O\,G^\top G + R` (G = M·diag(b)) built once, so each
-  step is a few batched products and one small Cholesky factorisation.
-
-On the CPU, a handful of buildings (B ≤ :data:`~controller.solver.thresholds.SMALL_BATCH`) does not
-reach these: the same iterations run in NumPy (:mod:`controller.solver.box_qp_numpy`, with
-Condensed's H for the gradient and the decrease and Structured's tridiagonal system for the Newton
-step).
+Derivations and details: docs/solver.md, "Projected Newton: the linear algebra".
 """
 
 from __future__ import annotations

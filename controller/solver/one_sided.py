@@ -1,63 +1,6 @@
 r"""One-sided discomfort for away hours, by majorize–minimize over the tracking QP.
 
-While the homeowner is away the house may be warmer than the away target at no cost;
-only being colder costs. Per building the plan then minimises
-
-.. math::
-
-    J(u) = \sum_{k \notin \mathcal A} \tfrac12 O\,(x_k - r_k)^2
-         + \sum_{k \in \mathcal A} \tfrac12 O\,\min(0,\ x_k - r_k)^2
-         + \sum_k \tfrac12 u_k^\top \mathrm{diag}(R)\,u_k + s_k^\top u_k,
-    \qquad l_k \le u_k \le h_k,
-
-with :math:`\mathcal A` the away steps (``below_only``) and x the model's response to u.
-J is convex and once continuously differentiable (a squared hinge), but the box QP of
-:mod:`controller.solver.box_qp` has one scalar weight O per building and a quadratic tracking term
-at every step, so it cannot drop the cost of an hour that is warm enough.
-
-Majorize–minimize. At the previous plan's states :math:`\hat x`,
-
-.. math::
-
-    \tfrac12 O\,\min(0,\ x - r)^2 \le \tfrac12 O\,(x - \hat r)^2, \qquad
-    \hat r = \max(r, \hat x),
-
-for every x, with equality at :math:`x = \hat x` (for :math:`\hat x \ge r`:
-:math:`|x - \hat x| \ge r - x` whenever x ≤ r; for :math:`\hat x < r` the two sides agree
-for x ≤ r). Solving the tracking QP with target :math:`\hat r` on the away steps (and r
-elsewhere) therefore minimises a surrogate that lies above J and touches it at the
-previous plan, so no pass increases J. At a fixed point :math:`\hat x = x^*` the
-surrogate's KKT conditions are J's: the tracking gradient
-:math:`O\,(x_k^* - \hat r_k) = O\,\min(0, x_k^* - r_k)` on every away step, so the plan is
-J's unique minimiser (R > 0 makes J strictly convex in u).
-
-Acceleration. Plain MM passes are a proximal-point iteration on the targets: on the
-steps above their target they converge at the rate of the largest eigenvalue of
-:math:`M = \partial x / \partial z` (the plan's response to its targets, symmetric with
-eigenvalues in [0, 1)), which is close to 1 when O is large against the cost of power,
-so they crawl. The passes instead take semismooth Newton steps on the fixed-point equation
-:math:`z = G(z) = \max(r, x(z))` on the away steps (z the targets solved for; z = r
-elsewhere): with :math:`S` the away steps at or above their target and :math:`N` the
-other away steps,
-
-.. math::
-
-    \delta_N = r_N - z_N, \qquad
-    (I - M_{SS})\,\delta_S = x_S - z_S + M_{SN}\,\delta_N, \qquad z \leftarrow z + \delta,
-
-projected onto z ≥ r. M comes from the solver's implicit differentiation (one backward
-pass per away step, batched over the buildings); :math:`I - M_{SS}` is SPD. Where the
-active sets of the bounds and of S no longer change G is affine and one step is exact,
-so a few passes suffice. A Newton pass is kept for a building only if J does not
-increase (``objective``); otherwise the plain MM pass from the current plan is taken, so
-J never increases from pass to pass.
-
-Passes stop once :math:`\max_k |G(z)_k - z_k| \le` ``tol_c``: on the away steps above
-their target the plan is within ``tol_c`` of the target it was solved for, and on the
-others that target was r within ``tol_c``; or after ``max_passes``. Each solve is
-warm-started with the previous plan's u. The passes run with their targets detached; when
-gradients are enabled by the caller, one last solve at the final targets (held fixed)
-carries them.
+Derivations and details: docs/solver.md, "One-sided passes (away hours)".
 """
 
 from __future__ import annotations
@@ -94,7 +37,7 @@ def one_sided_objective(
     x_c: Tensor, u_kw: Tensor, target_c: Tensor, below_only: Tensor,
     O: Tensor, R: Tensor, s: Tensor | None = None,  # noqa: E741 (the paper's name)
 ) -> Tensor:  # fmt: skip
-    """The objective J of the module docstring for given plans.
+    """The objective J of docs/solver.md for given plans.
 
     Parameters
     ----------
@@ -154,7 +97,7 @@ def _solve_at(
 
 
 def _newton_targets(p: _Point, r: Tensor, away: Tensor) -> Tensor:
-    """The semismooth Newton step's targets (module docstring), projected onto z ≥ r."""
+    """The semismooth Newton step's targets (docs/solver.md), projected onto z ≥ r."""
     above = away & (p.x >= r)
     delta_n = torch.where(away & ~above, r - p.z, torch.zeros_like(r))
     s = above.to(r.dtype)
@@ -184,7 +127,7 @@ def solve_one_sided(
     max_passes: int = MAX_PASSES,
     tol_c: float = TOL_C,
 ) -> OneSidedResult:
-    """Minimise J (module docstring) with the tracking solver ``solve``.
+    """Minimise J (docs/solver.md) with the tracking solver ``solve``.
 
     Parameters
     ----------

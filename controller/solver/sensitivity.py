@@ -1,25 +1,6 @@
 r"""Implicit differentiation of the MPC's optimum through the KKT system of its active set.
 
-With the final active set fixed — free controls F, the others held at their (given)
-bound values ū — the optimum solves, in the tracking error e = X − r (see
-:mod:`controller.solver.box_qp`),
-
-.. math::
-
-    K\mu = y,\quad K = LL^\top + O\,\mathrm{diag}\,\beta,\quad
-    y = \textstyle\sum_{c\notin F} b_c\bar u_c + f' - \sigma,\qquad
-    u_F = -(s + O b\mu)/R,\quad e = L^\top\mu,
-
-with :math:`\beta = \sum_{c\in F} b_c^2/R_c` and :math:`\sigma = \sum_{c\in F} b_c s_c/R_c`.
-:class:`_KktReplay` is that map as a single autograd node. Its forward solves nothing:
-the converged u and e are the solution and μ = L⁻ᵀe = Mᵀe. Its backward factorises K once,
-solves with it (K is symmetric) and applies the chain rule through the few elementwise
-formulas above, and through :math:`f'_k = f_k + A_k r_{k-1} - r_k`, X = e + r and the
-choice of ū among the bounds, so that the node takes the problem's own tensors — no
-gradient flows through the solver's iterations (Amos et al. 2018, Sec. 4). For a
-handful of buildings on the CPU the backward runs in NumPy
-(:mod:`controller.solver.sensitivity_numpy`, the same formulas at a fraction of torch's
-per-operation cost).
+Derivations and details: docs/solver.md, "KKT sensitivities".
 """
 
 from __future__ import annotations
@@ -83,7 +64,7 @@ class _KktReplay(torch.autograd.Function):
 
 
 def _backward(ctx: Any, g_u: Tensor, g_x: Tensor) -> tuple[Tensor, ...]:
-    """Gradients of (u, X) through the KKT system of the active set (module docstring):
+    """Gradients of (u, X) through the KKT system of the active set (docs/solver.md):
     those of A, b, f, x0, O, R, r, s, lo, hi."""
     A, b, x0, o_w, R2, r, s, at_lo, free, u, mu = ctx.saved_tensors
     R = R2[:, None, :]
