@@ -1,11 +1,11 @@
 """The dashboard's JSON (``/v1/dashboard``) and page, on a building seeded like the demo.
 
-:func:`~tests.helpers.dashboard.seed_demo_like` fills a database through the repositories the way the daemon would:
-a building, days of 5-minute telemetry of the simulated example house under a PI
-thermostat (synthetic weather, timestamps ending now), parameter versions with
-identifiability, MPC plans for the last hours and a span of fallback plans. The browser
-test (``test_dashboard_browser.py``) uses it too. KPIs are checked against a plain numpy
-evaluation of Eq. 7 on the stored hourly rows.
+:func:`~tests.helpers.dashboard.seed_demo_like` fills a database through the repositories
+the way the daemon would: a building, days of 5-minute telemetry of the simulated example
+house under a PI thermostat (synthetic weather, timestamps ending now), parameter
+versions with identifiability, MPC plans for the last hours and a span of fallback
+plans. The browser test (``test_dashboard_browser.py``) uses it too. KPIs are checked
+against a plain numpy evaluation of Eq. 7 on the stored hourly rows.
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ import pytest
 
 import controller
 
-MIN_DOCUMENTED_PARAMETERS = 5
+MIN_DOCUMENTED_PARAMETERS = 4
 MAX_MODULE_DOCSTRING_LINES = 15
 # "~45 ms", "0.67 ms", "16–84 ms", "8× slower", "x faster", "150 µs": a measurement.
 MEASURED = re.compile(

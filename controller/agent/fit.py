@@ -53,7 +53,21 @@ def calibration_problems(
     """Start states and forecast days for calibration: each building's most recent
     ``config.calibration_windows`` fully observed windows of the history.
 
-    ``target_c`` (B, N) is the comfort target at the start of each hour; ``u_max_kw`` (B, 2).
+    Parameters
+    ----------
+    data:
+        (B, N) hourly history.
+    target_c:
+        (B, N) comfort target at the start of each hour, °C.
+    u_max_kw:
+        (B, 2) heat-pump and backup-heater limits, kW.
+    config:
+        The agent's options (windows, stride, horizon).
+
+    Returns
+    -------
+    PlanningProblems
+        The windows over all buildings.
     """
     win = cut_windows(data, target_c, config.horizon_h, config.calibration_stride_h)
     keep = torch.cat(
@@ -110,12 +124,29 @@ def warm_start(
     init: ThermalParams | None = None,
     cop: CopModel = DEFAULT_COP,
 ) -> tuple[ThermalParams, HourlyData, Tensor]:
-    """θ_state to start from, the history to learn from and its (B, N) anomalous hours.
+    """θ_state to start from, the history to learn from and its anomalous hours.
 
     The warm start is system identification on the history (or ``init``). COP anomalies
     (:mod:`controller.learning.anomalies`) bend it toward them, yet stand out against it:
     hours flagged under it are masked and, without ``init``, identification runs once more
     on the rest. Every later step learns from the masked history.
+
+    Parameters
+    ----------
+    data:
+        (B, N) hourly history.
+    config:
+        Options; defaults to :class:`AgentConfig`.
+    init:
+        Optional θ_state to start from instead of the identification.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    tuple
+        θ_state (each field (B,)), the masked history (B, N) and the (B, N) bool anomalous
+        hours.
     """
     cfg = config or AgentConfig()
     if init is None:

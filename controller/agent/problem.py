@@ -122,7 +122,19 @@ def band_target(target_c: Tensor, band_c: Tensor) -> Tensor:
 def price_linear_cost(
     price_usd_per_kwh: Tensor, cost: CostParams, u_max_kw: Tensor, w_d: Tensor
 ) -> Tensor:
-    """(B, T, 2) linear control cost s for κ = 1 (docs/learning.md); ``u_max_kw`` (B, 2)."""
+    """(B, T, 2) linear control cost s for κ = 1 (docs/learning.md), in 1/kW.
+
+    Parameters
+    ----------
+    price_usd_per_kwh:
+        (B, T) hourly tariff, $/kWh.
+    cost:
+        θ_cost, each field (B,).
+    u_max_kw:
+        (B, 2) heat-pump and backup-heater limits, kW.
+    w_d:
+        (B,) demand price, $/kW.
+    """
     T = price_usd_per_kwh.shape[1]
     mean = price_usd_per_kwh.mean(1)
     level = torch.clamp(mean.abs() + w_d / T, min=1e-6)
@@ -132,7 +144,19 @@ def price_linear_cost(
 
 
 def plan_reward(problem: HourProblem, x_c: Tensor, u_kw: Tensor, dt_h: float = 1.0) -> Tensor:
-    """(B,) Eq. 7 reward ($) of plans under the problem's hourly prices and band."""
+    """(B,) Eq. 7 reward ($) of plans under the problem's hourly prices and band.
+
+    Parameters
+    ----------
+    problem:
+        The hour's problem, one per building.
+    x_c:
+        (B, T) planned temperatures at the end of each step, °C.
+    u_kw:
+        (B, T, 2) planned powers, kW.
+    dt_h:
+        Step length, hours.
+    """
     target = problem.comfort_target_c if problem.comfort_target_c is not None else None
     B = problem.count
     zeros = torch.zeros(B, dtype=x_c.dtype)

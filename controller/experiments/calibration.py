@@ -202,7 +202,19 @@ def run_calibration_experiment(
     *,
     progress: ProgressCallback | None = None,
 ) -> CalibrationExperiment:
-    """Run the comparison and the sweep (see docs/simulation.md)."""
+    """Run the comparison and the sweep (see docs/simulation.md).
+
+    Parameters
+    ----------
+    house:
+        The simulated house.
+    weather:
+        The weather year.
+    config:
+        The experiment's options (default :class:`CalibrationExperimentConfig`).
+    progress:
+        Called as the runs advance.
+    """
     cfg = config or CalibrationExperimentConfig()
     house = ideal(house) if cfg.ideal_house else house
     truth = TrueHouse.from_houses([house])

@@ -39,7 +39,19 @@ class HourlyInputs:
 def hourly_inputs(
     weather: WeatherYear, schedule: ComfortSchedule, t0_h: float, hours: int
 ) -> HourlyInputs:
-    """The :class:`HourlyInputs` of ``hours`` hours from the whole hour ``t0_h``."""
+    """The :class:`HourlyInputs` of ``hours`` hours from the whole hour ``t0_h``.
+
+    Parameters
+    ----------
+    weather:
+        The weather year.
+    schedule:
+        The comfort schedule.
+    t0_h:
+        Start, a whole number of hours on the simulation clock.
+    hours:
+        Number of hours.
+    """
     if hours < 1:
         raise ValueError(f"hours: must be ≥ 1, got {hours}")
     per_hour = round(1.0 / SIM_DT_H)

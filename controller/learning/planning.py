@@ -176,7 +176,19 @@ def problem_reward(
     plan: MpcSolution, problems: PlanningProblems, weights: RewardWeights, *, dt_h: float = 1.0
 ) -> Tensor:
     """(P,) Eq. 7 reward ($) of plans of ``problems`` against their ``x_target_c`` under
-    ``weights``; one-sided (``below_only``) on the problems' away steps, if any."""
+    ``weights``; one-sided (``below_only``) on the problems' away steps, if any.
+
+    Parameters
+    ----------
+    plan:
+        The (P, T) plans.
+    problems:
+        The P planning problems.
+    weights:
+        Eq. 7 prices.
+    dt_h:
+        Step length, hours.
+    """
     return reward_eq7(
         plan.x,
         plan.u,

@@ -48,7 +48,15 @@ class ComfortSchedule:
         day_start_h: int = 6,
         day_end_h: int = 22,
     ) -> ComfortSchedule:
-        """``day_c`` from ``day_start_h``:00 to ``day_end_h``:00, ``night_c`` otherwise."""
+        """``day_c`` from ``day_start_h``:00 to ``day_end_h``:00, ``night_c`` otherwise.
+
+        Parameters
+        ----------
+        day_c, night_c:
+            Day and night comfort targets, °C.
+        day_start_h, day_end_h:
+            Local hours at which the day starts and ends.
+        """
         if not 0 <= day_start_h <= day_end_h <= 24:
             raise ScheduleError(
                 f"schedule: need 0 ≤ day_start_h ≤ day_end_h ≤ 24, got {day_start_h}, {day_end_h}"

@@ -197,8 +197,18 @@ def _backward(arrays: list[np.ndarray], dt: float) -> tuple[np.ndarray, ...]:
 
 
 def applies(params: tuple[Tensor, ...], t_out: Tensor, q_sol: Tensor, cop_k: Tensor) -> bool:
-    """Whether the fused node serves these (B,) parameters and (B, T) forecasts: a few
-    buildings on the CPU, one dtype, no broadcasting."""
+    """Whether the fused node serves these parameters and forecasts: a few buildings on the
+    CPU, one dtype, no broadcasting.
+
+    Parameters
+    ----------
+    params:
+        θ_state components, each (B,) or (B, 1).
+    t_out, q_sol:
+        (B, T) outdoor temperature (°C) and solar irradiance (W/m²).
+    cop_k:
+        (B, T) COP of each step.
+    """
     B = params[0].shape[0]
     series = (t_out, q_sol, cop_k)
     return (

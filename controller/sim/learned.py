@@ -143,7 +143,14 @@ def hourly_series(
 ) -> HourlySeries:
     """Hourly means of one house's telemetry on the simulation clock, hours [t0_h, t1_h).
 
-    ``t_h`` (N,) is the clock time of each telemetry row (hours); t0_h and t1_h are whole.
+    Parameters
+    ----------
+    t_h:
+        (N,) clock time of each telemetry row, hours.
+    telemetry:
+        The run's telemetry.
+    t0_h, t1_h:
+        Whole hours that bound the series.
     """
     values = np.stack([getattr(telemetry, name)[0] for name in CHANNELS], axis=1)
     ts_s = np.round((t_h + _CLOCK_OFFSET_H) * 3600.0).astype(np.int64)

@@ -49,7 +49,17 @@ def effective_target(
     holds: Sequence[Override] = (),
     away: Sequence[Override] = (),
 ) -> FloatArray:
-    """Targets (°C) at clock times ``t_h`` (any shape): hold, else away, else schedule."""
+    """Targets (°C) at clock times ``t_h``: hold, else away, else schedule.
+
+    Parameters
+    ----------
+    t_h:
+        Clock times, hours (any shape).
+    schedule_c:
+        The comfort schedule's target at ``t_h``, °C (same shape).
+    holds, away:
+        The holds and away periods.
+    """
     t = np.asarray(t_h, dtype=np.float64)
     out = np.broadcast_to(np.asarray(schedule_c, dtype=np.float64), t.shape).copy()
     # Apply in reverse priority so that the first hold listed wins, as in the service.

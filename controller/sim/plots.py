@@ -132,7 +132,19 @@ def plot_power(results: Sequence[ClosedLoopResult], path: Path, house: int = 0) 
 def plot_cumulative_cost(
     results: Sequence[ClosedLoopResult], weights: CostWeights, path: Path, house: int = 0
 ) -> Path:
-    """Running cost of Eq. 7 (energy + discomfort + daily peaks) of each run."""
+    """Running cost of Eq. 7 (energy + discomfort + daily peaks) of each run.
+
+    Parameters
+    ----------
+    results:
+        The closed-loop runs.
+    weights:
+        The Eq. 7 prices.
+    path:
+        The PNG file to write.
+    house:
+        Index of the house in the runs.
+    """
     fig = Figure(figsize=(12, 4.2), layout="constrained")
     ax = fig.add_subplot()
     for colour, result in zip(_COLOURS, results, strict=False):
@@ -157,7 +169,19 @@ def plot_cumulative_cost(
 def write_plots(
     results: Sequence[ClosedLoopResult], weights: CostWeights, out_dir: Path, house: int = 0
 ) -> list[Path]:
-    """Write ``temperature.png``, ``power.png`` and ``cost.png`` into ``out_dir``."""
+    """Write ``temperature.png``, ``power.png`` and ``cost.png`` into ``out_dir``.
+
+    Parameters
+    ----------
+    results:
+        The closed-loop runs.
+    weights:
+        The Eq. 7 prices.
+    out_dir:
+        The folder to write into.
+    house:
+        Index of the house in the runs.
+    """
     if not results:
         raise ValueError("results: need at least one run to plot")
     out_dir.mkdir(parents=True, exist_ok=True)

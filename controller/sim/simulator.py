@@ -100,7 +100,17 @@ class TrueHouse:
     def dynamics(
         self, t_out_c: FloatArray, q_sol_wm2: FloatArray, q_int_kw: FloatArray, dt_h: float
     ) -> StepDynamics:
-        """Exact ZOH dynamics over steps with disturbances (N,), (N,) and gains (B, N)."""
+        """Exact zero-order-hold dynamics of the B houses over N steps.
+
+        Parameters
+        ----------
+        t_out_c, q_sol_wm2:
+            (N,) outdoor temperature (°C) and solar irradiance (W/m²).
+        q_int_kw:
+            (B, N) internal gains, kW.
+        dt_h:
+            Step length, hours.
+        """
         B, N = self.batch_size, int(np.shape(t_out_c)[0])
         t_out = torch.tensor(np.broadcast_to(t_out_c, (B, N)), dtype=torch.float64)
         q_sol = torch.tensor(np.broadcast_to(q_sol_wm2, (B, N)), dtype=torch.float64)

@@ -31,7 +31,19 @@ class MpcConvergenceError(RuntimeError):
 
 
 def non_finite(iterations: int, n_unconverged: int, n_bad: int, B: int) -> MpcConvergenceError:
-    """The error for ``n_bad`` of B buildings whose residual overflowed."""
+    """The error for ``n_bad`` of B buildings whose residual overflowed.
+
+    Parameters
+    ----------
+    iterations:
+        Iterations run.
+    n_unconverged:
+        Buildings above tolerance.
+    n_bad:
+        Buildings with a non-finite residual.
+    B:
+        Buildings in the batch.
+    """
     return MpcConvergenceError(
         f"MPC QP: non-finite iterates for {n_bad} of {B} building(s) "
         "(dynamics or costs so extreme that the horizon overflows)",
@@ -42,7 +54,19 @@ def non_finite(iterations: int, n_unconverged: int, n_bad: int, B: int) -> MpcCo
 
 
 def not_converged(iterations: int, n_unconverged: int, B: int, worst: float) -> MpcConvergenceError:
-    """The error for ``n_unconverged`` of B buildings above tolerance after ``iterations``."""
+    """The error for ``n_unconverged`` of B buildings above tolerance after ``iterations``.
+
+    Parameters
+    ----------
+    iterations:
+        Iterations run.
+    n_unconverged:
+        Buildings above tolerance.
+    B:
+        Buildings in the batch.
+    worst:
+        The largest residual.
+    """
     return MpcConvergenceError(
         f"MPC QP did not converge in {iterations} iteration(s): "
         f"{n_unconverged} of {B} building(s) above tolerance "

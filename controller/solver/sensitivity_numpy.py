@@ -23,9 +23,19 @@ from controller.solver import box_qp_numpy as small_qp
 def backward(
     saved: tuple[Tensor, ...], g_u_t: Tensor, g_x_t: Tensor, needs: tuple[bool, ...]
 ) -> tuple[Tensor | None, ...]:
-    """Gradients of A, b, f, x0, O, R, r, s, lo, hi (None where ``needs`` is False) from
-    the replay's saved tensors (A, b, x0, O, R, r, s, at_lo, free, u, μ) and the output
-    gradients ḡ_u (B, T, 2), ḡ_X (B, T)."""
+    """Gradients of A, b, f, x0, O, R, r, s, lo, hi (None where ``needs`` is False).
+
+    Parameters
+    ----------
+    saved:
+        The replay's saved tensors (A, b, x0, O, R, r, s, at_lo, free, u, μ).
+    g_u_t:
+        (B, T, 2) gradient ḡ_u of the output controls.
+    g_x_t:
+        (B, T) gradient ḡ_X of the output X.
+    needs:
+        Which inputs need a gradient.
+    """
     A, b, x0, o_w, R2, r, s, at_lo, free, u, mu, g_u, g_e = (
         t.numpy() for t in (*saved, g_u_t, g_x_t)
     )
