@@ -4,6 +4,7 @@ stated once (the learning budgets are the agent's own defaults)."""
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -120,3 +121,9 @@ def test_reading_the_settings_loads_no_torch() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
     )
     assert out.stdout.strip() == "False"
+
+
+def test_every_variable_the_readme_names_is_a_setting() -> None:
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    named = set(re.findall(r"\bBLDGCTL_[A-Z0-9_]*[A-Z0-9]\b", readme))
+    assert named and named <= set(env_names())
