@@ -10,11 +10,14 @@ docstring quotes a measured figure (those live in docs/ and the benchmarks' outp
 
 from __future__ import annotations
 
+import ast
 import importlib
 import inspect
 import pkgutil
 import re
+import tokenize
 from collections.abc import Iterator
+from pathlib import Path
 from types import ModuleType
 from typing import Any
 
@@ -103,7 +106,9 @@ def test_the_controller_has_public_modules_and_callables() -> None:
 
 @pytest.mark.parametrize(("name", "obj"), CALLABLES, ids=[n for n, _ in CALLABLES])
 def test_every_public_callable_has_a_docstring(name: str, obj: Any) -> None:
-    assert inspect.getdoc(obj), name
+    doc = vars(obj).get("__doc__") if inspect.isclass(obj) else obj.__doc__
+    # A dataclass without a docstring gets its signature as one: that does not count.
+    assert doc and not doc.startswith(f"{obj.__name__}("), name
 
 
 WITH_MANY = [
@@ -130,13 +135,25 @@ def test_module_docstrings_are_short(module: ModuleType) -> None:
 
 
 def test_no_docstring_quotes_a_measured_figure() -> None:
+    docs = [(m.__name__, inspect.getdoc(m) or "") for m in MODULES]
+    docs += [(name, inspect.getdoc(obj) or "") for name, obj in CALLABLES]
+    quoted = [f"{where}: {m.group(0)!r}" for where, d in docs for m in MEASURED.finditer(d)]
+    assert quoted == []
+
+
+def test_no_comment_or_docstring_of_the_controller_or_the_service_quotes_a_figure() -> None:
+    root = Path(__file__).resolve().parents[1]
     quoted = []
-    for module in MODULES:
-        docs = [(module.__name__, inspect.getdoc(module) or "")]
-        for name, obj in vars(module).items():
-            if getattr(obj, "__module__", None) == module.__name__ and callable(obj):
-                docs.append((f"{module.__name__}.{name}", inspect.getdoc(obj) or ""))
-        quoted += [f"{where}: {m.group(0)!r}" for where, d in docs for m in MEASURED.finditer(d)]
+    for path in sorted([*root.glob("controller/**/*.py"), *root.glob("service/**/*.py")]):
+        where = path.relative_to(root)
+        with path.open("rb") as f:
+            for tok in tokenize.tokenize(f.readline):
+                if tok.type == tokenize.COMMENT and (m := MEASURED.search(tok.string)):
+                    quoted.append(f"{where}:{tok.start[0]}: {m.group(0)!r}")
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef):
+                for m in MEASURED.finditer(ast.get_docstring(node) or ""):
+                    quoted.append(f"{where}:{getattr(node, 'lineno', 1)}: {m.group(0)!r}")
     assert quoted == []
 
 

@@ -4,7 +4,7 @@ interpreter's thread switch interval, and the garbage collector after start-up.
 The event loop (uvloop) gives up the interpreter lock (GIL) between its callbacks, and
 takes it back for the next one; while another thread of the process computes — the
 hourly cycle, in ``serve``'s scheduler thread — each take waits until that thread hands
-the lock over, which Python forces only after the switch interval (5 ms by default). A
+the lock over, which Python forces only after the switch interval (default 0.005 s). A
 request needs several callbacks, and they queue, so a shorter switch interval shortens
 ``/action``'s tail latency while a cycle computes (:func:`set_switch_interval`;
 ``bench/api_load.py``, figures in docs/scaling.md).
