@@ -1,24 +1,6 @@
 r"""Key performance indicators of a closed-loop run, and its cost in the units of Eq. 7.
 
-Over N steps of Δt hours (5 minutes) with electrical powers :math:`P_k = P_{HP,k} + P_{BH,k}`
-and true indoor temperatures :math:`T_k` at the step boundaries,
-
-* ``energy_kwh`` :math:`= \sum_k P_k \Delta t` (``hp_kwh`` and ``backup_kwh`` split it);
-* ``discomfort_degch`` :math:`= \sum_{k=1}^{N} d_k\,\Delta t` (°C·h), the temperature after
-  each step against the target at that instant, as in Eq. 7: :math:`d_k = |T_k -
-  x_{target}(t_k)|`, or :math:`d_k = \max(0, x_{target}(t_k) - T_k)` where :math:`t_k` lies
-  in an away period (one-sided, as the MPC and the oracle plan it: a house warmer than the
-  away target costs nothing);
-* hourly-mean power :math:`\bar P_h` per clock hour; ``peak_kw`` is its maximum and
-  ``daily_peak_sum_kw`` the sum over calendar days of each day's maximum;
-* ``cost_usd`` :math:`= \sum_k w_e(t_k) P_k \Delta t + w_c\,\mathrm{discomfort}
-  + w_d \sum_{days} \max_h \bar P_h` — Eq. 7 read in closed loop, its 24-hour peak term
-  charged once per calendar day;
-* ``ppd_mean`` and ``ppd_max`` (%): ASHRAE 55 PMV/PPD of :math:`T_k` from
-  ``pythermalcomfort.models.pmv_ppd_ashrae`` under :data:`COMFORT_ASSUMPTIONS` (relative
-  humidity 50 %, still air 0.1 m/s, 1.2 met, 1.0 clo winter clothing, mean radiant
-  temperature equal to the air temperature; applicability limits not enforced);
-* ``t_min_c`` and ``t_max_c`` over :math:`T_1 \ldots T_N`.
+Derivations and details: docs/model.md, "KPIs".
 """
 
 from __future__ import annotations
@@ -82,13 +64,14 @@ class CostWeights:
         return prices[np.mod(hour, prices.size)]
 
     def to_dict(self) -> dict[str, Any]:
+        """The weights as JSON-ready values, keyed with their units."""
         w_e = self.w_e if isinstance(self.w_e, float | int) else list(self.w_e)
         return {"w_e_usd_per_kwh": w_e, "w_c_usd_per_degch": self.w_c, "w_d_usd_per_kw": self.w_d}
 
 
 @dataclass(frozen=True)
 class Kpis:
-    """The KPIs of the module docstring for one house."""
+    """The KPIs of docs/model.md for one house."""
 
     energy_kwh: float
     hp_kwh: float
@@ -107,6 +90,7 @@ class Kpis:
     extra: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, float]:
+        """The KPIs as one flat mapping, the ``extra`` entries merged in."""
         out = asdict(self)
         out.update(out.pop("extra"))
         return out
@@ -171,9 +155,28 @@ def kpis_from_series(
     weights: CostWeights,
     below_only: ArrayLike | None = None,
 ) -> Kpis:
-    """KPIs of one house from step boundaries ``t_h``, ``t_in_c``, ``target_c`` (N+1,)
-    and the powers ``p_hp_kw``, ``p_bh_kw`` (N,) applied over each step; ``below_only``
-    (N+1,) bool marks boundaries in an away period (one-sided discomfort)."""
+    """KPIs of one house from its step boundaries and the powers applied over each step.
+
+    Parameters
+    ----------
+    t_h:
+        (N+1,) step boundaries, hours.
+    t_in_c, target_c:
+        (N+1,) indoor temperature and comfort target at the boundaries, °C.
+    p_hp_kw, p_bh_kw:
+        (N,) heat-pump and backup-heater powers over each step, kW.
+    dt_h:
+        Step length, hours.
+    weights:
+        The Eq. 7 prices.
+    below_only:
+        Optional (N+1,) bool: boundaries in an away period (one-sided discomfort).
+
+    Returns
+    -------
+    Kpis
+        Energy, cost, discomfort and peak of the run.
+    """
     t_h, t_in_c, target_c = (np.asarray(a, dtype=float) for a in (t_h, t_in_c, target_c))
     p_hp_kw, p_bh_kw = np.asarray(p_hp_kw, dtype=float), np.asarray(p_bh_kw, dtype=float)
     if not (t_h.shape == t_in_c.shape == target_c.shape == (p_hp_kw.shape[0] + 1,)):

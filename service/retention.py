@@ -83,19 +83,19 @@ def _t(model: Any) -> Table:
 
 
 KINDS = (
-    Kind("telemetry", "retention_telemetry_days", ((_t(Telemetry), "ts"),)),
+    Kind("telemetry", "telemetry_days", ((_t(Telemetry), "ts"),)),
     Kind(
         "hourly",
-        "retention_hourly_days",
+        "hourly_days",
         (
             (_t(TelemetryHourly), "hour_ts"),
             (_t(Forecast), "hour_ts"),
             (_t(EnergyPrice), "hour_ts"),
         ),
     ),
-    Kind("plans", "retention_plans_days", ((_t(Plan), "hour_ts"),)),
-    Kind("cycle_runs", "retention_cycle_runs_days", ((_t(CycleRun), "hour_ts"),)),
-    Kind("audit", "retention_audit_days", ((_t(AuditLog), "at_ts"),)),
+    Kind("plans", "plans_days", ((_t(Plan), "hour_ts"),)),
+    Kind("cycle_runs", "cycle_runs_days", ((_t(CycleRun), "hour_ts"),)),
+    Kind("audit", "audit_days", ((_t(AuditLog), "at_ts"),)),
 )
 
 
@@ -338,7 +338,7 @@ def purge(engine: Engine, settings: Settings, *, now_ts: int, dry_run: bool = Fa
                 str(b) for b in conn.execute(select(Building.id).order_by(Building.id)).scalars()
             ]
         for kind in KINDS:
-            cut = cutoff_ts(now_ts, int(getattr(settings, kind.setting)))
+            cut = cutoff_ts(now_ts, int(getattr(settings.retention, kind.setting)))
             for table, column in kind.tables:
                 report.cutoffs[table.name] = cut
                 if cut is None:
@@ -351,7 +351,7 @@ def purge(engine: Engine, settings: Settings, *, now_ts: int, dry_run: bool = Fa
                     )
         report.cutoffs["param_versions"] = None
         report.deleted["param_versions"] = _compact_versions(
-            engine, ids, now_ts=now_ts, all_days=settings.retention_params_all_days,
+            engine, ids, now_ts=now_ts, all_days=settings.retention.params_all_days,
             dry_run=dry_run,
         )  # fmt: skip
         if not dry_run:
@@ -387,7 +387,7 @@ class PurgeTask:
         return report
 
     def run_if_due(self, now_ts: int) -> PurgeReport | None:
-        if not self.settings.retention_purge_enabled or self.last_day == now_ts // DAY_S:
+        if not self.settings.retention.purge_enabled or self.last_day == now_ts // DAY_S:
             return None
         try:
             return self.run(now_ts)

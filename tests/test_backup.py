@@ -15,22 +15,23 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import BUILDING, auth, postgres_url_or_skip
 from sqlalchemy import create_engine, insert, text
 from sqlalchemy.engine import make_url
 from starlette.testclient import TestClient
 from typer.testing import CliRunner
 
+from controller.units import HOUR_S as H
 from service.api.app import create_app
 from service.cli.main import _register, app
-from service.core.settings import Settings
+from service.core.settings import CycleSettings, Settings
 from service.db.backup import BackupError, backup_before_migration, daemon_lock, inspect_file
 from service.db.engine import make_engine
 from service.db.migrate import head_revision, upgrade
 from service.db.models import Telemetry
 from service.repo.keys import create_key
+from tests.helpers.api import BUILDING, auth
+from tests.helpers.database import postgres_url_or_skip
 
-H = 3600
 T0 = (int(time.time()) // H - 24 * 20) * H  # twenty days ago
 URL = "/v1/buildings/house-1/telemetry"
 
@@ -78,7 +79,9 @@ class Ingest(threading.Thread):
 def served(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[TestClient, str]]:
     url = f"sqlite:///{tmp_path / 'live.db'}"
     monkeypatch.setenv("BLDGCTL_DATABASE_URL", url)
-    application = create_app(Settings(database_url=url, cycle_scheduler_enabled=False))
+    application = create_app(
+        Settings(database_url=url, cycle=CycleSettings(scheduler_enabled=False))
+    )
     engine = application.state.engine
     upgrade(engine)
     with TestClient(application) as client:
@@ -251,13 +254,15 @@ def test_pg_dump_under_concurrent_ingest_restores_every_acknowledged_sample(
     base = postgres_url_or_skip()
     if shutil.which("pg_dump") is None or shutil.which("pg_restore") is None:
         pytest.skip("pg_dump/pg_restore are not installed")
-    from conftest import create_pg_schema, drop_pg_schema
+    from tests.helpers.database import create_pg_schema, drop_pg_schema
 
     schema, url = create_pg_schema(base)
     name = f"bldgctl_restore_{os.getpid()}"
     admin = create_engine(base, isolation_level="AUTOCOMMIT")
     try:
-        application = create_app(Settings(database_url=url, cycle_scheduler_enabled=False))
+        application = create_app(
+            Settings(database_url=url, cycle=CycleSettings(scheduler_enabled=False))
+        )
         upgrade(application.state.engine)
         with TestClient(application) as client:
             with application.state.sessionmaker() as s:
@@ -324,7 +329,7 @@ def test_purge_under_concurrent_ingest(served: tuple[TestClient, str]) -> None:
     ingest.stop.set()
     ingest.join(30)
     assert not ingest.errors, ingest.errors
-    cut = cutoff_ts(now, Settings().retention_telemetry_days)
+    cut = cutoff_ts(now, Settings().retention.telemetry_days)
     assert cut is not None
     expected = sum(1 for k in range(1, 150_001) if T0 - 300 * k < cut)
     assert report.deleted["telemetry"] == expected > 20_000  # several chunks

@@ -9,13 +9,13 @@ from typing import Any
 
 import pytest
 from sqlalchemy import Engine, event, insert, select, text
-from test_cycle import FAST, H, fast_settings, new_building, thermostat_samples
 from typer.testing import CliRunner
 
 from controller.model.params import STATE_NAMES
+from controller.units import HOUR_S as H
 from service.cli.main import _register, app
 from service.core.clock import ManualClock
-from service.core.settings import Settings
+from service.core.settings import CycleSettings, RetentionSettings, Settings
 from service.cycle.scheduling.runner import run_cycle
 from service.cycle.storage.inputs import INITIAL_FIT
 from service.db.engine import make_engine
@@ -44,22 +44,32 @@ from service.retention import (
     purge_lock,
     versions_to_keep,
 )
+from tests.helpers.cycle import FAST, new_building, thermostat_samples
 
 DAYS = 8
 SAMPLES = thermostat_samples(DAYS)
 START = SAMPLES[0][0]
 END_H = START + DAYS * 24 * H  # the hour planned after the purge
 NOW = END_H + 120
+RETAIN_CYCLE: dict[str, Any] = {"history_days": 3, "min_history_h": 48}
 RETAIN: dict[str, Any] = {
-    "cycle_history_days": 3,
-    "cycle_min_history_h": 48,
-    "retention_telemetry_days": 4,
-    "retention_hourly_days": 5,
-    "retention_plans_days": 4,
-    "retention_cycle_runs_days": 4,
-    "retention_audit_days": 6,
-    "retention_params_all_days": 2,
+    "telemetry_days": 4,
+    "hourly_days": 5,
+    "plans_days": 4,
+    "cycle_runs_days": 4,
+    "audit_days": 6,
+    "params_all_days": 2,
 }
+
+
+def _retain_settings(url: str, fast: bool = True) -> Settings:
+    """The daemon's settings with short look-backs and retention periods."""
+    cycle = {**(FAST if fast else {}), **RETAIN_CYCLE}
+    return Settings(
+        database_url=url, cycle=CycleSettings(**cycle), retention=RetentionSettings(**RETAIN)
+    )
+
+
 THETA = {n: 1.0 for n in STATE_NAMES}
 
 
@@ -119,7 +129,7 @@ def _seed_rows(engine: Engine, building: str) -> None:
 def test_purge_keeps_exactly_what_the_settings_say_and_the_cycle_still_plans(
     db_url: str,
 ) -> None:
-    settings = fast_settings(db_url, **RETAIN)
+    settings = _retain_settings(db_url)
     engine = make_engine(db_url)
     factory = make_sessionmaker(engine)
     try:
@@ -222,14 +232,20 @@ def test_compaction_rules_and_idempotence() -> None:
 
 def test_settings_refuse_a_retention_shorter_than_the_history() -> None:
     with pytest.raises(ValueError, match="retention_telemetry_days"):
-        Settings(cycle_history_days=28, retention_telemetry_days=28)
+        Settings(
+            cycle=CycleSettings(history_days=28), retention=RetentionSettings(telemetry_days=28)
+        )
     with pytest.raises(ValueError, match="retention_hourly_days"):
-        Settings(cycle_history_days=60, retention_hourly_days=30)
+        Settings(cycle=CycleSettings(history_days=60), retention=RetentionSettings(hourly_days=30))
     with pytest.raises(ValueError, match="retention_cycle_runs_days"):
-        Settings(cycle_catch_up_hours=72, retention_cycle_runs_days=3)
-    keep_all = Settings(retention_telemetry_days=0, retention_plans_days=0)
-    assert cutoff_ts(10**9, keep_all.retention_telemetry_days) is None
-    assert Settings(cycle_history_days=28, retention_telemetry_days=29)
+        Settings(
+            cycle=CycleSettings(catch_up_hours=72), retention=RetentionSettings(cycle_runs_days=3)
+        )
+    keep_all = Settings(retention=RetentionSettings(telemetry_days=0, plans_days=0))
+    assert cutoff_ts(10**9, keep_all.retention.telemetry_days) is None
+    assert Settings(
+        cycle=CycleSettings(history_days=28), retention=RetentionSettings(telemetry_days=29)
+    )
 
 
 def _bulk_db(path: Path, *, auto_vacuum: int | None = None) -> tuple[str, Engine]:
@@ -293,7 +309,7 @@ def test_an_older_sqlite_file_is_switched_to_incremental_vacuum(tmp_path: Path) 
 def test_the_scheduler_purges_once_a_day(db_url: str) -> None:
     from service.cycle.scheduling.scheduler import HourlyScheduler
 
-    settings = Settings(database_url=db_url, **RETAIN)
+    settings = _retain_settings(db_url, fast=False)
     engine = make_engine(db_url)
     factory = make_sessionmaker(engine)
     try:
@@ -308,7 +324,12 @@ def test_the_scheduler_purges_once_a_day(db_url: str) -> None:
         clock.set(NOW + DAY_S)
         nxt = sched.purge.run_if_due(clock.now_ts())
         assert nxt is not None and nxt.deleted["plans"] == 24  # one more day's rows
-        off = PurgeTask(engine, settings.model_copy(update={"retention_purge_enabled": False}))
+        off = PurgeTask(
+            engine,
+            settings.model_copy(
+                update={"retention": settings.retention.model_copy(update={"purge_enabled": False})}
+            ),
+        )
         assert off.run_if_due(NOW + 5 * DAY_S) is None
     finally:
         engine.dispose()
@@ -334,7 +355,7 @@ def test_cli_purge_prints_what_it_deletes(tmp_path: Path, monkeypatch: pytest.Mo
     engine.dispose()
     monkeypatch.setenv("BLDGCTL_DATABASE_URL", url)
     for name, value in FAST.items():
-        monkeypatch.setenv(f"BLDGCTL_{name.upper()}", str(value))
+        monkeypatch.setenv(f"BLDGCTL_CYCLE_{name.upper()}", str(value))
     _register()
     dry = CliRunner().invoke(app, ["db", "purge", "--dry-run"])
     assert dry.exit_code == 0, dry.output
@@ -374,7 +395,9 @@ def test_metrics_scrape_reads_one_index_entry_per_building(tmp_path: Path) -> No
     upgrade_engine = make_engine(url)
     upgrade(upgrade_engine)
     upgrade_engine.dispose()
-    application = create_app(Settings(database_url=url, cycle_scheduler_enabled=False))
+    application = create_app(
+        Settings(database_url=url, cycle=CycleSettings(scheduler_enabled=False))
+    )
     engine = application.state.engine
     new_building(application.state.sessionmaker, "b2")
     with engine.begin() as conn:

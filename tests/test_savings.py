@@ -11,7 +11,6 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from conftest import BUILDING, auth
 from fastapi import FastAPI
 from starlette.testclient import TestClient
 
@@ -39,6 +38,7 @@ from service.core.settings import Settings
 from service.repo.params import add_param_version
 from service.repo.plans import save_plan
 from service.repo.telemetry import add_samples
+from tests.helpers.api import BUILDING, auth
 
 THETA = {"C": 3.0, "R_m": 1.5, "R_out": 4.0, "T_m": 20.0, "eta": 0.99, "alpha": 3.0}
 W = CostWeights(w_e=0.15, w_c=0.2, w_d=0.8)

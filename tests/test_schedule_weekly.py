@@ -8,7 +8,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import BUILDING, auth
 from fastapi import FastAPI
 from starlette.testclient import TestClient
 
@@ -16,14 +15,15 @@ from controller.model.schedule import CLOCK_EPOCH_WEEKDAY, ComfortSchedule, Sche
 from controller.sim.closed_loop import Environment
 from controller.sim.overrides import Override, OverrideSchedule
 from controller.sim.weather import NOMINAL_YEAR, load_weather
+from controller.units import HOUR_S as H
 from service.api.app import create_app
 from service.core.clock import ManualClock
 from service.core.settings import Settings
 from service.cycle.storage.inputs import comfort_targets
 from service.repo.audit import list_audit
 from service.repo.buildings import get_building
+from tests.helpers.api import BUILDING, auth
 
-H = 3600
 DAY = 1_705_276_800  # Monday 2024-01-15 00:00 UTC
 NOW = DAY + 10 * H + 600  # 11:10 in Berlin
 BASE = "/v1/buildings/house-1"

@@ -16,22 +16,20 @@ from typing import Any
 
 import pytest
 from apscheduler.triggers.cron import CronTrigger
-from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.testclient import TestClient
-from test_cycle import new_building
 
+from controller.units import HOUR_S
 from service.api.app import create_app
 from service.api.scheduler_hook import scheduler_hook
 from service.core.clock import ManualClock, SystemClock
-from service.core.settings import Settings
+from service.core.settings import CycleSettings, Settings
 from service.cycle.scheduling.scheduler import JOB_ID, HourlyScheduler
 from service.db.engine import make_engine
-from service.db.models import CycleRun
 from service.db.session import make_sessionmaker
+from tests.helpers.cycle import new_building, runs
 
-H = 3600
-T = 1_700_000_000 // H * H
+T = 1_700_000_000 // HOUR_S * HOUR_S
 
 
 @pytest.fixture
@@ -44,40 +42,32 @@ def factory(db_url: str) -> Iterator[sessionmaker[Session]]:
     engine.dispose()
 
 
-def runs(factory: sessionmaker[Session]) -> list[tuple[str, int]]:
-    with factory() as s:
-        rows = [
-            (str(b), int(h)) for b, h in s.execute(select(CycleRun.building_id, CycleRun.hour_ts))
-        ]
-        return sorted(rows, key=lambda r: (r[1], r[0]))
-
-
 def test_catch_up_runs_missed_hours_in_order_and_never_twice(
     factory: sessionmaker[Session], db_url: str
 ) -> None:
-    clock = ManualClock(T + 5 * H + 180)
+    clock = ManualClock(T + 5 * HOUR_S + 180)
     sched = HourlyScheduler(factory, Settings(database_url=db_url), clock, catch_up_hours=3)
     done = sched.run_pending()
     assert [(o.hour_ts, o.building_id) for o in done] == [
-        (T + k * H, b) for k in (3, 4, 5) for b in ("a", "b")
+        (T + k * HOUR_S, b) for k in (3, 4, 5) for b in ("a", "b")
     ]
     assert all(o.source == "fallback" for o in done)
     assert sched.run_pending() == []  # nothing is due twice
-    clock.set(T + 6 * H + 60)  # before :02 the new hour is not due yet
+    clock.set(T + 6 * HOUR_S + 60)  # before :02 the new hour is not due yet
     assert sched.run_pending() == []
-    clock.set(T + 6 * H + 120)
+    clock.set(T + 6 * HOUR_S + 120)
     assert [(o.hour_ts, o.building_id) for o in sched.run_pending()] == [
-        (T + 6 * H, "a"),
-        (T + 6 * H, "b"),
+        (T + 6 * HOUR_S, "a"),
+        (T + 6 * HOUR_S, "b"),
     ]
     # A restart after two hours down: a second scheduler on the same database runs only
     # the hours without a recorded run.
-    clock.set(T + 8 * H + 150)
+    clock.set(T + 8 * HOUR_S + 150)
     again = HourlyScheduler(factory, Settings(database_url=db_url), clock, catch_up_hours=4)
     assert [(o.hour_ts, o.building_id) for o in again.run_pending()] == [
-        (T + k * H, b) for k in (7, 8) for b in ("a", "b")
+        (T + k * HOUR_S, b) for k in (7, 8) for b in ("a", "b")
     ]
-    assert runs(factory) == [(b, T + k * H) for k in range(3, 9) for b in ("a", "b")]
+    assert runs(factory) == [(b, T + k * HOUR_S) for k in range(3, 9) for b in ("a", "b")]
 
 
 def _wait(condition: Callable[[], bool], timeout_s: float = 30.0) -> None:
@@ -97,10 +87,10 @@ def test_the_polling_thread_runs_each_newly_due_hour(
     try:
         assert sched.running
         _wait(lambda: len(runs(factory)) == 2)
-        clock.advance(H)
+        clock.advance(HOUR_S)
         _wait(lambda: len(runs(factory)) == 4)
         time.sleep(0.2)  # several more polls in the same hour run nothing
-        assert runs(factory) == [(b, T + k * H) for k in (0, 1) for b in ("a", "b")]
+        assert runs(factory) == [(b, T + k * HOUR_S) for k in (0, 1) for b in ("a", "b")]
     finally:
         sched.shutdown()
     assert not sched.running
@@ -109,7 +99,7 @@ def test_the_polling_thread_runs_each_newly_due_hour(
 def test_on_the_wall_clock_a_cron_job_fires_at_the_minute(
     factory: sessionmaker[Session], db_url: str
 ) -> None:
-    settings = Settings(database_url=db_url, cycle_misfire_grace_s=300)
+    settings = Settings(database_url=db_url, cycle=CycleSettings(misfire_grace_s=300))
     sched = HourlyScheduler(factory, settings, SystemClock(), minute=7, catch_up_hours=0)
     assert isinstance(sched.trigger, CronTrigger)
     assert str(sched.trigger.fields[sched.trigger.FIELD_NAMES.index("minute")]) == "7"
@@ -135,7 +125,7 @@ def test_the_lifespan_hook_runs_the_scheduler_and_readyz_reports_it(db_url: str)
     finally:
         app.state.engine.dispose()
     disabled = create_app(
-        Settings(database_url=db_url, cycle_scheduler_enabled=False),
+        Settings(database_url=db_url, cycle=CycleSettings(scheduler_enabled=False)),
         lifespan_hooks=[scheduler_hook()],
     )
     try:
@@ -152,7 +142,7 @@ def test_the_scheduler_thread_runs_cycles_below_the_api_priority(
     """cycle_nice lowers the scheduler's own thread; the caller's thread is untouched."""
     seen: list[int] = []
     sched = HourlyScheduler(
-        factory, Settings(database_url=db_url, cycle_nice=7), ManualClock(T + 120),
+        factory, Settings(database_url=db_url, cycle=CycleSettings(nice=7)), ManualClock(T + 120),
         catch_up_hours=1, poll_s=0.02,
     )  # fmt: skip
     run = sched.run_pending

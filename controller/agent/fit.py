@@ -53,7 +53,21 @@ def calibration_problems(
     """Start states and forecast days for calibration: each building's most recent
     ``config.calibration_windows`` fully observed windows of the history.
 
-    ``target_c`` (B, N) is the comfort target at the start of each hour; ``u_max_kw`` (B, 2).
+    Parameters
+    ----------
+    data:
+        (B, N) hourly history.
+    target_c:
+        (B, N) comfort target at the start of each hour, °C.
+    u_max_kw:
+        (B, 2) heat-pump and backup-heater limits, kW.
+    config:
+        The agent's options (windows, stride, horizon).
+
+    Returns
+    -------
+    PlanningProblems
+        The windows over all buildings.
     """
     win = cut_windows(data, target_c, config.horizon_h, config.calibration_stride_h)
     keep = torch.cat(
@@ -111,12 +125,29 @@ def warm_start(
     init: ThermalParams | None = None,
     cop: CopModel = DEFAULT_COP,
 ) -> tuple[ThermalParams, HourlyData, Tensor]:
-    """θ_state to start from, the history to learn from and its (B, N) anomalous hours.
+    """θ_state to start from, the history to learn from and its anomalous hours.
 
     The warm start is system identification on the history (or ``init``). COP anomalies
     (:mod:`controller.learning.anomalies`) bend it toward them, yet stand out against it:
     hours flagged under it are masked and, without ``init``, identification runs once more
     on the rest. Every later step learns from the masked history.
+
+    Parameters
+    ----------
+    data:
+        (B, N) hourly history.
+    config:
+        Options; defaults to :class:`AgentConfig`.
+    init:
+        Optional θ_state to start from instead of the identification.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    tuple
+        θ_state (each field (B,)), the masked history (B, N) and the (B, N) bool anomalous
+        hours.
     """
     cfg = config or AgentConfig()
     if init is None:
@@ -159,6 +190,14 @@ def initial_fit(
     init, init_cost:
         Optional starting θ_state (e.g. an operator's estimate; replaces the warm start)
         and θ_cost (default: :func:`initial_cost_guess`).
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    InitialFit
+        The published model (θ_state, θ_cost, calibration state, each (B,)) and its fit
+        diagnostics.
 
     Raises
     ------
@@ -238,8 +277,31 @@ def recalibrate(
     cop: CopModel = DEFAULT_COP,
 ) -> tuple[AgentModel, dict[str, float]]:
     """Initial calibration of θ_cost anew (``initial`` mode, after a price change), from the
-    current θ_cost and from :func:`initial_cost_guess`; θ_state unchanged. For B = 1 the
-    info dict holds the rewards before and after ($)."""
+    current θ_cost and from :func:`initial_cost_guess`; θ_state unchanged.
+
+    Parameters
+    ----------
+    model:
+        The agent's current model of B buildings.
+    data:
+        (B, N) hourly history to plan over.
+    target_c:
+        (B, N) comfort target at the start of each hour, °C.
+    u_max_kw:
+        (B, 2) heat-pump and backup-heater limits, kW.
+    weights:
+        Eq. 7 prices shared by the batch.
+    config:
+        Options; defaults to :class:`AgentConfig`.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    tuple
+        The model with the new θ_cost, and an info dict that for B = 1 holds the rewards
+        before and after ($).
+    """
     cfg = config or AgentConfig()
     u_max = torch.as_tensor(u_max_kw, dtype=data.t_in_c.dtype)
     problems = calibration_problems(data, target_c, u_max, cfg)

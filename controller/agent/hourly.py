@@ -3,33 +3,7 @@ r"""The hourly learn-and-plan agent of bldgctl, without any I/O, batched over bu
 The service's hourly cycle and the simulator's learned controllers call exactly these
 functions; they differ only in where the data come from and where the results go.
 
-Per building and hour the agent
-
-1. fits a first model once enough history exists (:func:`initial_fit`): a system
-   identification warm start (or a given θ_state), imitation of the existing controller
-   (Eq. 6), then initial calibration of θ_cost against the Eq. 7 reward over several
-   start states and forecast days of the history. Imitation may bend θ_state toward
-   whatever makes the MPC mimic a reactive controller (the paper's finding), so its
-   θ_state is kept only if it predicts the history no worse than the warm start;
-   either way θ_state lies inside the physical bounds or nothing is returned;
-2. updates θ_state online from the newest hours, accepted only by the held-out guard of
-   :func:`~controller.learning.online_update` (:func:`update_state`);
-3. calibrates θ_cost: one gradient-ascent step on Eq. 7 per hour (``online`` mode,
-   :func:`calibrate_online`) or a full recalibration when the prices change
-   (``initial`` mode, :func:`recalibrate`);
-4. plans the next 24 hours with the box-constrained MPC of Eq. 2 (:func:`plan`).
-
-Consecutive rejections. The guard rejects every candidate that does not predict the
-newest day better than the parameters in use, which happens in most hours once the model
-has converged; that alone is no reason to stop planning. :func:`update_state` therefore
-counts only rejections made while the parameters in use predict the held-out day badly
-(24-hour rollout MSE above ``rejection_max_mse_c2``): the model no longer describes the
-house and learning cannot repair it. ``max_rejections`` of those in a row ask for the
-fallback. With ``rejection_max_mse_c2 = 0`` every rejection counts.
-
-This module is the entry point; the options and the model live in
-:mod:`controller.agent.config`, the first fit and recalibration in
-:mod:`controller.agent.fit`, and all of them are importable from here.
+Derivations and details: docs/learning.md, "The hourly agent".
 """
 
 from __future__ import annotations
@@ -103,6 +77,7 @@ class StateUpdate:
 
     @property
     def params(self) -> ThermalParams:
+        """θ_state after the update (the accepted candidate, else the previous), each field (B,)."""
         return self.result.params
 
 
@@ -116,10 +91,27 @@ def update_state(
 ) -> StateUpdate:
     """One guarded online θ_state update on the recent ``window`` (B, N).
 
-    ``rejections`` (B,) int is the run of counted rejections before this hour (see
-    :class:`StateUpdate`). Heat-pump hours whose one-step innovation under ``last`` is a
-    robust outlier (COP anomalies, :func:`~controller.learning.anomalies.anomalous_hours`)
-    are excluded from the update and from its guard, as defrost hours are.
+    Heat-pump hours whose one-step innovation under ``last`` is a robust outlier (COP
+    anomalies, :func:`~controller.learning.anomalies.anomalous_hours`) are excluded from
+    the update and from its guard, as defrost hours are.
+
+    Parameters
+    ----------
+    last:
+        The last accepted θ_state, each field (B,).
+    window:
+        (B, N) recent hourly data.
+    rejections:
+        (B,) int: the run of counted rejections before this hour (see :class:`StateUpdate`).
+    config:
+        Options; defaults to :class:`AgentConfig`.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    StateUpdate
+        The new θ_state, the guard's verdict and the new run of rejections, per building.
     """
     cfg = config or AgentConfig()
     oc = cfg.online
@@ -161,13 +153,37 @@ def hour_problem(
     """This hour's planning problem per building, with the home's rules
     (:mod:`controller.agent.problem`).
 
-    x0 (B,), forecast and target (B, T) (target for the temperature at the end of each
-    step: hold, away or comfort schedule), limits (B, 2); optional per building:
-    ``price_usd_per_kwh`` (B, T) hourly tariff (default: flat ``0.15``), Eq. 7 prices
-    ``w_c``, ``w_d`` (B,), comfort ``band_c`` (B,) °C, lockout temperatures (B,) °C (NaN:
-    none), ``power_cap_kw`` (B,) (inf: none), ``hp_min_kw`` (B,) (0: none),
-    ``away_steps`` (B, T) bool: steps ending in an away period, where only being colder
-    than the target costs, so the plan pre-heats for the return (default: none).
+    Parameters
+    ----------
+    x0_c:
+        (B,) indoor temperature now, °C.
+    t_out_c, q_sol_wm2:
+        (B, T) forecast outdoor temperature (°C) and solar irradiance (W/m²).
+    x_target_c:
+        (B, T) target for the temperature at the end of each step (hold, away or comfort
+        schedule), °C.
+    u_max_kw:
+        (B, 2) heat-pump and backup-heater limits, kW.
+    price_usd_per_kwh:
+        (B, T) hourly tariff, $/kWh (default: flat 0.15).
+    w_c, w_d:
+        (B,) Eq. 7 comfort ($/°C·h) and demand ($/kW) prices.
+    band_c:
+        (B,) comfort band, °C.
+    hp_lockout_below_c, bh_lockout_above_c:
+        (B,) lockout temperatures of the heat pump and the backup heater, °C (NaN: none).
+    power_cap_kw:
+        (B,) cap on P_HP + P_BH, kW (inf: none).
+    hp_min_kw:
+        (B,) minimum modulation of the heat pump, kW (0: none).
+    away_steps:
+        (B, T) bool: steps ending in an away period, where only being colder than the
+        target costs, so the plan pre-heats for the return (default: none).
+
+    Returns
+    -------
+    HourProblem
+        The problem, one per building.
     """
     B, T = t_out_c.shape
     dtype = t_out_c.dtype
@@ -223,7 +239,23 @@ def calibrate_online(
 ) -> tuple[AgentModel, Tensor]:
     """One Adam ascent step of log θ_cost on this hour's Eq. 7 reward (``online`` mode).
 
-    Returns the model with the new θ_cost and the (B,) reward of the plan before the step.
+    Parameters
+    ----------
+    model:
+        The agent's model of B buildings.
+    problem:
+        This hour's planning problem, one per building.
+    weights:
+        Eq. 7 prices shared by the batch.
+    config:
+        Options; defaults to :class:`AgentConfig`.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    tuple
+        The model with the new θ_cost and the (B,) reward of the plan before the step, $.
     """
     cfg = config or AgentConfig()
     step = online_calibration_step(
@@ -256,6 +288,24 @@ def plan(
 
     For an :class:`HourProblem` the home's rules apply: κ is chosen against Eq. 7 when the
     price varies, and the power cap and minimum modulation hold in every planned hour.
+
+    Parameters
+    ----------
+    model:
+        The agent's model of B buildings.
+    problem:
+        This hour's problem, one per building.
+    config:
+        Options; defaults to :class:`AgentConfig`.
+    u_init:
+        Optional (B, T, 2) warm start, kW.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    HourPlan
+        x (B, T) °C and u (B, T, 2) kW with the solver's diagnostics.
 
     Raises
     ------

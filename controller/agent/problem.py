@@ -10,43 +10,7 @@ Lockouts (time-varying bounds). From the forecast outdoor temperature
 the heat pump's minimum operating temperature) and :math:`\bar u_{k,BH} = 0` where
 :math:`T_{out,k} > T_{bal}` (above the balance point the heat pump covers the load).
 
-Hourly prices. The MPC's quadratic cost has no notion of *when* energy is cheap; the
-time-varying linear control cost
-
-.. math::
-
-    s_{k,j} = \kappa\,\sigma_j\,(w_{e,k} - \bar w_e), \qquad
-    \sigma_j = \frac{R_j\,P_j^{max}}{2\,(\bar w_e + w_d / L)}
-
-gives it one. :math:`\bar w_e` is the horizon's mean price, so s only moves energy in time
-and leaves the calibrated level of θ_cost alone; σ_j converts $/kWh into the MPC's cost
-units so that at :func:`~controller.learning.initial_cost_guess`'s θ_cost and κ = 1 the
-marginal cost of power at half the limit, :math:`R_j P_j/2 + s_{k,j}`, is
-:math:`2(\bar w_e + w_d/L) + 2(w_{e,k} - \bar w_e)`, i.e. it follows the hour's price. κ
-is calibrated against Eq. 7 every hour: the plan is solved for each κ of a small grid
-(one batched MPC solve, κ = 0 included, so a tariff never makes the planned Eq. 7 reward
-worse than ignoring it) and the κ whose plan has the best Eq. 7 reward under the hourly
-prices is kept (:func:`choose_kappa`).
-
-Comfort band. Eq. 7 charges no discomfort within ±b of the target; the MPC tracks the
-band's lower edge plus a margin, :math:`x_{target} - \max(b - 0.2, 0)`, and κ is chosen
-by Eq. 7 with the band. The band is a shifted target and a reward term, never a
-constraint, so it cannot make the problem infeasible.
-
-Power cap and minimum modulation (:func:`enforce_equipment`). After a solve, hours with
-:math:`P_{HP} + P_{BH} >` cap get the backup bound :math:`\min(\bar u_{BH}, cap - P_{HP})`,
-and heat-pump powers in :math:`(0, P_{min})` are fixed to 0 or :math:`P_{min}` (whichever
-is nearer); the plan is solved again with those bounds, a few times, and a final
-projection (heat pump rounded, backup cut to cap − P_HP) followed by a roll-out of the
-model makes both rules hold exactly in every planned hour.
-
-Away hours (``away_steps``). While the homeowner is away only being colder than the away
-target costs, in Eq. 7 (``below_only`` of :func:`~controller.reward.reward_eq7`) and in
-the MPC's tracking cost, which every solve here minimises one-sidedly on those steps by
-majorize–minimize over the tracking QP (:mod:`controller.solver.one_sided`). The comfort target
-of the hour ending at the return is no away hour, so the plan pre-heats to reach it: the
-house may coast freely above the away target, and the heating needed for the return
-target is bought when it is cheapest within the horizon.
+Derivations and details: docs/learning.md, "The hour's problem".
 """
 
 from __future__ import annotations
@@ -119,8 +83,24 @@ def equipment_bounds(
     bh_lockout_above_c: Tensor,
     power_cap_kw: Tensor,
 ) -> tuple[Tensor, Tensor]:
-    """(lo, hi), each (B, T, 2) kW, from the limits (B, 2), the forecast (B, T), the
-    lockout temperatures and the cap (B,) (NaN: no lockout; inf: no cap)."""
+    """The power bounds the equipment allows in each step.
+
+    Parameters
+    ----------
+    t_out_c:
+        (B, T) forecast outdoor temperature, °C.
+    u_max_kw:
+        (B, 2) heat-pump and backup-heater limits, kW.
+    hp_lockout_below_c, bh_lockout_above_c:
+        (B,) lockout temperatures, °C (NaN: no lockout).
+    power_cap_kw:
+        (B,) cap on P_HP + P_BH, kW (inf: no cap).
+
+    Returns
+    -------
+    tuple of Tensor
+        (lo, hi), each (B, T, 2) kW.
+    """
     B, T = t_out_c.shape
     hi = u_max_kw[:, None, :].expand(B, T, 2).clone()
     hp_off = t_out_c < hp_lockout_below_c[:, None]  # NaN compares False: no lockout
@@ -139,7 +119,19 @@ def band_target(target_c: Tensor, band_c: Tensor) -> Tensor:
 def price_linear_cost(
     price_usd_per_kwh: Tensor, cost: CostParams, u_max_kw: Tensor, w_d: Tensor
 ) -> Tensor:
-    """(B, T, 2) linear control cost s for κ = 1 (module docstring); ``u_max_kw`` (B, 2)."""
+    """(B, T, 2) linear control cost s for κ = 1 (docs/learning.md), in 1/kW.
+
+    Parameters
+    ----------
+    price_usd_per_kwh:
+        (B, T) hourly tariff, $/kWh.
+    cost:
+        θ_cost, each field (B,).
+    u_max_kw:
+        (B, 2) heat-pump and backup-heater limits, kW.
+    w_d:
+        (B,) demand price, $/kW.
+    """
     T = price_usd_per_kwh.shape[1]
     mean = price_usd_per_kwh.mean(1)
     level = torch.clamp(mean.abs() + w_d / T, min=1e-6)
@@ -149,7 +141,19 @@ def price_linear_cost(
 
 
 def plan_reward(problem: HourProblem, x_c: Tensor, u_kw: Tensor, dt_h: float = 1.0) -> Tensor:
-    """(B,) Eq. 7 reward ($) of plans under the problem's hourly prices and band."""
+    """(B,) Eq. 7 reward ($) of plans under the problem's hourly prices and band.
+
+    Parameters
+    ----------
+    problem:
+        The hour's problem, one per building.
+    x_c:
+        (B, T) planned temperatures at the end of each step, °C.
+    u_kw:
+        (B, T, 2) planned powers, kW.
+    dt_h:
+        Step length, hours.
+    """
     target = problem.comfort_target_c if problem.comfort_target_c is not None else None
     B = problem.count
     zeros = torch.zeros(B, dtype=x_c.dtype)
@@ -204,8 +208,29 @@ def choose_kappa(
     cop: CopModel = DEFAULT_COP,
     grid: Sequence[float] = KAPPA_GRID,
 ) -> tuple[Tensor, Tensor]:
-    """κ (B,) with the best Eq. 7 reward over ``grid`` and the (B, T, 2) linear cost it
-    gives (zeros where the price is flat). One MPC solve of K·B problems."""
+    """κ with the best Eq. 7 reward over ``grid`` and the linear cost it gives. One MPC solve of
+    K·B problems.
+
+    Parameters
+    ----------
+    params, cost:
+        θ_state and θ_cost, each field (B,).
+    problem:
+        This hour's problem, one per building.
+    u_init:
+        Optional (B, T, 2) warm start, kW.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+    grid:
+        The K candidate values of κ.
+
+    Returns
+    -------
+    tuple of Tensor
+        κ (B,) and the (B, T, 2) linear cost in 1/kW (zeros where the price is flat).
+    """
     B = problem.count
     assert problem.price_usd_per_kwh is not None
     lo, hi = _bounds3(problem)
@@ -253,7 +278,25 @@ def enforce_equipment(
 ) -> tuple[Tensor, Tensor, int]:
     """Plan with the cap and the minimum modulation holding in every hour.
 
-    Returns x (B, T) °C, u (B, T, 2) kW and the solver iterations of the last solve.
+    Parameters
+    ----------
+    params, cost:
+        θ_state and θ_cost, each field (B,).
+    problem:
+        This hour's problem, one per building.
+    u_lin:
+        Optional (B, T, 2) linear cost on the controls, 1/kW.
+    u_init:
+        Optional (B, T, 2) warm start, kW.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    tuple
+        x (B, T) °C, u (B, T, 2) kW and the solver iterations of the last solve.
     """
     B = problem.count
     lo, hi = _bounds3(problem)

@@ -7,13 +7,7 @@ cost (:mod:`controller.solver.one_sided`). θ_cost calibration (paper and shaped
 scores the same problem, so it must do the same: otherwise it tunes θ_cost for a plan
 that holds the away target both ways, which is not the plan the home gets.
 
-:func:`plan_tracking` solves the tracking MPC for P problems: problems without away steps
-in one solve, those with some (a sub-batch) by majorize–minimize
-(:func:`controller.solver.one_sided.solve_one_sided`, a few re-solves). With gradients enabled
-the one-sided plans carry them through a last solve at the final, detached MM targets:
-:math:`\partial x / \partial \theta_{cost}` with those targets held fixed, which on the
-away steps above their target (where the tracking term vanishes at the solution) is a
-stiffer response than the exact one, an approximation that keeps one backward pass.
+Derivations and details: docs/learning.md, "Away hours in calibration".
 """
 
 from __future__ import annotations
@@ -63,9 +57,34 @@ def plan_tracking(
 ) -> MpcSolution:
     """The MPC plan of P problems (θ already one per problem), one-sided on ``away``.
 
-    Shapes as :func:`controller.mpc.mpc_plan` (x0 (P,), forecast and target (P, T), bounds
-    (P, 2) or (P, T, 2), ``u_lin`` (P, T, 2)); ``away`` (P, T) bool or None. Raises what
-    ``mpc_plan`` raises (the callers turn it into :class:`LearningError`).
+    Parameters
+    ----------
+    params, cost:
+        θ_state and θ_cost, each field (P,).
+    x0_c:
+        (P,) indoor temperature at the start, °C.
+    t_out_c, q_sol_wm2:
+        (P, T) forecast outdoor temperature (°C) and solar irradiance (W/m²).
+    target_c:
+        (P, T) target for the temperature at the end of each step, °C.
+    u_min_kw, u_max_kw:
+        (P, 2) or (P, T, 2) power bounds, kW.
+    away:
+        (P, T) bool: steps where only being colder than the target costs; None: none.
+    u_lin:
+        Optional (P, T, 2) linear cost on the controls, 1/kW.
+    u_init:
+        Optional (P, T, 2) warm start, kW.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+
+    Returns
+    -------
+    MpcSolution
+        As :func:`controller.mpc.mpc_plan`; raises what it raises (the callers turn it
+        into :class:`LearningError`).
     """
 
     def rows(index: Tensor, one_sided: bool) -> tuple[Tensor, Tensor, int]:

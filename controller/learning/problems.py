@@ -60,4 +60,5 @@ class PlanningProblems:
 
     @property
     def count(self) -> int:
+        """Number of planning problems (windows over all buildings)."""
         return int(self.building.shape[0])

@@ -1,35 +1,7 @@
 r"""The zero-order-hold discretisation of :mod:`controller.model.thermal` as one autograd node,
 for a handful of buildings on the CPU.
 
-With :math:`a = -(1/R_m + 1/R_{out})/C`, :math:`A = e^{a\Delta t}`,
-:math:`g = (e^{a\Delta t} - 1)/a` and :math:`\gamma = g/C`,
-
-.. math::
-
-    B_{u,k} = \gamma\,[\mathrm{COP}_k,\ \eta],\qquad
-    f_k = \gamma\,h_k,\quad h_k = T_m/R_m + T_{out,k}/R_{out} + \alpha Q_{sol,k}/1000.
-
-Unfused, these are some thirty torch operations, each an autograd node whose backward
-costs several µs: for a few buildings, a sizeable part of a plan's backward. The node
-evaluates the same formulas and differentiates them analytically. :class:`_Zoh` serves
-plain autograd: values and reverse mode in NumPy (a µs or two per operation; measured on
-2 cores, B = 1: discretise forward + backward 0.67 ms against 0.83 ms unfused; the values
-equal the unfused ones but for NumPy's and torch's exp possibly rounding differently in
-the last place). :class:`_ZohTransformable` (``setup_context``, generated vmap rule)
-serves :func:`torch.func.jvp` and :func:`torch.func.vmap`, as in the system
-identification's Jacobians, with the unfused torch operations for the values and the
-forward mode (``jvp``) in torch. With δ a perturbation,
-
-.. math::
-
-    \delta a = \frac{\delta R_m}{R_m^2 C} + \frac{\delta R_{out}}{R_{out}^2 C}
-        - \frac{a\,\delta C}{C},\quad
-    \delta A = \Delta t\,A\,\delta a,\quad
-    \delta g = \frac{\Delta t\,A - g}{a}\,\delta a,\quad
-    \delta\gamma = \frac{\delta g - \gamma\,\delta C}{C}.
-
-The COP is an input (computed by the caller's model, with its own graph). Second
-derivatives are not provided (``once_differentiable``: a double backward raises).
+Derivations and details: docs/model.md, "Discretisation: the fused zero-order hold".
 """
 
 from __future__ import annotations
@@ -55,9 +27,27 @@ def zoh_values(
     cop_k: Tensor,
     dt_h: float,
 ) -> tuple[Tensor, ...]:
-    """A (B, T), Bu (B, T, 2), f (B, T) and the intermediates a, A_d, g, γ (B, 1), h (B, T),
-    in plain torch operations: :func:`controller.model.thermal.discretise`'s values (and, where
-    the fused node does not apply, its autograd graph)."""
+    """The discretisation's values and intermediates in plain torch operations:
+    :func:`controller.model.thermal.discretise`'s values (and, where the fused node does not
+    apply, its autograd graph).
+
+    Parameters
+    ----------
+    C, R_m, R_out, T_m, alpha, eta:
+        θ_state, each (B, 1) (kWh/°C, °C/kW, °C/kW, °C, m², 1).
+    t_out, q_sol:
+        (B, T) outdoor temperature (°C) and solar irradiance (W/m²).
+    cop_k:
+        (B, T) COP of each step.
+    dt_h:
+        Step length, hours.
+
+    Returns
+    -------
+    tuple of Tensor
+        A (B, T), Bu (B, T, 2) in °C/kW, f (B, T) in °C and the intermediates a, A_d, g,
+        γ (B, 1) and h (B, T).
+    """
     C_, R_m_, R_out_ = C[:, None], R_m[:, None], R_out[:, None]
     a = -(1.0 / R_m_ + 1.0 / R_out_) / C_  # (B, 1), 1/h
     adt = a * dt_h
@@ -133,7 +123,7 @@ class _Zoh(torch.autograd.Function):
 
 class _ZohTransformable(torch.autograd.Function):
     """The node under torch.func transforms (jvp, vmap), which need setup_context; its
-    apply costs ~50 µs more (it binds the arguments to forward's signature)."""
+    apply costs more than :class:`_Zoh`'s (it binds the arguments to forward's signature)."""
 
     generate_vmap_rule = True
 
@@ -207,8 +197,18 @@ def _backward(arrays: list[np.ndarray], dt: float) -> tuple[np.ndarray, ...]:
 
 
 def applies(params: tuple[Tensor, ...], t_out: Tensor, q_sol: Tensor, cop_k: Tensor) -> bool:
-    """Whether the fused node serves these (B,) parameters and (B, T) forecasts: a few
-    buildings on the CPU, one dtype, no broadcasting."""
+    """Whether the fused node serves these parameters and forecasts: a few buildings on the
+    CPU, one dtype, no broadcasting.
+
+    Parameters
+    ----------
+    params:
+        θ_state components, each (B,) or (B, 1).
+    t_out, q_sol:
+        (B, T) outdoor temperature (°C) and solar irradiance (W/m²).
+    cop_k:
+        (B, T) COP of each step.
+    """
     B = params[0].shape[0]
     series = (t_out, q_sol, cop_k)
     return (

@@ -4,16 +4,7 @@
 learned controller (imitation, mpc-initial, mpc-online) registers a factory with
 :func:`register_controller` and is then available to ``bldgctl simulate`` by name.
 
-The MPC plans 24 hours every hour with :func:`controller.mpc.mpc_plan` on the house's
-θ_state (its one-node model: constant T_m, no internal gains) from the *measured* indoor
-temperature and a perfect hourly weather forecast, and applies the first hour. Under an
-hourly tariff, or with equipment limits (:class:`controller.sim.overrides.Equipment`: power
-cap, lockouts, minimum modulation), it plans with the agent's hourly problem
-(:func:`controller.agent.hourly.hour_problem`, :mod:`controller.agent.problem`), as the service
-does. Holds and away periods reach every controller through the environment's schedule
-(:class:`controller.sim.overrides.OverrideSchedule`); with away hours in the horizon the MPC
-plans with the agent's problem too, whose discomfort is one-sided on those hours
-(:func:`controller.sim.overrides.away_steps`, :mod:`controller.solver.one_sided`).
+Derivations and details: docs/simulation.md, "Simulated controllers".
 """
 
 from __future__ import annotations
@@ -69,7 +60,7 @@ def default_cost_params(house: House, weights: CostWeights) -> CostParams:
 
 
 class MpcController:
-    """Hourly 24-hour MPC on the 2R1C model (see the module docstring)."""
+    """Hourly 24-hour MPC on the 2R1C model (see docs/simulation.md)."""
 
     name = "mpc"
     period_h = 1.0
@@ -231,6 +222,7 @@ def controller_names() -> list[str]:
 
 
 def controller_help(name: str) -> str:
+    """One line on the registered controller ``name``."""
     return _REGISTRY[name].help
 
 
@@ -242,8 +234,28 @@ def build_controller(
     weights: CostWeights,
     equipment: Equipment | None = None,
 ) -> Controller:
-    """The controller registered as ``name`` for the houses, planning within
-    ``equipment``'s limits where it plans (mpc, oracle, learned); ``KeyError`` if unknown."""
+    """The controller registered as ``name`` for the houses.
+
+    Parameters
+    ----------
+    name:
+        A registered controller's name (``KeyError`` if unknown).
+    houses:
+        The B houses.
+    truth:
+        Their simulated physics.
+    env:
+        Weather and comfort schedule.
+    weights:
+        The Eq. 7 prices.
+    equipment:
+        Limits within which the controllers that plan (mpc, oracle, learned) plan.
+
+    Returns
+    -------
+    Controller
+        The controller.
+    """
     if name not in _REGISTRY:
         raise KeyError(f"unknown controller {name!r}; expected one of {controller_names()}")
     return _REGISTRY[name].factory(houses, truth, env, weights, equipment)
@@ -262,6 +274,26 @@ def simulate_controller(
 
     Score it with :func:`controller.kpis.compute_kpis`; ``.telemetry`` is what the gateway
     would have posted (e.g. the thermostat's history for imitation learning).
+
+    Parameters
+    ----------
+    name:
+        A registered controller's name.
+    house:
+        The house.
+    weather:
+        The weather year.
+    start_day, days:
+        First day of the year (0-based) and length of the run, days.
+    weights:
+        The Eq. 7 prices (default :class:`~controller.kpis.CostWeights`).
+    warmup_h:
+        Warm-up hours before ``start_day`` (see :func:`run_closed_loop`).
+
+    Returns
+    -------
+    ClosedLoopResult
+        The run.
     """
     weights = weights or CostWeights()
     truth = TrueHouse.from_houses([house])

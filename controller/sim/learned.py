@@ -10,24 +10,7 @@ Three controllers are registered with :func:`controller.sim.controllers.register
 * ``mpc-online`` — starts from the imitation θ_cost and takes one Eq. 7 gradient step on
   each hour's plan (online calibration).
 
-Every step is the service's own code, :mod:`controller.agent.hourly`: the first call fits the
-model on ``history_days`` days of telemetry that the reactive thermostat
-(:func:`controller.sim.thermostat.thermostat_history`) posts from the same house and weather
-in the days *before* the run (warm-up included); every hour it then resamples the
-telemetry posted so far (:func:`controller.resample.resample_hourly`, as the service does
-on ingest), updates θ_state with the held-out guard (:func:`controller.agent.hourly.update_state`),
-calibrates θ_cost in ``online`` mode, plans 24 hours and applies the first.
-
-With ``perfect_model`` θ_state is the house file's true θ_state and is never updated
-(θ_cost still comes from the chosen calibration, computed with that θ_state). With
-``explore_sigma_kw`` > 0 the applied heat-pump power carries decaying Gaussian noise
-(:class:`~controller.learning.Exploration`, the backup heater none: its noise would buy
-identifiability of η with daily peaks).
-
-History and run are two simulations: the run starts from its own initial state, so the
-hour where they meet is marked missing and no transition spans the join.
-
-Every hour's θ_state, θ_cost and guard outcome is kept (:meth:`LearnedMpcController.trajectory`).
+Derivations and details: docs/simulation.md, "Learned controllers in the simulator".
 """
 
 from __future__ import annotations
@@ -90,7 +73,7 @@ class LearnedOptions:
     Attributes
     ----------
     calibration:
-        Where θ_cost comes from: ``imitation``, ``initial`` or ``online`` (module docstring).
+        Where θ_cost comes from: ``imitation``, ``initial`` or ``online`` (docs/simulation.md).
     perfect_model:
         Plan with the true θ_state and never update it.
     explore_sigma_kw:
@@ -160,7 +143,14 @@ def hourly_series(
 ) -> HourlySeries:
     """Hourly means of one house's telemetry on the simulation clock, hours [t0_h, t1_h).
 
-    ``t_h`` (N,) is the clock time of each telemetry row (hours); t0_h and t1_h are whole.
+    Parameters
+    ----------
+    t_h:
+        (N,) clock time of each telemetry row, hours.
+    telemetry:
+        The run's telemetry.
+    t0_h, t1_h:
+        Whole hours that bound the series.
     """
     values = np.stack([getattr(telemetry, name)[0] for name in CHANNELS], axis=1)
     ts_s = np.round((t_h + _CLOCK_OFFSET_H) * 3600.0).astype(np.int64)
@@ -465,13 +455,29 @@ def heldout_losses(
     days: float = 7.0,
     cost: CostParams | None = None,
 ) -> dict[str, float]:
-    """State losses (°C²) of θ_state on ``days`` days of telemetry from 00:00 of
-    ``start_day`` (wrapping over the year end) that no learned controller trained on.
+    """State losses of θ_state on telemetry that no learned controller trained on.
 
-    The house is run by the thermostat, or, given ``cost``, by the MPC with ``params``
-    and ``cost`` held fixed (the learned controller's own regime, learning frozen). The
-    telemetry goes through the service's path (resampling, boundary estimate); the keys
-    are ``one_step_mse_c2`` and ``multi_step_24h_mse_c2``.
+    The house is run by the thermostat, or, given ``cost``, by the MPC with ``params`` and
+    ``cost`` held fixed (the learned controller's own regime, learning frozen). The
+    telemetry goes through the service's path (resampling, boundary estimate).
+
+    Parameters
+    ----------
+    params:
+        θ_state of the house (B = 1).
+    house:
+        The house.
+    env:
+        Weather and comfort schedule.
+    start_day, days:
+        First day (from 00:00, wrapping over the year end) and length, days.
+    cost:
+        Optional θ_cost: run the MPC instead of the thermostat.
+
+    Returns
+    -------
+    dict
+        ``one_step_mse_c2`` and ``multi_step_24h_mse_c2``, °C².
     """
     truth = TrueHouse.from_houses([house])
     year_days = round(env.weather.hours / 24)
@@ -500,8 +506,30 @@ def build_learned_controller(
     options: LearnedOptions | None = None,
     equipment: Equipment | None = None,
 ) -> LearnedMpcController:
-    """A learned controller by ``name`` (one of :data:`LEARNED`) with ``options``, planning
-    within ``equipment``'s limits."""
+    """A learned controller by ``name`` (one of :data:`LEARNED`).
+
+    Parameters
+    ----------
+    name:
+        One of :data:`LEARNED`.
+    houses:
+        The B houses.
+    truth:
+        Their simulated physics.
+    env:
+        Weather and comfort schedule.
+    weights:
+        The Eq. 7 prices.
+    options:
+        Learning options (default :class:`LearnedOptions`).
+    equipment:
+        Limits within which it plans.
+
+    Returns
+    -------
+    LearnedMpcController
+        The controller.
+    """
     if name not in LEARNED:
         raise KeyError(f"unknown learned controller {name!r}; expected one of {list(LEARNED)}")
     if len(houses) != 1:

@@ -1,31 +1,6 @@
 r"""A home's target overrides (holds, away periods) and equipment limits, for simulation.
 
-Effective target (the service's rule, ``service.repo.home.Overrides.target_at``): at a
-time t,
-
-.. math::
-
-    x_{target}(t) = \begin{cases}
-      s_h & \text{if a hold } [a_h, e_h) \ni t \text{ (the first listed wins)} \\
-      s_a & \text{else if an away period } [a_a, e_a) \ni t \\
-      x_{schedule}(t) & \text{otherwise,}
-    \end{cases}
-
-so after a hold or an away period ends the comfort schedule applies again. Times are
-clock hours (hours since 00:00 on 1 January of the weather year). Like the service, the
-target of a step is the target at its *end*: a plan's hour ending at the return time
-already tracks the comfort schedule, which is what makes the MPC pre-heat. Steps ending
-in an away period (:func:`away_steps`) have one-sided discomfort in the plan: being
-warmer than the away target costs nothing (:mod:`controller.solver.one_sided`), so the house
-coasts down from comfort and is heated back up in time for the return.
-
-:class:`OverrideSchedule` is a :class:`~controller.model.schedule.ComfortSchedule` whose
-``at_hours`` applies the overrides, so every consumer of the environment's schedule (the
-thermostat, the oracle, the MPC's forecast and the KPIs) sees one effective target.
-
-:class:`Equipment` holds the limits of :func:`controller.agent.hourly.hour_problem` (power cap,
-lockouts, minimum modulation) as scalars for one simulated home, and
-:func:`home_feature_effects` says what each feature did in a closed-loop run.
+Derivations and details: docs/simulation.md, "Overrides and equipment limits in simulation".
 """
 
 from __future__ import annotations
@@ -74,7 +49,17 @@ def effective_target(
     holds: Sequence[Override] = (),
     away: Sequence[Override] = (),
 ) -> FloatArray:
-    """Targets (°C) at clock times ``t_h`` (any shape): hold, else away, else schedule."""
+    """Targets (°C) at clock times ``t_h``: hold, else away, else schedule.
+
+    Parameters
+    ----------
+    t_h:
+        Clock times, hours (any shape).
+    schedule_c:
+        The comfort schedule's target at ``t_h``, °C (same shape).
+    holds, away:
+        The holds and away periods.
+    """
     t = np.asarray(t_h, dtype=np.float64)
     out = np.broadcast_to(np.asarray(schedule_c, dtype=np.float64), t.shape).copy()
     # Apply in reverse priority so that the first hold listed wins, as in the service.
@@ -98,7 +83,7 @@ def override_source(
 
 @dataclass(frozen=True)
 class OverrideSchedule(ComfortSchedule):
-    """A comfort schedule with holds and away periods on top (module docstring)."""
+    """A comfort schedule with holds and away periods on top (docs/simulation.md)."""
 
     holds: tuple[Override, ...] = ()
     away: tuple[Override, ...] = ()
@@ -210,11 +195,22 @@ def home_feature_effects(
     with ``power_cap_kw``; ``backup_kwh_in_lockout`` (backup energy in hours whose mean
     outdoor temperature is above the balance point); ``hp_kwh_in_lockout`` (heat-pump energy
     in hours below its minimum operating temperature); ``hp_below_min_hours`` (hours with a
-    heat-pump power in (0, P_min)); per away period i: ``away{i}_mean_c`` (mean indoor
-    temperature over steps ending in it), ``away{i}_kwh`` (P_HP + P_BH energy of the steps
-    starting in it), ``away{i}_return_c`` (the temperature at its end)
-    and ``away{i}_comfort_c`` (the comfort schedule there); per hold i: ``hold{i}_mean_c``
-    and ``hold{i}_setpoint_c``. ``schedule`` is the comfort schedule without overrides.
+    heat-pump power in (0, P_min)); per away period i: ``away{i}_mean_c``, ``away{i}_kwh``,
+    ``away{i}_return_c``, ``away{i}_comfort_c``; per hold i: ``hold{i}_mean_c`` and
+    ``hold{i}_setpoint_c`` (docs/model.md).
+
+    Parameters
+    ----------
+    result:
+        The closed-loop run.
+    equipment:
+        The limits and rules that were active.
+    schedule:
+        The comfort schedule without overrides.
+    holds, away:
+        The holds and away periods of the run.
+    house:
+        Index of the house in the run.
     """
     t_h = np.asarray(result.t_h, dtype=np.float64)
     dt = result.dt_h

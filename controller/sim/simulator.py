@@ -1,28 +1,6 @@
 r"""Ground-truth house simulator: exact zero-order-hold steps of 5 minutes, batched.
 
-The true house obeys the 2R1C energy balance of :mod:`controller.model.thermal` with two departures
-the controller's model does not know about:
-
-* unmodelled internal gains :math:`Q_{int}` (kW) into the air node, and optionally
-* a time-varying thermal mass: a second node :math:`T_m` with capacitance :math:`C_m`,
-
-.. math::
-
-    C \dot T = \frac{T_m - T}{R_m} + \frac{T_{out} - T}{R_{out}} + \mathrm{COP}\,P_{HP}
-        + \eta P_{BH} + \frac{\alpha Q_{sol}}{1000} + Q_{int}, \qquad
-    C_m \dot T_m = \frac{T - T_m}{R_m}.
-
-Without :math:`C_m` the mass temperature is the constant θ_state ``T_m`` and the step is
-:func:`controller.model.thermal.discretise` at ``dt_h = 5/60``. With it, the state is
-:math:`z = (T, T_m)` and :math:`\dot z = A_c z + b\,(\ldots)/C` is discretised exactly:
-:math:`A_d = e^{A_c \Delta t}` and :math:`\Gamma = \int_0^{\Delta t} e^{A_c s} ds`, both read
-off one matrix exponential of :math:`\begin{bmatrix}A_c & I\\ 0 & 0\end{bmatrix}\Delta t`.
-A house without :math:`C_m` in a batch with one is given :math:`1/C_m = 0`, which is the
-constant-T_m case exactly.
-
-Telemetry row ``k`` is what a gateway posts at ``ts[k]``: the (noisy) indoor temperature
-measured at ``ts[k]``, the outdoor temperature and irradiance at ``ts[k]`` (held over the
-step), and the heat-pump and backup powers applied over ``[ts[k], ts[k] + 5 min)``.
+Derivations and details: docs/simulation.md, "The ground-truth simulator".
 """
 
 from __future__ import annotations
@@ -99,10 +77,12 @@ class TrueHouse:
 
     @property
     def batch_size(self) -> int:
+        """Number of houses B."""
         return int(self.u_max_kw.shape[0])
 
     @property
     def n_states(self) -> int:
+        """Thermal nodes per house: 1, or 2 with a thermal-mass node."""
         return 1 if self.inv_c_m is None else 2
 
     def initial_state(self, t_in_c: FloatArray) -> FloatArray:
@@ -120,7 +100,17 @@ class TrueHouse:
     def dynamics(
         self, t_out_c: FloatArray, q_sol_wm2: FloatArray, q_int_kw: FloatArray, dt_h: float
     ) -> StepDynamics:
-        """Exact ZOH dynamics over steps with disturbances (N,), (N,) and gains (B, N)."""
+        """Exact zero-order-hold dynamics of the B houses over N steps.
+
+        Parameters
+        ----------
+        t_out_c, q_sol_wm2:
+            (N,) outdoor temperature (°C) and solar irradiance (W/m²).
+        q_int_kw:
+            (B, N) internal gains, kW.
+        dt_h:
+            Step length, hours.
+        """
         B, N = self.batch_size, int(np.shape(t_out_c)[0])
         t_out = torch.tensor(np.broadcast_to(t_out_c, (B, N)), dtype=torch.float64)
         q_sol = torch.tensor(np.broadcast_to(q_sol_wm2, (B, N)), dtype=torch.float64)
@@ -153,7 +143,7 @@ class TrueHouse:
 
 @dataclass(frozen=True)
 class Telemetry:
-    """The rows a gateway posts, for B houses over N steps (see the module docstring)."""
+    """The rows a gateway posts, for B houses over N steps (see docs/simulation.md)."""
 
     ts: pd.DatetimeIndex  # (N,)
     t_in_c: FloatArray  # (B, N) measured, with sensor noise
@@ -218,6 +208,7 @@ class HouseSimulator:
 
     @property
     def n_steps(self) -> int:
+        """Number of 5-minute steps simulated so far."""
         return int(self.u_kw.shape[1])
 
     @property

@@ -1,28 +1,6 @@
 r"""The linear algebra of the MPC's projected Newton iterations, in two back-ends.
 
-Both work on the QP in the tracking error e = X − r (see :mod:`controller.solver.box_qp`),
-
-.. math::
-
-    J(u) = \tfrac12 O\,\lVert e\rVert^2 + \tfrac12 u^\top R u + s^\top u,\qquad
-    e = M(\textstyle\sum_c b_c u_c + f'),
-
-and answer the same questions — the gradient, the diagonal of the Hessian, the Newton
-step on a free set, the exact decrease along a step — with the same results:
-
-* :class:`Structured`, O(T) per building: with the controls outside the free set F
-  fixed, stationarity reduces to one SPD tridiagonal system
-  :math:`(LL^\top + O\,\mathrm{diag}\,\beta)\mu = c - \sigma` with
-  :math:`\beta_k = \sum_{c\in F} b_{kc}^2/R_c`, :math:`\sigma_k = \sum_{c\in F} b_{kc}s_{kc}/R_c`
-  and :math:`u_{kc} = -(s_{kc} + O b_{kc}\mu_k)/R_c` (L the bidiagonal inverse of M).
-* :class:`Condensed`, for a handful of buildings, where per-call overhead dominates: the
-  dense 2T × 2T Hessian :math:`H = O\,G^\top G + R` (G = M·diag(b)) built once, so each
-  step is a few batched products and one small Cholesky factorisation.
-
-On the CPU, a handful of buildings (B ≤ :data:`~controller.solver.thresholds.SMALL_BATCH`) does not
-reach these: the same iterations run in NumPy (:mod:`controller.solver.box_qp_numpy`, with
-Condensed's H for the gradient and the decrease and Structured's tridiagonal system for the Newton
-step).
+Derivations and details: docs/solver.md, "Projected Newton: the linear algebra".
 """
 
 from __future__ import annotations
@@ -68,14 +46,29 @@ class Centred:
         lo: Tensor,
         hi: Tensor,
     ) -> Centred:
+        """The centred QP with its per-building constants.
+
+        Parameters
+        ----------
+        A, f:
+            (B, T) transitions and error drive.
+        b, s, lo, hi:
+            (B, T, 2) input gains (°C/kW), linear costs (1/kW) and centred bounds (kW).
+        o_w:
+            (B,) comfort weight O, 1/°C².
+        R:
+            (B, 1, 2) power weights, 1/kW².
+        """
         a_next = A[:, 1:]
         base_diag = torch.cat([torch.ones_like(A[:, :1]), 1.0 + a_next * a_next], dim=1)
         return cls(A, b, f, o_w, R, s, lo, hi, b / R, base_diag, -a_next)
 
     def select(self, idx: Tensor) -> Centred:
+        """The buildings at ``idx``."""
         return Centred(*(getattr(self, f.name).index_select(0, idx) for f in fields(self)))
 
     def clip(self, u: Tensor) -> Tensor:
+        """``u`` (B, T, 2) clipped to the box ``[lo, hi]``."""
         return torch.clamp(u, min=self.lo, max=self.hi)
 
 
@@ -96,6 +89,7 @@ class Structured:
         self.chain = Chain(q.A, self.dense)
 
     def select(self, keep: Tensor) -> Structured:
+        """The back-end for the buildings ``keep`` selects."""
         return Structured(self.q.select(keep))
 
     def _solve(self, free: Tensor, s: Tensor, drive: Tensor | None) -> Tensor:
@@ -160,6 +154,7 @@ class Condensed:
         self.c = q.O[:, None] * (G.mT @ self.free_err[:, :, None])[:, :, 0] + q.s.reshape(B, -1)
 
     def select(self, keep: Tensor) -> Condensed:
+        """The back-end for the buildings ``keep`` selects."""
         return Condensed(self.q.select(keep))
 
     def _flat(self, u: Tensor) -> Tensor:
@@ -173,24 +168,32 @@ class Condensed:
         return torch.cholesky_solve(torch.where(free, rhs, 0.0)[:, :, None], L)[:, :, 0]
 
     def unconstrained(self) -> Tensor:
+        """(B, T, 2) minimiser without bounds."""
         free = torch.ones_like(self.c, dtype=torch.bool)
         return self._newton_flat(free, -self.c).reshape(self.q.b.shape)
 
     def newton(self, free: Tensor, grad: Tensor) -> Tensor:
+        """(B, T, 2) Newton step on the ``free`` controls for the gradient ``grad`` (0 on
+        the others)."""
         step = self._newton_flat(self._flat(free), -self._flat(grad))
         return step.reshape(grad.shape)
 
     def gradient(self, u: Tensor) -> Tensor:
+        """(B, T, 2) gradient of the objective at ``u``."""
         g = (self.H @ self._flat(u)[:, :, None])[:, :, 0] + self.c
         return g.reshape(u.shape)
 
     def decrease(self, grad: Tensor, step: Tensor) -> tuple[Tensor, Tensor]:
+        """(B,) decrease of the objective along ``step`` from a point with gradient ``grad``, and
+        its linear part.
+        """
         d = self._flat(step)
         quad = (d * (self.H @ d[:, :, None])[:, :, 0]).sum(1)
         linear = -(self._flat(grad) * d).sum(1)
         return linear - 0.5 * quad, linear
 
     def hessian_diagonal(self) -> Tensor:
+        """(B, T, 2) diagonal of the Hessian."""
         return torch.diagonal(self.H, dim1=1, dim2=2).reshape(self.q.b.shape)
 
 

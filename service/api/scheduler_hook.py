@@ -19,19 +19,19 @@ def scheduler_hook(clock: Clock | None = None) -> LifespanHook:
     """A lifespan hook for ``create_app(..., lifespan_hooks=[...])`` that runs the
     scheduler on the app's database and sets ``app.state.scheduler``.
 
-    ``clock`` defaults to ``app.state.clock``. With ``cycle_scheduler_enabled`` false the
+    ``clock`` defaults to ``app.state.clock``. With ``cycle.scheduler_enabled`` false the
     hook does nothing.
     """
 
     @asynccontextmanager
     async def hook(app: FastAPI) -> AsyncIterator[None]:
         settings: Settings = app.state.settings
-        if not settings.cycle_scheduler_enabled:
+        if not settings.cycle.scheduler_enabled:
             yield
             return
         scheduler = HourlyScheduler(
             app.state.sessionmaker, settings, clock or app.state.clock,
-            minute=settings.cycle_minute, catch_up_hours=settings.cycle_catch_up_hours,
+            minute=settings.cycle.minute, catch_up_hours=settings.cycle.catch_up_hours,
             metrics=app.state.metrics,
         )  # fmt: skip
         app.state.scheduler = scheduler
