@@ -73,10 +73,19 @@ def _malformed(errors: list[FieldError]) -> InvalidError:
     return InvalidError(f"malformed telemetry body: {len(errors)} error(s)", errors)
 
 
+#: What a number too large for a float (a 400-digit integer) is told.
+TOO_LARGE = "must be a number of magnitude below 1.8e308"
+
+
 def _number(value: Any) -> float | None:
+    """``value`` as a float; None if it is not a number; inf if it is an integer too
+    large for a float (the caller names it, as :data:`TOO_LARGE`)."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         return None
-    return float(value)
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf
 
 
 def parse_json(body: bytes) -> list[Sample]:
@@ -97,10 +106,14 @@ def parse_json(body: bytes) -> list[Sample]:
         row_ok = True
         values: list[float] = []
         for name in NUMERIC:
-            number = _number(item.get(name))
+            raw = item.get(name)
+            number = _number(raw)
             if number is None:
                 rule = "required" if name not in item else "must be a number"
                 errors.append(FieldError(f"samples[{i}].{name}", rule))
+                row_ok = False
+            elif isinstance(raw, int) and math.isinf(number):
+                errors.append(FieldError(f"samples[{i}].{name}", TOO_LARGE))
                 row_ok = False
             else:
                 values.append(number)
@@ -159,6 +172,11 @@ def parse_csv(body: bytes) -> list[Sample]:
             bad = next(n for n, p in zip(NUMERIC, pos[1:], strict=True) if not _is_float(row[p]))
             errors.append(FieldError(f"samples[{i}].{bad}", "must be a number"))
             continue
+        huge = [n for n, p, x in zip(NUMERIC, pos[1:], v, strict=True)
+                if math.isinf(x) and _overflows(row[p])]  # fmt: skip
+        if huge:
+            errors.append(FieldError(f"samples[{i}].{huge[0]}", TOO_LARGE))
+            continue
         defrost = False
         if defrost_pos is not None:
             flag = row[defrost_pos].strip().lower()
@@ -170,6 +188,12 @@ def parse_csv(body: bytes) -> list[Sample]:
     if errors:
         raise _malformed(errors)
     return out
+
+
+def _overflows(text: str) -> bool:
+    """A finite number written out (``1e400``, 400 digits) that a float cannot hold, as
+    opposed to ``inf`` (rejected per row as not finite)."""
+    return "inf" not in text.lower()
 
 
 def _is_float(text: str) -> bool:

@@ -44,6 +44,7 @@ from service.api.routers import (
     telemetry,
 )
 from service.api.routers.dashboard import install as install_dashboard
+from service.api.server_errors import ServerErrorsAsProblems
 from service.clock import Clock, SystemClock
 from service.db.engine import make_engine
 from service.db.session import make_sessionmaker, session_scope
@@ -202,6 +203,7 @@ def create_app(
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     if settings.action_fast_path:
         app.fast_path = ActionFastPath(app.state)
+    app.add_middleware(ServerErrorsAsProblems)  # 503/500 as problem+json, counted below
     app.add_middleware(RequestMetricsMiddleware, metrics=app.state.metrics)
     # Routes match in order of inclusion, one by one: the gateways' poll of /action,
     # by far the most frequent request, comes first (no other path overlaps it).

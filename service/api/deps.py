@@ -31,6 +31,9 @@ from service.repo.buildings import get_building, single_building_id
 from service.settings import Settings
 
 BUILDING_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
+#: Largest integer id or count a query or path accepts (an INTEGER column of either
+#: back-end holds it); a larger one is a 422 naming the parameter, never a database error.
+MAX_INT32 = 2**31 - 1
 
 
 def get_db(request: Request) -> Iterator[Session]:

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Depends, Path, Response
 
 from controller.resample import HOUR_S
 from service.api.auth import PRICE
-from service.api.deps import Access, ClockDep, SessionDep, building_access
+from service.api.deps import MAX_INT32, Access, ClockDep, SessionDep, building_access
 from service.api.home_schemas import AWAY_MAX_DAYS, AwayIn, AwayOut
 from service.api.problem import ProblemError, problem_responses
 from service.db.models import AwayPeriod
@@ -62,7 +62,7 @@ def make_router(*, single: bool) -> APIRouter:
 
     @router.delete("/away/{away_id}", status_code=204, responses=problem_responses(404))
     def delete_away(
-        away_id: Annotated[int, Path(ge=1)], access: access_dep, session: SessionDep,
+        away_id: Annotated[int, Path(ge=1, le=MAX_INT32)], access: access_dep, session: SessionDep,
         clock: ClockDep,
     ) -> Response:  # fmt: skip
         """Cancel an away period. Audited."""

@@ -7,10 +7,12 @@ from typing import Any
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from sqlalchemy import text
+from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 
 from service.api.deps import MetricsDep, SessionDep
+from service.api.server_errors import RETRY_AFTER_S
+from service.db.models import Building
 from service.repo.params import count_param_versions
 
 router = APIRouter(tags=["health"])
@@ -33,13 +35,14 @@ def healthz() -> dict[str, str]:
 
 @router.get("/readyz", responses=_READY_DOC)
 def readyz(request: Request, session: SessionDep) -> JSONResponse:
-    """Ready when the database answers and, if a scheduler is configured, it runs.
+    """Ready when the database answers (its tables included) and, if a scheduler is
+    configured, it runs; a 503 says when to ask again (``Retry-After``).
 
     ``app.state.scheduler`` is None (none configured) or any object with ``running``.
     """
     checks: dict[str, Any] = {}
     try:
-        session.execute(text("SELECT 1"))
+        session.execute(select(Building.id).limit(1))  # a missing table is not ready
         checks["database"] = "ok"
     except SQLAlchemyError as exc:
         checks["database"] = f"error: {type(exc).__name__}"
@@ -49,7 +52,10 @@ def readyz(request: Request, session: SessionDep) -> JSONResponse:
     else:
         checks["scheduler"] = "running" if getattr(scheduler, "running", False) else "stopped"
     ready = checks["database"] == "ok" and checks["scheduler"] != "stopped"
-    return JSONResponse({"ready": ready, "checks": checks}, status_code=200 if ready else 503)
+    headers = None if ready else {"Retry-After": str(RETRY_AFTER_S)}
+    return JSONResponse(
+        {"ready": ready, "checks": checks}, status_code=200 if ready else 503, headers=headers
+    )
 
 
 @router.get("/metrics", response_class=Response)

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from controller.params import STATE_NAMES, STATE_UNITS, ParamBounds
 from service.api.auth import OPERATOR_ONLY
-from service.api.deps import Access, SessionDep, building_access
+from service.api.deps import MAX_INT32, Access, SessionDep, building_access
 from service.api.params_exclusions import exclusions_in_words, learning_exclusions
 from service.api.problem import ProblemError
 from service.db.models import ParamVersion
@@ -114,7 +114,9 @@ def make_router(*, single: bool) -> APIRouter:
     def read_history(
         request: Request, access: access_dep, session: SessionDep,
         limit: Annotated[int, Query(ge=1, le=500)] = 50,
-        before: Annotated[int | None, Query(ge=1, description="Cursor: a version.")] = None,
+        before: Annotated[
+            int | None, Query(ge=1, le=MAX_INT32, description="Cursor: a version.")
+        ] = None,
     ) -> dict[str, Any]:  # fmt: skip
         """Every parameter version, newest first, paged by ``next``."""
         rows = list_param_versions(

@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 
 from service.api.auth import OPERATOR_ONLY, POST_DATA
 from service.api.deps import (
+    MAX_INT32,
     Access,
     ClockDep,
     MetricsDep,
@@ -137,7 +138,7 @@ def make_router(*, single: bool) -> APIRouter:
         from_: Annotated[IsoDatetime | None, Query(alias="from")] = None,
         to: Annotated[IsoDatetime | None, Query()] = None,
         resolution: Annotated[Literal["5min", "hourly"], Query()] = "5min",
-        limit: Annotated[int | None, Query(ge=1)] = None,
+        limit: Annotated[int | None, Query(ge=1, le=MAX_INT32)] = None,
         cursor: Annotated[str | None, Query(pattern=r"^-?\d{1,12}$")] = None,
     ) -> Response:  # fmt: skip
         """Stored samples in [from, to), JSON or CSV (``Accept: text/csv``), paged.
