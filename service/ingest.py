@@ -142,6 +142,13 @@ def parse_json(body: bytes) -> list[Sample]:
 def parse_csv(body: bytes) -> list[Sample]:
     """Samples of CSV with a header row naming ``ts, t_in_c, …`` (and optional ``defrost``)."""
     try:
+        return _parse_csv(body)
+    except csv.Error as exc:  # e.g. a stray carriage return inside a field
+        raise _malformed([FieldError("body", f"must be CSV: {exc}")]) from None
+
+
+def _parse_csv(body: bytes) -> list[Sample]:
+    try:
         text = body.decode("utf-8-sig")
     except UnicodeDecodeError:
         raise _malformed([FieldError("body", "must be UTF-8 text")]) from None

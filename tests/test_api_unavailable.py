@@ -167,3 +167,10 @@ def test_any_other_failure_is_a_500_problem(served: Any, monkeypatch: pytest.Mon
     monkeypatch.setattr("service.api.routers.buildings.list_buildings", broken)
     problem = assert_problem(client.get("/v1/buildings", headers=headers), 500)
     assert "a bug" not in problem["detail"]  # details go to the log only
+
+
+def test_csv_the_csv_module_cannot_read_is_422(served: Any) -> None:
+    _, _, _, client, headers = served
+    body = "ts\r,t_in_c\n"  # a carriage return inside an unquoted field (found by Schemathesis)
+    r = client.post(f"{B}/telemetry", content=body, headers={**headers, "content-type": "text/csv"})
+    assert_problem(r, 422)

@@ -4,12 +4,21 @@ For each operation and each key (operator for all buildings, operator for one bu
 gateway, homeowner) Schemathesis generates schema-valid and schema-invalid requests, on
 the real building's path and on generated ids. Every response must be a non-5xx one whose
 status code is documented and whose body and content type match the documented schema
-(errors are ``application/problem+json``). Examples are few per operation and derandomised
-(fixed seed), so CI runs the same requests each time.
+(errors are ``application/problem+json``). Examples are few per operation, and random:
+each run draws a seed (``BLDGCTL_SCHEMATHESIS_SEED`` replays one), each (operation, role,
+back-end) its own seed from it, named in any failure; over runs the requests differ.
+
+A stateful run follows the document's links (:mod:`service.api.openapi_extra`: from
+``POST /v1/buildings`` to the operations behind the id it creates) and those Schemathesis
+infers (the ids ``GET /v1/buildings`` lists), with the same checks, and must reach
+operations behind a real building's id.
 """
 
 from __future__ import annotations
 
+import copy
+import os
+import secrets
 from collections.abc import Iterator
 from typing import Any
 
@@ -17,7 +26,7 @@ import pytest
 import schemathesis
 from conftest import BACKENDS, BUILDING, auth, fresh_db_url
 from fastapi import FastAPI
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
 from schemathesis import GenerationMode
 from schemathesis.specs.openapi.checks import positive_data_acceptance
@@ -33,6 +42,8 @@ ROLES = ("operator", "operator-for-building", "gateway", "homeowner")
 # Generated requests per (operation, role, back-end): PostgreSQL repeats the SQLite run's
 # kinds of request to catch dialect differences, so fewer suffice there.
 EXAMPLES = {"sqlite": 10, "postgres": 4}
+#: This run's seed: random unless BLDGCTL_SCHEMATHESIS_SEED replays a failed run's.
+RUN_SEED = int(os.environ.get("BLDGCTL_SCHEMATHESIS_SEED") or secrets.randbits(32))
 
 
 def _operations() -> list[tuple[str, str]]:
@@ -44,6 +55,17 @@ def _operations() -> list[tuple[str, str]]:
 
 
 OPERATIONS = _operations()
+
+
+def _without_security(spec: dict[str, Any]) -> dict[str, Any]:
+    """The document without its bearer scheme: each test sends its role's key itself
+    (declared, the header would be generated, and "missing" in negative cases, too)."""
+    out = copy.deepcopy(spec)
+    out.get("components", {}).pop("securitySchemes", None)
+    for operations in out["paths"].values():
+        for operation in operations.values():
+            operation.pop("security", None)
+    return out
 
 
 class Env:
@@ -67,7 +89,9 @@ class Env:
             ):
                 self.tokens[name] = create_key(s, role=role, building_id="house-1")[1]
             s.commit()
-        self.schema = schemathesis.openapi.from_asgi("/openapi.json", self.app)
+        self.schema = schemathesis.openapi.from_dict(_without_security(self.app.openapi()))
+        self.schema.app = self.app
+        self.schema.location = "/openapi.json"
 
     def reset_buildings(self) -> None:
         """Drop the buildings generated POSTs created, so short paths serve house-1 again."""
@@ -120,10 +144,11 @@ def test_operation_conforms_for_every_role(env: Env, method: str, path: str, rol
     env.reset_buildings()
     headers = auth(env.tokens[role])
     seen: set[int] = set()
+    case_seed = RUN_SEED + OPERATIONS.index((method, path)) * len(ROLES) + ROLES.index(role)
 
+    @seed(case_seed)
     @settings(
         max_examples=EXAMPLES[env.backend],
-        derandomize=True,
         deadline=None,
         database=None,
         suppress_health_check=list(HealthCheck),
@@ -136,5 +161,57 @@ def test_operation_conforms_for_every_role(env: Env, method: str, path: str, rol
         if case.meta.generation.mode.is_positive and response.status_code == 422:
             _assert_semantic_refusal(response)
 
-    check()
+    try:
+        check()
+    except BaseException as exc:
+        exc.add_note(f"replay: BLDGCTL_SCHEMATHESIS_SEED={RUN_SEED} (this case's seed {case_seed})")
+        raise
     assert seen and max(seen) < 500, seen
+
+
+#: Scenarios of the stateful run and the most calls in each, per back-end.
+STATEFUL = {"sqlite": (15, 6), "postgres": (5, 6)}
+
+
+def test_stateful_links_reach_the_operations_behind_a_building(env: Env) -> None:
+    env.reset_buildings()
+    headers = auth(env.tokens["operator"])
+    reached: set[str] = set()
+    statuses: set[int] = set()
+
+    @seed(RUN_SEED)  # the state machine's run reads the seed from its class
+    class Machine(env.schema.as_state_machine()):  # type: ignore[misc]
+        def get_call_kwargs(self, case: Any) -> dict[str, Any]:
+            return {"headers": headers}
+
+        def after_call(self, response: Any, case: Any) -> None:
+            statuses.add(response.status_code)
+            if (case.path_parameters or {}).get("building_id") and response.status_code < 400:
+                reached.add(f"{case.method} {case.path}")  # a real building's id
+
+        def validate_response(
+            self, response: Any, case: Any, additional_checks: Any = None, **kwargs: Any
+        ) -> None:
+            case.validate_response(response, excluded_checks=[SEMANTIC], transport_kwargs=kwargs)
+            if case.meta.generation.mode.is_positive and response.status_code == 422:
+                _assert_semantic_refusal(response)
+
+    scenarios, steps = STATEFUL[env.backend]
+    try:
+        Machine.run(
+            settings=settings(
+                max_examples=scenarios,
+                stateful_step_count=steps,
+                deadline=None,
+                database=None,
+                phases=[Phase.generate],
+                suppress_health_check=list(HealthCheck),
+            )
+        )
+    except BaseException as exc:
+        exc.add_note(f"stateful run of BLDGCTL_SCHEMATHESIS_SEED={RUN_SEED}")
+        raise
+    assert max(statuses) < 500, statuses
+    # Ids from responses (the building list, a created building) reached the operations
+    # behind them, not only the building itself.
+    assert len(reached) >= 3, reached

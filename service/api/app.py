@@ -29,6 +29,7 @@ from service.api.auth_cache import PrincipalCache
 from service.api.fast_action import ActionFastPath
 from service.api.logs import redact_keys_in_logs
 from service.api.metrics import Metrics, RequestMetricsMiddleware
+from service.api.openapi_extra import install_openapi_extras
 from service.api.problem import install_problem_handlers, problem_response, problem_responses
 from service.api.routers import (
     action,
@@ -200,6 +201,7 @@ def create_app(
     app.state.lifespan_hooks = [bootstrap_operator_key, redact_keys_in_logs, *lifespan_hooks]
 
     install_problem_handlers(app)
+    install_openapi_extras(app)  # the bearer scheme, links between operations
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     if settings.action_fast_path:
         app.fast_path = ActionFastPath(app.state)
