@@ -196,6 +196,17 @@ def action_from_plan(plan: Plan) -> Action:
     )
 
 
+def with_fallback_schedule(action: Action, schedule: tuple[FallbackStep, ...]) -> Action:
+    """``action`` with the 24-hour ``schedule`` the gateway falls back to, and with
+    ``backup_allowed`` from one source for the hour: a fallback or hold answer (the
+    thermostat) allows backup heat exactly when the schedule's first hour does (not above
+    ``bh_lockout_above_c``); an MPC answer when its plan uses backup heat and that hour
+    allows it."""
+    first = schedule[0].backup_allowed if schedule else True
+    allowed = first if action.source != "mpc" else action.backup_allowed and first
+    return replace(action, fallback_schedule=schedule, backup_allowed=allowed)
+
+
 def carried_over_action(plan: Plan, *, hour_ts: int) -> Action | None:
     """The action for ``hour_ts`` taken from an earlier MPC plan's later step, if it has one.
 
@@ -267,24 +278,23 @@ def current_action_span(
         )  # fmt: skip
         held = replace(
             base, source="hold", generated_at=max(base.generated_at, int(hold.start_ts)),
-            fallback_schedule=schedule,
         )  # fmt: skip
-        return held, span
+        return with_fallback_schedule(held, schedule), span
     if plan is not None:
-        return replace(action_from_plan(plan), fallback_schedule=schedule), span
+        return with_fallback_schedule(action_from_plan(plan), schedule), span
     hour = at_ts // HOUR_S * HOUR_S
     earlier = latest_plan_covering(
         session, building_id=building.id, hour_ts=hour, max_age_h=carry_over_h
     )
     carried = None if earlier is None else carried_over_action(earlier, hour_ts=hour)
     if carried is not None:
-        return replace(carried, fallback_schedule=schedule), span
+        return with_fallback_schedule(carried, schedule), span
     if latest_param_version(session, building_id=building.id) is None:
         reason = "no plan: no parameters have been learned for this building yet"
     else:
         reason = f"no plan stored for the hour starting {iso(at_ts // HOUR_S * HOUR_S)}"
     action = fallback_action(building, at_ts=at_ts, reason=reason, ov=ov)
-    return replace(action, fallback_schedule=schedule), span
+    return with_fallback_schedule(action, schedule), span
 
 
 def constant_span(building: Building, ov: Overrides, at_ts: int) -> tuple[int, int]:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import replace
 from typing import Any, cast
 
 import numpy as np
@@ -23,6 +22,7 @@ from service.actions import (
     fallback_action,
     fallback_schedule,
     fallback_span,
+    with_fallback_schedule,
 )
 from service.cycle.decision import Decision, NewVersion
 from service.cycle.errors import FitError
@@ -181,7 +181,7 @@ def write_cycles(
             t_out_c=None if fc is None else fc.t_out_c,
         )  # fmt: skip
         action = action_from_plan(Plan(**p))  # as stored: what /action reads back
-        out.append((replace(action, fallback_schedule=schedule), p["param_version"]))
+        out.append((with_fallback_schedule(action, schedule), p["param_version"]))
     return out
 
 
