@@ -117,7 +117,10 @@ def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: i
     from service.plan_events import notify_plans_changed
     from service.settings import Settings
 
-    settings = Settings(database_url=url, cycle_history_days=5, cycle_scheduler_enabled=False)
+    # rate_limit_rps=0: the load is one key's, far past any per-key rate limit.
+    settings = Settings(
+        database_url=url, cycle_history_days=5, cycle_scheduler_enabled=False, rate_limit_rps=0
+    )
     set_switch_interval(switch_s or settings.gil_switch_interval_s)  # as `bldgctl serve`
     stop = threading.Event()
     done: list[float] = []

@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         url = f"sqlite:///{Path(tmp) / 'bench.db'}"
         upgrade_url(url)
-        settings = Settings(database_url=url)
+        settings = Settings(database_url=url, rate_limit_rps=0)  # a simulated year, fast
         clock = ManualClock(loop_start)
         app = create_app(settings, clock=clock)
         factory = app.state.sessionmaker

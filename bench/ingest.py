@@ -45,7 +45,8 @@ def year_rows(start: int, n: int) -> list[str]:
 
 def setup(url: str) -> tuple[httpx.AsyncClient, str, object]:
     upgrade_url(url)
-    app = create_app(Settings(database_url=url, max_body_bytes=64 * 1024 * 1024))
+    # rate_limit_rps=0: the benchmark's one key posts far past any per-key rate limit.
+    app = create_app(Settings(database_url=url, max_body_bytes=64 * 1024 * 1024, rate_limit_rps=0))
     with make_sessionmaker(app.state.engine)() as s:
         create_building(s, building_id="bench", name="Bench", timezone="UTC", p_hp_max_kw=5,
                         p_bh_max_kw=6)  # fmt: skip

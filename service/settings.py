@@ -81,6 +81,17 @@ class Settings(BaseSettings):
             "the answer are cached (the same bytes; anything else goes through the app)."
         ),
     )
+    rate_limit_rps: float = Field(
+        default=20.0,
+        ge=0,
+        description=(
+            "Requests a second each API key may make on average, per process (0: no limit); "
+            "past it and the burst, 429 with Retry-After."
+        ),
+    )
+    rate_limit_burst: int = Field(
+        default=200, ge=1, description="Requests an API key may make at once (token bucket)."
+    )
     page_limit_default: int = Field(default=2016, ge=1, description="Default page size of exports.")
     page_limit_max: int = Field(default=50_000, ge=1, description="Largest page size of exports.")
     bootstrap_key_file: Path | None = Field(

@@ -31,6 +31,7 @@ from service.api.logs import redact_keys_in_logs
 from service.api.metrics import Metrics, RequestMetricsMiddleware
 from service.api.openapi_extra import install_openapi_extras
 from service.api.problem import install_problem_handlers, problem_response, problem_responses
+from service.api.rate_limit import RateLimiter
 from service.api.routers import (
     action,
     away,
@@ -58,8 +59,8 @@ _PER_BUILDING = (telemetry, forecast, action, discomfort, params, cycle, hold, a
 # Documented errors (problem+json) of each group of routes; a route adds its own (415, 409).
 # Any request may be 413 (BodyLimitMiddleware), any authenticated one 401/403/422.
 _ANY = problem_responses(413)
-_AUTHENTICATED = problem_responses(401, 403, 413, 422)
-_SCOPED = problem_responses(401, 403, 404, 413, 422)
+_AUTHENTICATED = problem_responses(401, 403, 413, 422, 429)
+_SCOPED = problem_responses(401, 403, 404, 413, 422, 429)
 _SCOPED_PREFIX = "/v1/buildings/{building_id}"
 
 
@@ -198,6 +199,7 @@ def create_app(
     app.state.principal_cache = PrincipalCache(ttl_s=settings.auth_cache_ttl_s)
     app.state.principal_cache.listen()
     app.state.scheduler = None
+    app.state.rate_limiter = RateLimiter(settings.rate_limit_rps, settings.rate_limit_burst)
     app.state.lifespan_hooks = [bootstrap_operator_key, redact_keys_in_logs, *lifespan_hooks]
 
     install_problem_handlers(app)

@@ -68,7 +68,9 @@ ClockDep = Annotated[Clock, Depends(get_clock)]
 def get_principal(request: Request, session: SessionDep) -> Principal:
     # The session opens a connection only if the key cache misses.
     cache = request.app.state.principal_cache
-    return authenticate(session, request.headers.get("authorization"), cache, request.scope)
+    principal = authenticate(session, request.headers.get("authorization"), cache, request.scope)
+    request.app.state.rate_limiter.check(principal.key_id)
+    return principal
 
 
 PrincipalDep = Annotated[Principal, Depends(get_principal)]
@@ -175,9 +177,11 @@ def scoped_access(
 async def _principal_async(request: Request) -> Principal:
     state = request.app.state
     header = request.headers.get("authorization")
-    return await authenticate_async(
+    principal = await authenticate_async(
         state.sessionmaker, header, state.principal_cache, request.scope
     )
+    state.rate_limiter.check(principal.key_id)
+    return principal
 
 
 def role_access(roles: Collection[str]) -> Callable[..., Principal]:

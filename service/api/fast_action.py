@@ -14,6 +14,9 @@ Its answers are the route's own (:func:`~service.api.routers.action.build_action
 built once per cached answer and status and then replayed, so both are byte-identical.
 It counts them in the request metrics under the route's template, as the app would.
 
+It takes the key's token from the rate limit (:mod:`service.api.rate_limit`) as the app
+would; a key over its rate is left to the app, which answers 429.
+
 Anything else (a query string such as ``?at=``, a request body, an unknown or refused
 key, a 403, a cache miss, any other path or method) is left to the app, which answers it
 as before, errors and their order included.
@@ -85,6 +88,8 @@ class ActionFastPath:
             return False
         if not principal.may_access(building_id):
             return False
+        if state.rate_limiter.take(principal.key_id) > 0:
+            return False  # the app answers the 429 (its own check refuses it too)
         settings = state.settings
         found = cache.get(building_id, settings.action_carry_over_h, state.clock.now_ts())
         if found is None:

@@ -109,12 +109,15 @@ class DemoState:
 def demo_settings(settings: Settings, speed_s_per_hour: float = 2.0) -> Settings:
     """``settings`` for the demo, where not given explicitly: its own SQLite file; the
     scheduler polls the accelerated clock every 5 simulated minutes and runs only the
-    newest due hour (a late plan for an hour that has passed would serve no one)."""
+    newest due hour (a late plan for an hour that has passed would serve no one); no
+    per-key rate limit (its gateway runs on the accelerated clock)."""
     given = settings.model_fields_set
     defaults = {
         "database_url": DEMO_DATABASE_URL,
         "cycle_poll_s": max(speed_s_per_hour / 12.0, 0.02),
         "cycle_catch_up_hours": 0,
+        # The simulated gateway polls at the accelerated clock's pace, not a real one's.
+        "rate_limit_rps": 0.0,
     }
     return settings.model_copy(update={k: v for k, v in defaults.items() if k not in given})
 

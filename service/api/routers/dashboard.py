@@ -168,7 +168,7 @@ def _to_page() -> RedirectResponse:
 
 def install(app: FastAPI) -> None:
     """Add the JSON routes, the page at ``/dashboard`` and its files at ``/dashboard/static``."""
-    app.include_router(router, responses=problem_responses(401, 403, 404, 413, 422))
+    app.include_router(router, responses=problem_responses(401, 403, 404, 413, 422, 429))
     app.add_api_route("/dashboard", _page, methods=["GET"], include_in_schema=False)
     app.add_api_route(
         "/dashboard/",
