@@ -65,8 +65,12 @@ class IngestReport:
             "accepted": self.accepted,
             "duplicates": self.duplicates,
             "rejected": len(self.rejections),
-            "rejections": [r.as_dict() for r in self.rejections],
+            "rejections": [r.as_dict() for r in self.rejections[:MAX_LISTED_REJECTIONS]],
         }
+
+
+#: Rejections listed in an answer at most (``rejected`` counts them all): the first ones.
+MAX_LISTED_REJECTIONS = 1000
 
 
 def _malformed(errors: list[FieldError]) -> InvalidError:

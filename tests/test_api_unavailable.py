@@ -164,7 +164,7 @@ def test_any_other_failure_is_a_500_problem(served: Any, monkeypatch: pytest.Mon
     def broken(*_a: Any, **_k: Any) -> Any:
         raise RuntimeError("a bug")
 
-    monkeypatch.setattr("service.api.routers.buildings.list_buildings", broken)
+    monkeypatch.setattr("service.api.routers.buildings.buildings_page", broken)
     problem = assert_problem(client.get("/v1/buildings", headers=headers), 500)
     assert "a bug" not in problem["detail"]  # details go to the log only
 

@@ -2,12 +2,13 @@
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Path, Response
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
 
 from controller.resample import HOUR_S
 from service.api.auth import PRICE
 from service.api.deps import MAX_INT32, Access, ClockDep, SessionDep, building_access
 from service.api.home_schemas import AWAY_MAX_DAYS, AwayIn, AwayOut
+from service.api.paging import AWAY_CURSOR, away_page, link_next, relative_url
 from service.api.problem import ProblemError, problem_responses
 from service.db.models import AwayPeriod
 from service.errors import FieldError, InvalidError
@@ -26,9 +27,21 @@ def make_router(*, single: bool) -> APIRouter:
     access_dep = Annotated[Access, Depends(building_access(PRICE, single=single))]
 
     @router.get("/away", response_model=list[AwayOut])
-    def read_away(access: access_dep, session: SessionDep, clock: ClockDep) -> list[AwayOut]:
-        """Away periods that have not ended, in order."""
-        rows = list_away(session, building_id=access.building.id, after_ts=clock.now_ts())
+    def read_away(
+        request: Request, response: Response, access: access_dep, session: SessionDep,
+        clock: ClockDep,
+        limit: Annotated[int, Query(ge=1, le=500)] = 100,
+        after: Annotated[
+            str | None, Query(pattern=AWAY_CURSOR, description="Cursor from the Link header.")
+        ] = None,
+    ) -> list[AwayOut]:  # fmt: skip
+        """Away periods that have not ended, in order, paged: a ``Link: <…>; rel="next"``
+        header (relative) names the next page."""
+        rows, cursor = away_page(
+            session, building_id=access.building.id, after_ts=clock.now_ts(), cursor=after,
+            limit=limit,
+        )  # fmt: skip
+        link_next(response, None if cursor is None else relative_url(request, after=cursor))
         return [_out(r) for r in rows]
 
     @router.post(

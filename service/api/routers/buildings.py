@@ -5,16 +5,24 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Response
+from fastapi import APIRouter, Depends, Query, Request, Response
 
 from service.api.auth import OPERATOR_ONLY, PRICE, Principal
-from service.api.deps import Access, ClockDep, SessionDep, building_access, role_access
+from service.api.deps import (
+    BUILDING_ID_PATTERN,
+    Access,
+    ClockDep,
+    SessionDep,
+    building_access,
+    role_access,
+)
 from service.api.home_schemas import HOMEOWNER_SETTINGS, BuildingPatch, settings_errors
+from service.api.paging import buildings_page, link_next, relative_url
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import BuildingCreate, BuildingOut
 from service.errors import InvalidError
 from service.plan_events import notify_plans_changed
-from service.repo.buildings import create_building, list_buildings
+from service.repo.buildings import create_building
 from service.repo.home import SETTING_COLUMNS, update_settings
 from service.repo.params import add_param_version, check_theta_state
 
@@ -64,10 +72,23 @@ def create(
 
 
 @router.get("", response_model=list[BuildingOut])
-def list_all(principal: OperatorDep, session: SessionDep) -> list[BuildingOut]:
-    """Every building the operator key may see."""
+def list_all(
+    request: Request,
+    response: Response,
+    principal: OperatorDep,
+    session: SessionDep,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    after: Annotated[
+        str | None,
+        Query(pattern=BUILDING_ID_PATTERN, description="Cursor: the last id of a page."),
+    ] = None,
+) -> list[BuildingOut]:
+    """The buildings the operator key may see, by id, paged: a ``Link: <…>; rel="next"``
+    header (relative) names the next page."""
     only = None if principal.building_id is None else [principal.building_id]
-    return [BuildingOut.of(b) for b in list_buildings(session, only_ids=only)]
+    rows, cursor = buildings_page(session, only_ids=only, after_id=after, limit=limit)
+    link_next(response, None if cursor is None else relative_url(request, after=cursor))
+    return [BuildingOut.of(b) for b in rows]
 
 
 @router.patch("/{building_id}", response_model=BuildingOut, responses=problem_responses(400, 415))

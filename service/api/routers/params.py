@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 from controller.params import STATE_NAMES, STATE_UNITS, ParamBounds
 from service.api.auth import OPERATOR_ONLY
 from service.api.deps import MAX_INT32, Access, SessionDep, building_access
+from service.api.paging import relative_url
 from service.api.params_exclusions import exclusions_in_words, learning_exclusions
 from service.api.problem import ProblemError
 from service.db.models import ParamVersion
@@ -125,7 +126,7 @@ def make_router(*, single: bool) -> APIRouter:
         next_url = None
         if len(rows) > limit:
             rows = rows[:limit]
-            next_url = str(request.url.include_query_params(before=rows[-1].version))
+            next_url = relative_url(request, before=rows[-1].version)  # not from Host
         return {"versions": [version_json(v) for v in rows], "next": next_url}
 
     return router

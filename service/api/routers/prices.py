@@ -42,7 +42,8 @@ def make_router(*, single: bool) -> APIRouter:
         body: PricesIn, access: access_dep, session: SessionDep, clock: ClockDep
     ) -> PricesOut:
         """Store hourly prices ($/kWh, −1…10); a later post of an hour replaces it. Eq. 7,
-        the MPC's tariff term and the explanation use them from the next cycle on."""
+        the MPC's tariff term and the explanation use them from the next cycle on. The
+        answer lists the hours stored (in order), not the span between them."""
         rows = [(to_epoch(h.ts), h.usd_per_kwh) for h in body.hours]
         n = store_prices(
             session, building_id=access.building.id, prices=rows,
@@ -50,10 +51,8 @@ def make_router(*, single: bool) -> APIRouter:
         )  # fmt: skip
         session.commit()
         notify_plans_changed([access.building.id])
-        first = min(ts for ts, _ in rows)
-        last = max(ts for ts, _ in rows)
-        return PricesOut(
-            stored=n, hours=_window(access, session, first, (last - first) // HOUR_S + 1)
-        )
+        # What was stored, in order: never the span between (two hours a year apart).
+        stored = [PriceHourOut(ts=iso(ts), usd_per_kwh=p, posted=True) for ts, p in sorted(rows)]
+        return PricesOut(stored=n, hours=stored)
 
     return router

@@ -19,6 +19,7 @@ from service.api.deps import (
     SettingsDep,
     building_access,
 )
+from service.api.paging import relative_url
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import IsoDatetime
 from service.ingest import REQUIRED, ingest, parse_body
@@ -157,7 +158,7 @@ def make_router(*, single: bool) -> APIRouter:
         page = _five_minute_page if resolution == "5min" else _hourly_page
         key, header, items, table, next_ts = page(session, bid, start, end, size)
         next_url = (
-            None if next_ts is None else str(request.url.include_query_params(cursor=next_ts))
+            None if next_ts is None else relative_url(request, cursor=next_ts)  # not from Host
         )
         headers = {} if next_url is None else {"Link": f'<{next_url}>; rel="next"'}
         if as_csv:
