@@ -1,7 +1,9 @@
-# A fleet deployment: PostgreSQL, two API replicas and one worker that runs the hourly
-# control cycles, all from the image of the repository's Dockerfile.
+# A fleet deployment: PostgreSQL, two API replicas behind a TLS reverse proxy (Caddy,
+# deploy/Caddyfile) and one worker that runs the hourly control cycles, all but the proxy
+# from the image of the repository's Dockerfile.
 #
-#   POSTGRES_PASSWORD=... docker compose -f deploy/compose.yaml up -d --build
+#   POSTGRES_PASSWORD=... BLDGCTL_SITE_ADDRESS=bldgctl.example.org \
+#     docker compose -f deploy/compose.yaml up -d --build
 #   docker compose -f deploy/compose.yaml exec api bldgctl keys create --role operator
 #
 # `bldgctl serve --no-scheduler` is an API replica that leaves the cycles to the worker;
@@ -57,9 +59,9 @@ services:
     command: ["serve", "--no-scheduler"]
     deploy:
       replicas: 2
-    # One host port per replica; put a load balancer in front for a single address.
-    ports:
-      - "8080-8081:8080"
+    # Reached only through the proxy (https); no host port of its own.
+    expose:
+      - "8080"
     healthcheck:
       # /readyz: the process answers and its database does (503 otherwise).
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/readyz', timeout=4)"]
@@ -80,5 +82,24 @@ services:
       retries: 3
       start_period: 60s
 
+  # TLS termination and load balancing over the api replicas: https on 443, and port 80
+  # redirecting to it. A public site address gets a certificate by itself (ACME).
+  proxy:
+    image: caddy:2
+    restart: unless-stopped
+    environment:
+      BLDGCTL_SITE_ADDRESS: "${BLDGCTL_SITE_ADDRESS:-localhost}"
+    ports:
+      - "80:80"
+      - "443:443"
+    volumes:
+      - ./Caddyfile:/etc/caddy/Caddyfile:ro
+      - caddy_data:/data
+      - caddy_config:/config
+    depends_on:
+      - api
+
 volumes:
   pgdata:
+  caddy_data:
+  caddy_config:

@@ -59,7 +59,7 @@ ENDPOINTS: list[tuple[str, str, Callable[[], Any] | None, set[str], int]] = [
     ("GET", f"{B}/params/history", None, OP, 200),
     ("GET", "/healthz", None, ALL | {"none"}, 200),
     ("GET", "/readyz", None, ALL | {"none"}, 200),
-    ("GET", "/metrics", None, ALL | {"none"}, 200),
+    ("GET", "/metrics", None, OP, 200),  # an operator key: its series name buildings
 ]
 # Short paths get the same rules (the daemon in this module has one building until a
 # POST /v1/buildings adds more, so those run against a fresh single-building app below).

@@ -15,6 +15,7 @@ from fastapi import FastAPI
 from starlette.testclient import TestClient
 
 from service.api.app import create_app
+from service.repo.keys import create_key
 from service.settings import Settings
 
 
@@ -53,7 +54,11 @@ def test_metrics_count_requests_ingest_fallbacks_and_versions(
     client.post("/v1/buildings/house-1/telemetry", json={"samples": [s, s, {**s, "t_in_c": 99}]},
                 headers=gw)  # fmt: skip
     client.get("/v1/buildings/house-1/action", headers=gw)
-    text = client.get("/metrics").text
+    op = auth(make_key("operator"))
+    assert client.get("/metrics").status_code == 401  # an operator key only
+    assert client.get("/metrics", headers=gw).status_code == 403
+    assert client.get("/metrics", headers=auth(make_key("operator", "house-1"))).status_code == 403
+    text = client.get("/metrics", headers=op).text
     assert 'bldgctl_ingest_samples_total{outcome="accepted"} 1.0' in text
     assert 'bldgctl_ingest_samples_total{outcome="duplicates"} 1.0' in text
     assert 'bldgctl_ingest_samples_total{outcome="rejected"} 1.0' in text
@@ -61,19 +66,22 @@ def test_metrics_count_requests_ingest_fallbacks_and_versions(
     assert 'route="/v1/buildings/{building_id}/action"' in text
     assert "bldgctl_cycle_duration_seconds_count 0.0" in text
     app.state.metrics.cycle_duration.observe(1.5)
-    assert "bldgctl_cycle_duration_seconds_count 1.0" in client.get("/metrics").text
+    assert "bldgctl_cycle_duration_seconds_count 1.0" in client.get("/metrics", headers=op).text
     assert "bldgctl_parameter_versions" in text
 
 
 def test_two_apps_in_one_process_keep_separate_registries(settings: Settings) -> None:
     a, b = create_app(settings), create_app(settings)
+    with a.state.sessionmaker() as s:
+        op = auth(create_key(s, role="operator")[1])
+        s.commit()
     with TestClient(a) as ca, TestClient(b) as cb:
         for _ in range(3):
             ca.get("/healthz")
         cb.get("/healthz")
         line = 'bldgctl_http_requests_total{method="GET",route="/healthz",status="200"}'
-        assert f"{line} 3.0" in ca.get("/metrics").text
-        assert f"{line} 1.0" in cb.get("/metrics").text
+        assert f"{line} 3.0" in ca.get("/metrics", headers=op).text
+        assert f"{line} 1.0" in cb.get("/metrics", headers=op).text
     a.state.engine.dispose()
     b.state.engine.dispose()
 

@@ -82,7 +82,7 @@ def test_cycle_returns_the_action_and_phase_timings(
     ).json()
     assert body["action"] == action and action["source"] == "mpc"
     assert action["reason"] == body["reason"] and action["valid_from"] == iso(hour)
-    metrics = client.get("/metrics").text
+    metrics = client.get("/metrics", headers=auth(keys["operator"])).text
     assert 'bldgctl_cycle_runs_total{source="mpc"} 1.0' in metrics
     assert "bldgctl_cycle_duration_seconds_count 1.0" in metrics
     assert 'bldgctl_parameter_versions{building="h1"} 2.0' in metrics

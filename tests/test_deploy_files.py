@@ -150,7 +150,7 @@ def test_compose_file(tmp_path: Path) -> None:
     assert worker["command"] == ["worker"]
     commands = _cli_commands() | FUTURE
     for name, service in services.items():
-        if name == "postgres":
+        if name in ("postgres", "proxy"):  # not bldgctl's image (proxy: test_exposure.py)
             continue
         cmd = service["command"]
         assert cmd[0] in commands and set(a for a in cmd if a.startswith("--")) <= FUTURE

@@ -140,11 +140,10 @@ PER_BUILDING: dict[tuple[str, str], Rule] = {
 RULES: dict[tuple[str, str], Rule] = {
     ("GET", "/openapi.json"): Rule(PUBLIC),
     ("GET", "/docs"): Rule(PUBLIC),
-    ("GET", "/docs/oauth2-redirect"): Rule(PUBLIC),
-    ("GET", "/redoc"): Rule(PUBLIC),
+    ("GET", "/docs/static"): Rule(PUBLIC, url="/docs/static/swagger-ui.css"),
     ("GET", "/healthz"): Rule(PUBLIC),
     ("GET", "/readyz"): Rule(PUBLIC),
-    ("GET", "/metrics"): Rule(PUBLIC),
+    ("GET", "/metrics"): Rule(OP, global_only=True),
     ("GET", "/dashboard"): Rule(PUBLIC),
     ("GET", "/dashboard/"): Rule(PUBLIC, ok=308),
     ("GET", "/dashboard/static"): Rule(PUBLIC, url="/dashboard/static/app.js"),

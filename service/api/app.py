@@ -26,6 +26,7 @@ from controller import __version__
 from service.api.action_cache import ActionCache
 from service.api.auth import verify_in_database
 from service.api.auth_cache import PrincipalCache
+from service.api.docs_page import install_docs
 from service.api.fast_action import ActionFastPath
 from service.api.logs import redact_keys_in_logs
 from service.api.metrics import Metrics, RequestMetricsMiddleware
@@ -182,7 +183,8 @@ def create_app(
         version=__version__,
         summary="Learning, physics-informed MPC for homes with a heat pump and backup heater.",
         lifespan=lifespan,
-        docs_url="/docs",
+        docs_url=None,  # service.api.docs_page: Swagger UI from the installed package
+        redoc_url=None,  # a CDN page
         responses=_ANY,
     )
     engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
@@ -225,4 +227,5 @@ def create_app(
     for module in per_building[1:]:
         app.include_router(module.make_router(single=True), responses=_SCOPED)
     install_dashboard(app)  # /dashboard and its read-only /v1/dashboard JSON
+    install_docs(app)
     return app

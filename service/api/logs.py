@@ -4,7 +4,8 @@ The app itself logs only public key ids. But uvicorn's access log repeats every 
 line, so a key sent in a URL (``?api_key=bldg_…``) would be written to disk, and its
 error log repeats client-supplied text. :class:`RedactKeys` replaces anything shaped like
 a key, and any ``Bearer`` credential, before a record is formatted; the lifespan hook
-:func:`redact_keys_in_logs` installs it on uvicorn's loggers and the daemon's own.
+:func:`redact_keys_in_logs` installs it on uvicorn's loggers and the daemon's own, and on
+their handlers and the root logger's, so the records of child loggers are redacted too.
 """
 
 from __future__ import annotations
@@ -49,12 +50,26 @@ class RedactKeys(logging.Filter):
         return True
 
 
+def _add_once(target: logging.Filterer) -> None:
+    if not any(isinstance(f, RedactKeys) for f in target.filters):
+        target.addFilter(RedactKeys())
+
+
 def install_redaction(names: tuple[str, ...] = LOGGERS) -> None:
-    """Add one :class:`RedactKeys` to each named logger (idempotent)."""
+    """Add one :class:`RedactKeys` to each named logger and to every handler of those
+    loggers and of the root logger (idempotent).
+
+    A logger's filters see only the records logged to that very logger, not those of
+    its children (``bldgctl.cycle``, ``bldgctl.auth``, …) that propagate to its handlers;
+    a handler's filters see every record it writes, whichever logger it came from.
+    """
     for name in names:
         logger = logging.getLogger(name)
-        if not any(isinstance(f, RedactKeys) for f in logger.filters):
-            logger.addFilter(RedactKeys())
+        _add_once(logger)
+        for handler in logger.handlers:
+            _add_once(handler)
+    for handler in logging.getLogger().handlers:
+        _add_once(handler)
 
 
 @asynccontextmanager

@@ -2,20 +2,23 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 
-from service.api.deps import MetricsDep, SessionDep
+from service.api.auth import OPERATOR_ONLY, Principal
+from service.api.deps import MetricsDep, SessionDep, role_access
+from service.api.problem import ProblemError, problem_responses
 from service.api.server_errors import RETRY_AFTER_S
 from service.db.models import Building
 from service.repo.params import count_param_versions
 
 router = APIRouter(tags=["health"])
+OperatorDep = Annotated[Principal, Depends(role_access(OPERATOR_ONLY))]
 _READY_SCHEMA = {
     "type": "object",
     "required": ["ready", "checks"],
@@ -58,9 +61,16 @@ def readyz(request: Request, session: SessionDep) -> JSONResponse:
     )
 
 
-@router.get("/metrics", response_class=Response)
-def metrics(session: SessionDep, m: MetricsDep) -> Response:
-    """Prometheus text exposition of this app's registry."""
+@router.get("/metrics", response_class=Response, responses=problem_responses(401, 403, 429))
+def metrics(_operator: OperatorDep, session: SessionDep, m: MetricsDep) -> Response:
+    """Prometheus text exposition of this app's registry; an operator key only (its
+    series name buildings): Prometheus sends it as a bearer token
+    (``authorization: {credentials_file: …}`` in the scrape config)."""
+    if _operator.building_id is not None:
+        raise ProblemError(
+            403, "only an operator key without a building may read /metrics: its series "
+            "name every building", slug="forbidden",
+        )  # fmt: skip
     for building, count in count_param_versions(session).items():
         m.param_versions.labels(building).set(count)
     return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)
