@@ -16,11 +16,12 @@ WORKDIR /src
 # The Makefile's install steps: torch first, pinned to its CPU build so that no resolver
 # pulls a CUDA build, then the package with the PostgreSQL driver.
 RUN python -m pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 COPY controller ./controller
 COPY service ./service
 COPY migrations ./migrations
-RUN python -m pip install '.[postgres]' \
+# constraints.txt: the exact versions tested (tools/refresh_constraints.py writes it).
+RUN python -m pip install '.[postgres]' -c constraints.txt \
     && cd / && rm -rf /src
 
 RUN useradd --system --uid 10001 --user-group --home-dir /var/lib/bldgctl \

@@ -5,14 +5,15 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.bldgctl-installed
 
-.PHONY: demo test lint typecheck check bench clean chromium
+.PHONY: demo test lint typecheck check bench clean chromium constraints
 
-$(STAMP): pyproject.toml
+# constraints.txt pins every dependency's version (tools/refresh_constraints.py).
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first, pinned to the local CPU wheel, so no resolver pulls a CUDA build.
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[dev,postgres]'
+	$(BIN)/python -m pip install -q -e '.[dev,postgres]' -c constraints.txt
 	# The reference solver declares numpy<2; install it without its dependencies.
 	$(BIN)/python -m pip install -q --no-deps mpc==0.0.6
 	touch $(STAMP)
@@ -41,6 +42,10 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 check: lint typecheck test
+
+# After upgrading dependencies in the venv and passing the tests: pin what is installed.
+constraints: $(STAMP)
+	$(BIN)/python tools/refresh_constraints.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
