@@ -40,6 +40,10 @@ with warnings.catch_warnings():
 # busy 2-core machine made one MPC solve ~50x slower. Benchmarks set their own threads.
 torch.set_num_threads(1)
 
+# Tests drive one key far faster than any client (hundreds of requests a second): the
+# per-key rate limit is off unless a test sets it (tests/test_rate_limit.py does).
+os.environ.setdefault("BLDGCTL_RATE_LIMIT_RPS", "0")
+
 POSTGRES_ENV = "TEST_DATABASE_URL"
 BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
 

@@ -33,9 +33,11 @@ class FakeClock:
 
 
 def test_a_gateways_cadence_never_meets_the_default_limit() -> None:
-    defaults = Settings(database_url="sqlite://")
+    fields = Settings.model_fields  # the defaults (the suite's environment turns it off)
+    rps, burst = fields["rate_limit_rps"].default, fields["rate_limit_burst"].default
+    assert rps > 0
     clock = FakeClock()
-    limiter = RateLimiter(defaults.rate_limit_rps, defaults.rate_limit_burst, clock=clock)
+    limiter = RateLimiter(rps, burst, clock=clock)
     for second in range(0, 7 * 24 * 3600, 60):  # a week: a poll a minute, a post each 5
         clock.t = 1000.0 + second
         assert limiter.take("gw") == 0.0
