@@ -109,3 +109,14 @@ def test_rate_zero_turns_it_off(tmp_path: Any, sqlite_template: Any) -> None:
         statuses = {client.get(f"{B}/action", headers=auth(token)).status_code for _ in range(50)}
         assert statuses == {200}
     app.state.engine.dispose()
+
+
+def test_buckets_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("service.api.rate_limit.MAX_BUCKETS", 10)
+    clock = FakeClock()
+    limiter = RateLimiter(1.0, 2, clock=clock)
+    for k in range(25):
+        limiter.take(f"key-{k}")
+        clock.t += 5.0  # earlier buckets are full again: the ones dropped first
+    assert len(limiter._buckets) <= 10
+    assert limiter.take("key-24") == 0.0

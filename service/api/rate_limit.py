@@ -6,8 +6,8 @@ on average after that; past it the API answers ``429`` problem+json with ``Retry
 do). Requests without a valid key are not counted (they cost no more than their 401).
 
 The buckets live in the process: with several replicas each allows the rate. The check
-is a dict lookup and a few float operations under a lock, cheap enough for the
-``/action`` fast path (:mod:`service.api.fast_action`), which asks it as the app does.
+is a dict lookup and a few float operations, cheap enough for the ``/action`` fast path
+(:mod:`service.api.fast_action`), which asks it as the app does.
 """
 
 from __future__ import annotations
@@ -54,19 +54,26 @@ class RateLimiter:
 
     def take(self, key: str) -> float:
         """Take a token for ``key``: 0.0 if allowed, else the seconds until one is back."""
-        if self.rate_per_s <= 0:
+        rate = self.rate_per_s
+        if rate <= 0:
             return 0.0
         now = self.clock()
-        with self._lock:
-            tokens, at = self._buckets.get(key, (self.burst, now))
-            tokens = min(self.burst, tokens + (now - at) * self.rate_per_s)
-            if tokens >= 1.0:
-                if len(self._buckets) >= MAX_BUCKETS and key not in self._buckets:
+        buckets = self._buckets
+        # No lock: each update is one dict store. Two threads racing on one key may lose
+        # one token's decrement (one request more let through), never refuse wrongly.
+        found = buckets.get(key)
+        if found is None:
+            if len(buckets) >= MAX_BUCKETS:
+                with self._lock:
                     self._forget_full(now)
-                self._buckets[key] = (tokens - 1.0, now)
-                return 0.0
-            self._buckets[key] = (tokens, now)
-            return (1.0 - tokens) / self.rate_per_s
+            tokens = self.burst
+        else:
+            tokens = min(self.burst, found[0] + (now - found[1]) * rate)
+        if tokens >= 1.0:
+            buckets[key] = (tokens - 1.0, now)
+            return 0.0
+        buckets[key] = (tokens, now)
+        return (1.0 - tokens) / rate
 
     def _forget_full(self, now: float) -> None:
         full = [
@@ -74,7 +81,7 @@ class RateLimiter:
             if t + (now - at) * self.rate_per_s >= self.burst
         ]  # fmt: skip
         for k in full or list(self._buckets)[: len(self._buckets) // 2]:
-            del self._buckets[k]
+            self._buckets.pop(k, None)
 
     def check(self, key: str) -> None:
         """:meth:`take`, raising the 429 problem when the key is over its rate."""
