@@ -88,3 +88,21 @@ def test_bad_database_url_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("BLDGCTL_DATABASE_URL", "nosuchdb://x")
     code, _, err = run("keys", "list")
     assert code != 0 and len(err.strip().splitlines()) == 1
+
+
+def test_list_is_paged_and_can_leave_out_revoked_keys(db: str) -> None:
+    ids = []
+    for k in range(5):
+        code, out, _ = run("keys", "create", "--role", "operator", "--label", f"k{k}")
+        assert code == 0
+        ids.append(out.strip().splitlines()[-1].split("_")[1])
+    assert run("keys", "revoke", ids[0])[0] == 0
+    listed = []
+    for offset in (0, 2, 4):
+        code, page, _ = run("keys", "list", "--limit", "2", "--offset", str(offset))
+        assert code == 0
+        listed += [i for i in ids if i in page]
+        assert ("--offset" in page) == (offset < 4), page
+    assert sorted(listed) == sorted(ids)  # each key on exactly one page
+    code, active, _ = run("keys", "list", "--active")
+    assert code == 0 and ids[0] not in active and all(i in active for i in ids[1:])

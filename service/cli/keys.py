@@ -54,10 +54,16 @@ def revoke_command(
 
 
 @keys_app.command("list")
-def list_command() -> None:
-    """List keys: id, role, building, label, created, revoked (never the secret)."""
+def list_command(
+    active: bool = typer.Option(False, "--active", help="Only keys not revoked."),
+    limit: int = typer.Option(1000, "--limit", min=1, help="Most keys listed."),
+    offset: int = typer.Option(0, "--offset", min=0, help="Keys skipped first (paging)."),
+) -> None:
+    """List keys, oldest first: id, role, building, label, created, revoked (never the
+    secret); at most ``--limit``, then how to list the next ones."""
     with migrated_engine() as engine, session_scope(make_sessionmaker(engine)) as session:
-        rows = list_keys(session)
+        found = list_keys(session, active_only=active, limit=limit + 1, offset=offset)
+        rows, more = found[:limit], len(found) > limit
         typer.echo(f"{'id':<14}{'role':<11}{'building':<20}{'created':<22}{'revoked':<22}label")
         for r in rows:
             revoked = iso(r.revoked_ts) if r.revoked_ts else "-"
@@ -66,3 +72,5 @@ def list_command() -> None:
                 f"{r.id:<14}{r.role:<11}{building:<20}{iso(r.created_ts):<22}{revoked:<22}"
                 f"{r.label or ''}"
             )
+        if more:
+            typer.echo(f"… more keys: list them with --offset {offset + limit}")

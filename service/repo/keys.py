@@ -145,9 +145,15 @@ def revoke_key(session: Session, *, key_id: str, revoked_ts: int | None = None) 
     return row
 
 
-def list_keys(session: Session) -> list[ApiKey]:
-    """Every key, active and revoked, oldest first."""
-    return list(session.scalars(select(ApiKey).order_by(ApiKey.created_ts, ApiKey.id)))
+def list_keys(
+    session: Session, *, active_only: bool = False, limit: int | None = None, offset: int = 0
+) -> list[ApiKey]:
+    """Keys, active and revoked (``active_only``: not revoked), oldest first; ``limit``
+    of them from ``offset`` (None: all)."""
+    stmt = select(ApiKey).order_by(ApiKey.created_ts, ApiKey.id)
+    if active_only:
+        stmt = stmt.where(ApiKey.revoked_ts.is_(None))
+    return list(session.scalars(stmt.offset(offset).limit(limit)))
 
 
 def has_operator_key(session: Session) -> bool:
