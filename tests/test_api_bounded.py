@@ -93,6 +93,9 @@ def test_away_periods_are_paged(
         url = _next(r)
     assert len(got) == 5 and len(set(got)) == 5
     assert client.get(f"{B}/away", headers=headers).headers.get("link") is None
+    # A cursor whose id no INTEGER column holds (found by a random Schemathesis run).
+    r = client.get(f"{B}/away", params={"after": "40-9793413800"}, headers=headers)
+    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "after"
 
 
 def test_next_urls_ignore_the_host_header(

@@ -16,7 +16,9 @@ from fastapi import Request, Response
 from sqlalchemy import and_, or_, select
 from sqlalchemy.orm import Session
 
+from service.api.deps import MAX_INT32
 from service.db.models import AwayPeriod, Building
+from service.errors import FieldError, InvalidError
 
 #: Cursor of the away list: ``<start epoch s>-<id>`` of the last item of the page before.
 AWAY_CURSOR = r"^\d{1,12}-\d{1,10}$"
@@ -68,6 +70,10 @@ def away_page(
     if cursor is not None:
         start_s, id_s = cursor.split("-")
         start, row_id = int(start_s), int(id_s)
+        if row_id > MAX_INT32:  # an INTEGER column: larger is never an id, and a DataError
+            raise InvalidError(
+                "invalid cursor", [FieldError("after", f"the id part must be ≤ {MAX_INT32}")]
+            )
         stmt = stmt.where(
             or_(
                 AwayPeriod.start_ts > start,
