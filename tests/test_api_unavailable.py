@@ -174,3 +174,16 @@ def test_csv_the_csv_module_cannot_read_is_422(served: Any) -> None:
     body = "ts\r,t_in_c\n"  # a carriage return inside an unquoted field (found by Schemathesis)
     r = client.post(f"{B}/telemetry", content=body, headers={**headers, "content-type": "text/csv"})
     assert_problem(r, 422)
+
+
+def test_503_and_429_are_documented_problems(served: Any) -> None:
+    _, _, _, client, _ = served
+    spec = client.get("/openapi.json").json()
+    for path, item in spec["paths"].items():
+        for method, operation in item.items():
+            answer = operation["responses"].get("503")
+            assert answer is not None, (method, path)
+            if path != "/readyz":  # its 503 is its own document
+                assert "application/problem+json" in answer["content"], (method, path)
+    action = spec["paths"]["/v1/buildings/{building_id}/action"]["get"]["responses"]
+    assert "application/problem+json" in action["429"]["content"]

@@ -58,8 +58,9 @@ log = logging.getLogger("bldgctl.app")
 LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
 _PER_BUILDING = (telemetry, forecast, action, discomfort, params, cycle, hold, away, prices)
 # Documented errors (problem+json) of each group of routes; a route adds its own (415, 409).
-# Any request may be 413 (BodyLimitMiddleware), any authenticated one 401/403/422.
-_ANY = problem_responses(413)
+# Any request may be 413 (BodyLimitMiddleware) or 503 (the database: server_errors), any
+# authenticated one 401/403/422 and 429 (the per-key rate limit).
+_ANY = problem_responses(413, 503)
 _AUTHENTICATED = problem_responses(401, 403, 413, 422, 429)
 _SCOPED = problem_responses(401, 403, 404, 413, 422, 429)
 _SCOPED_PREFIX = "/v1/buildings/{building_id}"
