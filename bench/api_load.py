@@ -107,15 +107,15 @@ def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: i
     import uvicorn
     from fastapi import FastAPI
     from fleet_cycle import HOUR
+    from service.core.clock import ManualClock
+    from service.core.settings import Settings
+    from service.cycle.scheduling.priority import lower_this_thread
+    from service.cycle.scheduling.runner import building_ids, run_due_report
+    from service.cycle.scheduling.scheduler import ChildProcessCycles
 
     from service.api.app import create_app
     from service.api.runtime import freeze_after_startup, set_switch_interval, uvicorn_options
-    from service.clock import ManualClock
-    from service.cycle.priority import lower_this_thread
-    from service.cycle.runner import building_ids, run_due_report
-    from service.cycle.scheduler import ChildProcessCycles
     from service.plan_events import notify_plans_changed
-    from service.settings import Settings
 
     # rate_limit_rps=0: the load is one key's, far past any per-key rate limit.
     settings = Settings(
@@ -166,14 +166,14 @@ def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: i
 
 def _prepare(tmp: Path, fleet: int) -> tuple[str, str, str]:
     from fleet_cycle import HOUR, _steady_history_h, populate
+    from service.core.clock import ManualClock
+    from service.core.settings import Settings
+    from service.cycle.scheduling.runner import run_due_report
 
-    from service.clock import ManualClock
-    from service.cycle.runner import run_due_report
     from service.db.engine import make_engine
     from service.db.migrate import upgrade_url
     from service.db.session import make_sessionmaker
     from service.repo.keys import create_key
-    from service.settings import Settings
 
     url = f"sqlite:///{tmp / 'api.db'}"
     upgrade_url(url)
@@ -338,8 +338,8 @@ def main() -> None:
         return
     mode = a.cycle
     if mode == "serve":
-        from service.cycle.scheduler import runs_in_child
-        from service.settings import Settings
+        from service.core.settings import Settings
+        from service.cycle.scheduling.scheduler import runs_in_child
 
         mode = "child" if runs_in_child(Settings(database_url="sqlite://"), a.fleet) else "thread"
     client = a.client
@@ -380,7 +380,7 @@ def main() -> None:
             server.wait(30)
         watched = stats.with_name("stalls.json")
         inside = json.loads(watched.read_text()) if watched.exists() else {"stalls": [], "gc": []}
-    from service.settings import Settings
+    from service.core.settings import Settings
 
     serve_switch_s = Settings(database_url="sqlite://").gil_switch_interval_s
     setup = {

@@ -19,13 +19,13 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import httpx
+from service.core.settings import Settings
 
 from service.api.app import create_app
 from service.db.migrate import upgrade_url
 from service.db.session import make_sessionmaker
 from service.repo.buildings import create_building
 from service.repo.keys import create_key
-from service.settings import Settings
 
 HEADER = "ts,t_in_c,t_out_c,q_sol_wm2,p_hp_kw,p_bh_kw"
 

@@ -17,13 +17,13 @@ import timeit
 from pathlib import Path
 from typing import Any
 
+from service.core.settings import Settings
 from starlette.testclient import TestClient
 
 from service.api.app import create_app
 from service.api.rate_limit import RateLimiter
 from service.db.migrate import upgrade_url
 from service.repo.keys import create_key
-from service.settings import Settings
 
 BUILDING = {"id": "b1", "name": "bench", "timezone": "Europe/Berlin", "p_hp_max_kw": 3.0,
             "p_bh_max_kw": 6.0}  # fmt: skip

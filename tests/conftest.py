@@ -19,6 +19,7 @@ from typing import Any
 import pytest
 import torch
 from fastapi import FastAPI
+from service.core.settings import Settings
 from sqlalchemy import Engine, create_engine, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
@@ -27,7 +28,6 @@ from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.db.models import Base
 from service.db.session import make_sessionmaker
-from service.settings import Settings
 
 with warnings.catch_warnings():
     # Starlette 1.x prefers httpx2 for its test client; httpx (a dev dependency) still works.

@@ -10,14 +10,15 @@ from datetime import UTC, datetime
 from typing import Any
 
 import pytest
-from conftest import BACKENDS, BUILDING, auth, fresh_db_url
+from service.core.settings import Settings
 from sqlalchemy import text
 from starlette.testclient import TestClient
+from tests.helpers.api import BUILDING, auth
+from tests.helpers.database import BACKENDS, fresh_db_url
 
 from service.api.app import create_app
 from service.repo.keys import create_key, revoke_key
 from service.repo.params import add_param_version
-from service.settings import Settings
 
 T = (int(time.time()) // 3600 - 3) * 3600
 _ids = itertools.count()

@@ -13,12 +13,12 @@ import time
 from datetime import UTC, datetime
 from typing import Any
 
-from conftest import BUILDING, auth
+from controller.units import HOUR_S as H
 from starlette.testclient import TestClient
+from tests.helpers.api import BUILDING, auth
 
 from service.ingest import MAX_LISTED_REJECTIONS
 
-H = 3600
 B = "/v1/buildings/house-1"
 
 

@@ -10,13 +10,13 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
-from conftest import auth
 from fastapi import FastAPI
+from service.core.settings import Settings
 from starlette.testclient import TestClient
+from tests.helpers.api import auth
 
 from service.api.app import create_app
 from service.repo.keys import create_key
-from service.settings import Settings
 
 
 @dataclass

@@ -16,15 +16,16 @@ from datetime import UTC, datetime
 from typing import Any
 
 import pytest
-from conftest import BACKENDS, BUILDING, auth, fresh_db_url
 from fastapi import FastAPI
+from service.core.settings import Settings
 from sqlalchemy import create_engine
 from sqlalchemy.engine import make_url
 from starlette.testclient import TestClient
+from tests.helpers.api import BUILDING, auth
+from tests.helpers.database import BACKENDS, fresh_db_url
 
 from service.api.app import create_app
 from service.repo.keys import create_key
-from service.settings import Settings
 
 B = "/v1/buildings/house-1"
 HUGE = "74223362085494112256"

@@ -12,12 +12,12 @@ from datetime import UTC, datetime
 from typing import Any
 
 import pytest
-from conftest import BUILDING, auth
+from controller.units import HOUR_S as H
 from starlette.testclient import TestClient
+from tests.helpers.api import BUILDING, auth
 
 from service.actions import Action, FallbackStep, with_fallback_schedule
 
-H = 3600
 B = "/v1/buildings/house-1"
 
 

@@ -11,16 +11,18 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import auth
+import service.cycle.scheduling.fleet_hour as batch
+from controller.units import HOUR_S as H
 from fastapi import FastAPI
+from service.core.clock import ManualClock
+from service.core.timeutil import iso
 from starlette.testclient import TestClient
-from test_cycle import FIT_H, H, fast_settings, fitted_template, new_building
+from test_cycle import fitted_template  # UNRESOLVED
+from tests.helpers.api import auth
+from tests.helpers.cycle import FIT_H, fast_settings, new_building
 
-import service.cycle.batch as batch
 from service.api.app import create_app
-from service.clock import ManualClock
 from service.repo.keys import create_key
-from service.timeutil import iso
 
 URL = "/v1/buildings/h1/cycle"
 

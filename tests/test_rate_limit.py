@@ -12,14 +12,14 @@ import time
 from typing import Any
 
 import pytest
-from conftest import BUILDING, auth
 from fastapi import FastAPI
+from service.core.settings import Settings
 from starlette.testclient import TestClient
+from tests.helpers.api import BUILDING, auth
 
 from service.api.app import create_app
 from service.api.rate_limit import RateLimiter
 from service.repo.keys import create_key
-from service.settings import Settings
 
 B = "/v1/buildings/house-1"
 

@@ -23,19 +23,20 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import BACKENDS, BUILDING, auth, fresh_db_url
+from controller.units import HOUR_S as H
 from fastapi.routing import iter_route_contexts
+from service.core.settings import Settings
 from sqlalchemy import Engine, text
 from starlette.routing import Mount
 from starlette.testclient import TestClient
+from tests.helpers.api import BUILDING, auth
+from tests.helpers.database import BACKENDS, fresh_db_url
 
 import service.repo.keys as keys_repo
 from service.api.app import create_app
 from service.db.models import ApiKey, Base
 from service.repo.keys import create_key, revoke_key, verify_key
-from service.settings import Settings
 
-H = 3600
 T = (int(time.time()) // H - 3) * H
 THETA = {"C": 5.0, "R_m": 1.0, "R_out": 8.0, "T_m": 20.0, "eta": 0.95, "alpha": 3.0}
 KINDS = ("none", "gateway", "homeowner", "operator", "operator-for-building")

@@ -24,18 +24,19 @@ from typing import Any
 
 import pytest
 import schemathesis
-from conftest import BACKENDS, BUILDING, auth, fresh_db_url
 from fastapi import FastAPI
 from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
 from schemathesis import GenerationMode
 from schemathesis.specs.openapi.checks import positive_data_acceptance
+from service.core.settings import Settings
 from sqlalchemy import text
 from starlette.testclient import TestClient
+from tests.helpers.api import BUILDING, auth
+from tests.helpers.database import BACKENDS, fresh_db_url
 
 from service.api.app import create_app
 from service.repo.keys import create_key
-from service.settings import Settings
 
 THETA = {"C": 5.0, "R_m": 1.0, "R_out": 8.0, "T_m": 20.0, "eta": 0.95, "alpha": 3.0}
 ROLES = ("operator", "operator-for-building", "gateway", "homeowner")

@@ -1,7 +1,7 @@
 """The FastAPI application: ``create_app(settings)``.
 
 Application state (``app.state``): ``settings``, ``engine``, ``sessionmaker``, ``metrics``,
-``clock`` (every "now" of the API, :mod:`service.clock`), ``action_cache`` and
+``clock`` (every "now" of the API, :mod:`service.core.clock`), ``action_cache`` and
 ``principal_cache`` (in-process caches of ``/action`` and of key checks), ``scheduler``
 (None until the hourly cycle sets one; ``/readyz`` reports it) and ``lifespan_hooks``: async context
 managers ``hook(app)`` entered at start-up in order and exited at shutdown, so later
@@ -29,7 +29,7 @@ from service.api.auth_cache import PrincipalCache
 from service.api.docs_page import install_docs
 from service.api.fast_action import ActionFastPath
 from service.api.logs import redact_keys_in_logs
-from service.api.metrics import Metrics, RequestMetricsMiddleware
+from service.api.metrics import RequestMetricsMiddleware
 from service.api.openapi_extra import install_openapi_extras
 from service.api.problem import install_problem_handlers, problem_response, problem_responses
 from service.api.rate_limit import RateLimiter
@@ -48,11 +48,12 @@ from service.api.routers import (
 )
 from service.api.routers.dashboard import install as install_dashboard
 from service.api.server_errors import ServerErrorsAsProblems
-from service.clock import Clock, SystemClock
+from service.core.clock import Clock, SystemClock
+from service.core.metrics import Metrics
+from service.core.settings import Settings
 from service.db.engine import make_engine
 from service.db.session import make_sessionmaker, session_scope
 from service.repo.keys import create_key, has_operator_key
-from service.settings import Settings
 
 log = logging.getLogger("bldgctl.app")
 LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
@@ -196,10 +197,10 @@ def create_app(
     app.state.clock = clock or SystemClock()
     # Served from memory for up to the TTLs; this process's writes invalidate at once.
     app.state.action_cache = ActionCache(
-        ttl_s=settings.action_cache_ttl_s, max_entries=settings.action_cache_max_entries
+        ttl_s=settings.action.cache_ttl_s, max_entries=settings.action.cache_max_entries
     )
     app.state.action_cache.listen()
-    app.state.principal_cache = PrincipalCache(ttl_s=settings.auth_cache_ttl_s)
+    app.state.principal_cache = PrincipalCache(ttl_s=settings.auth.cache_ttl_s)
     app.state.principal_cache.listen()
     app.state.scheduler = None
     app.state.rate_limiter = RateLimiter(settings.rate_limit_rps, settings.rate_limit_burst)
@@ -208,7 +209,7 @@ def create_app(
     install_problem_handlers(app)
     install_openapi_extras(app)  # the bearer scheme, links between operations
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
-    if settings.action_fast_path:
+    if settings.action.fast_path:
         app.fast_path = ActionFastPath(app.state)
     app.add_middleware(ServerErrorsAsProblems)  # 503/500 as problem+json, counted below
     app.add_middleware(RequestMetricsMiddleware, metrics=app.state.metrics)

@@ -22,13 +22,13 @@ from service.api.auth import (
     require_building,
     require_role,
 )
-from service.api.metrics import Metrics
 from service.api.problem import ProblemError
-from service.clock import Clock
+from service.core.clock import Clock
+from service.core.errors import NotFoundError
+from service.core.metrics import Metrics
+from service.core.settings import Settings
 from service.db.models import Building
-from service.errors import NotFoundError
 from service.repo.buildings import get_building, single_building_id
-from service.settings import Settings
 
 BUILDING_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 #: Largest integer id or count a query or path accepts (an INTEGER column of either

@@ -34,8 +34,8 @@ from starlette.types import Receive, Scope, Send
 from service.api.action_cache import ActionCache, CachedAction
 from service.api.auth import READ_ACTION, Principal
 from service.api.auth_cache import CHECKED_KEY, PrincipalCache
-from service.api.metrics import Metrics
 from service.api.routers.action import build_action_response, etag_matches
+from service.core.metrics import Metrics
 
 _PREFIX, _SUFFIX = "/v1/buildings/", "/action"
 _SCOPED_TEMPLATE = "/v1/buildings/{building_id}/action"
@@ -91,7 +91,7 @@ class ActionFastPath:
         if state.rate_limiter.take(principal.key_id) > 0:
             return False  # the app answers the 429 (its own check refuses it too)
         settings = state.settings
-        found = cache.get(building_id, settings.action_carry_over_h, state.clock.now_ts())
+        found = cache.get(building_id, settings.action.carry_over_h, state.clock.now_ts())
         if found is None:
             return False
         metrics: Metrics = state.metrics

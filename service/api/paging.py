@@ -17,8 +17,8 @@ from sqlalchemy import and_, or_, select
 from sqlalchemy.orm import Session
 
 from service.api.deps import MAX_INT32
+from service.core.errors import FieldError, InvalidError
 from service.db.models import AwayPeriod, Building
-from service.errors import FieldError, InvalidError
 
 #: Cursor of the away list: ``<start epoch s>-<id>`` of the last item of the page before.
 AWAY_CURSOR = r"^\d{1,12}-\d{1,10}$"

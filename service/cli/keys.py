@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import typer
 
+from service.cli.app import app
 from service.cli.common import fail, migrated_engine
-from service.cli.main import app
+from service.core.errors import InvalidError, NotFoundError
+from service.core.timeutil import iso
 from service.db.session import make_sessionmaker, session_scope
-from service.errors import InvalidError, NotFoundError
 from service.repo.keys import ROLES, create_key, list_keys, revoke_key
-from service.timeutil import iso
 
 keys_app = typer.Typer(help="API keys (gateway, homeowner, operator).", no_args_is_help=True)
 app.add_typer(keys_app, name="keys")

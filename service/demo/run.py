@@ -6,7 +6,7 @@
    house, Greensboro weather) and post them through the telemetry ingest.
 3. Run the hourly cycle once for the first hour: its initial fit learns θ_state from that
    history, so the daemon plans from the start.
-4. Serve the API with an :class:`~service.clock.AcceleratedClock` (one simulated hour
+4. Serve the API with an :class:`~service.core.clock.AcceleratedClock` (one simulated hour
    every ``speed_s_per_hour`` seconds) driving both the app and the hourly scheduler,
    while the virtual gateway runs in a thread: telemetry every 5 simulated minutes,
    ``/action`` applied. Once per simulated day it reports the cost so far next to the
@@ -30,16 +30,18 @@ from types import FrameType
 
 import httpx
 import uvicorn
+from controller.sim.house import load_house
+from controller.sim.thermostat import ThermostatController
+from controller.sim.weather import load_weather
 from fastapi import FastAPI
 
-from controller.house import load_house
 from controller.kpis import CostWeights
-from controller.thermostat import ThermostatController
-from controller.weather import load_weather
 from service.api.app import create_app
-from service.clock import AcceleratedClock, Clock, ManualClock
-from service.cycle.runner import run_cycle
-from service.cycle.scheduler import scheduler_hook
+from service.api.scheduler_hook import scheduler_hook
+from service.core.clock import AcceleratedClock, Clock, ManualClock
+from service.core.settings import Settings
+from service.core.timeutil import iso
+from service.cycle.scheduling.runner import run_cycle
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.db.models import Building
@@ -56,8 +58,6 @@ from service.demo.setup import (
     reset_building,
 )
 from service.demo.transport import in_process_client
-from service.settings import Settings
-from service.timeutil import iso
 
 log = logging.getLogger("bldgctl.demo")
 DAY_S = 86_400
@@ -163,7 +163,7 @@ def prepare_demo(settings: Settings, options: DemoOptions, echo: Echo) -> DemoSt
             building_id=options.building_id,
             at_ts=loop_start,
             settings=settings,
-            clock=ManualClock(loop_start + 60 * settings.cycle_minute),
+            clock=ManualClock(loop_start + 60 * settings.cycle.minute),
         )
     finally:
         app.state.engine.dispose()
@@ -279,7 +279,7 @@ def run_demo(settings: Settings, options: DemoOptions, echo: Echo) -> None:
     state = prepare_demo(settings, options, echo)
     # The clock starts when the scheduler would have run the first hour, which is done.
     clock = AcceleratedClock(
-        start_ts=state.loop_start_ts + 60 * settings.cycle_minute,
+        start_ts=state.loop_start_ts + 60 * settings.cycle.minute,
         speed=HOUR_S / options.speed_s_per_hour,
     )
     url = f"http://{settings.host}:{settings.port}"

@@ -20,9 +20,9 @@ from collections.abc import Callable
 from sqlalchemy import event, select
 from sqlalchemy.orm import Session
 
+from service.core.errors import InvalidError, NotFoundError
 from service.db.models import ApiKey
 from service.db.session import now_ts
-from service.errors import InvalidError, NotFoundError
 from service.repo.buildings import get_building
 
 ROLES: tuple[str, ...] = ("gateway", "homeowner", "operator")

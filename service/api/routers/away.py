@@ -2,19 +2,19 @@
 
 from typing import Annotated
 
+from controller.units import HOUR_S
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
 
-from controller.resample import HOUR_S
 from service.api.auth import PRICE
 from service.api.deps import MAX_INT32, Access, ClockDep, SessionDep, building_access
 from service.api.home_schemas import AWAY_MAX_DAYS, AwayIn, AwayOut
 from service.api.paging import AWAY_CURSOR, away_page, link_next, relative_url
 from service.api.problem import ProblemError, problem_responses
+from service.core.errors import FieldError, InvalidError
+from service.core.timeutil import iso, to_epoch
 from service.db.models import AwayPeriod
-from service.errors import FieldError, InvalidError
 from service.plan_events import notify_plans_changed
 from service.repo.home import add_away, cancel_away, list_away
-from service.timeutil import iso, to_epoch
 
 
 def _out(row: AwayPeriod) -> AwayOut:

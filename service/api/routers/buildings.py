@@ -20,7 +20,7 @@ from service.api.home_schemas import HOMEOWNER_SETTINGS, BuildingPatch, settings
 from service.api.paging import buildings_page, link_next, relative_url
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import BuildingCreate, BuildingOut
-from service.errors import InvalidError
+from service.core.errors import InvalidError
 from service.plan_events import notify_plans_changed
 from service.repo.buildings import create_building
 from service.repo.home import SETTING_COLUMNS, update_settings

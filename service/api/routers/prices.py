@@ -2,17 +2,17 @@
 
 from typing import Annotated
 
+from controller.units import HOUR_S
 from fastapi import APIRouter, Depends, Query
 
-from controller.resample import HOUR_S
 from service.api.auth import READ_ACTION
 from service.api.deps import Access, ClockDep, SessionDep, building_access
 from service.api.home_schemas import PriceHourOut, PricesIn, PricesOut
 from service.api.problem import problem_responses
 from service.api.schemas import IsoDatetime
+from service.core.timeutil import iso, to_epoch
 from service.plan_events import notify_plans_changed
 from service.repo.home import hourly_prices, store_prices
-from service.timeutil import iso, to_epoch
 
 
 def make_router(*, single: bool) -> APIRouter:

@@ -22,10 +22,10 @@ from service.api.deps import (
 from service.api.paging import relative_url
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import IsoDatetime
+from service.core.timeutil import iso, to_epoch
 from service.ingest import REQUIRED, ingest, parse_body
 from service.plan_events import notify_plans_changed
 from service.repo.telemetry import get_hourly, get_samples, sample_span
-from service.timeutil import iso, to_epoch
 
 HOUR_S = 3600
 SAMPLE_PROPS = {name: {"type": "number"} for name in REQUIRED[1:]}
@@ -147,7 +147,7 @@ def make_router(*, single: bool) -> APIRouter:
         ``hourly`` gives the resampled hours on a dense grid with coverage (missing hours
         have null values). Follow ``next`` (also a ``Link`` header) for the next page.
         """
-        size = min(limit or settings.page_limit_default, settings.page_limit_max)
+        size = min(limit or settings.page.limit_default, settings.page.limit_max)
         bid = access.building.id
         span = sample_span(session, building_id=bid)
         start = to_epoch(from_) if from_ else (span[0] if span else 0)
