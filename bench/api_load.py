@@ -111,14 +111,17 @@ def serve(url: str, port: int, cycle: str, stats: Path, switch_s: float, nice: i
     from service.api.app import create_app
     from service.api.runtime import freeze_after_startup, set_switch_interval, uvicorn_options
     from service.core.clock import ManualClock
-    from service.core.settings import CycleSettings, Settings
+    from service.core.settings import CycleSettings, RateLimitSettings, Settings
     from service.cycle.scheduling.priority import lower_this_thread
     from service.cycle.scheduling.runner import building_ids, run_due_report
     from service.cycle.scheduling.scheduler import ChildProcessCycles
     from service.plan_events import notify_plans_changed
 
+    # rate_limit.rps=0: the load is one key's, far past any per-key rate limit.
     settings = Settings(
-        database_url=url, cycle=CycleSettings(history_days=5, scheduler_enabled=False)
+        database_url=url,
+        cycle=CycleSettings(history_days=5, scheduler_enabled=False),
+        rate_limit=RateLimitSettings(rps=0),
     )
     set_switch_interval(switch_s or settings.gil_switch_interval_s)  # as `bldgctl serve`
     stop = threading.Event()

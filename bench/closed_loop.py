@@ -35,7 +35,7 @@ from controller.sim.oracle import OracleController
 from controller.sim.weather import load_weather
 from service.api.app import create_app
 from service.core.clock import ManualClock
-from service.core.settings import Settings
+from service.core.settings import RateLimitSettings, Settings
 from service.db.migrate import upgrade_url
 from service.demo.counterfactual import Twin
 from service.demo.gateway_loop import VirtualGateway
@@ -91,7 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         url = f"sqlite:///{Path(tmp) / 'bench.db'}"
         upgrade_url(url)
-        settings = Settings(database_url=url)
+        settings = Settings(
+            database_url=url, rate_limit=RateLimitSettings(rps=0)
+        )  # a simulated year, fast
         clock = ManualClock(loop_start)
         app = create_app(settings, clock=clock)
         factory = app.state.sessionmaker

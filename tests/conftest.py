@@ -8,6 +8,7 @@ of their own (dropped at the end), so concurrent runs never collide.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,10 @@ from tests.helpers.database import (
 # The suite's problems are tiny: intra-op threads only add spin-wait overhead, which on a
 # busy machine slows an MPC solve down many times. Benchmarks set their own threads.
 torch.set_num_threads(1)
+
+# Tests drive one key far faster than any client (hundreds of requests a second): the
+# per-key rate limit is off unless a test sets it (tests/test_rate_limit.py does).
+os.environ.setdefault("BLDGCTL_RATE_LIMIT_RPS", "0")
 
 
 @pytest.fixture(scope="session")

@@ -153,7 +153,7 @@ def test_compose_file(tmp_path: Path) -> None:
     assert worker["command"] == ["worker"]
     options = _cli_options()
     for name, service in services.items():
-        if name == "postgres":
+        if name in ("postgres", "proxy"):  # not bldgctl's image (proxy: test_exposure.py)
             continue
         cmd = service["command"]
         assert cmd[0] in options, cmd

@@ -71,6 +71,8 @@ NEW_VARIABLES: list[tuple[str, str, str, Any]] = [
     ("BLDGCTL_RETENTION_AUDIT_DAYS", "60", "retention.audit_days", 60),
     ("BLDGCTL_RETENTION_PARAMS_ALL_DAYS", "3", "retention.params_all_days", 3),
     ("BLDGCTL_RETENTION_PURGE_ENABLED", "false", "retention.purge_enabled", False),
+    ("BLDGCTL_RATE_LIMIT_RPS", "5", "rate_limit.rps", 5.0),
+    ("BLDGCTL_RATE_LIMIT_BURST", "50", "rate_limit.burst", 50),
 ]
 VARIABLES = OLD_VARIABLES + NEW_VARIABLES
 

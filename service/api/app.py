@@ -26,10 +26,13 @@ from controller import __version__
 from service.api.action_cache import ActionCache
 from service.api.auth import verify_in_database
 from service.api.auth_cache import PrincipalCache
+from service.api.docs_page import install_docs
 from service.api.fast_action import ActionFastPath
 from service.api.logs import redact_keys_in_logs
 from service.api.metrics import RequestMetricsMiddleware
+from service.api.openapi_extra import install_openapi_extras
 from service.api.problem import install_problem_handlers, problem_response, problem_responses
+from service.api.rate_limit import RateLimiter
 from service.api.routers import (
     action,
     away,
@@ -45,6 +48,7 @@ from service.api.routers import (
     telemetry,
 )
 from service.api.routers.dashboard import install as install_dashboard
+from service.api.server_errors import ServerErrorsAsProblems
 from service.core.clock import Clock, SystemClock
 from service.core.metrics import Metrics
 from service.core.settings import Settings
@@ -58,10 +62,11 @@ _PER_BUILDING = (
     telemetry, forecast, action, discomfort, params, cycle, hold, away, prices, savings,
 )  # fmt: skip
 # Documented errors (problem+json) of each group of routes; a route adds its own (415, 409).
-# Any request may be 413 (BodyLimitMiddleware), any authenticated one 401/403/422.
-_ANY = problem_responses(413)
-_AUTHENTICATED = problem_responses(401, 403, 413, 422)
-_SCOPED = problem_responses(401, 403, 404, 413, 422)
+# Any request may be 413 (BodyLimitMiddleware) or 503 (the database: server_errors), any
+# authenticated one 401/403/422 and 429 (the per-key rate limit).
+_ANY = problem_responses(413, 503)
+_AUTHENTICATED = problem_responses(401, 403, 413, 422, 429)
+_SCOPED = problem_responses(401, 403, 404, 413, 422, 429)
 _SCOPED_PREFIX = "/v1/buildings/{building_id}"
 
 
@@ -183,7 +188,8 @@ def create_app(
         version=__version__,
         summary="Learning, physics-informed MPC for homes with a heat pump and backup heater.",
         lifespan=lifespan,
-        docs_url="/docs",
+        docs_url=None,  # service.api.docs_page: Swagger UI from the installed package
+        redoc_url=None,  # a CDN page
         responses=_ANY,
     )
     engine = make_engine(
@@ -203,12 +209,15 @@ def create_app(
     app.state.principal_cache = PrincipalCache(ttl_s=settings.auth.cache_ttl_s)
     app.state.principal_cache.listen()
     app.state.scheduler = None
+    app.state.rate_limiter = RateLimiter(settings.rate_limit.rps, settings.rate_limit.burst)
     app.state.lifespan_hooks = [bootstrap_operator_key, redact_keys_in_logs, *lifespan_hooks]
 
     install_problem_handlers(app)
+    install_openapi_extras(app)  # the bearer scheme, links between operations
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     if settings.action.fast_path:
         app.fast_path = ActionFastPath(app.state)
+    app.add_middleware(ServerErrorsAsProblems)  # 503/500 as problem+json, counted below
     app.add_middleware(RequestMetricsMiddleware, metrics=app.state.metrics)
     # Routes match in order of inclusion, one by one: the gateways' poll of /action,
     # by far the most frequent request, comes first (no other path overlaps it).
@@ -226,4 +235,5 @@ def create_app(
     for module in per_building[1:]:
         app.include_router(module.make_router(single=True), responses=_SCOPED)
     install_dashboard(app)  # /dashboard and its read-only /v1/dashboard JSON
+    install_docs(app)
     return app

@@ -215,6 +215,24 @@ class CycleSettings(BaseSettings):
     )
 
 
+class RateLimitSettings(BaseSettings):
+    """``BLDGCTL_RATE_LIMIT_*``: the per-key token bucket in front of the API."""
+
+    model_config = SettingsConfigDict(env_prefix="BLDGCTL_RATE_LIMIT_", extra="forbid")
+
+    rps: float = Field(
+        default=20.0,
+        ge=0,
+        description=(
+            "Requests a second each API key may make on average, per process (0: no limit); "
+            "past it and the burst, 429 with Retry-After."
+        ),
+    )
+    burst: int = Field(
+        default=200, ge=1, description="Requests an API key may make at once (token bucket)."
+    )
+
+
 class RetentionSettings(BaseSettings):
     """``BLDGCTL_RETENTION_*``: how long each kind of data is kept by the daily purge
     (:mod:`service.retention`); 0 keeps a kind of data for ever."""
@@ -331,6 +349,7 @@ class Settings(BaseSettings):
     auth: AuthSettings = Field(default_factory=AuthSettings)
     page: PageSettings = Field(default_factory=PageSettings)
     cycle: CycleSettings = Field(default_factory=CycleSettings)
+    rate_limit: RateLimitSettings = Field(default_factory=RateLimitSettings)
     retention: RetentionSettings = Field(default_factory=RetentionSettings)
 
     @model_validator(mode="after")

@@ -112,7 +112,8 @@ class DemoState:
 def demo_settings(settings: Settings, speed_s_per_hour: float = 2.0) -> Settings:
     """``settings`` for the demo, where not given explicitly: its own SQLite file; the
     scheduler polls the accelerated clock every 5 simulated minutes and runs only the
-    newest due hour (a late plan for an hour that has passed would serve no one)."""
+    newest due hour (a late plan for an hour that has passed would serve no one); no
+    per-key rate limit (its gateway runs on the accelerated clock)."""
 
     def unless_given(model: BaseSettings, defaults: dict[str, Any]) -> dict[str, Any]:
         return {k: v for k, v in defaults.items() if k not in model.model_fields_set}
@@ -120,6 +121,10 @@ def demo_settings(settings: Settings, speed_s_per_hour: float = 2.0) -> Settings
     cycle = {"poll_s": max(speed_s_per_hour / 12.0, 0.02), "catch_up_hours": 0}
     update = unless_given(settings, {"database_url": DEMO_DATABASE_URL})
     update["cycle"] = settings.cycle.model_copy(update=unless_given(settings.cycle, cycle))
+    # The simulated gateway polls at the accelerated clock's pace, not a real one's.
+    update["rate_limit"] = settings.rate_limit.model_copy(
+        update=unless_given(settings.rate_limit, {"rps": 0.0})
+    )
     return settings.model_copy(update=update)
 
 

@@ -11,7 +11,8 @@ from sqlalchemy.orm import Session
 
 from controller.model.params import STATE_NAMES, STATE_UNITS, ParamBounds
 from service.api.auth import OPERATOR_ONLY
-from service.api.deps import Access, SessionDep, building_access
+from service.api.deps import MAX_INT32, Access, SessionDep, building_access
+from service.api.paging import relative_url
 from service.api.params_exclusions import exclusions_in_words, learning_exclusions
 from service.api.problem import ProblemError
 from service.core.timeutil import iso
@@ -114,7 +115,9 @@ def make_router(*, single: bool) -> APIRouter:
     def read_history(
         request: Request, access: access_dep, session: SessionDep,
         limit: Annotated[int, Query(ge=1, le=500)] = 50,
-        before: Annotated[int | None, Query(ge=1, description="Cursor: a version.")] = None,
+        before: Annotated[
+            int | None, Query(ge=1, le=MAX_INT32, description="Cursor: a version.")
+        ] = None,
     ) -> dict[str, Any]:  # fmt: skip
         """Every parameter version, newest first, paged by ``next``."""
         rows = list_param_versions(
@@ -123,7 +126,7 @@ def make_router(*, single: bool) -> APIRouter:
         next_url = None
         if len(rows) > limit:
             rows = rows[:limit]
-            next_url = str(request.url.include_query_params(before=rows[-1].version))
+            next_url = relative_url(request, before=rows[-1].version)  # not from Host
         return {"versions": [version_json(v) for v in rows], "next": next_url}
 
     return router

@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 from controller.units import HOUR_S
 from service.api.auth import OPERATOR_ONLY, POST_DATA
 from service.api.deps import (
+    MAX_INT32,
     Access,
     ClockDep,
     MetricsDep,
@@ -19,6 +20,7 @@ from service.api.deps import (
     SettingsDep,
     building_access,
 )
+from service.api.paging import relative_url
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import IsoDatetime
 from service.core.timeutil import iso, to_epoch
@@ -137,7 +139,7 @@ def make_router(*, single: bool) -> APIRouter:
         from_: Annotated[IsoDatetime | None, Query(alias="from")] = None,
         to: Annotated[IsoDatetime | None, Query()] = None,
         resolution: Annotated[Literal["5min", "hourly"], Query()] = "5min",
-        limit: Annotated[int | None, Query(ge=1)] = None,
+        limit: Annotated[int | None, Query(ge=1, le=MAX_INT32)] = None,
         cursor: Annotated[str | None, Query(pattern=r"^-?\d{1,12}$")] = None,
     ) -> Response:  # fmt: skip
         """Stored samples in [from, to), JSON or CSV (``Accept: text/csv``), paged.
@@ -156,7 +158,7 @@ def make_router(*, single: bool) -> APIRouter:
         page = _five_minute_page if resolution == "5min" else _hourly_page
         key, header, items, table, next_ts = page(session, bid, start, end, size)
         next_url = (
-            None if next_ts is None else str(request.url.include_query_params(cursor=next_ts))
+            None if next_ts is None else relative_url(request, cursor=next_ts)  # not from Host
         )
         headers = {} if next_url is None else {"Link": f'<{next_url}>; rel="next"'}
         if as_csv:
