@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -251,53 +252,55 @@ def kalman_filter(
 
     The 2R1C buildings (1/C_m = 0) keep T_m at θ_state ``T_m`` (zero prior and process
     variance); without ``config.disturbance`` d stays 0. Unobserved hours are predicted
-    only. Differentiable with respect to the parameters.
+    only. The recursion runs in NumPy (a few µs per step for any B); the result is not
+    differentiable.
     """
     cfg = config or FilterConfig()
     B, N = data.t_in_c.shape
     if params.batch_size != B:
         raise TwoNodeError(f"params: {params.batch_size} buildings against data's {B}")
     dtype = data.t_in_c.dtype
-    dyn = discretise_two_node(params, data.t_out_c, data.q_sol_wm2, dt_h, cop)
-    F = _augmented(dyn)
-    two = (params.inv_c_m > 0).to(dtype)
+    with torch.no_grad():
+        dyn = discretise_two_node(params, data.t_out_c, data.q_sol_wm2, dt_h, cop)
+        F = _augmented(dyn).numpy()
+        b = dyn.b.numpy()
+        q_in = ((dyn.heat_per_kw * data.u_kw).sum(-1) + dyn.drive_kw).numpy()  # (B, N) kW
+        t_m0 = params.base.T_m.detach().numpy()
+        two = (params.inv_c_m > 0).numpy().astype(float)
+    y = data.t_in_c.numpy()
+    mask = data.mask.numpy()
     use_d = 1.0 if cfg.disturbance else 0.0
-    Q = torch.zeros(B, 3, 3, dtype=dtype)
+    Q = np.zeros((B, 3, 3))
     Q[:, 0, 0] = cfg.q_air_c2
     Q[:, 1, 1] = cfg.q_mass_c2 * two
     Q[:, 2, 2] = cfg.q_d_kw2 * use_d
-    q_in = (dyn.heat_per_kw * data.u_kw).sum(-1) + dyn.drive_kw  # (B, N) kW
-    mask = data.mask
-    first = torch.where(mask[:, 0], data.t_in_c[:, 0], params.base.T_m)
-    s = torch.stack([first, params.base.T_m, torch.zeros_like(first)], dim=1)
-    P = torch.zeros(B, 3, 3, dtype=dtype)
-    P[:, 0, 0] = torch.where(
-        mask[:, 0], torch.full_like(first, cfg.r_c2), torch.full_like(first, 4.0)
-    )
+    first = np.where(mask[:, 0], y[:, 0], t_m0)
+    s = np.stack([first, t_m0, np.zeros(B)], axis=1)
+    P = np.zeros((B, 3, 3))
+    P[:, 0, 0] = np.where(mask[:, 0], cfg.r_c2, 4.0)
     P[:, 1, 1] = cfg.p0_mass_c2 * two
     P[:, 2, 2] = cfg.p0_d_kw2 * use_d
-    posts, covs, innovations = [], [], []
+    Ft = F.transpose(0, 2, 1)
+    drive = np.zeros((B, N, 3))
+    drive[..., :2] = b[:, None, :] * q_in[..., None]
+    posts = np.empty((B, N, 3))
+    covs = np.empty((B, N, 3, 3))
+    innovations = np.zeros((B, N))
     for k in range(N):
         obs = mask[:, k]
-        innov = torch.where(obs, data.t_in_c[:, k] - s[:, 0], torch.zeros_like(first))
-        gain = P[:, :, 0] / (P[:, 0, 0] + cfg.r_c2)[:, None]  # (B, 3)
-        gain = gain * obs.to(dtype)[:, None]
+        innov = np.where(obs, y[:, k] - s[:, 0], 0.0)
+        gain = P[:, :, 0] * (obs / (P[:, 0, 0] + cfg.r_c2))[:, None]  # (B, 3)
         s = s + gain * innov[:, None]
         P = P - gain[:, :, None] * P[:, None, 0, :]
-        P = 0.5 * (P + P.transpose(1, 2))
-        posts.append(s)
-        covs.append(P)
-        innovations.append(innov)
-        s = torch.einsum("bij,bj->bi", F, s)
-        s = s + torch.stack([dyn.b[:, 0] * q_in[:, k], dyn.b[:, 1] * q_in[:, k], 0 * s[:, 2]], 1)
-        P = F @ P @ F.transpose(1, 2) + Q
-    return FilterResult(
-        posterior=torch.stack(posts, 1),
-        covariance=torch.stack(covs, 1),
-        innovation=torch.stack(innovations, 1),
-        end=s,
-        end_covariance=P,
-    )
+        P = 0.5 * (P + P.transpose(0, 2, 1))
+        posts[:, k], covs[:, k], innovations[:, k] = s, P, innov
+        s = np.einsum("bij,bj->bi", F, s) + drive[:, k]
+        P = F @ P @ Ft + Q
+
+    def out(a: np.ndarray) -> Tensor:
+        return torch.from_numpy(a).to(dtype)
+
+    return FilterResult(out(posts), out(covs), out(innovations), out(s), out(P))
 
 
 @dataclass(frozen=True)
@@ -326,23 +329,27 @@ def multistep_errors(
     (B, S, H) bool mask of the hours that count (observed, inside the data).
     """
     res = kalman_filter(params, data, config, dt_h=dt_h, cop=cop)
-    dyn = discretise_two_node(params, data.t_out_c, data.q_sol_wm2, dt_h, cop)
-    B, N = data.t_in_c.shape
-    S = int(starts.shape[0])
-    state = res.posterior[:, starts]  # (B, S, 3)
+    with torch.no_grad():
+        dyn = discretise_two_node(params, data.t_out_c, data.q_sol_wm2, dt_h, cop)
+        q_in = ((dyn.heat_per_kw * data.u_kw).sum(-1) + dyn.drive_kw).numpy()
+        Ad, b = dyn.Ad.numpy(), dyn.b.numpy()
+    y, mask = data.t_in_c.numpy(), data.mask.numpy()
+    B, N = y.shape
+    st = starts.numpy()
+    S = st.shape[0]
+    state = res.posterior.numpy()[:, st]  # (B, S, 3)
     z, d = state[..., :2], state[..., 2]
-    errors, masks = [], []
+    errors = np.zeros((B, S, horizon_h))
+    masks = np.zeros((B, S, horizon_h), dtype=bool)
     for h in range(horizon_h):
-        k = starts + h  # step taken
-        kk = torch.clamp(k, max=N - 1)
-        heat = (dyn.heat_per_kw[:, kk] * data.u_kw[:, kk]).sum(-1) + dyn.drive_kw[:, kk]
-        z = torch.einsum("bij,bsj->bsi", dyn.Ad, z) + dyn.b[:, None, :] * (heat + d)[..., None]
-        target = torch.clamp(k + 1, max=N - 1)
-        valid = (k + 1 < N)[None, :] & data.mask[:, target] & data.mask[:, kk]
-        errors.append(torch.where(valid, z[..., 0] - data.t_in_c[:, target], 0 * z[..., 0]))
-        masks.append(valid.expand(B, S))
-    del res
-    return torch.stack(errors, -1), torch.stack(masks, -1)
+        k = st + h  # step taken
+        kk = np.minimum(k, N - 1)
+        target = np.minimum(k + 1, N - 1)
+        z = np.einsum("bij,bsj->bsi", Ad, z) + b[:, None, :] * (q_in[:, kk] + d)[..., None]
+        valid = (k + 1 < N)[None, :] & mask[:, target] & mask[:, kk]
+        errors[..., h] = np.where(valid, z[..., 0] - y[:, target], 0.0)
+        masks[..., h] = valid
+    return torch.from_numpy(errors), torch.from_numpy(masks)
 
 
 def heldout_mse(
