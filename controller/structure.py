@@ -316,7 +316,19 @@ def choose_structure(
         raise TwoNodeError(f"data: {N} hours are too few to hold out any")
     train = data.take_hours(0, N - hold)
     kw: dict[str, Any] = {"dt_h": dt_h, "cop": cop}
-    fits = {s: fit_structure(train, init, s, cfg, **kw) for s in ("2R1C", "two-node")}
+    # The two-node model's T_m is the mass temperature at hour 0: it starts at the air's
+    # (a 2R1C's constant T_m is a compromise over the whole history).
+    low, high = cfg.bounds.ranges["T_m"]
+    rows = init.to_dicts()
+    for b, row in enumerate(rows):
+        seen = data.mask[b].nonzero()
+        if seen.numel():
+            row["T_m"] = min(max(float(data.t_in_c[b, int(seen[0, 0])]), low), high)
+    init_two = ThermalParams.from_dicts(rows, dtype=data.t_in_c.dtype)
+    fits = {
+        "2R1C": fit_structure(train, init, "2R1C", cfg, **kw),
+        "two-node": fit_structure(train, init_two, "two-node", cfg, **kw),
+    }
     held = {
         s: heldout_mse(f.params, data, N - hold, cfg.horizon_h, 1, cfg.filter, **kw).mse_c2
         for s, f in fits.items()

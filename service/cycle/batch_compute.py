@@ -35,7 +35,7 @@ import torch
 from controller import agent
 from controller.learning import LearningError, PlanningProblems, RewardWeights, identifiability
 from controller.resample import HOUR_S
-from service.cycle import learn
+from service.cycle import learn, model_structure
 from service.cycle.compute import (
     check_plannable,
     compute,
@@ -80,7 +80,12 @@ def steady(inputs: CycleInputs) -> bool:
     """Whether the building takes the batched path (else :func:`compute`, per building)."""
     v = inputs.version
     recalibrate = inputs.calibration_mode == "initial" and inputs.needs_calibration
-    return inputs.fitted and v is not None and v.theta_cost is not None and not recalibrate
+    # Two-node buildings learn and plan per building (service.cycle.model_structure).
+    two_node = v is not None and bool(v.theta_state.get("C_m"))
+    return (
+        inputs.fitted and v is not None and v.theta_cost is not None and not recalibrate
+        and not two_node
+    )  # fmt: skip
 
 
 def _guard(w: _Work, step: Callable[[], None]) -> None:
@@ -144,6 +149,7 @@ def _steady_batch(
 
         def start(w: _Work = w, v: Any = version) -> None:
             w.d.model = learn.model_of(v)
+            model_structure.start(w.d, v)
 
         _guard(w, start)
     learners = [w for w in works if w.alive and w.inputs.new_hours]
@@ -157,6 +163,9 @@ def _steady_batch(
         _learn(learners, cfg, window_h)
     for w in works:
         update = w.d.learning.get("online_update")
+        if w.alive and isinstance(update, dict) and update.get("fallback"):
+            # Re-identify before falling back (controller.recovery).
+            _guard(w, partial(model_structure.recover, w.inputs, cfg, w.d))
         if w.alive and isinstance(update, dict) and update.get("fallback"):
             w.d.error = LearningRejectedError(update["fallback"])
 
@@ -173,9 +182,22 @@ def _steady_batch(
         for group in _groups(calibrating, lambda w: w.inputs.weights):
             _calibrate(group, cfg)
     with timer.phase("solve"):
-        alive = [w for w in works if w.alive]
+        alive = [w for w in works if w.alive and not model_structure.is_two_node(w.d)]
         for group in _groups(alive, lambda w: w.inputs.previous_u_kw is None):
             _solve(group, cfg)
+        for w in works:
+            if w.alive and model_structure.is_two_node(w.d):  # re-identified as two-node
+                _guard(w, partial(_solve_two_node, w, cfg))
+
+
+def _solve_two_node(w: _Work, cfg: agent.AgentConfig) -> None:
+    try:
+        result = model_structure.plan_two_node(
+            w.inputs, cfg, w.d, w.hour_problem, warm_start_u(w.inputs)
+        )
+    except agent.AgentError as exc:
+        raise SolverError(str(exc)) from exc
+    record_plan(w.d, result, 0)
 
 
 def _learn(works: list[_Work], cfg: agent.AgentConfig, window_h: int) -> None:

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from controller import agent
 from controller.learning import PlanningProblems, RewardWeights
 from controller.resample import HOUR_S
-from service.cycle import learn
+from service.cycle import learn, model_structure
 from service.cycle.decision import Decision, finish_version
 from service.cycle.errors import (
     CycleError,
@@ -78,6 +78,7 @@ def _learn_and_plan(
         if covered >= min_history_h:
             with timer.phase("fit"):
                 learn.initial_fit(inputs, cfg, d, weights)
+                model_structure.choose_after_fit(inputs, cfg, d)
         elif v is not None and v.theta_cost is not None:
             d.model = learn.model_of(v)
             d.learning["initial_fit"] = f"waiting: {covered} of {min_history_h} hours covered"
@@ -90,9 +91,14 @@ def _learn_and_plan(
         if v is None or v.theta_cost is None:
             raise NoModelError("no model: no parameter version was learned before this hour")
         d.model = learn.model_of(v)
+        model_structure.start(d, v)
         if inputs.new_hours:
             with timer.phase("learn"):
-                learn.online_update(inputs, cfg, d, online_window_h, last_hour)
+                if model_structure.is_two_node(d):
+                    model_structure.learn_two_node(inputs, cfg, d, online_window_h, last_hour)
+                else:
+                    learn.online_update(inputs, cfg, d, online_window_h, last_hour)
+                model_structure.recover(inputs, cfg, d)
         elif inputs.rejections >= cfg.max_rejections:
             raise LearningRejectedError(
                 f"learning was rejected {inputs.rejections} times in a row while the model "
@@ -115,7 +121,10 @@ def _learn_and_plan(
     u_init = warm_start_u(inputs)
     with timer.phase("solve"):
         try:
-            result = agent.plan(d.model, problem, cfg, u_init=u_init)
+            if model_structure.is_two_node(d):
+                result = model_structure.plan_two_node(inputs, cfg, d, problem, u_init)
+            else:
+                result = agent.plan(d.model, problem, cfg, u_init=u_init)
         except agent.AgentError as exc:
             raise SolverError(str(exc)) from exc
     record_plan(d, result, 0)

@@ -43,6 +43,8 @@ class Decision:
     model: agent.AgentModel | None = None
     changed: list[str] = field(default_factory=list)
     new_identifiability: dict[str, Any] | None = None
+    # The model structure (service.cycle.model_structure); C_m goes into theta_state.
+    structure: dict[str, Any] | None = None
 
 
 def finish_version(inputs: CycleInputs, d: Decision) -> None:
@@ -56,10 +58,16 @@ def finish_version(inputs: CycleInputs, d: Decision) -> None:
     losses: dict[str, Any] = {k: d.learning[k] for k in d.learning if k != "initial_fit"}
     if INITIAL_FIT in d.changed:
         losses = {k: val for k, val in d.learning["initial_fit"].items() if k != "identifiability"}
+    if "model" in d.learning:  # the structure (service.cycle.model_structure)
+        losses["model"] = d.learning["model"]
     if v is not None:
         losses["base_version"] = v.version
+    theta_state = d.model.params.to_dicts()[0]
+    c_m = None if d.structure is None else d.structure.get("C_m")
+    if c_m:
+        theta_state["C_m"] = float(c_m)
     d.new_version = NewVersion(
-        theta_state=d.model.params.to_dicts()[0],
+        theta_state=theta_state,
         theta_cost=d.model.cost.to_dicts()[0],
         calibration_state=d.model.calibration.to_json()[0],
         losses=losses,

@@ -66,6 +66,8 @@ class VersionState:
     calibration_state: dict[str, Any] | None
     learned_until_ts: int | None
     identifiability: dict[str, Any] | None
+    # losses["model"]: the structure, why it was chosen, the latest state estimate.
+    model: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -203,6 +205,7 @@ def version_state(row: ParamVersion) -> VersionState:
         calibration_state=row.calibration_state,
         learned_until_ts=row.learned_until_ts,
         identifiability=row.identifiability,
+        model=(row.losses or {}).get("model") if isinstance(row.losses, dict) else None,
     )
 
 

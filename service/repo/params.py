@@ -72,7 +72,9 @@ def version_row(
     return {
         "building_id": building_id,
         "version": int(version),
-        "theta_state": {n: float(theta_state[n]) for n in STATE_NAMES},
+        "theta_state": {n: float(theta_state[n]) for n in STATE_NAMES}
+        # A two-node model's mass capacitance (service.cycle.model_structure).
+        | ({"C_m": float(theta_state["C_m"])} if "C_m" in theta_state else {}),
         "theta_cost": None if theta_cost is None else {n: float(theta_cost[n]) for n in COST_NAMES},
         "losses": dict(losses) if losses is not None else None,
         "identifiability": dict(identifiability) if identifiability is not None else None,

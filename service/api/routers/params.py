@@ -10,6 +10,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from controller.params import STATE_NAMES, STATE_UNITS, ParamBounds
+from controller.two_node import C_M_BOUNDS_KWH_PER_C
 from service.api.auth import OPERATOR_ONLY
 from service.api.deps import Access, SessionDep, building_access
 from service.api.params_exclusions import exclusions_in_words, learning_exclusions
@@ -37,6 +38,27 @@ def version_json(v: ParamVersion) -> dict[str, Any]:
         else {n: {"value": x, "unit": COST_UNITS[n]} for n, x in v.theta_cost.items()},
         "identifiability": v.identifiability,
         "losses": v.losses,
+        "model": model_json(v),
+    }
+
+
+def model_json(v: ParamVersion) -> dict[str, Any]:
+    """The structure (2R1C or two-node), C_m with unit and bounds, why the structure was
+    chosen (held-out errors) and the latest estimate of the mass temperature."""
+    stored = (v.losses or {}).get("model") if isinstance(v.losses, dict) else None
+    stored = stored if isinstance(stored, dict) else {}
+    c_m = v.theta_state.get("C_m")
+    mass = stored.get("t_mass_c")
+    return {
+        "structure": "two-node" if c_m else "2R1C",
+        "C_m": None
+        if not c_m
+        else {"value": c_m, "unit": "kWh/°C", "bounds": list(C_M_BOUNDS_KWH_PER_C)},
+        "why": stored.get("reason") or "2R1C: no structure choice recorded",
+        "heldout_mse_c2": stored.get("heldout_mse_c2"),
+        "t_mass_c": mass if c_m else v.theta_state["T_m"],
+        "t_mass_std_c": stored.get("t_mass_std_c") if c_m else None,
+        "disturbance_kw": stored.get("disturbance_kw"),
     }
 
 

@@ -1,0 +1,162 @@
+"""The cycle's model structure (2R1C or two-node), state estimate and re-identification.
+
+A two-node building's version keeps C_m (kWh/°C) in ``theta_state`` beside the six 2R1C
+parameters, and ``losses["model"]`` records the structure, why it was chosen (the
+held-out errors) and the latest state estimate; ``/params`` shows them. Two-node
+buildings learn and plan per building (:func:`service.cycle.compute.compute`); any
+building whose learning asks for the fallback is re-identified first
+(:mod:`controller.recovery`).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import torch
+
+from controller import agent
+from controller.estimated_plan import plan_estimated
+from controller.learning import HourlyData, LearningError
+from controller.params import ThermalParams
+from controller.recovery import learn_hour, reidentify
+from controller.structure import choose_structure
+from controller.two_node import TwoNodeError, TwoNodeParams, estimate_now
+from service.cycle.decision import Decision
+from service.cycle.inputs import CycleInputs, VersionState
+from service.cycle.learn import history
+
+log = logging.getLogger("bldgctl.cycle")
+
+TWO_NODE = "two-node"
+
+
+def _observed_history(inputs: CycleInputs) -> HourlyData:
+    """The history from its first observed hour on (the hours before any telemetry carry
+    nothing, and a filter run through them would start the mass from nowhere)."""
+    data, _, _ = history(inputs)
+    seen = data.mask[0].nonzero()
+    return data if seen.numel() == 0 else data.take_hours(int(seen[0, 0]), None)
+
+
+def structure_of(v: VersionState | None) -> dict[str, Any]:
+    """The stored structure of a version: ``{"structure", "C_m", ...}`` (2R1C when none)."""
+    stored = dict((v.model or {}) if v is not None else {})
+    c_m = None if v is None else v.theta_state.get("C_m")
+    stored["structure"] = TWO_NODE if c_m else "2R1C"
+    stored["C_m"] = float(c_m) if c_m else None
+    return stored
+
+
+def start(d: Decision, v: VersionState) -> None:
+    """The structure a cycle starts from (that of version ``v``), recorded again so every
+    version keeps it."""
+    _set(d, structure_of(v))
+
+
+def is_two_node(d: Decision) -> bool:
+    return d.structure is not None and d.structure.get("structure") == TWO_NODE
+
+
+def params_of(d: Decision) -> TwoNodeParams:
+    """The decision's model as two-node parameters (1/C_m = 0 for a 2R1C)."""
+    assert d.model is not None
+    c_m = None if d.structure is None else d.structure.get("C_m")
+    inv = torch.tensor([0.0 if not c_m else 1.0 / float(c_m)], dtype=torch.float64)
+    return TwoNodeParams(d.model.params, inv)
+
+
+def _set(d: Decision, structure: dict[str, Any]) -> None:
+    d.structure = structure
+    d.learning["model"] = structure
+
+
+def choose_after_fit(inputs: CycleInputs, cfg: agent.AgentConfig, d: Decision) -> None:
+    """After the first fit: choose the structure on the history; a two-node choice
+    replaces θ_state by the two-node fit (θ_cost stays)."""
+    assert d.model is not None
+    data = _observed_history(inputs)
+    try:
+        choice = choose_structure(data, d.model.params, dt_h=cfg.dt_h)
+    except (TwoNodeError, LearningError) as exc:
+        _set(d, {"structure": "2R1C", "C_m": None, "reason": f"2R1C: no choice made ({exc})"})
+        return
+    structure = choice.to_json(0)
+    if structure["structure"] == TWO_NODE and bool(cfg.bounds.contains(choice.params.base)[0]):
+        d.model = agent.AgentModel(choice.params.base, d.model.calibration)
+    else:
+        structure = {**structure, "structure": "2R1C", "C_m": None}
+    _set(d, structure)
+
+
+def learn_two_node(
+    inputs: CycleInputs, cfg: agent.AgentConfig, d: Decision, window_h: int, last_hour: int
+) -> None:
+    """A two-node building's hour of learning (:func:`controller.recovery.learn_hour`)."""
+    data = _observed_history(inputs)
+    d.watermark_ts = last_hour
+    out = learn_hour(params_of(d), data, window_h, torch.tensor([inputs.rejections]), cfg)
+    d.rejections = int(out.rejections[0])
+    info: dict[str, Any] = {
+        "status": "re-identified" if bool(out.recovered[0]) else "checked",
+        "reason": out.reason[0],
+        "rejections_in_a_row": d.rejections,
+    }
+    if bool(out.fallback[0]):
+        info["fallback"] = out.reason[0]
+    if bool(out.recovered[0]):
+        _adopt(d, out.params, out.recovery.choice[0] if out.recovery else {}, out.reason[0])
+    d.learning["online_update"] = info
+
+
+def _adopt(d: Decision, params: TwoNodeParams, choice: dict[str, Any], reason: str) -> None:
+    assert d.model is not None
+    base = ThermalParams.from_tensor(params.base.stack()[:1])
+    d.model = agent.AgentModel(base, d.model.calibration)
+    c_m = params.c_m_kwh_per_c[0]
+    _set(d, {**choice, "structure": TWO_NODE if c_m else "2R1C", "C_m": c_m, "reason": reason})
+    d.rejections = 0
+    d.changed.append("re-identification")
+
+
+def recover(inputs: CycleInputs, cfg: agent.AgentConfig, d: Decision) -> None:
+    """Where the online update asks for the fallback, re-identify on the history first;
+    the fallback stays only when that fails, and its reason then says so."""
+    info = d.learning.get("online_update")
+    if not isinstance(info, dict) or not info.get("fallback") or d.model is None:
+        return
+    data = _observed_history(inputs)
+    try:
+        rec = reidentify(data, d.model.params, cfg.rejection_max_mse_c2, dt_h=cfg.dt_h)
+    except (TwoNodeError, LearningError) as exc:
+        info["fallback"] = f"{info['fallback']}; re-identification failed at the fit: {exc}"
+        return
+    if bool(rec.recovered[0]):
+        info.pop("fallback")
+        info["re_identification"] = rec.reason[0]
+        _adopt(d, rec.params, rec.choice[0], rec.reason[0])
+    else:
+        info["fallback"] = f"{info['fallback']}; {rec.reason[0]}"
+
+
+def plan_two_node(
+    inputs: CycleInputs,
+    cfg: agent.AgentConfig,
+    d: Decision,
+    problem: Any,
+    u_init: torch.Tensor | None,
+) -> agent.HourPlan:
+    """Plan from the filter's estimate of the mass temperature and disturbance."""
+    assert d.model is not None
+    params = params_of(d)
+    data = _observed_history(inputs)
+    est = estimate_now(params, data, dt_h=cfg.dt_h)
+    if d.structure is not None:
+        d.structure = {
+            **d.structure,
+            "t_mass_c": float(est.t_mass_c[0]),
+            "t_mass_std_c": float(est.t_mass_std_c[0]),
+            "disturbance_kw": float(est.d_kw[0]),
+        }
+        d.learning["model"] = d.structure
+    return plan_estimated(d.model, params, est, problem, cfg, u_init=u_init)
