@@ -235,10 +235,10 @@ def learn_hour(
 
     2R1C buildings get the hourly guarded update of :func:`controller.agent.update_state`
     on the newest ``window_h`` hours. Two-node buildings keep their parameters between
-    re-identifications; the guard's test is the same (a held-out day predicted worse than
-    ``rejection_max_mse_c2`` counts). Where the run reaches ``max_rejections``,
-    :func:`reidentify` refits on the whole ``history``; only where it fails does the hour
-    fall back.
+    re-identifications; the guard's test is the same (the newest day, predicted from the
+    filter run over the history, worse than ``rejection_max_mse_c2`` counts). Where the
+    run reaches ``max_rejections``, :func:`reidentify` refits on the whole ``history``;
+    only where it fails does the hour fall back.
     """
     cfg = config or AgentConfig()
     B, N = history.t_in_c.shape
@@ -262,11 +262,12 @@ def learn_hour(
             if bool(upd.result.accepted[i]) and still_poor:
                 count[b] = rejections[b] + 1
     if two:
-        held = min(cfg.online.holdout_h, window.hours - 1)
+        # The filter runs over the whole history (the mass is slow to observe), the newest
+        # ``holdout_h`` hours are predicted from its state as the guard predicts them.
+        held = min(cfg.online.holdout_h, N - 1)
         mse = heldout_mse(
-            last.select(two), window.select(two), window.hours - held, held, 1, dt_h=cfg.dt_h,
-            cop=cop,
-        ).mse_c2  # fmt: skip
+            last.select(two), history.select(two), N - held, held, 1, dt_h=cfg.dt_h, cop=cop
+        ).mse_c2
         for i, b in enumerate(two):
             poor = not float(mse[i]) <= cfg.rejection_max_mse_c2
             count[b] = count[b] + 1 if poor else 0
