@@ -17,7 +17,7 @@ from controller.simulator import TrueHouse
 from controller.thermostat import thermostat_history
 from controller.weather import load_weather
 from service.api.routers.params import model_json
-from service.cycle.runner import run_cycle
+from service.cycle.runner import run_cycle, run_due_cycles
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.db.session import make_sessionmaker
@@ -78,3 +78,24 @@ def test_first_fit_chooses_a_structure_and_params_say_why(
     assert math.isfinite(last["t_mass_c"])
     if last["structure"] == "two-node":
         assert last["t_mass_std_c"] is not None and last["disturbance_kw"] is not None
+
+
+def test_the_batched_cycle_learns_and_plans_two_node_buildings(tmp_path: Path) -> None:
+    factory = _factory(tmp_path)
+    new_building(factory, "heavy", _samples(HEAVY, 8))
+    new_building(factory, "plain", _samples(HOUSE, 8))
+    new_building(factory, "heavy2", _samples(HEAVY, 8))
+    settings = fast_settings("x")
+    for hour in (168, 169, 170):
+        outs = run_due_cycles(factory, at_ts=START + hour * H, settings=settings)
+        assert {o.building_id: o.source for o in outs} == {
+            "heavy": "mpc", "plain": "mpc", "heavy2": "mpc"
+        }, [o.reason for o in outs]  # fmt: skip
+        if hour > 168:  # steady hours: the two-node buildings' guard ran, in one batch
+            by_id = {o.building_id: o for o in outs}
+            for b in ("heavy", "heavy2"):
+                assert by_id[b].learning["online_update"]["status"] in ("checked", "re-identified")
+    for b in ("heavy", "heavy2"):
+        shown = model_json(versions(factory, b)[-1])
+        assert shown["structure"] == "two-node"
+        assert math.isfinite(shown["t_mass_c"]) and shown["disturbance_kw"] is not None

@@ -80,12 +80,7 @@ def steady(inputs: CycleInputs) -> bool:
     """Whether the building takes the batched path (else :func:`compute`, per building)."""
     v = inputs.version
     recalibrate = inputs.calibration_mode == "initial" and inputs.needs_calibration
-    # Two-node buildings learn and plan per building (service.cycle.model_structure).
-    two_node = v is not None and bool(v.theta_state.get("C_m"))
-    return (
-        inputs.fitted and v is not None and v.theta_cost is not None and not recalibrate
-        and not two_node
-    )  # fmt: skip
+    return inputs.fitted and v is not None and v.theta_cost is not None and not recalibrate
 
 
 def _guard(w: _Work, step: Callable[[], None]) -> None:
@@ -185,19 +180,42 @@ def _steady_batch(
         alive = [w for w in works if w.alive and not model_structure.is_two_node(w.d)]
         for group in _groups(alive, lambda w: w.inputs.previous_u_kw is None):
             _solve(group, cfg)
-        for w in works:
-            if w.alive and model_structure.is_two_node(w.d):  # re-identified as two-node
-                _guard(w, partial(_solve_two_node, w, cfg))
+        two_node = [w for w in works if w.alive and model_structure.is_two_node(w.d)]
+        key = partial(_two_node_key)
+        for group in _groups(two_node, key):
+            _solve_two_node(group, cfg)
 
 
-def _solve_two_node(w: _Work, cfg: agent.AgentConfig) -> None:
+def _two_node_key(w: _Work) -> Hashable:
+    return (w.inputs.previous_u_kw is None, model_structure.history_hours(w.inputs))
+
+
+def _solve_two_node(group: list[_Work], cfg: agent.AgentConfig) -> None:
+    """Two-node buildings' plans from their state estimates, batched; bisected on failure
+    as :func:`_solve`."""
     try:
-        result = model_structure.plan_two_node(
-            w.inputs, cfg, w.d, w.hour_problem, warm_start_u(w.inputs)
-        )
-    except agent.AgentError as exc:
-        raise SolverError(str(exc)) from exc
-    record_plan(w.d, result, 0)
+        problem = stack([w.hour_problem for w in group])
+        starts = [warm_start_u(w.inputs) for w in group]
+        u_init = None if starts[0] is None else stack(starts)
+        items = [(w.inputs, w.d) for w in group]
+        result = model_structure.plan_two_node_many(items, cfg, problem, u_init)
+    except Exception as exc:
+        if len(group) == 1:
+            w = group[0]
+            w.d.error = (
+                SolverError(str(exc))
+                if isinstance(exc, agent.AgentError)
+                else UnexpectedError(f"internal error ({type(exc).__name__}); see the daemon log")
+            )
+            if not isinstance(exc, agent.AgentError):
+                log.exception("solve of %s failed", w.inputs.building_id)
+            return
+        half = len(group) // 2
+        _solve_two_node(group[:half], cfg)
+        _solve_two_node(group[half:], cfg)
+        return
+    for j, w in enumerate(group):
+        record_plan(w.d, result, j)
 
 
 def _learn(works: list[_Work], cfg: agent.AgentConfig, window_h: int) -> None:
@@ -209,7 +227,10 @@ def _learn(works: list[_Work], cfg: agent.AgentConfig, window_h: int) -> None:
             windows[id(w)] = learn.online_window(w.inputs, window_h)
 
         _guard(w, window)
-    ready = [w for w in works if w.alive]
+    ready = [w for w in works if w.alive and not model_structure.is_two_node(w.d)]
+    two_node = [w for w in works if w.alive and model_structure.is_two_node(w.d)]
+    if two_node:
+        _learn_two_node(two_node, cfg, window_h)
     for group in _groups(ready, lambda w: int(windows[id(w)].hours)):
         data = stack([windows[id(w)] for w in group])
         rejections = torch.tensor([w.inputs.rejections for w in group])
@@ -238,6 +259,29 @@ def _learn(works: list[_Work], cfg: agent.AgentConfig, window_h: int) -> None:
             idents = {j: {**rows[k], "summary": found.summary(k)} for k, j in enumerate(accepted)}
         for j, w in enumerate(group):
             _guard(w, partial(learn.record_update, cfg, w.d, upd, j, idents.get(j)))
+
+
+def _learn_two_node(works: list[_Work], cfg: agent.AgentConfig, window_h: int) -> None:
+    """Two-node buildings (service.cycle.model_structure), batched by history length."""
+    hours: dict[int, int] = {}
+    for w in works:
+
+        def length(w: _Work = w) -> None:
+            hours[id(w)] = model_structure.history_hours(w.inputs)
+
+        _guard(w, length)
+    ready = [w for w in works if w.alive]
+    for group in _groups(ready, lambda w: hours[id(w)]):
+        items = [(w.inputs, w.d) for w in group]
+        try:
+            model_structure.learn_two_node_many(items, cfg, window_h, group[0].d.watermark_ts or 0)
+        except Exception:
+            log.warning("batched two-node learning of %d buildings failed: one by one", len(group))
+            for w in group:
+                last = w.d.watermark_ts or 0
+                _guard(
+                    w, partial(model_structure.learn_two_node, w.inputs, cfg, w.d, window_h, last)
+                )
 
 
 def _calibrate(group: list[_Work], cfg: agent.AgentConfig) -> None:

@@ -11,6 +11,7 @@ building whose learning asks for the fallback is re-identified first
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -25,6 +26,7 @@ from controller.two_node import TwoNodeError, TwoNodeParams, estimate_now
 from service.cycle.decision import Decision
 from service.cycle.inputs import CycleInputs, VersionState
 from service.cycle.learn import history
+from service.cycle.stacking import stack
 
 log = logging.getLogger("bldgctl.cycle")
 
@@ -93,20 +95,38 @@ def learn_two_node(
     inputs: CycleInputs, cfg: agent.AgentConfig, d: Decision, window_h: int, last_hour: int
 ) -> None:
     """A two-node building's hour of learning (:func:`controller.recovery.learn_hour`)."""
-    data = _observed_history(inputs)
-    d.watermark_ts = last_hour
-    out = learn_hour(params_of(d), data, window_h, torch.tensor([inputs.rejections]), cfg)
-    d.rejections = int(out.rejections[0])
-    info: dict[str, Any] = {
-        "status": "re-identified" if bool(out.recovered[0]) else "checked",
-        "reason": out.reason[0],
-        "rejections_in_a_row": d.rejections,
-    }
-    if bool(out.fallback[0]):
-        info["fallback"] = out.reason[0]
-    if bool(out.recovered[0]):
-        _adopt(d, out.params, out.recovery.choice[0] if out.recovery else {}, out.reason[0])
-    d.learning["online_update"] = info
+    learn_two_node_many([(inputs, d)], cfg, window_h, last_hour)
+
+
+def learn_two_node_many(
+    items: Sequence[tuple[CycleInputs, Decision]],
+    cfg: agent.AgentConfig,
+    window_h: int,
+    last_hour: int,
+) -> None:
+    """An hour of learning for two-node buildings whose histories have equal lengths, in
+    one batch (the rows of a batch are independent)."""
+    data = stack([_observed_history(inputs) for inputs, _ in items])
+    params = stack([params_of(d) for _, d in items])
+    rejections = torch.tensor([inputs.rejections for inputs, _ in items])
+    out = learn_hour(params, data, window_h, rejections, cfg)
+    asked = 0
+    for j, (_, d) in enumerate(items):
+        if d.watermark_ts is None:  # the batched cycle has set it already
+            d.watermark_ts = last_hour
+        d.rejections = int(out.rejections[j])
+        info: dict[str, Any] = {
+            "status": "re-identified" if bool(out.recovered[j]) else "checked",
+            "reason": out.reason[j],
+            "rejections_in_a_row": d.rejections,
+        }
+        if bool(out.fallback[j]):
+            info["fallback"] = out.reason[j]
+        if bool(out.recovered[j]):
+            choice = out.recovery.choice[asked] if out.recovery is not None else {}
+            _adopt(d, out.params.select([j]), choice, out.reason[j])
+        asked += int(bool(out.recovered[j]) or bool(out.fallback[j]))
+        d.learning["online_update"] = info
 
 
 def _adopt(d: Decision, params: TwoNodeParams, choice: dict[str, Any], reason: str) -> None:
@@ -147,16 +167,36 @@ def plan_two_node(
     u_init: torch.Tensor | None,
 ) -> agent.HourPlan:
     """Plan from the filter's estimate of the mass temperature and disturbance."""
-    assert d.model is not None
-    params = params_of(d)
-    data = _observed_history(inputs)
+    return plan_two_node_many([(inputs, d)], cfg, problem, u_init)
+
+
+def history_hours(inputs: CycleInputs) -> int:
+    """Hours of the history a two-node building filters (its batches share this)."""
+    return _observed_history(inputs).hours
+
+
+def plan_two_node_many(
+    items: Sequence[tuple[CycleInputs, Decision]],
+    cfg: agent.AgentConfig,
+    problem: Any,
+    u_init: torch.Tensor | None,
+) -> agent.HourPlan:
+    """One batched plan of two-node buildings with equal history lengths; ``problem`` and
+    ``u_init`` are their stacked problems and warm starts, in order."""
+    models = []
+    for _, d in items:
+        assert d.model is not None
+        models.append(d.model)
+    params = stack([params_of(d) for _, d in items])
+    data = stack([_observed_history(inputs) for inputs, _ in items])
     est = estimate_now(params, data, dt_h=cfg.dt_h)
-    if d.structure is not None:
-        d.structure = {
-            **d.structure,
-            "t_mass_c": float(est.t_mass_c[0]),
-            "t_mass_std_c": float(est.t_mass_std_c[0]),
-            "disturbance_kw": float(est.d_kw[0]),
-        }
-        d.learning["model"] = d.structure
-    return plan_estimated(d.model, params, est, problem, cfg, u_init=u_init)
+    for j, (_, d) in enumerate(items):
+        if d.structure is not None:
+            d.structure = {
+                **d.structure,
+                "t_mass_c": float(est.t_mass_c[j]),
+                "t_mass_std_c": float(est.t_mass_std_c[j]),
+                "disturbance_kw": float(est.d_kw[j]),
+            }
+            d.learning["model"] = d.structure
+    return plan_estimated(stack(models), params, est, problem, cfg, u_init=u_init)
