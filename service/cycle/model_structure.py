@@ -3,9 +3,9 @@
 A two-node building's version keeps C_m (kWh/°C) in ``theta_state`` beside the six 2R1C
 parameters, and ``losses["model"]`` records the structure, why it was chosen (the
 held-out errors) and the latest state estimate; ``/params`` shows them. Two-node
-buildings learn and plan per building (:func:`service.cycle.compute.compute`); any
-building whose learning asks for the fallback is re-identified first
-(:mod:`controller.recovery`).
+buildings learn (guard, re-identification) and plan from the filter's estimate, batched by
+history length in the batched cycle; any building whose learning asks for the fallback
+is re-identified first (:mod:`controller.recovery`).
 """
 
 from __future__ import annotations
