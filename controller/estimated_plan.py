@@ -1,9 +1,9 @@
 r"""Planning from an estimated state with the two-node model and an offset-free disturbance.
 
-The MPC kernel (:mod:`controller.qp`) is a scalar-state QP. The two-node model's air
+The MPC kernel (:mod:`controller.solver.box_qp`) is a scalar-state QP. The two-node model's air
 row, along a known mass trajectory :math:`T_{m,k}` and with the estimated disturbance
 :math:`\hat d`, is a scalar LTV system of exactly the 2R1C's form, so the whole planning
-pipeline of :func:`controller.agent.plan` (tariff weight, away periods, equipment rules)
+pipeline of :func:`controller.agent.hourly.plan` (tariff weight, away periods, equipment rules)
 runs on *equivalent* 2R1C parameters and an equivalent drive (``docs/model.md``, "Planning
 with the mass node"). The mass trajectory follows from the plan itself: plan, roll the
 two-node model out under the planned powers, replan along the new mass trajectory, until
@@ -19,12 +19,12 @@ from dataclasses import replace
 import torch
 from torch import Tensor
 
-from controller.agent import HourPlan, plan
-from controller.agent_base import AgentConfig, AgentError, AgentModel
-from controller.agent_home import HourProblem
+from controller.agent.config import AgentConfig, AgentError, AgentModel
+from controller.agent.hourly import HourPlan, plan
+from controller.agent.problem import HourProblem
 from controller.learning.planning import PlanningProblems
-from controller.model import DEFAULT_COP, CopModel
-from controller.params import ThermalParams
+from controller.model.params import ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.two_node import Estimate, TwoNodeParams, discretise_two_node, rollout_two_node
 
 # Aperture of the equivalent model's drive channel, m² (any positive value: the drive is
@@ -103,7 +103,7 @@ def plan_estimated(
     Raises
     ------
     AgentError
-        As :func:`controller.agent.plan`, or for an estimate that is not finite.
+        As :func:`controller.agent.hourly.plan`, or for an estimate that is not finite.
     """
     cfg = config or AgentConfig()
     if passes < 1:

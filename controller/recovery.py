@@ -2,7 +2,7 @@ r"""Learning that recovers: re-identification when the online updates cannot rep
 that predicts the house poorly (``docs/model.md``, "Recovery").
 
 When the hourly guard keeps rejecting updates while the model in use predicts the newest
-day badly (:func:`controller.agent.update_state` asks for the fallback), the house has
+day badly (:func:`controller.agent.hourly.update_state` asks for the fallback), the house has
 changed in a way small steps cannot follow: a new occupant's habits, a renovation, a mass
 that the 2R1C cannot represent. :func:`reidentify` then refits from scratch: both
 structures (:mod:`controller.structure`), on each of several windows of the newest
@@ -20,11 +20,11 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from controller.agent import StateUpdate, update_state
-from controller.agent_base import AgentConfig
+from controller.agent.config import AgentConfig
+from controller.agent.hourly import StateUpdate, update_state
 from controller.learning.data import HourlyData
-from controller.model import DEFAULT_COP, CopModel
-from controller.params import ThermalParams
+from controller.model.params import ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.structure import StructureConfig, fit_structure
 from controller.two_node import STRUCTURES, TwoNodeError, TwoNodeParams, heldout_mse
 
@@ -233,7 +233,7 @@ def learn_hour(
 ) -> HourLearning:
     """Guarded online learning, and re-identification where it cannot repair the model.
 
-    2R1C buildings get the hourly guarded update of :func:`controller.agent.update_state`
+    2R1C buildings get the hourly guarded update of :func:`controller.agent.hourly.update_state`
     on the newest ``window_h`` hours. Two-node buildings keep their parameters between
     re-identifications; the guard's test is the same (the newest day, predicted from the
     filter run over the history, worse than ``rejection_max_mse_c2`` counts). Where the

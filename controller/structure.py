@@ -20,8 +20,8 @@ import torch
 from torch import Tensor
 
 from controller.learning.data import HourlyData
-from controller.model import DEFAULT_COP, CopModel
-from controller.params import BoundedParameterisation, ParamBounds, ThermalParams
+from controller.model.params import BoundedParameterisation, ParamBounds, ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.two_node import (
     C_M_BOUNDS_KWH_PER_C,
     FilterConfig,

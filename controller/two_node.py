@@ -1,7 +1,7 @@
 r"""The two-node grey-box model (air and thermal mass) and its augmented Kalman filter.
 
 State :math:`z = (T, T_m)` in °C, an integrating input disturbance :math:`d` in kW into
-the air node; the 2R1C of :mod:`controller.model` is the case :math:`1/C_m = 0`. The
+the air node; the 2R1C of :mod:`controller.model.thermal` is the case :math:`1/C_m = 0`. The
 equations, the exact discretisation and the filter are derived in ``docs/model.md``.
 Every tensor has the building first.
 """
@@ -15,8 +15,8 @@ import torch
 from torch import Tensor
 
 from controller.learning.data import HourlyData
-from controller.model import DEFAULT_COP, CopModel
-from controller.params import ThermalParams
+from controller.model.params import ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 
 # Physical range of the mass capacitance, kWh/°C (a flat's furniture to a heavy house).
 C_M_BOUNDS_KWH_PER_C: tuple[float, float] = (0.5, 2000.0)
@@ -34,7 +34,7 @@ class TwoNodeParams:
     Attributes
     ----------
     base:
-        C, R_m, R_out, eta, alpha as in :class:`~controller.params.ThermalParams`; ``T_m``
+        C, R_m, R_out, eta, alpha as in :class:`~controller.model.params.ThermalParams`; ``T_m``
         (°C) is the mass temperature at the start of the data (the constant mass
         temperature of a 2R1C).
     inv_c_m:

@@ -9,15 +9,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from controller.sim.closed_loop import Environment
+from controller.sim.simulator import TrueHouse
+from controller.sim.thermostat import thermostat_history
+from controller.sim.weather import load_weather
+from controller.units import HOUR_S as H
+from service.cycle.scheduling.runner import run_cycle, run_due_cycles
 from sqlalchemy.orm import Session, sessionmaker
-from test_cycle import HOUSE, START, H, fast_settings, new_building, versions
+from tests.helpers.cycle import HOUSE, START, fast_settings, new_building, versions
 
-from controller.closed_loop import Environment
-from controller.simulator import TrueHouse
-from controller.thermostat import thermostat_history
-from controller.weather import load_weather
 from service.api.routers.params import model_json
-from service.cycle.runner import run_cycle, run_due_cycles
 from service.db.engine import make_engine
 from service.db.migrate import upgrade
 from service.db.session import make_sessionmaker

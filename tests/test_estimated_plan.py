@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from controller.agent.hourly import AgentModel, hour_problem
+from controller.model.cop import StaffellCop
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import discretise
 from numpy.testing import assert_allclose
 
-from controller.agent import AgentModel, hour_problem
-from controller.cop import StaffellCop
 from controller.estimated_plan import equivalent_problem, plan_estimated
 from controller.learning import CalibrationState
 from controller.learning.data import HourlyData
-from controller.model import discretise
-from controller.params import CostParams, ThermalParams
 from controller.two_node import (
     Estimate,
     FilterConfig,

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from test_two_node import COP, _weather
+from controller.agent.config import AgentConfig
+from controller.model.params import ThermalParams
+from test_two_node import COP, _weather  # UNRESOLVED
 
-from controller.agent_base import AgentConfig
 from controller.learning.data import HourlyData
-from controller.params import ThermalParams
 from controller.recovery import learn_hour, reidentify
 from controller.two_node import TwoNodeParams, discretise_two_node
 

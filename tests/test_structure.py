@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import torch
-from test_two_node import _simulate
+from controller.model.params import ParamBounds, ThermalParams
+from test_two_node import _simulate  # UNRESOLVED
 
-from controller.params import ParamBounds, ThermalParams
 from controller.structure import choose_structure, fit_structure
 from controller.two_node import C_M_BOUNDS_KWH_PER_C, TwoNodeParams
 

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import scipy.linalg
 import torch
+from controller.model.cop import StaffellCop
+from controller.model.params import ThermalParams
+from controller.model.thermal import discretise
+from controller.sim.simulator import TrueHouse
 from numpy.testing import assert_allclose
 
-from controller.cop import StaffellCop
 from controller.learning.data import HourlyData
-from controller.model import discretise
-from controller.params import ThermalParams
-from controller.simulator import TrueHouse
 from controller.two_node import (
     FilterConfig,
     TwoNodeError,

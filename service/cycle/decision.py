@@ -8,9 +8,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from controller import agent
+from controller.agent import hourly as agent
 from service.cycle.errors import CycleError
-from service.cycle.inputs import INITIAL_FIT, CycleInputs
+from service.cycle.storage.inputs import INITIAL_FIT, CycleInputs
 
 
 @dataclass

@@ -15,18 +15,18 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
+from controller.model.params import ThermalParams
 
-from controller import agent
+from controller.agent import hourly as agent
 from controller.estimated_plan import plan_estimated
 from controller.learning import HourlyData, LearningError
-from controller.params import ThermalParams
 from controller.recovery import learn_hour, reidentify
 from controller.structure import choose_structure
 from controller.two_node import TwoNodeError, TwoNodeParams, estimate_now
-from service.cycle.decision import Decision
-from service.cycle.inputs import CycleInputs, VersionState
-from service.cycle.learn import history
-from service.cycle.stacking import stack
+from service.cycle.planning.decision import Decision
+from service.cycle.planning.learn import history
+from service.cycle.planning.stacking import stack
+from service.cycle.storage.inputs import CycleInputs, VersionState
 
 log = logging.getLogger("bldgctl.cycle")
 

@@ -6,13 +6,13 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from controller.model.params import COST_NAMES, STATE_NAMES, ParamBounds
 from sqlalchemy import func, insert, select
 from sqlalchemy.orm import Session
 
-from controller.params import COST_NAMES, STATE_NAMES, ParamBounds
+from service.core.errors import FieldError, InvalidError
 from service.db.models import ParamVersion
 from service.db.session import now_ts
-from service.errors import FieldError, InvalidError
 from service.repo._sql import id_in, id_slices
 
 
