@@ -32,6 +32,8 @@ class VersionState:
     calibration_state: dict[str, Any] | None
     learned_until_ts: int | None
     identifiability: dict[str, Any] | None
+    # losses["model"]: the structure, why it was chosen, the latest state estimate.
+    model: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,7 @@ from controller.units import HOUR_S
 from service.core.timeutil import iso
 from service.cycle.errors import CycleError, LearningRejectedError, SolverError, UnexpectedError
 from service.cycle.hour_inputs import CycleInputs
-from service.cycle.planning import learn
+from service.cycle.planning import learn, model_structure
 from service.cycle.planning.compute import (
     check_plannable,
     compute,
@@ -147,6 +147,7 @@ def _steady_batch(
 
         def start(w: _Work = w, v: Any = version) -> None:
             w.d.model = learn.model_of(v)
+            model_structure.start(w.d, v)
 
         _guard(w, start)
     learners = [w for w in works if w.alive and w.inputs.new_hours]
@@ -160,6 +161,9 @@ def _steady_batch(
         _learn(learners, cfg, window_h)
     for w in works:
         update = w.d.learning.get("online_update")
+        if w.alive and isinstance(update, dict) and update.get("fallback"):
+            # Re-identify before falling back (controller.agent.recovery).
+            _guard(w, partial(model_structure.recover, w.inputs, cfg, w.d))
         if w.alive and isinstance(update, dict) and update.get("fallback"):
             w.d.error = LearningRejectedError(update["fallback"])
 
@@ -176,9 +180,45 @@ def _steady_batch(
         for group in _groups(calibrating, lambda w: w.inputs.weights):
             _calibrate(group, cfg)
     with timer.phase("solve"):
-        alive = [w for w in works if w.alive]
+        alive = [w for w in works if w.alive and not model_structure.is_two_node(w.d)]
         for group in _groups(alive, lambda w: w.inputs.previous_u_kw is None):
             _solve(group, cfg)
+        two_node = [w for w in works if w.alive and model_structure.is_two_node(w.d)]
+        key = partial(_two_node_key)
+        for group in _groups(two_node, key):
+            _solve_two_node(group, cfg)
+
+
+def _two_node_key(w: _Work) -> Hashable:
+    return (w.inputs.previous_u_kw is None, model_structure.history_hours(w.inputs))
+
+
+def _solve_two_node(group: list[_Work], cfg: agent.AgentConfig) -> None:
+    """Two-node buildings' plans from their state estimates, batched; bisected on failure
+    as :func:`_solve`."""
+    try:
+        problem = stack([w.hour_problem for w in group])
+        starts = [warm_start_u(w.inputs) for w in group]
+        u_init = None if starts[0] is None else stack(starts)
+        items = [(w.inputs, w.d) for w in group]
+        result = model_structure.plan_two_node_many(items, cfg, problem, u_init)
+    except Exception as exc:
+        if len(group) == 1:
+            w = group[0]
+            w.d.error = (
+                SolverError(str(exc))
+                if isinstance(exc, agent.AgentError)
+                else UnexpectedError(f"internal error ({type(exc).__name__}); see the daemon log")
+            )
+            if not isinstance(exc, agent.AgentError):
+                log.exception("solve of %s failed", w.inputs.building_id)
+            return
+        half = len(group) // 2
+        _solve_two_node(group[:half], cfg)
+        _solve_two_node(group[half:], cfg)
+        return
+    for j, w in enumerate(group):
+        record_plan(w.d, result, j)
 
 
 def _learn(works: list[_Work], cfg: agent.AgentConfig, window_h: int) -> None:
@@ -190,7 +230,10 @@ def _learn(works: list[_Work], cfg: agent.AgentConfig, window_h: int) -> None:
             windows[id(w)] = learn.online_window(w.inputs, window_h)
 
         _guard(w, window)
-    ready = [w for w in works if w.alive]
+    ready = [w for w in works if w.alive and not model_structure.is_two_node(w.d)]
+    two_node = [w for w in works if w.alive and model_structure.is_two_node(w.d)]
+    if two_node:
+        _learn_two_node(two_node, cfg, window_h)
     for group in _groups(ready, lambda w: int(windows[id(w)].hours)):
         data = stack([windows[id(w)] for w in group])
         rejections = torch.tensor([w.inputs.rejections for w in group])
@@ -219,6 +262,29 @@ def _learn(works: list[_Work], cfg: agent.AgentConfig, window_h: int) -> None:
             idents = {j: {**rows[k], "summary": found.summary(k)} for k, j in enumerate(accepted)}
         for j, w in enumerate(group):
             _guard(w, partial(learn.record_update, cfg, w.d, upd, j, idents.get(j)))
+
+
+def _learn_two_node(works: list[_Work], cfg: agent.AgentConfig, window_h: int) -> None:
+    """Two-node buildings (service.cycle.model_structure), batched by history length."""
+    hours: dict[int, int] = {}
+    for w in works:
+
+        def length(w: _Work = w) -> None:
+            hours[id(w)] = model_structure.history_hours(w.inputs)
+
+        _guard(w, length)
+    ready = [w for w in works if w.alive]
+    for group in _groups(ready, lambda w: hours[id(w)]):
+        items = [(w.inputs, w.d) for w in group]
+        try:
+            model_structure.learn_two_node_many(items, cfg, window_h, group[0].d.watermark_ts or 0)
+        except Exception:
+            log.warning("batched two-node learning of %d buildings failed: one by one", len(group))
+            for w in group:
+                last = w.d.watermark_ts or 0
+                _guard(
+                    w, partial(model_structure.learn_two_node, w.inputs, cfg, w.d, window_h, last)
+                )
 
 
 def _calibrate(group: list[_Work], cfg: agent.AgentConfig) -> None:

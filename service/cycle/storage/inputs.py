@@ -107,6 +107,7 @@ def version_state(row: ParamVersion) -> VersionState:
         calibration_state=row.calibration_state,
         learned_until_ts=row.learned_until_ts,
         identifiability=row.identifiability,
+        model=(row.losses or {}).get("model") if isinstance(row.losses, dict) else None,
     )
 
 
