@@ -6,13 +6,10 @@ import numpy as np
 import torch
 from numpy.testing import assert_allclose
 
-from controller.agent.hourly import AgentModel, hour_problem
 from controller.agent.estimated_plan import equivalent_problem, plan_estimated
+from controller.agent.hourly import AgentModel, hour_problem
 from controller.learning import CalibrationState
 from controller.learning.data import HourlyData
-from controller.model.cop import StaffellCop
-from controller.model.params import CostParams, ThermalParams
-from controller.model.thermal import discretise
 from controller.learning.two_node import (
     Estimate,
     FilterConfig,
@@ -21,6 +18,9 @@ from controller.learning.two_node import (
     estimate_now,
     rollout_two_node,
 )
+from controller.model.cop import StaffellCop
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import discretise
 
 COP = StaffellCop()
 F64 = torch.float64

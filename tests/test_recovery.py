@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from controller.agent.config import AgentConfig
-from controller.learning.data import HourlyData
-from controller.model.params import ThermalParams
 from controller.agent.recovery import learn_hour, reidentify
+from controller.learning.data import HourlyData
 from controller.learning.two_node import TwoNodeParams, discretise_two_node
+from controller.model.params import ThermalParams
 from tests.helpers.two_node import COP, weather
 
 F64 = torch.float64

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import torch
 
-from controller.model.params import ParamBounds, ThermalParams
 from controller.learning.structure import choose_structure, fit_structure
 from controller.learning.two_node import C_M_BOUNDS_KWH_PER_C, TwoNodeParams
+from controller.model.params import ParamBounds, ThermalParams
 from tests.helpers.two_node import simulate
 
 TRUE = {"C": 2.0, "R_m": 1.0, "R_out": 5.0, "T_m": 17.0, "eta": 0.95, "alpha": 3.0}

@@ -8,9 +8,6 @@ import scipy.linalg
 import torch
 from numpy.testing import assert_allclose
 
-from controller.model.params import ThermalParams
-from controller.model.thermal import discretise
-from controller.sim.simulator import TrueHouse
 from controller.learning.two_node import (
     FilterConfig,
     TwoNodeError,
@@ -20,6 +17,9 @@ from controller.learning.two_node import (
     kalman_filter,
     rollout_two_node,
 )
+from controller.model.params import ThermalParams
+from controller.model.thermal import discretise
+from controller.sim.simulator import TrueHouse
 from tests.helpers.two_node import COP, hourly_data, simulate, weather
 
 

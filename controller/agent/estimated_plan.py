@@ -23,9 +23,14 @@ from controller.agent.config import AgentConfig, AgentError, AgentModel
 from controller.agent.hourly import HourPlan, plan
 from controller.agent.problem import HourProblem
 from controller.learning.planning import PlanningProblems
+from controller.learning.two_node import (
+    Estimate,
+    TwoNodeParams,
+    discretise_two_node,
+    rollout_two_node,
+)
 from controller.model.params import ThermalParams
 from controller.model.thermal import DEFAULT_COP, CopModel
-from controller.learning.two_node import Estimate, TwoNodeParams, discretise_two_node, rollout_two_node
 
 # Aperture of the equivalent model's drive channel, m² (any positive value: the drive is
 # scaled by it).

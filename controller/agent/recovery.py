@@ -23,10 +23,10 @@ from torch import Tensor
 from controller.agent.config import AgentConfig
 from controller.agent.hourly import StateUpdate, update_state
 from controller.learning.data import HourlyData
-from controller.model.params import ThermalParams
-from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.learning.structure import StructureConfig, fit_structure
 from controller.learning.two_node import STRUCTURES, TwoNodeError, TwoNodeParams, heldout_mse
+from controller.model.params import ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 
 # A start in the middle of the physical ranges, for when the model in use is far off.
 NEUTRAL_START: dict[str, float] = {

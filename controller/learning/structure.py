@@ -20,8 +20,6 @@ import torch
 from torch import Tensor
 
 from controller.learning.data import HourlyData
-from controller.model.params import BoundedParameterisation, ParamBounds, ThermalParams
-from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.learning.two_node import (
     C_M_BOUNDS_KWH_PER_C,
     FilterConfig,
@@ -30,6 +28,8 @@ from controller.learning.two_node import (
     heldout_mse,
     multistep_errors,
 )
+from controller.model.params import BoundedParameterisation, ParamBounds, ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 
 _N_BASE = 6  # raw coordinates of θ_state; the 7th is C_m
 

@@ -6,8 +6,8 @@ import numpy as np
 import torch
 
 from controller.learning.data import HourlyData
-from controller.model.cop import StaffellCop
 from controller.learning.two_node import TwoNodeParams, discretise_two_node
+from controller.model.cop import StaffellCop
 
 COP = StaffellCop()
 

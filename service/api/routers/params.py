@@ -9,8 +9,8 @@ from fastapi import APIRouter, Depends, Query, Request
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from controller.model.params import STATE_NAMES, STATE_UNITS, ParamBounds
 from controller.learning.two_node import C_M_BOUNDS_KWH_PER_C
+from controller.model.params import STATE_NAMES, STATE_UNITS, ParamBounds
 from service.api.auth import OPERATOR_ONLY
 from service.api.deps import MAX_INT32, Access, SessionDep, building_access
 from service.api.paging import relative_url

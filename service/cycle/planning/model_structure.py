@@ -18,11 +18,11 @@ import torch
 
 from controller.agent import hourly as agent
 from controller.agent.estimated_plan import plan_estimated
-from controller.learning import HourlyData, LearningError
-from controller.model.params import ThermalParams
 from controller.agent.recovery import learn_hour, reidentify
+from controller.learning import HourlyData, LearningError
 from controller.learning.structure import choose_structure
 from controller.learning.two_node import TwoNodeError, TwoNodeParams, estimate_now
+from controller.model.params import ThermalParams
 from service.cycle.hour_inputs import CycleInputs, VersionState
 from service.cycle.planning.decision import Decision
 from service.cycle.planning.learn import history
