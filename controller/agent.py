@@ -49,6 +49,7 @@ from controller.agent_home import (
     equipment_bounds,
     stack_problems,
 )
+from controller.comfort_floor import DEFAULT_MIN_INDOOR_C, enforce_floor, floor_target
 from controller.learning import (
     CalibrationState,
     HourlyData,
@@ -157,6 +158,7 @@ def hour_problem(
     power_cap_kw: Tensor | None = None,
     hp_min_kw: Tensor | None = None,
     away_steps: Tensor | None = None,
+    min_indoor_c: Tensor | None = None,
 ) -> HourProblem:
     """This hour's planning problem per building, with the home's rules
     (:mod:`controller.agent_home`).
@@ -167,7 +169,9 @@ def hour_problem(
     ``w_c``, ``w_d`` (B,), comfort ``band_c`` (B,) °C, lockout temperatures (B,) °C (NaN:
     none), ``power_cap_kw`` (B,) (inf: none), ``hp_min_kw`` (B,) (0: none),
     ``away_steps`` (B, T) bool: steps ending in an away period, where only being colder
-    than the target costs, so the plan pre-heats for the return (default: none).
+    than the target costs, so the plan pre-heats for the return (default: none);
+    ``min_indoor_c`` (B,) the comfort floor, °C (default: none): the MPC tracks the target
+    raised to it, and no plan predicts below it (:mod:`controller.comfort_floor`).
     """
     B, T = t_out_c.shape
     dtype = t_out_c.dtype
@@ -185,6 +189,15 @@ def hour_problem(
         bh_lockout_above_c=per_building(bh_lockout_above_c, float("nan")),
         power_cap_kw=cap,
     )  # fmt: skip
+    floor = floor_hi = None
+    if min_indoor_c is not None:
+        floor = per_building(min_indoor_c, DEFAULT_MIN_INDOOR_C)
+        _, floor_hi = equipment_bounds(
+            t_out_c, torch.as_tensor(u_max_kw, dtype=dtype),
+            hp_lockout_below_c=per_building(hp_lockout_below_c, float("nan")),
+            bh_lockout_above_c=torch.full((B,), float("nan"), dtype=dtype), power_cap_kw=cap,
+        )  # fmt: skip
+        x_target_c = floor_target(x_target_c, floor)
     price = (
         torch.full((B, T), 0.15, dtype=dtype)
         if price_usd_per_kwh is None
@@ -210,6 +223,8 @@ def hour_problem(
             if away_steps is None
             else torch.as_tensor(away_steps, dtype=torch.bool).reshape(B, T)
         ),
+        min_indoor_c=floor,
+        u_floor_max_kw=floor_hi,
     )
 
 
@@ -276,6 +291,13 @@ def plan(
                     model.params, model.cost, problem, u_lin, u_init=u_init, dt_h=cfg.dt_h,
                     cop=cop,
                 )  # fmt: skip
+                if problem.min_indoor_c is not None and problem.u_floor_max_kw is not None:
+                    x, u = enforce_floor(
+                        model.params, problem.x0_c, problem.t_out_c, problem.q_sol_wm2, x, u,
+                        problem.min_indoor_c, problem.u_floor_max_kw,
+                        power_cap_kw=problem.power_cap_kw, hp_min_kw=problem.hp_min_kw,
+                        dt_h=cfg.dt_h, cop=cop,
+                    )  # fmt: skip
             else:
                 sol = mpc_plan(
                     model.params, model.cost, problem.x0_c, problem.t_out_c, problem.q_sol_wm2,

@@ -94,6 +94,12 @@ class HourProblem(PlanningProblems):
         (B,) household cap on P_HP + P_BH, kW (inf: none).
     away_steps:
         (B, T) bool: steps ending in an away period (one-sided discomfort).
+    min_indoor_c:
+        (B,) comfort floor, °C: no plan predicts below it (:mod:`controller.comfort_floor`;
+        None: none).
+    u_floor_max_kw:
+        (B, T, 2) the bounds the floor's repair may plan up to (backup heat regardless of
+        the balance point), kW.
     """
 
     comfort_target_c: Tensor | None = None
@@ -104,6 +110,8 @@ class HourProblem(PlanningProblems):
     hp_min_kw: Tensor | None = None
     power_cap_kw: Tensor | None = None
     away_steps: Tensor | None = None
+    min_indoor_c: Tensor | None = None
+    u_floor_max_kw: Tensor | None = None
 
     @property
     def has_tariff(self) -> Tensor:

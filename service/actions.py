@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 from controller.resample import HOUR_S
 from service.db.models import Building, Plan
 from service.repo.forecasts import forecast_window
-from service.repo.home import Overrides, active_hold, overrides
+from service.repo.home import Overrides, active_hold, min_indoor_of, overrides
 from service.repo.params import latest_param_version
 from service.repo.plans import PlanStep, get_plan, latest_plan_covering
 from service.timeutil import iso
@@ -86,8 +86,10 @@ def comfort_setpoint_c(building: Building, ts: int) -> float:
 
 
 def _setpoint(building: Building, ov: Overrides | None, ts: int) -> float:
+    """The fallback's setpoint at ``ts``: hold, away or schedule, never below the floor."""
     schedule = comfort_setpoint_c(building, ts)
-    return schedule if ov is None else ov.target_at(ts, schedule)[0]
+    target = schedule if ov is None else ov.target_at(ts, schedule)[0]
+    return max(target, min_indoor_of(building))
 
 
 def fallback_span(at_ts: int) -> tuple[int, int]:
@@ -110,9 +112,10 @@ def fallback_schedule(
     t_out_c: Iterable[float] | None = None,
 ) -> tuple[FallbackStep, ...]:
     """The next 24 hourly setpoints from the hour holding ``at_ts`` (hold, away, comfort
-    schedule) and whether backup heat is allowed (not above the balance point in the
-    stored forecast or its persistence): what the gateway runs without bldgctl. The first
-    hour's setpoint is the one in force at ``at_ts`` (a hold set mid-hour counts).
+    schedule, each raised to the building's comfort floor ``min_indoor_c``) and whether
+    backup heat is allowed (not above the balance point in the stored forecast or its
+    persistence): what the gateway runs without bldgctl. The first hour's setpoint is the
+    one in force at ``at_ts`` (a hold set mid-hour counts).
 
     ``ov``: the building's overrides from that hour on, and ``t_out_c``: the (24,) outdoor
     temperatures (°C) of its forecast window, when the caller has read them (the cycle
@@ -146,8 +149,9 @@ def fallback_action(
     """A reactive thermostat following the comfort schedule, for the hour holding ``at_ts``.
 
     Powers are left to the thermostat (None) and backup heat is allowed, as without any
-    controller; the plan lists the schedule's setpoints for the next 24 hours (with a
-    ``session``, holds and away periods applied; ``ov``: those already read). Its
+    controller; no setpoint is below the comfort floor ``min_indoor_c``. The plan lists
+    the schedule's setpoints for the next 24 hours (with a ``session``, holds and away
+    periods applied; ``ov``: those already read). Its
     ``generated_at`` is the start of its validity, so its ETag is stable within the hour.
     """
     hour = int(at_ts) // HOUR_S * HOUR_S
@@ -172,8 +176,18 @@ def fallback_action(
     )
 
 
-def action_from_plan(plan: Plan) -> Action:
-    """The action of a stored plan row (source ``mpc`` or a stored ``fallback``)."""
+def _below_floor(steps: tuple[PlanStep, ...], min_indoor_c: float | None) -> bool:
+    """The plan's first hour ends below the comfort floor (the house is recovering)."""
+    if min_indoor_c is None or not steps or steps[0].t_in_c is None:
+        return False
+    return float(steps[0].t_in_c) < min_indoor_c - 1e-6
+
+
+def action_from_plan(plan: Plan, min_indoor_c: float | None = None) -> Action:
+    """The action of a stored plan row (source ``mpc`` or a stored ``fallback``).
+
+    Backup heat is allowed where the plan runs it, and, with the building's comfort
+    floor ``min_indoor_c``, whenever the hour is planned to end below the floor."""
     steps = tuple(
         PlanStep(ts=int(s["ts"]), p_hp_kw=s["p_hp_kw"], p_bh_kw=s["p_bh_kw"], t_in_c=s["t_in_c"])
         for s in plan.steps
@@ -185,7 +199,9 @@ def action_from_plan(plan: Plan) -> Action:
         hvac_mode="heat" if not mpc or total > _ON_KW else "off",
         p_hp_kw=plan.p_hp_kw,
         p_bh_kw=plan.p_bh_kw,
-        backup_allowed=(plan.p_bh_kw or 0.0) > _ON_KW if mpc else True,
+        backup_allowed=(plan.p_bh_kw or 0.0) > _ON_KW or _below_floor(steps, min_indoor_c)
+        if mpc
+        else True,
         valid_from=plan.hour_ts,
         valid_until=plan.hour_ts + HOUR_S,
         generated_at=plan.generated_ts,
@@ -196,13 +212,15 @@ def action_from_plan(plan: Plan) -> Action:
     )
 
 
-def carried_over_action(plan: Plan, *, hour_ts: int) -> Action | None:
+def carried_over_action(
+    plan: Plan, *, hour_ts: int, min_indoor_c: float | None = None
+) -> Action | None:
     """The action for ``hour_ts`` taken from an earlier MPC plan's later step, if it has one.
 
     The setpoint is the planned indoor temperature at the end of that hour, as for the
     plan's own first hour.
     """
-    base = action_from_plan(plan)
+    base = action_from_plan(plan, min_indoor_c)
     remaining = tuple(s for s in base.plan if s.ts >= hour_ts)
     if not remaining or remaining[0].ts != hour_ts:
         return None
@@ -215,7 +233,7 @@ def carried_over_action(plan: Plan, *, hour_ts: int) -> Action | None:
         hvac_mode="heat" if total > _ON_KW else "off",
         p_hp_kw=p_hp,
         p_bh_kw=p_bh,
-        backup_allowed=(p_bh or 0.0) > _ON_KW,
+        backup_allowed=(p_bh or 0.0) > _ON_KW or _below_floor(remaining, min_indoor_c),
         valid_from=hour_ts,
         valid_until=hour_ts + HOUR_S,
         reason=(
@@ -271,12 +289,17 @@ def current_action_span(
         )  # fmt: skip
         return held, span
     if plan is not None:
-        return replace(action_from_plan(plan), fallback_schedule=schedule), span
+        floor = min_indoor_of(building)
+        return replace(action_from_plan(plan, floor), fallback_schedule=schedule), span
     hour = at_ts // HOUR_S * HOUR_S
     earlier = latest_plan_covering(
         session, building_id=building.id, hour_ts=hour, max_age_h=carry_over_h
     )
-    carried = None if earlier is None else carried_over_action(earlier, hour_ts=hour)
+    carried = (
+        None
+        if earlier is None
+        else carried_over_action(earlier, hour_ts=hour, min_indoor_c=min_indoor_of(building))
+    )
     if carried is not None:
         return replace(carried, fallback_schedule=schedule), span
     if latest_param_version(session, building_id=building.id) is None:

@@ -97,7 +97,7 @@ def test_cached_answer_equals_uncached_over_two_simulated_hours(
         H0 + 900: lambda: client.post(
             "/v1/buildings/house-1/away",
             headers=house,
-            json={"start": iso(H0 + 2400), "end": iso(H0 + H + 1234), "setpoint_c": 15.0},
+            json={"start": iso(H0 + 2400), "end": iso(H0 + H + 1234), "setpoint_c": 16.5},
         ),
         H0 + H + 150: lambda: _plan(app, H0 + H, 19.0, H0 + H + 150),
     }
@@ -126,7 +126,7 @@ def test_cached_answer_equals_uncached_over_two_simulated_hours(
     # local hour (06:29 UTC is 11:59 in Kolkata, 06:30 is 12:00).
     assert {"fallback", "mpc", "hold"} <= sources and len(etags) >= 6
     assert first_hour[H0 + 1799] == SCHEDULE[11] and first_hour[H0 + 1800] == SCHEDULE[12]
-    assert first_hour[H0 + 2400] == 15.0 and first_hour[H0 + 1499] == 23.5
+    assert first_hour[H0 + 2400] == 16.5 and first_hour[H0 + 1499] == 23.5
 
 
 def test_a_write_without_notice_is_served_until_the_ttl(
@@ -171,12 +171,12 @@ def test_away_in_this_process_applies_at_once_even_written_by_the_repository(
 ) -> None:
     before = client.get(URL, headers=house).json()
     with app.state.sessionmaker() as s:
-        add_away(s, building_id="house-1", setpoint_c=12.0, start_ts=H0, end_ts=H0 + 5 * H,
+        add_away(s, building_id="house-1", setpoint_c=17.0, start_ts=H0, end_ts=H0 + 5 * H,
                  actor="test", now_ts=H0)  # fmt: skip
         s.commit()
     notify_plans_changed(["house-1"])
     after = client.get(URL, headers=house).json()
-    assert before["setpoint_c"] != 12.0 and after["setpoint_c"] == 12.0
+    assert before["setpoint_c"] != 17.0 and after["setpoint_c"] == 17.0
 
 
 def test_hour_boundary_is_a_new_entry(

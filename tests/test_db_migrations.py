@@ -36,13 +36,13 @@ def test_upgrade_from_empty_creates_every_table_and_matches_the_models(empty_db_
     try:
         assert current_revision(engine) is None
         upgrade(engine)
-        assert current_revision(engine) == head_revision() == "0004"
+        assert current_revision(engine) == head_revision() == "h17c_min_indoor"
         assert set(inspect(engine).get_table_names()) >= TABLES
         with engine.connect() as conn:
             ctx = MigrationContext.configure(conn, opts={"compare_type": True})
             assert compare_metadata(ctx, Base.metadata) == []
         upgrade(engine)  # idempotent at head
-        assert current_revision(engine) == "0004"
+        assert current_revision(engine) == "h17c_min_indoor"
     finally:
         engine.dispose()
 
@@ -75,6 +75,8 @@ def test_upgrade_from_previous_revision_keeps_data_and_downgrade_round_trips(
                 text("SELECT calibration_needed, learned_until_ts FROM buildings")
             ).one()
             assert (bool(row[0]), row[1]) == (False, None)
+            floor = conn.execute(text("SELECT min_indoor_c FROM buildings")).scalar_one()
+            assert floor == 16.0  # existing buildings get the default comfort floor
             assert conn.execute(text("SELECT t_in_c FROM telemetry")).scalar_one() == 20.5
 
         downgrade(engine, "0001")
@@ -87,7 +89,7 @@ def test_upgrade_from_previous_revision_keeps_data_and_downgrade_round_trips(
         downgrade(engine, "base")
         assert not TABLES & set(inspect(engine).get_table_names())
         upgrade(engine)
-        assert current_revision(engine) == "0004"
+        assert current_revision(engine) == "h17c_min_indoor"
     finally:
         engine.dispose()
 
@@ -102,9 +104,9 @@ def test_cli_db_upgrade_in_a_fresh_directory(
     monkeypatch.setenv("BLDGCTL_DATABASE_URL", "sqlite:///./fresh.db")
     result = CliRunner().invoke(app, ["db", "upgrade"])
     assert result.exit_code == 0, result.output
-    assert "0004" in result.output
+    assert "h17c_min_indoor" in result.output
     engine = make_engine(f"sqlite:///{tmp_path / 'fresh.db'}")
-    assert current_revision(engine) == "0004"
+    assert current_revision(engine) == "h17c_min_indoor"
     engine.dispose()
 
 

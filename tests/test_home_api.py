@@ -109,7 +109,8 @@ def test_away_periods_apply_to_the_fallback_schedule(
     schedule = client.get(f"{BASE}/action", headers=home).json()["fallback_schedule"]
     assert len(schedule) == 24
     by_ts = {s["ts"]: s["setpoint_c"] for s in schedule}
-    assert by_ts[iso(start)] == 15.0 and by_ts[iso(end - H)] == 15.0
+    # 15 °C is below the default 16 °C comfort floor: the fallback holds the floor.
+    assert by_ts[iso(start)] == 16.0 and by_ts[iso(end - H)] == 16.0
     assert by_ts[iso(end)] == 21.0  # back to the comfort schedule
     assert [a["id"] for a in client.get(f"{BASE}/away", headers=home).json()] == [r.json()["id"]]
     assert client.delete(f"{BASE}/away/{r.json()['id']}", headers=home).status_code == 204

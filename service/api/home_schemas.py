@@ -19,6 +19,7 @@ from service.api.schemas import (
     HpLockoutC,
     HpMinKw,
     IsoDatetime,
+    MinIndoorC,
     PowerCapKw,
     SetpointC,
     _Strict,
@@ -95,14 +96,31 @@ class BuildingPatch(_Strict):
     hp_lockout_below_c: HpLockoutC | None = None
     hp_min_kw: HpMinKw | None = None
     comfort_band_c: ComfortBandC | None = None
+    min_indoor_c: MinIndoorC | None = None
 
 
-HOMEOWNER_SETTINGS = frozenset({"comfort_band_c"})
+HOMEOWNER_SETTINGS = frozenset({"comfort_band_c", "min_indoor_c"})
 
 
-def settings_errors(values: dict[str, float | None], p_hp_max_kw: float) -> list[FieldError]:
-    """Rules across the settings (each field's own range is checked by its model)."""
+def settings_errors(
+    values: dict[str, float | None],
+    p_hp_max_kw: float,
+    comfort_schedule_c: list[float] | None = None,
+) -> list[FieldError]:
+    """Rules across the settings (each field's own range is checked by its model);
+    ``comfort_schedule_c``: the building's 24 setpoints, for the comfort floor."""
     errors = []
+    floor = values.get("min_indoor_c")
+    if floor is not None and comfort_schedule_c:
+        lowest = min(float(t) for t in comfort_schedule_c)
+        if floor > lowest:
+            errors.append(
+                FieldError(
+                    "min_indoor_c",
+                    f"must not exceed the lowest comfort-schedule setpoint ({lowest:g} °C): "
+                    "the floor is a limit below the schedule, not a second schedule",
+                )
+            )
     cap, hp_min = values.get("power_cap_kw"), values.get("hp_min_kw")
     bal, hp_low = values.get("bh_lockout_above_c"), values.get("hp_lockout_below_c")
     if hp_min is not None and hp_min > p_hp_max_kw:

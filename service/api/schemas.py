@@ -22,6 +22,7 @@ from pydantic import (
 from service.api.deps import BUILDING_ID_PATTERN
 from service.db.models import Building
 from service.repo.buildings import default_comfort_schedule
+from service.repo.home import min_indoor_of
 from service.timeutil import in_range, iso, to_epoch
 from service.units import OUTDOOR, SETPOINT, TemperatureKind, celsius_problem
 
@@ -102,6 +103,7 @@ BalancePointC = Annotated[float, number(ge=-30, le=30)]
 HpLockoutC = Annotated[float, number(ge=-40, le=15)]
 HpMinKw = Annotated[float, number(ge=0, le=1000)]
 ComfortBandC = Annotated[float, number(ge=0, le=3)]
+MinIndoorC = Annotated[float, number(ge=5, le=22)]
 
 
 @lru_cache(maxsize=1)
@@ -151,6 +153,12 @@ class HomeSettingsFields(_Strict):
     )
     comfort_band_c: ComfortBandC = Field(
         0.0, description="Half-width of the band around the target with no discomfort, °C."
+    )
+    min_indoor_c: MinIndoorC = Field(
+        16.0,
+        description="Comfort floor, °C (5–22): no plan predicts the house below it, backup "
+        "heat is allowed whenever it is or is predicted to be below it, and no fallback "
+        "setpoint is lower. At most the lowest comfort-schedule setpoint.",
     )
 
 
@@ -213,6 +221,7 @@ class BuildingOut(BaseModel):
     hp_lockout_below_c: float | None = None
     hp_min_kw: float | None = None
     comfort_band_c: float = 0.0
+    min_indoor_c: float = 16.0
 
     @classmethod
     def of(cls, b: Building) -> BuildingOut:
@@ -227,6 +236,7 @@ class BuildingOut(BaseModel):
             calibration_needed=bool(b.calibration_needed), power_cap_kw=b.power_cap_kw,
             bh_lockout_above_c=b.bh_lockout_above_c, hp_lockout_below_c=b.hp_lockout_below_c,
             hp_min_kw=b.hp_min_kw, comfort_band_c=float(b.comfort_band_c or 0.0),
+            min_indoor_c=min_indoor_of(b),
         )  # fmt: skip
 
 

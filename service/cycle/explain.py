@@ -29,6 +29,7 @@ def explain_context(inputs: CycleInputs) -> dict[str, Any]:
         "hp_locked": hp_locked,
         "bh_locked": bh_locked,
         "band_c": inputs.home.comfort_band_c,
+        "min_indoor_c": inputs.home.min_indoor_c,
     }
 
 
@@ -51,16 +52,26 @@ def explain_plan(
     hp_locked: NDArray[np.bool_] | None = None,
     bh_locked: NDArray[np.bool_] | None = None,
     band_c: float = 0.0,
+    min_indoor_c: float | None = None,
 ) -> str:
     """One sentence for the first hour of a plan.
 
     ``x_c`` (T,) is the planned temperature at the end of each step, ``u_kw`` (T, 2) the
     powers, ``target_c`` (T,) the target for the end of each step; step k starts at
     ``hour_ts + k h``. Optional context: ``target_source`` (T,) hold | away | schedule,
-    the hourly price (T,), lockouts of each step (T,) and the comfort band half-width.
+    the hourly price (T,), lockouts of each step (T,), the comfort band half-width and
+    the comfort floor (°C).
+
+    The backup's phrase never says the heat pump covers the load while the house is below
+    its target and the heat pump is at its limit.
     """
     zone = ZoneInfo(timezone)
-    base = _explain_core(hour_ts, x_c, u_kw, target_c, x0_c, p_hp_max_kw, zone, target_source)
+    bh_locked_now = bh_locked is not None and len(bh_locked) > 0 and bool(bh_locked[0])
+    base = _explain_core(
+        hour_ts, x_c, u_kw, target_c, x0_c, p_hp_max_kw, zone, target_source, bh_locked_now
+    )
+    if min_indoor_c is not None and x0_c < min_indoor_c - 0.05:
+        base = f"{x0_c:.1f} °C is below the {min_indoor_c:g} °C comfort floor; {base}"
     extras = _context(
         hour_ts, u_kw, target_c, zone, target_source, price_usd_per_kwh, hp_locked, bh_locked,
         band_c, float(x_c[0]),
@@ -142,6 +153,7 @@ def _explain_core(
     p_hp_max_kw: float,
     zone: ZoneInfo,
     source: tuple[str, ...],
+    bh_locked: bool = False,
 ) -> str:
     p_hp, p_bh = float(u_kw[0, 0]), float(u_kw[0, 1])
     x1, now_target = float(x_c[0]), float(target_c[0])
@@ -181,6 +193,13 @@ def _explain_core(
             else "sharing the load with the heat pump"
         )
         tail = f"backup heater at {p_bh:.1f} kW: {why_bh}"
+    elif p_hp > _ON_KW and p_hp >= 0.98 * p_hp_max_kw and min(x0_c, x1) < now_target - _NEAR_C:
+        tail = (
+            "backup off: locked out above the balance point, with the heat pump at its limit"
+            if bh_locked
+            else "backup off although the heat pump is at its limit: the shortfall below the "
+            "target costs less than backup heat"
+        )
     elif p_hp > _ON_KW:
         tail = "backup off: the heat pump covers the load"
     else:

@@ -21,6 +21,7 @@ import torch
 from numpy.typing import NDArray
 from sqlalchemy.orm import Session
 
+from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
 from controller.resample import HOUR_S, HourlySeries
 from service.cycle.readings import WINDOW_S, reading_problem, stuck_hours_many
 from service.cycle.timing import PhaseTimer
@@ -41,7 +42,7 @@ from service.repo.forecasts import (
     past_weather_of,
     persistence_span,
 )
-from service.repo.home import Overrides, hourly_prices_many, overrides_many
+from service.repo.home import Overrides, hourly_prices_many, min_indoor_of, overrides_many
 from service.repo.params import buildings_with_reason, usable_versions
 from service.repo.plans import get_plans
 from service.repo.telemetry import (
@@ -77,13 +78,14 @@ class HomeSettings:
     hp_lockout_below_c: float | None = None
     hp_min_kw: float | None = None
     comfort_band_c: float = 0.0
+    min_indoor_c: float = DEFAULT_MIN_INDOOR_C  # comfort floor, °C
 
     @classmethod
     def of(cls, b: Building) -> HomeSettings:
         return cls(
             power_cap_kw=b.power_cap_kw, bh_lockout_above_c=b.bh_lockout_above_c,
             hp_lockout_below_c=b.hp_lockout_below_c, hp_min_kw=b.hp_min_kw,
-            comfort_band_c=float(b.comfort_band_c or 0.0),
+            comfort_band_c=float(b.comfort_band_c or 0.0), min_indoor_c=min_indoor_of(b),
         )  # fmt: skip
 
 
@@ -147,6 +149,7 @@ def home_problem_options(inputs: CycleInputs) -> dict[str, Any]:
         "w_c": one(inputs.weights[0], 0.2),
         "w_d": one(inputs.weights[2], 0.8),
         "band_c": one(h.comfort_band_c, 0.0),
+        "min_indoor_c": one(h.min_indoor_c, DEFAULT_MIN_INDOOR_C),
         "hp_lockout_below_c": one(h.hp_lockout_below_c, float("nan")),
         "bh_lockout_above_c": one(h.bh_lockout_above_c, float("nan")),
         "power_cap_kw": one(h.power_cap_kw, float("inf")),

@@ -33,7 +33,7 @@ from service.errors import InvalidError, NotFoundError
 from service.repo._sql import upsert_rows
 from service.repo.buildings import get_buildings, set_calibrated
 from service.repo.forecasts import forecast_windows
-from service.repo.home import overrides_many
+from service.repo.home import min_indoor_of, overrides_many
 from service.repo.params import (
     add_param_versions,
     check_param_version,
@@ -180,7 +180,8 @@ def write_cycles(
             session, building=b, at_ts=hour, ov=ov[b.id],
             t_out_c=None if fc is None else fc.t_out_c,
         )  # fmt: skip
-        action = action_from_plan(Plan(**p))  # as stored: what /action reads back
+        # As stored: what /action reads back.
+        action = action_from_plan(Plan(**p), min_indoor_of(b))
         out.append((replace(action, fallback_schedule=schedule), p["param_version"]))
     return out
 

@@ -74,6 +74,8 @@ class Building(Base):
     hp_lockout_below_c: Mapped[float | None] = mapped_column(Float, nullable=True)
     hp_min_kw: Mapped[float | None] = mapped_column(Float, nullable=True)  # minimum modulation
     comfort_band_c: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
+    # Comfort floor (revision h17c_min_indoor): no plan predicts the house below it, °C.
+    min_indoor_c: Mapped[float] = mapped_column(Float, default=16.0, server_default="16")
 
 
 class Telemetry(Base):

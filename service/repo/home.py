@@ -15,10 +15,18 @@ from numpy.typing import NDArray
 from sqlalchemy import Table, select
 from sqlalchemy.orm import Session
 
+from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
 from controller.resample import HOUR_S
 from service.db.models import AwayPeriod, Building, EnergyPrice, Hold
 from service.repo._sql import id_in, id_slices, upsert_rows
 from service.repo.audit import add_audit
+
+
+def min_indoor_of(building: Building) -> float:
+    """The building's comfort floor, °C (the default before its row is first written)."""
+    value = building.min_indoor_c
+    return DEFAULT_MIN_INDOOR_C if value is None else float(value)
+
 
 #: Building columns of the home settings (PATCH /v1/buildings/{id}).
 SETTING_COLUMNS = (
@@ -27,6 +35,7 @@ SETTING_COLUMNS = (
     "hp_lockout_below_c",
     "hp_min_kw",
     "comfort_band_c",
+    "min_indoor_c",
 )
 
 

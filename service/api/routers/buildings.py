@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Response
 
+from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
 from service.api.auth import OPERATOR_ONLY, PRICE, Principal
 from service.api.deps import Access, ClockDep, SessionDep, building_access, role_access
 from service.api.home_schemas import HOMEOWNER_SETTINGS, BuildingPatch, settings_errors
@@ -36,7 +37,7 @@ def create(
         if errors:
             raise InvalidError("physically implausible theta_state", errors)
     settings = {n: getattr(body, n) for n in SETTING_COLUMNS}
-    errors = settings_errors(settings, body.p_hp_max_kw)
+    errors = settings_errors(settings, body.p_hp_max_kw, body.comfort_schedule_c)
     if errors:
         raise InvalidError("inconsistent equipment settings", errors)
     building = create_building(
@@ -91,8 +92,10 @@ def patch(
             )  # fmt: skip
     if "comfort_band_c" in sent and sent["comfort_band_c"] is None:
         sent["comfort_band_c"] = 0.0
+    if "min_indoor_c" in sent and sent["min_indoor_c"] is None:
+        sent["min_indoor_c"] = DEFAULT_MIN_INDOOR_C
     merged = {n: getattr(b, n) for n in SETTING_COLUMNS} | sent
-    errors = settings_errors(merged, float(b.p_hp_max_kw))
+    errors = settings_errors(merged, float(b.p_hp_max_kw), list(b.comfort_schedule_c))
     if errors:
         raise InvalidError("inconsistent equipment settings", errors)
     update_settings(
