@@ -16,7 +16,8 @@ Layout (see ``controller/data/example_house.json``)::
         "seed": 0
       },
       "theta_cost": {"O": 1.0, "R1": 0.1, "R2": 1.0},      # optional, for --controller mpc
-      "schedule": {"day_c": 21, "night_c": 18}             # optional, or {"hourly_c": [24 values]}
+      "schedule": {"day_c": 21, "night_c": 18},            # optional, or {"hourly_c": [24 values]}
+      "min_indoor_c": 16.0           # optional comfort floor of the planning controllers, °C
     }
 
 Units follow :mod:`controller.params`. With ``C_m`` set, the true house has a second state
@@ -34,6 +35,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
 from controller.cop import ConstantCop, StaffellCop, cop_from_name
 from controller.params import COST_NAMES, STATE_NAMES, CostParams, ThermalParams
 from controller.schedule import ComfortSchedule, ScheduleError
@@ -41,7 +43,7 @@ from controller.schedule import ComfortSchedule, ScheduleError
 EXAMPLE_HOUSE = "example_house.json"
 _TOP_KEYS = frozenset(
     {"name", "description", "theta_state", "p_hp_max_kw", "p_bh_max_kw", "cop", "simulator"}
-    | {"theta_cost", "schedule"}
+    | {"theta_cost", "schedule", "min_indoor_c"}
 )
 _SIM_KEYS = frozenset({"sensor_noise_std_c", "internal_gains_kw", "C_m", "seed"})
 
@@ -85,6 +87,7 @@ class House:
     simulator: SimulatorOptions = field(default_factory=SimulatorOptions)
     theta_cost: dict[str, float] | None = None
     schedule: ComfortSchedule = field(default_factory=ComfortSchedule.day_night)
+    min_indoor_c: float = DEFAULT_MIN_INDOOR_C  # comfort floor of the MPC controllers, °C
 
     def thermal_params(self) -> ThermalParams:
         """θ_state as a batch of one."""
@@ -200,6 +203,9 @@ def house_from_dict(raw: Mapping[str, Any], source: str = "house") -> House:
             simulator=_simulator(raw.get("simulator")),
             theta_cost=_theta_cost(raw.get("theta_cost")),
             schedule=schedule,
+            min_indoor_c=_number(
+                raw.get("min_indoor_c", DEFAULT_MIN_INDOOR_C), "min_indoor_c", low=-math.inf
+            ),
         )
     except HouseError as exc:
         raise HouseError(f"{source}: {exc}") from None

@@ -354,6 +354,7 @@ class LearnedMpcController:
             **tariff_options(self.cost_weights, obs.t_h, cfg.horizon_h),
             **self.equipment.hour_problem_options(1),
             away_steps=torch.as_tensor(away_steps(obs.env.schedule, obs.t_h, cfg.horizon_h))[None],
+            min_indoor_c=torch.tensor([self.house.min_indoor_c], dtype=torch.float64),
         )
         u_init = None
         if self._u_prev is not None:  # warm start: the last plan shifted by one hour

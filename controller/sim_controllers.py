@@ -34,6 +34,7 @@ from controller.closed_loop import (
     Observation,
     run_closed_loop,
 )
+from controller.comfort_floor import enforce_floor
 from controller.house import House
 from controller.kpis import CostWeights
 from controller.model import CopModel
@@ -83,6 +84,7 @@ class MpcController:
         horizon_h: int = 24,
         weights: CostWeights | None = None,
         equipment: Equipment | None = None,
+        min_indoor_c: FloatArray | None = None,
     ) -> None:
         if params.batch_size != cost.batch_size or params.batch_size != len(u_max_kw):
             raise ValueError("mpc: θ_state, θ_cost and limits need one row per house")
@@ -90,6 +92,12 @@ class MpcController:
         self.weights = weights
         self.equipment = equipment or Equipment()
         self.u_max = torch.as_tensor(np.asarray(u_max_kw, dtype=float))
+        # Comfort floor per house, °C (controller.comfort_floor); None: none.
+        self.min_indoor_c = (
+            None
+            if min_indoor_c is None
+            else torch.as_tensor(np.asarray(min_indoor_c, dtype=float)).reshape(-1)
+        )
         self._u_prev: torch.Tensor | None = None
 
     def act(self, obs: Observation) -> tuple[FloatArray, FloatArray]:
@@ -123,8 +131,15 @@ class MpcController:
                 cop=self.cop,
                 u_init=u_init,
             )
-        self._u_prev = solution.u
-        u0 = solution.u[:, 0].numpy()
+            u_plan = solution.u
+            if self.min_indoor_c is not None:
+                _, u_plan = enforce_floor(
+                    self.params, torch.as_tensor(np.asarray(obs.t_in_c, dtype=float)),
+                    rows(forecast.t_out_c), rows(forecast.q_sol_wm2), solution.x, solution.u,
+                    self.min_indoor_c, self.u_max[:, None, :].expand(B, H, 2), cop=self.cop,
+                )  # fmt: skip
+        self._u_prev = u_plan
+        u0 = u_plan[:, 0].numpy()
         return u0[:, 0].copy(), u0[:, 1].copy()
 
     def _act_with_tariff(
@@ -148,7 +163,7 @@ class MpcController:
             rows(forecast.q_sol_wm2), rows(forecast.x_target_c), self.u_max,
             price_usd_per_kwh=rows(price), w_c=torch.full((B,), weights.w_c, dtype=torch.float64),
             w_d=torch.full((B,), weights.w_d, dtype=torch.float64),
-            away_steps=torch.as_tensor(np.tile(away, (B, 1))),
+            away_steps=torch.as_tensor(np.tile(away, (B, 1))), min_indoor_c=self.min_indoor_c,
             **self.equipment.hour_problem_options(B),
         )  # fmt: skip
         model = agent.AgentModel(self.params, CalibrationState.start(self.cost))
@@ -209,8 +224,9 @@ def _mpc(
     cost = CostParams(*(torch.cat([getattr(c, n) for c in costs]) for n in ("O", "R1", "R2")))
     params = ThermalParams.from_dicts([h.theta_state for h in houses])
     return MpcController(
-        params, cost, truth.u_max_kw, houses[0].cop(), weights=weights, equipment=equipment
-    )
+        params, cost, truth.u_max_kw, houses[0].cop(), weights=weights, equipment=equipment,
+        min_indoor_c=np.array([h.min_indoor_c for h in houses]),
+    )  # fmt: skip
 
 
 _REGISTRY: dict[str, _Entry] = {

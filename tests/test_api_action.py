@@ -133,7 +133,10 @@ def test_bad_at_is_422(client: TestClient, gw: dict[str, str]) -> None:
 
 
 def test_fallback_across_dst_uses_local_hours() -> None:
-    b = Building(id="x", timezone="America/New_York", comfort_schedule_c=list(range(24)))
+    # Setpoints 0–23 °C mark the local hours; no comfort floor lifts them.
+    b = Building(
+        id="x", timezone="America/New_York", comfort_schedule_c=list(range(24)), min_indoor_c=0.0
+    )
     # 2024-03-10 is the spring-forward day: 07:00 UTC is 03:00 EDT (02:00 does not exist).
     ts = int(datetime(2024, 3, 10, 7, tzinfo=UTC).timestamp())
     assert comfort_setpoint_c(b, ts) == 3.0

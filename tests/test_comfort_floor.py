@@ -142,3 +142,31 @@ def test_enforce_floor_returns_a_plan_above_the_floor_unchanged() -> None:
     hi = U_MAX[:, None, :].expand(1, T, 2)
     x2, u2 = enforce_floor(PARAMS, X0, T_OUT, Q_SOL, x, u, one(float(x.min()) - 0.1), hi)
     assert x2 is x and u2 is u
+
+
+def test_simulated_mpc_keeps_a_house_above_its_floor_in_closed_loop() -> None:
+    """The simulator's MPC (plain and with an hourly tariff) takes the house's floor: with
+    discomfort nearly free the house goes cold without it, and holds the floor with it
+    (a house that is its own model, so the plan is what happens)."""
+    from dataclasses import replace
+
+    from controller.house import SimulatorOptions, load_house
+    from controller.kpis import CostWeights
+    from controller.sim_controllers import simulate_controller
+    from controller.tariffs import load_tariff
+    from controller.weather import load_weather
+
+    base = replace(
+        load_house(None),
+        simulator=SimulatorOptions(),
+        theta_cost={"O": 1e-3, "R1": 1.0, "R2": 1.0},
+    )
+    year = load_weather("greensboro")
+    day_night = CostWeights(w_e=load_tariff("day-night", 0.15))
+    for weights in (CostWeights(), day_night):
+        free = simulate_controller("mpc", replace(base, min_indoor_c=-100.0), year, 11, 2, weights)
+        floored = simulate_controller("mpc", replace(base, min_indoor_c=17.0), year, 11, 2, weights)
+        assert float(free.t_in_c.min()) < 16.0
+        # The plan holds the floor at the end of each hour; within an hour the true
+        # outdoor temperature departs from the hour's mean the plan used.
+        assert float(floored.t_in_c.min()) >= 17.0 - 0.1
