@@ -6,7 +6,9 @@ learned controller (imitation, mpc-initial, mpc-online) registers a factory with
 
 The MPC plans 24 hours every hour with :func:`controller.mpc.mpc_plan` on the house's
 θ_state (its one-node model: constant T_m, no internal gains) from the *measured* indoor
-temperature and a perfect hourly weather forecast, and applies the first hour. Under an
+temperature and a perfect hourly weather forecast, and applies the first hour. Its
+θ_cost is the house file's, or, without one, calibrated against Eq. 7 with the run's own
+prices (w_c, w_d, the tariff) at its first hour (:mod:`controller.sim_calibration`). Under an
 hourly tariff, or with equipment limits (:class:`controller.overrides.Equipment`: power
 cap, lockouts, minimum modulation), it plans with the agent's hourly problem
 (:func:`controller.agent.hour_problem`, :mod:`controller.agent_home`), as the service does.
@@ -85,6 +87,7 @@ class MpcController:
         weights: CostWeights | None = None,
         equipment: Equipment | None = None,
         min_indoor_c: FloatArray | None = None,
+        calibrate: NDArray[np.bool_] | None = None,
     ) -> None:
         if params.batch_size != cost.batch_size or params.batch_size != len(u_max_kw):
             raise ValueError("mpc: θ_state, θ_cost and limits need one row per house")
@@ -98,11 +101,16 @@ class MpcController:
             if min_indoor_c is None
             else torch.as_tensor(np.asarray(min_indoor_c, dtype=float)).reshape(-1)
         )
+        # Houses whose θ_cost is calibrated to ``weights`` at the first hour
+        # (controller.sim_calibration); the others keep ``cost``.
+        self.calibrate = None if calibrate is None or not np.any(calibrate) else calibrate
         self._u_prev: torch.Tensor | None = None
 
     def act(self, obs: Observation) -> tuple[FloatArray, FloatArray]:
         """Plan from the measured temperature; apply the first hour's powers."""
         B, H = self.params.batch_size, self.horizon_h
+        if self.calibrate is not None:
+            self._calibrate(obs.t_h, obs.env)
         forecast = obs.env.hourly_forecast(obs.t_h, H)
 
         def rows(values: FloatArray) -> torch.Tensor:
@@ -141,6 +149,22 @@ class MpcController:
         self._u_prev = u_plan
         u0 = u_plan[:, 0].numpy()
         return u0[:, 0].copy(), u0[:, 1].copy()
+
+    def _calibrate(self, t_h: float, env: Environment) -> None:
+        """θ_cost of the houses in ``self.calibrate``, calibrated to the run's prices."""
+        from controller.sim_calibration import calibrate_sim_cost
+
+        assert self.calibrate is not None
+        weights = self.weights or CostWeights()
+        with torch.enable_grad():
+            cost = calibrate_sim_cost(
+                self.params, env, weights, self.u_max, t_h, self.cop, [self.cost]
+            )
+        mask = torch.as_tensor(np.asarray(self.calibrate, dtype=bool))
+        self.cost = CostParams(
+            *(torch.where(mask, getattr(cost, n), getattr(self.cost, n)) for n in ("O", "R1", "R2"))
+        )
+        self.calibrate = None
 
     def _act_with_tariff(
         self,
@@ -226,6 +250,7 @@ def _mpc(
     return MpcController(
         params, cost, truth.u_max_kw, houses[0].cop(), weights=weights, equipment=equipment,
         min_indoor_c=np.array([h.min_indoor_c for h in houses]),
+        calibrate=np.array([h.theta_cost is None for h in houses]),
     )  # fmt: skip
 
 
