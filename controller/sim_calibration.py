@@ -160,7 +160,7 @@ def closed_loop_reward(
     start_c = float(env.schedule.at_hours(np.array([t0_h]))[0])
     x = torch.full((K * B,), start_c, dtype=torch.float64)
     xs, us, targets, prices = [], [], [], []
-    u_prev = None
+    u_prev: torch.Tensor | None = None
 
     def rows(values: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(np.asarray(values, dtype=float)).repeat(K * B, 1)
