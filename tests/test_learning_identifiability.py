@@ -52,9 +52,18 @@ def test_matches_an_independent_finite_difference_fisher() -> None:
         e[j] = h
         jac[:, j] = (resid(theta + e) - resid(theta - e)) / (2 * h)
     sigma2 = r @ r / (r.size - 6)
-    cov = sigma2 * np.linalg.inv(jac.T @ jac)
+    # The windows' residuals are correlated: Bartlett-weighted autocorrelation within
+    # each 24-transition window inflates the variance.
+    win = np.arange(r.size) // 24
+    vif = 1.0
+    for lag in range(1, 24):
+        same = win[lag:] == win[:-lag]
+        vif += 2 * (1 - lag / 24) * float((r[lag:] * r[:-lag])[same].sum() / (r @ r))
+    assert vif > 1.2  # independent residuals would give 1
+    cov = sigma2 * max(vif, 1.0) * np.linalg.inv(jac.T @ jac)
     ref = np.sqrt(np.diag(cov)) / np.abs(theta)
     assert_allclose(rep.rel_se[0].numpy(), ref, rtol=1e-5)
+    assert_allclose(float(rep.variance_inflation[0]), vif, rtol=1e-9)
     assert_allclose(float(rep.sigma2_c2[0]), sigma2, rtol=1e-10)
 
 

@@ -21,10 +21,38 @@ identified, not infinitely uncertain). The inverse is taken in the scaled coordi
 the null space, and every parameter with a component in it gets an infinite standard
 error instead of a number from a near-singular inverse.
 
-A parameter is *identified* when its rel_se is at most ``threshold`` (default 0.5).
-Independently, a parameter *at a bound* (within 0.1 % of the range) is reported: the
-data push it toward physically impossible values, so its value is a limit, not an
-estimate.
+Correlated residuals. The multi-step residuals of one rollout window share its noisy
+start and accumulate the model's error, so they are far from independent, and
+:math:`\hat\sigma^2 (J^\top J)^{-1}` alone states too little uncertainty. The covariance
+is inflated by the variance-inflation factor of the residuals' autocorrelation within
+the windows (an effective sample size :math:`N_{eff} = N / v`),
+
+.. math::
+
+    v = \max\Big(1,\ 1 + 2\sum_{l=1}^{L-1}\big(1 - \tfrac{l}{L}\big)\hat\rho_l\Big),
+    \qquad \hat\rho_l = \frac{\sum r_k r_{k+l}}{\sum r_k^2}
+    \ \text{(pairs in one window)},
+
+with L the window length (Bartlett weights keep v ≥ 1 meaningful), and the interval uses
+Student's t with :math:`N_{eff} - 6` degrees of freedom.
+
+Intervals. The stated 95 % interval (``ci_low``, ``ci_high``) is
+:math:`\theta_j \exp(\pm t\,\mathrm{rel\_se}_j)` for the positive, scale-like
+parameters (C, R_m, R_out, eta), :math:`\theta_j \pm t\,\mathrm{se}_j` for T_m and α.
+A parameter u held at a bound is not an estimate, and it biases the others, which
+compensate for it: each interval is extended by the linearised shift
+:math:`\beta_{ju}\,(\theta'_u - \hat\theta_u)` of θ_j as θ_u is released over its whole
+range, :math:`\beta_{ju} = \mathrm{Cov}_{ju}/\mathrm{Cov}_{uu}` (a Gaussian profile).
+The interval is then clipped to the physical bounds (the prior knowledge that the truth
+lies inside them). A parameter whose unclipped interval spans more than
+``undetermined_fraction`` (default 50 %) of its bound range, which lies in the null
+space or which is held at a bound, is *not determined*: its interval is the whole bound
+range, so the statement stays true, and it is never counted as identified.
+
+A parameter is *identified* when its rel_se is at most ``threshold`` (default 0.5) and
+it is determined. Independently, a parameter *at a bound* (within 0.1 % of the range) is
+reported: the data push it toward physically impossible values, so its value is a
+limit, not an estimate.
 """
 
 from __future__ import annotations
@@ -66,6 +94,13 @@ class Identifiability:
     backup_kwh, solar_kwh_m2:
         (B,) backup-heater energy and solar irradiation over the valid transitions, the
         excitation of η and α.
+    ci_low, ci_high:
+        (B, 6) the stated 95 % interval in physical units, inside the bounds.
+    determined:
+        (B, 6) bool, false where the data do not pin the parameter down (its interval
+        is then the bound range).
+    variance_inflation:
+        (B,) the factor v of the residual autocorrelation (1: independent residuals).
     """
 
     values: Tensor
@@ -77,6 +112,10 @@ class Identifiability:
     n_transitions: Tensor
     backup_kwh: Tensor
     solar_kwh_m2: Tensor
+    ci_low: Tensor | None = None
+    ci_high: Tensor | None = None
+    determined: Tensor | None = None
+    variance_inflation: Tensor | None = None
 
     def summary(self, building: int = 0) -> str:
         """Plain-language sentence for one building, with data-specific reasons."""
@@ -104,6 +143,10 @@ class Identifiability:
                     "identified": bool(self.identified[b, j]),
                     "at_bound": bool(self.at_bound[b, j]),
                 }
+                if self.ci_low is not None and self.ci_high is not None:
+                    row[name]["ci95"] = [float(self.ci_low[b, j]), float(self.ci_high[b, j])]
+                if self.determined is not None:
+                    row[name]["determined"] = bool(self.determined[b, j])
             out.append(row)
         return out
 
@@ -120,6 +163,7 @@ def identifiability(
     bound_tol: float = 1e-3,
     dt_h: float = 1.0,
     cop: CopModel = DEFAULT_COP,
+    undetermined_fraction: float = 0.5,
 ) -> Identifiability:
     """Relative standard errors of θ_state from the Fisher approximation on ``data``.
 
@@ -140,6 +184,9 @@ def identifiability(
         at-bound tolerance as a fraction of each range.
     dt_h, cop:
         Step length (hours) and COP model.
+    undetermined_fraction:
+        An unclipped 95 % interval wider than this fraction of the bound range marks the
+        parameter not determined.
 
     Returns
     -------
@@ -172,22 +219,87 @@ def identifiability(
     inv = torch.where(informative, 1.0 / eigval.clamp_min(torch.finfo(dtype).tiny), 0.0)
     var_scaled = sigma2[:, None] * (eigvec**2 * inv[:, None, :]).sum(2)
     in_null = ((eigvec**2) * (~informative)[:, None, :]).sum(2) > 1e-6
-    rel_se = torch.where(in_null, torch.inf, var_scaled.sqrt())
+    vif = variance_inflation(r, valid, window_h)
+    rel_se = torch.where(in_null, torch.inf, (var_scaled * vif[:, None]).sqrt())
     rel_se = torch.where(torch.isfinite(sigma2)[:, None], rel_se, torch.inf)
     se = rel_se * scale
     margin = bound_tol * (high - low)
     at_bound = (theta <= low + margin) | (theta >= high - margin)
+    n_eff = n.to(dtype) / vif
+    t_q = _t_quantile_975((n_eff - _N_PARAMS).clamp_min(1.0))[:, None]
+    se_phys = se  # physical units
+    rel_phys = se_phys / theta.abs().clamp_min(torch.finfo(dtype).tiny)
+    positive = torch.tensor([n in _RATIO_NAMES for n in STATE_NAMES])[None, :]
+    width = torch.where(positive, rel_phys, se_phys).clamp_max(1e6) * t_q
+    lo_raw = torch.where(positive, theta * torch.exp(-width), theta - width)
+    hi_raw = torch.where(positive, theta * torch.exp(width.clamp_max(50.0)), theta + width)
+    # A parameter held at a bound pins the others where they compensate for it: extend
+    # each interval by the linearised shift of θ_j as θ_u is released over its range.
+    cov_s = sigma2[:, None, None] * vif[:, None, None] * (eigvec * inv[:, None, :]) @ eigvec.mT
+    cov_uu = torch.diagonal(cov_s, dim1=1, dim2=2)
+    pinned = at_bound & torch.isfinite(se) & (cov_uu > 0)
+    beta = cov_s / cov_uu.clamp_min(torch.finfo(dtype).tiny)[:, None, :]  # [b, j, u]
+    beta = beta * scale[:, :, None] / scale[:, None, :]  # physical units of θ_j per θ_u
+    reach_lo = torch.where(pinned, low - theta, 0.0)[:, None, :]
+    reach_hi = torch.where(pinned, high - theta, 0.0)[:, None, :]
+    ends = torch.stack([beta * reach_lo, beta * reach_hi])  # (2, B, 6, 6)
+    lo_raw = lo_raw + ends.amin(0).clamp_max(0.0).sum(2)
+    hi_raw = hi_raw + ends.amax(0).clamp_min(0.0).sum(2)
+    determined = (
+        torch.isfinite(se)
+        & ~at_bound
+        & ((hi_raw.clamp(max=high) - lo_raw.clamp(min=low)) <= undetermined_fraction * (high - low))
+    )
+    ci_low = torch.where(determined, torch.maximum(lo_raw, low), low.expand_as(theta))
+    ci_high = torch.where(determined, torch.minimum(hi_raw, high), high.expand_as(theta))
     return Identifiability(
         values=theta,
         se=se,
         rel_se=rel_se,
-        identified=rel_se <= threshold,
+        identified=(rel_se <= threshold) & determined,
         at_bound=at_bound,
         sigma2_c2=sigma2,
         n_transitions=n,
         backup_kwh=(data.u_kw[:, :-1, 1] * valid).sum(1) * dt_h,
         solar_kwh_m2=(data.q_sol_wm2[:, :-1] * valid).sum(1) * dt_h / 1000.0,
+        ci_low=ci_low,
+        ci_high=ci_high,
+        determined=determined,
+        variance_inflation=vif,
     )
+
+
+#: Positive, scale-like parameters: their intervals are symmetric in log space.
+_RATIO_NAMES = frozenset({"C", "R_m", "R_out", "eta"})
+
+
+def variance_inflation(residual_c: Tensor, valid: Tensor, window_h: int) -> Tensor:
+    r"""(B,) the factor v of the module docstring from the (B, N) residuals.
+
+    Lags pair residuals of one rollout window only (transition k is in window
+    ``k // window_h``); ``valid`` (B, N) marks the residuals that count.
+    """
+    r = torch.where(valid, residual_c.detach(), torch.zeros_like(residual_c))
+    denom = (r**2).sum(1).clamp_min(torch.finfo(r.dtype).tiny)
+    N = r.shape[1]
+    win = torch.arange(N) // window_h
+    L = max(window_h, 1)
+    total = torch.ones(r.shape[0], dtype=r.dtype)
+    for lag in range(1, min(L, N)):
+        same = (win[lag:] == win[:-lag])[None, :] & valid[:, lag:] & valid[:, :-lag]
+        rho = (r[:, lag:] * r[:, :-lag] * same).sum(1) / denom
+        total = total + 2.0 * (1.0 - lag / L) * rho
+    return total.clamp_min(1.0)
+
+
+def _t_quantile_975(dof: Tensor) -> Tensor:
+    """97.5 % quantile of Student's t with ``dof`` degrees of freedom (Cornish–Fisher
+    expansion about the normal's 1.96; within 1 % of the exact value for dof ≥ 3)."""
+    z = 1.959963984540054
+    g1 = (z**3 + z) / 4
+    g2 = (5 * z**5 + 16 * z**3 + 3 * z) / 96
+    g3 = (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384
+    return z + g1 / dof + g2 / dof**2 + g3 / dof**3
 
 
 def _join(names: list[str]) -> str:
