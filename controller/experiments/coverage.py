@@ -132,9 +132,11 @@ def coverage_study(
     fit = fit_state_multistart(data, cfg, starts=starts)
     ident = identifiability(fit.params, data, window_h=cfg.window_h)
     t = truth.stack()
-    covered = (t >= ident.ci_low) & (t <= ident.ci_high)
+    lo, hi = ident.ci_low, ident.ci_high
+    assert lo is not None and hi is not None  # identifiability() always states them
+    covered = (t >= lo) & (t <= hi)
     result = CoverageResult(
-        truth=t, estimate=ident.values, ci_low=ident.ci_low, ci_high=ident.ci_high,
+        truth=t, estimate=ident.values, ci_low=lo, ci_high=hi,
         covered=covered, identified=ident.identified, days=days,
     )  # fmt: skip
     return result, ident
