@@ -28,3 +28,16 @@ def test_stated_intervals_cover_the_truth_in_at_least_90_percent_of_50_fits() ->
     undetermined = ~ident.determined
     assert bool((result.ci_low[undetermined] == low.expand_as(result.ci_low)[undetermined]).all())
     assert bool((result.days >= 3).all() and (result.days <= 14).all())
+
+
+def test_params_words_state_the_interval_and_an_undetermined_parameter_as_such() -> None:
+    from service.api.routers.params import _confidence
+
+    fair = {"value": 0.8, "rel_se": 0.2, "identified": True, "at_bound": False,
+            "ci95": [0.55, 1.05], "determined": True}  # fmt: skip
+    assert _confidence(fair) == "fair (±20 %; 95 % interval 0.55–1.05)"
+    loose = {**fair, "rel_se": 0.9, "identified": False, "determined": False,
+             "ci95": [0.05, 1.05]}  # fmt: skip
+    assert _confidence(loose) == "not determined by the data yet (anywhere in its bounds 0.05–1.05)"
+    old = {"value": 0.8, "rel_se": 0.2, "identified": True, "at_bound": False}  # no ci95 stored
+    assert _confidence(old) == "fair (±20 %)"

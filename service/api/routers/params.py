@@ -41,13 +41,18 @@ def version_json(v: ParamVersion) -> dict[str, Any]:
 
 
 def _confidence(entry: dict[str, Any]) -> str:
+    """The confidence of one parameter in words, with its stated 95 % interval (``ci95``,
+    :mod:`controller.learning.identifiability`) when the version has one."""
     rel = entry.get("rel_se")
+    ci = entry.get("ci95")
+    interval = f"; 95 % interval {ci[0]:.3g}–{ci[1]:.3g}" if isinstance(ci, list) else ""
     if entry.get("at_bound"):
-        return "at a physical bound: a limit, not an estimate"
-    if rel is None:
-        return "not determined by the data yet"
+        return f"at a physical bound: a limit, not an estimate{interval}"
+    if rel is None or entry.get("determined") is False:
+        where = f" (anywhere in its bounds {ci[0]:.3g}–{ci[1]:.3g})" if interval else ""
+        return f"not determined by the data yet{where}"
     level = "high" if rel <= 0.1 else "fair" if entry.get("identified") else "low"
-    return f"{level} (±{100 * rel:.0f} %)"
+    return f"{level} (±{100 * rel:.0f} %{interval})"
 
 
 def _first_fit(session: Session, v: ParamVersion) -> ParamVersion | None:
