@@ -3,6 +3,7 @@ hours, and ``bldgctl simulate --tariff`` reports the shift and the cost gap to t
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,7 @@ from typer.testing import CliRunner
 
 from controller.house import load_house
 from controller.kpis import CostWeights
-from controller.sim_controllers import simulate_controller
+from controller.sim_controllers import default_cost_params, simulate_controller
 from controller.tariffs import TariffError, cheap_hour_share, day_night, load_tariff
 from controller.weather import load_weather
 
@@ -37,6 +38,10 @@ def test_mpc_shifts_energy_into_cheap_hours_under_a_day_night_tariff() -> None:
     # A residential time-of-use tariff without a demand charge (w_d = 0): with the default
     # peak price, Eq. 7 (and so κ) may prefer not to build a night-time peak.
     tou = CostWeights(w_e=day_night(0.15), w_d=0.0)
+    # One θ_cost for both (the price-derived one), so the shift is the tariff term's alone
+    # (without a θ_cost the simulator calibrates one per tariff: tests/test_sim_calibration.py).
+    derived = default_cost_params(house, CostWeights(w_e=0.15, w_d=0.0)).to_dicts()[0]
+    house = replace(house, theta_cost=derived)
     shares = {}
     for name, weights in (("flat", CostWeights(w_e=0.15, w_d=0.0)), ("tou", tou)):
         result = simulate_controller("mpc", house, weather, 20, 1.0, weights)

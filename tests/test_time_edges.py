@@ -88,7 +88,13 @@ def dst_buildings(client: TestClient, operator_key: str) -> dict[str, str]:
     op = auth(operator_key)
     for zone in ZONES:
         bid = zone.split("/")[1].lower().replace("_", "-")
-        body = {**BUILDING, "id": bid, "timezone": zone, "comfort_schedule_c": SCHEDULE}
+        body = {
+            **BUILDING,
+            "id": bid,
+            "timezone": zone,
+            "comfort_schedule_c": SCHEDULE,
+            "min_indoor_c": 5.0,
+        }  # no comfort floor lifts the 10 °C hours
         assert client.post("/v1/buildings", json=body, headers=op).status_code == 201
     return op
 
