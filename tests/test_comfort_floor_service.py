@@ -81,6 +81,10 @@ def test_min_indoor_c_defaults_validates_and_homeowners_may_set_it(
     body = {**BUILDING, "id": "h3", "min_indoor_c": 20.0, "comfort_schedule_c": [19.0] * 24}
     r = client.post("/v1/buildings", json=body, headers=op)
     assert r.status_code == 422 and fields(r) == ["min_indoor_c"]
+    # Omitted, the default floor never exceeds the schedule: 16 °C, or its lowest setpoint.
+    body = {**BUILDING, "id": "h4", "comfort_schedule_c": [14.0] * 6 + [21.0] * 18}
+    r = client.post("/v1/buildings", json=body, headers=op)
+    assert r.status_code == 201 and r.json()["min_indoor_c"] == 14.0
 
 
 def test_fallback_and_its_schedule_never_go_below_the_floor(

@@ -158,7 +158,8 @@ class HomeSettingsFields(_Strict):
         16.0,
         description="Comfort floor, °C (5–22): no plan predicts the house below it, backup "
         "heat is allowed whenever it is or is predicted to be below it, and no fallback "
-        "setpoint is lower. At most the lowest comfort-schedule setpoint.",
+        "setpoint is lower. At most the lowest comfort-schedule setpoint; omitted, 16 °C "
+        "or that setpoint if lower.",
     )
 
 

@@ -37,6 +37,8 @@ def create(
         if errors:
             raise InvalidError("physically implausible theta_state", errors)
     settings = {n: getattr(body, n) for n in SETTING_COLUMNS}
+    if "min_indoor_c" not in body.model_fields_set:  # the default never exceeds the schedule
+        settings["min_indoor_c"] = min(DEFAULT_MIN_INDOOR_C, *body.comfort_schedule_c)
     errors = settings_errors(settings, body.p_hp_max_kw, body.comfort_schedule_c)
     if errors:
         raise InvalidError("inconsistent equipment settings", errors)
