@@ -94,7 +94,9 @@ def test_train_writes_physical_params_losses_and_identifiability(
     assert all(doc["theta_cost"][n] > 0 for n in ("O", "R1", "R2"))
     assert set(doc["identifiability"]) == set(STATE_NAMES)
     for entry in doc["identifiability"].values():
-        assert set(entry) == {"value", "rel_se", "identified", "at_bound"}
+        assert set(entry) == {"value", "rel_se", "identified", "at_bound", "ci95", "determined"}
+        lo, hi = entry["ci95"]
+        assert lo <= entry["value"] <= hi
     # C responds to every heat-pump hour and is well determined by 4 days of data.
     assert doc["identifiability"]["C"]["identified"] is True
     losses = doc["losses"]
