@@ -49,7 +49,7 @@ def _confidence(entry: dict[str, Any]) -> str:
     if entry.get("at_bound"):
         return f"at a physical bound: a limit, not an estimate{interval}"
     if rel is None or entry.get("determined") is False:
-        where = f" (anywhere in its bounds {ci[0]:.3g}–{ci[1]:.3g})" if interval else ""
+        where = f" (anywhere in its bounds {ci[0]:.3g}–{ci[1]:.3g})" if isinstance(ci, list) else ""
         return f"not determined by the data yet{where}"
     level = "high" if rel <= 0.1 else "fair" if entry.get("identified") else "low"
     return f"{level} (±{100 * rel:.0f} %{interval})"
