@@ -28,6 +28,7 @@ from controller.learning import (
     state_loss,
 )
 from controller.learning.anomalies import anomalous_hours, exclude_hours
+from controller.learning.defaults import hold_unexcited_at_defaults
 from controller.model import DEFAULT_COP, CopModel
 from controller.params import CostParams, ThermalParams
 
@@ -191,6 +192,9 @@ def initial_fit(
             "fitted θ_state is physically impossible and was not published: "
             + "; ".join(cfg.bounds.violations(params)[b])
         )
+    # A parameter the data cannot speak to (η with no backup use) is held at its
+    # physical default, so the plan does not lean on an arbitrary value.
+    params, _ = hold_unexcited_at_defaults(params, data, dt_h=cfg.dt_h)
     problems = calibration_problems(data, target_c, u_max, cfg)
     cost, reward_before, reward_after = _best_calibration(
         params, problems, weights, [imit.cost, guess], cfg, cop
