@@ -72,3 +72,21 @@ def test_calibration_problems_precede_the_first_hour_when_the_year_allows() -> N
     b = calibrate_sim_cost(params, env, CostWeights(w_d=0.0), u_max, 240.0, cop, [start])
     assert a.to_dicts() == b.to_dicts()  # deterministic
     assert all(v > 0 for v in a.to_dicts()[0].values())
+
+
+def test_service_calibrates_to_the_posted_prices_in_force() -> None:
+    from types import SimpleNamespace
+
+    from service.cycle.inputs import reward_weights_of
+
+    flat = SimpleNamespace(
+        weights=(0.2, 0.15, 0.0), plan_price_usd_per_kwh=None, prices_posted=False
+    )
+    assert reward_weights_of(flat).w_e == 0.15  # type: ignore[arg-type]
+    posted = SimpleNamespace(
+        weights=(0.2, 0.15, 0.0),
+        plan_price_usd_per_kwh=np.array([0.05] * 12 + [0.45] * 12),
+        prices_posted=True,
+    )
+    w = reward_weights_of(posted)  # type: ignore[arg-type]
+    assert (w.w_c, w.w_d) == (0.2, 0.0) and abs(w.w_e - 0.25) < 1e-12

@@ -33,7 +33,7 @@ from typing import Any
 import torch
 
 from controller import agent
-from controller.learning import LearningError, PlanningProblems, RewardWeights, identifiability
+from controller.learning import LearningError, PlanningProblems, identifiability
 from controller.resample import HOUR_S
 from service.cycle import learn
 from service.cycle.compute import (
@@ -45,7 +45,7 @@ from service.cycle.compute import (
 )
 from service.cycle.decision import Decision, finish_version
 from service.cycle.errors import CycleError, LearningRejectedError, SolverError, UnexpectedError
-from service.cycle.inputs import CycleInputs
+from service.cycle.inputs import CycleInputs, reward_weights_of
 from service.cycle.stacking import stack, take
 from service.cycle.timing import PhaseTimer
 from service.timeutil import iso
@@ -170,7 +170,7 @@ def _steady_batch(
         w for w in works if w.alive and w.inputs.calibration_mode == "online" and w.inputs.new_hours
     ]
     with timer.phase("calibrate"):
-        for group in _groups(calibrating, lambda w: w.inputs.weights):
+        for group in _groups(calibrating, lambda w: reward_weights_of(w.inputs)):
             _calibrate(group, cfg)
     with timer.phase("solve"):
         alive = [w for w in works if w.alive]
@@ -219,7 +219,7 @@ def _learn(works: list[_Work], cfg: agent.AgentConfig, window_h: int) -> None:
 
 
 def _calibrate(group: list[_Work], cfg: agent.AgentConfig) -> None:
-    weights = RewardWeights(*group[0].inputs.weights)
+    weights = reward_weights_of(group[0].inputs)
     try:
         model = stack([w.model for w in group])
         problem = stack([w.hour_problem for w in group])

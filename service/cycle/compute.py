@@ -16,7 +16,7 @@ import torch
 from numpy.typing import NDArray
 
 from controller import agent
-from controller.learning import PlanningProblems, RewardWeights
+from controller.learning import PlanningProblems
 from controller.resample import HOUR_S
 from service.cycle import learn
 from service.cycle.decision import Decision, finish_version
@@ -30,7 +30,7 @@ from service.cycle.errors import (
     StaleTemperatureError,
     UnexpectedError,
 )
-from service.cycle.inputs import CycleInputs, home_problem_options
+from service.cycle.inputs import CycleInputs, home_problem_options, reward_weights_of
 from service.cycle.readings import ImplausibleReadingError
 from service.cycle.timing import PhaseTimer
 from service.timeutil import iso
@@ -71,7 +71,7 @@ def _learn_and_plan(
     online_window_h: int,
 ) -> None:
     v = inputs.version
-    weights = RewardWeights(*inputs.weights)
+    weights = reward_weights_of(inputs)
     last_hour = inputs.hour_ts - HOUR_S
     if not inputs.fitted:
         covered = inputs.covered_hours

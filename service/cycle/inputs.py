@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from sqlalchemy.orm import Session
 
 from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
+from controller.learning import RewardWeights
 from controller.resample import HOUR_S, HourlySeries
 from service.cycle.readings import WINDOW_S, reading_problem, stuck_hours_many
 from service.cycle.timing import PhaseTimer
@@ -130,6 +131,17 @@ class CycleInputs:
         """Hours before this one are not yet learned (the watermark is behind)."""
         last = self.hour_ts - HOUR_S
         return self.learned_until_ts is None or last > self.learned_until_ts
+
+
+def reward_weights_of(inputs: CycleInputs) -> RewardWeights:
+    """The Eq. 7 prices θ_cost is calibrated against: the building's w_c and w_d, and as
+    w_e the mean of the plan window's posted hourly prices where some were posted (the
+    prices actually in force; their shape enters each plan through κ), else its flat w_e."""
+    w_c, w_e, w_d = inputs.weights
+    price = inputs.plan_price_usd_per_kwh
+    if inputs.prices_posted and price is not None and len(price):
+        w_e = max(float(np.mean(price)), 0.0)  # Eq. 7's w_e is ≥ 0; negative hours average in
+    return RewardWeights(w_c, w_e, w_d)
 
 
 def home_problem_options(inputs: CycleInputs) -> dict[str, Any]:
