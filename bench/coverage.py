@@ -18,9 +18,9 @@ import argparse
 import time
 
 import torch
+from controller.model.params import STATE_NAMES
 
 from controller.experiments.coverage import CoverageResult, coverage_study
-from controller.params import STATE_NAMES
 
 
 def main() -> None:

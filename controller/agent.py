@@ -28,8 +28,8 @@ house and learning cannot repair it. ``max_rejections`` of those in a row ask fo
 fallback. With ``rejection_max_mse_c2 = 0`` every rejection counts.
 
 This module is the entry point; the options and the model live in
-:mod:`controller.agent_base`, the first fit and recalibration in
-:mod:`controller.agent_fit`, and all of them are importable from here.
+:mod:`controller.agent.config`, the first fit and recalibration in
+:mod:`controller.agent.fit`, and all of them are importable from here.
 """
 
 from __future__ import annotations
@@ -39,9 +39,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from controller.agent_base import AgentConfig, AgentError, AgentModel
-from controller.agent_fit import InitialFit, calibration_problems, initial_fit, recalibrate
-from controller.agent_home import (
+from controller.agent.config import AgentConfig, AgentError, AgentModel
+from controller.agent.fit import InitialFit, calibration_problems, initial_fit, recalibrate
+from controller.agent.problem import (
     HourProblem,
     band_target,
     choose_kappa,
@@ -61,9 +61,9 @@ from controller.learning import (
     online_update,
 )
 from controller.learning.anomalies import anomalous_hours, exclude_hours
-from controller.model import DEFAULT_COP, CopModel
+from controller.model.params import ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 from controller.mpc import MpcConvergenceError, mpc_plan
-from controller.params import ThermalParams
 from controller.resample import HourlySeries
 
 
@@ -161,7 +161,7 @@ def hour_problem(
     min_indoor_c: Tensor | None = None,
 ) -> HourProblem:
     """This hour's planning problem per building, with the home's rules
-    (:mod:`controller.agent_home`).
+    (:mod:`controller.agent.problem`).
 
     x0 (B,), forecast and target (B, T) (target for the temperature at the end of each
     step: hold, away or comfort schedule), limits (B, 2); optional per building:
@@ -251,7 +251,7 @@ def calibrate_online(
 @dataclass(frozen=True)
 class HourPlan:
     """A 24-hour plan: x (B, T) °C at the end of each step, u (B, T, 2) kW; ``kappa``
-    (B,) the tariff weight κ used (:mod:`controller.agent_home`; 0 for a flat price)."""
+    (B,) the tariff weight κ used (:mod:`controller.agent.problem`; 0 for a flat price)."""
 
     x_c: Tensor
     u_kw: Tensor

@@ -1,4 +1,4 @@
-"""The agent's first fit and its recalibration (:mod:`controller.agent`, steps 1 and 3).
+"""The agent's first fit and its recalibration (:mod:`controller.agent.hourly`, steps 1 and 3).
 
 See :func:`initial_fit`: warm start, imitation (Eq. 6), initial calibration against the
 Eq. 7 reward over several start states and forecast days of the history.
@@ -13,7 +13,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from controller.agent_base import AgentConfig, AgentError, AgentModel
+from controller.agent.config import AgentConfig, AgentError, AgentModel
 from controller.learning import (
     CalibrationState,
     HourlyData,
@@ -29,8 +29,8 @@ from controller.learning import (
 )
 from controller.learning.anomalies import anomalous_hours, exclude_hours
 from controller.learning.defaults import hold_unexcited_at_defaults
-from controller.model import DEFAULT_COP, CopModel
-from controller.params import CostParams, ThermalParams
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@ r"""What homes and heat pumps need in the hourly plan: lockouts, a power cap, a 
 modulation, a comfort band and hourly electricity prices.
 
 All of it is per-building data of the planning problem (:class:`HourProblem`, built by
-:func:`controller.agent.hour_problem`), batched over B buildings, so the service's cycle,
+:func:`controller.agent.hourly.hour_problem`), batched over B buildings, so the service's cycle,
 the fleet's batched cycle and the simulator plan with the same rules.
 
 Lockouts (time-varying bounds). From the forecast outdoor temperature
@@ -43,7 +43,7 @@ model makes both rules hold exactly in every planned hour.
 Away hours (``away_steps``). While the homeowner is away only being colder than the away
 target costs, in Eq. 7 (``below_only`` of :func:`~controller.reward.reward_eq7`) and in
 the MPC's tracking cost, which every solve here minimises one-sidedly on those steps by
-majorize–minimize over the tracking QP (:mod:`controller.one_sided`). The comfort target
+majorize–minimize over the tracking QP (:mod:`controller.solver.one_sided`). The comfort target
 of the hour ending at the return is no away hour, so the plan pre-heats to reach it: the
 house may coast freely above the away target, and the heating needed for the return
 target is bought when it is cheapest within the horizon.
@@ -59,8 +59,8 @@ from torch import Tensor
 
 from controller.learning import PlanningProblems
 from controller.learning.away import away_steps_of, plan_tracking
-from controller.model import DEFAULT_COP, CopModel, simulate_hours
-from controller.params import CostParams, ThermalParams
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel, simulate_hours
 from controller.reward import reward_eq7
 
 #: κ multipliers tried every hour (0: ignore the tariff's shape).

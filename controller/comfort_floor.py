@@ -32,8 +32,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from controller.model import DEFAULT_COP, CopModel, discretise, rollout
-from controller.params import ThermalParams
+from controller.model.params import ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel, discretise, rollout
 
 #: Default comfort floor of a home, °C.
 DEFAULT_MIN_INDOOR_C = 16.0

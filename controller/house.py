@@ -20,8 +20,8 @@ Layout (see ``controller/data/example_house.json``)::
       "min_indoor_c": 16.0           # optional comfort floor of the planning controllers, °C
     }
 
-Units follow :mod:`controller.params`. With ``C_m`` set, the true house has a second state
-node: the thermal mass starts at ``T_m`` and evolves (see :mod:`controller.simulator`),
+Units follow :mod:`controller.model.params`. With ``C_m`` set, the true house has a second state
+node: the thermal mass starts at ``T_m`` and evolves (see :mod:`controller.sim.simulator`),
 which the controller's one-node model cannot represent — a deliberate model mismatch.
 """
 
@@ -36,9 +36,9 @@ from pathlib import Path
 from typing import Any
 
 from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
-from controller.cop import ConstantCop, StaffellCop, cop_from_name
-from controller.params import COST_NAMES, STATE_NAMES, CostParams, ThermalParams
-from controller.schedule import ComfortSchedule, ScheduleError
+from controller.model.cop import ConstantCop, StaffellCop, cop_from_name
+from controller.model.params import COST_NAMES, STATE_NAMES, CostParams, ThermalParams
+from controller.model.schedule import ComfortSchedule, ScheduleError
 
 EXAMPLE_HOUSE = "example_house.json"
 _TOP_KEYS = frozenset(

@@ -14,7 +14,7 @@ that day, the target the comfort schedule, the bounds the equipment's limits.
 
 Prices. θ_cost is calibrated with the Eq. 7 prices :math:`w_c`, :math:`w_d` and the mean
 energy price :math:`\bar w_e` of the tariff over the problems' hours; the tariff's shape
-enters every hourly plan through κ (:mod:`controller.agent_home`), itself chosen against
+enters every hourly plan through κ (:mod:`controller.agent.problem`), itself chosen against
 Eq. 7 with the hourly prices.
 
 Selection in closed loop. The calibration maximises the reward of open-loop 24-hour plans,
@@ -33,7 +33,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from controller.closed_loop import Environment
 from controller.kpis import CostWeights
 from controller.learning import (
     InitialCalibrationConfig,
@@ -42,8 +41,9 @@ from controller.learning import (
     initial_calibration,
     initial_cost_guess,
 )
-from controller.model import CopModel
-from controller.params import CostParams, ThermalParams
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import CopModel
+from controller.sim.closed_loop import Environment
 
 HOURS_PER_YEAR = 8760.0
 
@@ -149,7 +149,7 @@ def closed_loop_reward(
     model's predicted temperature; it starts at the comfort target. The reward sums
     energy (hourly price), discomfort and each day's peak (w_d per kW of the day's max).
     """
-    from controller import agent
+    from controller.agent import hourly as agent
     from controller.learning import CalibrationState
 
     K, B = costs.shape[:2]

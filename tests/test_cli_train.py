@@ -9,14 +9,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from controller.model.params import STATE_NAMES, ParamBounds, ThermalParams
+from controller.model.thermal import simulate_hours
+from service.core.units import INDOOR, OUTDOOR, TemperatureKind, celsius_problem, fahrenheit_message
 from typer.testing import CliRunner
 
 from controller.learning.synthetic import random_weather, reactive_thermostat
-from controller.model import simulate_hours
-from controller.params import STATE_NAMES, ParamBounds, ThermalParams
 from service.cli.main import _register, app
 from service.cli.train import COLUMNS
-from service.units import INDOOR, OUTDOOR, TemperatureKind, celsius_problem, fahrenheit_message
 
 DAYS = 4
 HEADER = "ts,t_in_c,t_out_c,q_sol_wm2,p_hp_kw,p_bh_kw"
@@ -200,7 +200,7 @@ def test_missing_file_is_one_line(runner: CliRunner, tmp_path: Path) -> None:
 def test_a_fahrenheit_column_is_rejected_saying_so(
     runner: CliRunner, tmp_path: Path, row: str, field: str, kind: TemperatureKind
 ) -> None:
-    """The service's °C ranges and °F rule (service.units), as telemetry ingest applies them."""
+    """The service's °C ranges and °F rule (service.core.units), as telemetry ingest applies them."""
     csv = tmp_path / "f.csv"
     csv.write_text(f"{HEADER}\n2024-01-01T00:00:00Z,{row}\n", encoding="utf-8")
     code, err = _error(runner, ["--telemetry", str(csv), "--out", str(tmp_path / "p.json")])

@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from controller.model.params import CostParams, ParamBounds, ThermalParams
+from controller.model.thermal import simulate_hours
 from numpy.testing import assert_allclose
 
-from controller import agent
+from controller.agent import hourly as agent
 from controller.comfort_floor import enforce_floor
 from controller.learning import CalibrationState
-from controller.model import simulate_hours
-from controller.params import CostParams, ParamBounds, ThermalParams
 
 T = 24
 F64 = torch.float64
@@ -150,11 +150,12 @@ def test_simulated_mpc_keeps_a_house_above_its_floor_in_closed_loop() -> None:
     (a house that is its own model, so the plan is what happens)."""
     from dataclasses import replace
 
-    from controller.house import SimulatorOptions, load_house
+    from controller.sim.controllers import simulate_controller
+    from controller.sim.house import SimulatorOptions, load_house
+    from controller.sim.tariffs import load_tariff
+    from controller.sim.weather import load_weather
+
     from controller.kpis import CostWeights
-    from controller.sim_controllers import simulate_controller
-    from controller.tariffs import load_tariff
-    from controller.weather import load_weather
 
     base = replace(
         load_house(None),

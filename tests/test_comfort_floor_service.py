@@ -10,21 +10,21 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import BUILDING, auth
+from controller.units import HOUR_S as H
 from fastapi import FastAPI
+from service.core.clock import ManualClock
+from service.core.settings import Settings
+from service.core.timeutil import iso
+from service.cycle.planning.explain import explain_plan
 from starlette.testclient import TestClient
+from tests.helpers.api import BUILDING, auth
 
 from service.actions import action_from_plan
 from service.api.app import create_app
-from service.clock import ManualClock
-from service.cycle.explain import explain_plan
 from service.db.models import Plan
 from service.repo.audit import list_audit
 from service.repo.plans import PlanStep, save_plan
-from service.settings import Settings
-from service.timeutil import iso
 
-H = 3600
 DAY = 1_705_276_800  # 2024-01-15 00:00 UTC
 NOW = DAY + 10 * H + 600
 BASE = "/v1/buildings/house-1"

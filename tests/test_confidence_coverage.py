@@ -7,9 +7,9 @@ is bench/coverage.py)."""
 from __future__ import annotations
 
 import torch
+from controller.model.params import STATE_NAMES, ParamBounds
 
 from controller.experiments.coverage import coverage_study
-from controller.params import STATE_NAMES, ParamBounds
 
 
 def test_stated_intervals_cover_the_truth_in_at_least_90_percent_of_50_fits() -> None:

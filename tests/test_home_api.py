@@ -7,17 +7,17 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
-from conftest import BUILDING, auth
+from controller.units import HOUR_S as H
 from fastapi import FastAPI
+from service.core.clock import ManualClock
+from service.core.settings import Settings
+from service.core.timeutil import iso
 from starlette.testclient import TestClient
+from tests.helpers.api import BUILDING, auth
 
 from service.api.app import create_app
-from service.clock import ManualClock
 from service.repo.audit import list_audit
-from service.settings import Settings
-from service.timeutil import iso
 
-H = 3600
 DAY = 1_705_276_800  # 2024-01-15 00:00 UTC
 NOW = DAY + 10 * H + 600  # 2024-01-15 10:10 UTC = 11:10 in Berlin
 BASE = "/v1/buildings/house-1"

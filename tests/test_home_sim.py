@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from controller.sim.controllers import default_cost_params, simulate_controller
+from controller.sim.house import load_house
+from controller.sim.tariffs import TariffError, cheap_hour_share, day_night, load_tariff
+from controller.sim.weather import load_weather
 from typer.testing import CliRunner
 
-from controller.house import load_house
 from controller.kpis import CostWeights
-from controller.sim_controllers import default_cost_params, simulate_controller
-from controller.tariffs import TariffError, cheap_hour_share, day_night, load_tariff
-from controller.weather import load_weather
 
 
 def test_day_night_keeps_the_mean_price_and_files_are_checked(tmp_path: Path) -> None:

@@ -5,14 +5,14 @@ initial fit), reported as not determined; with backup use, η is fitted."""
 from __future__ import annotations
 
 import torch
-from test_cycle import fast_settings
+from controller.model.params import STATE_NAMES, ThermalParams
+from service.cycle.planning.config import agent_config
+from tests.helpers.cycle import fast_settings
 
-from controller import agent
+from controller.agent import hourly as agent
 from controller.learning import HourlyData, RewardWeights
 from controller.learning.defaults import DEFAULT_ETA, hold_unexcited_at_defaults
 from controller.learning.synthetic import random_weather, reactive_thermostat
-from controller.params import STATE_NAMES, ThermalParams
-from service.cycle.config import agent_config
 
 TRUE = ThermalParams.create(C=8.0, R_m=1.5, R_out=5.0, T_m=20.0, eta=0.7, alpha=3.0)
 HOURS = 96

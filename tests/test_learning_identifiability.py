@@ -6,11 +6,11 @@ import json
 
 import numpy as np
 import torch
+from controller.model.params import STATE_NAMES, ThermalParams
 from numpy.testing import assert_allclose
 
 from controller.learning import HourlyData, identifiability, predict, summarise
 from controller.learning.synthetic import Weather, random_actions, random_weather, simulate_data
-from controller.params import STATE_NAMES, ThermalParams
 
 HOURS = 24 * 5
 TRUE = ThermalParams.create(C=8.0, R_m=1.5, R_out=5.0, T_m=20.0, eta=0.95, alpha=3.0)

@@ -10,14 +10,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from controller.sim.closed_loop import Environment
+from controller.sim.controllers import default_cost_params
+from controller.sim.house import load_house
+from controller.sim.weather import load_weather
 from typer.testing import CliRunner
 
-from controller.closed_loop import Environment
-from controller.house import load_house
 from controller.kpis import CostWeights
 from controller.sim_calibration import calibrate_sim_cost, calibration_problem_starts
-from controller.sim_controllers import default_cost_params
-from controller.weather import load_weather
 from service.cli.main import _register, app
 
 HOUSE = load_house(None)
@@ -77,7 +77,7 @@ def test_calibration_problems_precede_the_first_hour_when_the_year_allows() -> N
 def test_service_calibrates_to_the_posted_prices_in_force() -> None:
     from types import SimpleNamespace
 
-    from service.cycle.inputs import reward_weights_of
+    from service.cycle.storage.inputs import reward_weights_of
 
     flat = SimpleNamespace(
         weights=(0.2, 0.15, 0.0), plan_price_usd_per_kwh=None, prices_posted=False

@@ -20,8 +20,11 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import BUILDING, auth
+from controller.units import HOUR_S as H
 from fastapi import FastAPI
+from service.core.clock import ManualClock
+from service.core.settings import Settings
+from service.cycle.storage.inputs import load_inputs
 from sqlalchemy import select
 from starlette.testclient import TestClient
 from test_learning_faults import (
@@ -33,16 +36,13 @@ from test_learning_faults import (
     samples,
     simulate,
 )
+from tests.helpers.api import BUILDING, auth
 
 from service.api.app import create_app
-from service.clock import ManualClock
-from service.cycle.inputs import load_inputs
 from service.cycle.timing import PhaseTimer
 from service.db.models import Building, Telemetry
 from service.repo.telemetry import get_hourly
-from service.settings import Settings
 
-H = 3600
 SCHEDULE = [10.0 + 0.5 * h for h in range(24)]  # a distinct setpoint for every local hour
 
 

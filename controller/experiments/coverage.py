@@ -23,7 +23,7 @@ from controller.learning.data import HourlyData
 from controller.learning.identifiability import Identifiability, identifiability
 from controller.learning.synthetic import random_weather, reactive_thermostat
 from controller.learning.sysid import SysIdConfig, fit_state_multistart
-from controller.params import STATE_NAMES, BoundedParameterisation, ParamBounds, ThermalParams
+from controller.model.params import STATE_NAMES, BoundedParameterisation, ParamBounds, ThermalParams
 
 
 @dataclass(frozen=True)

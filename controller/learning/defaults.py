@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 
 from controller.learning.data import HourlyData
-from controller.params import STATE_NAMES, ThermalParams
+from controller.model.params import STATE_NAMES, ThermalParams
 
 #: Efficiency of resistive backup heat, the default before the data determine η.
 DEFAULT_ETA = 1.0

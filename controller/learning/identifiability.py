@@ -67,8 +67,8 @@ from controller.learning.data import HourlyData
 from controller.learning.errors import LearningError
 from controller.learning.jacobian import batched_jacobian
 from controller.learning.state_loss import predict
-from controller.model import DEFAULT_COP, CopModel
-from controller.params import STATE_NAMES, ParamBounds, ThermalParams
+from controller.model.params import STATE_NAMES, ParamBounds, ThermalParams
+from controller.model.thermal import DEFAULT_COP, CopModel
 
 _N_PARAMS = len(STATE_NAMES)
 
@@ -80,7 +80,7 @@ class Identifiability:
     Attributes
     ----------
     values:
-        θ_state, columns in :data:`~controller.params.STATE_NAMES` order, physical units.
+        θ_state, columns in :data:`~controller.model.params.STATE_NAMES` order, physical units.
     se:
         Standard errors in physical units (inf where not determined).
     rel_se:

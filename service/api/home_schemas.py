@@ -26,7 +26,7 @@ from service.api.schemas import (
     distinct_hours,
     number,
 )
-from service.errors import FieldError
+from service.core.errors import FieldError
 
 HOLD_MAX_DAYS = 7
 AWAY_MAX_DAYS = 90

@@ -20,11 +20,11 @@ from pydantic import (
 )
 
 from service.api.deps import BUILDING_ID_PATTERN
+from service.core.timeutil import in_range, iso, to_epoch
+from service.core.units import OUTDOOR, SETPOINT, TemperatureKind, celsius_problem
 from service.db.models import Building
 from service.repo.buildings import default_comfort_schedule
 from service.repo.home import min_indoor_of
-from service.timeutil import in_range, iso, to_epoch
-from service.units import OUTDOOR, SETPOINT, TemperatureKind, celsius_problem
 
 _ISO_DATE = re.compile(r"\d{4}-\d\d-\d\d[Tt ]")
 
@@ -44,7 +44,7 @@ def _within_range(value: datetime) -> datetime:
 
 
 #: An aware datetime given as an ISO 8601 string (JSON body or query parameter), within
-#: the years the API accepts (:data:`service.timeutil.LATEST_TS`).
+#: the years the API accepts (:data:`service.core.timeutil.LATEST_TS`).
 IsoDatetime = Annotated[AwareDatetime, BeforeValidator(_iso_string), AfterValidator(_within_range)]
 
 

@@ -1,24 +1,24 @@
 """Steps 2–7 of the cycle for many buildings: the same decisions as
-:func:`service.cycle.compute.compute`, with the expensive steps batched.
+:func:`service.cycle.planning.compute.compute`, with the expensive steps batched.
 
 A building in steady state (fitted, a usable θ_cost, no recalibration due) is learned,
 calibrated and planned together with the others: its per-building pieces come from the
-single-building cycle's own functions (:func:`~service.cycle.learn.model_of`,
-:func:`~service.cycle.learn.online_window`,
-:func:`~service.cycle.compute.check_plannable`,
-:func:`~service.cycle.compute.plan_problem`, :func:`~service.cycle.compute.warm_start_u`),
-are stacked along the building dimension (:func:`~service.cycle.stacking.stack`), and one
-call of :func:`controller.agent.update_state`, :func:`~controller.agent.calibrate_online`
+single-building cycle's own functions (:func:`~service.cycle.planning.learn.model_of`,
+:func:`~service.cycle.planning.learn.online_window`,
+:func:`~service.cycle.planning.compute.check_plannable`,
+:func:`~service.cycle.planning.compute.plan_problem`, :func:`~service.cycle.planning.compute.warm_start_u`),
+are stacked along the building dimension (:func:`~service.cycle.planning.stacking.stack`), and one
+call of :func:`controller.agent.hourly.update_state`, :func:`~controller.agent.hourly.calibrate_online`
 (per group of equal prices, which the Eq. 7 reward shares) and
-:func:`~controller.agent.plan` (per group with and without a warm start) serves them all;
-the results are recorded per building by :mod:`service.cycle.learn`'s recorders. The
+:func:`~controller.agent.hourly.plan` (per group with and without a warm start) serves them all;
+the results are recorded per building by :mod:`service.cycle.planning.learn`'s recorders. The
 solver and the online update treat the rows of a batch independently, so a building's
 plan does not depend on which others share its batch.
 
 Isolation: a building whose step raises gets its fallback reason and leaves the batch;
 when a batched call fails as a whole, its buildings are redone one by one, so one bad
 building never costs another its plan. The rarer steps (first fit, recalibration, the
-waiting and no-model cases) run per building through :func:`~service.cycle.compute.compute`.
+waiting and no-model cases) run per building through :func:`~service.cycle.planning.compute.compute`.
 """
 
 from __future__ import annotations
@@ -31,24 +31,24 @@ from functools import partial
 from typing import Any
 
 import torch
+from controller.units import HOUR_S
 
-from controller import agent
+from controller.agent import hourly as agent
 from controller.learning import LearningError, PlanningProblems, identifiability
-from controller.resample import HOUR_S
-from service.cycle import learn
-from service.cycle.compute import (
+from service.core.timeutil import iso
+from service.cycle.errors import CycleError, LearningRejectedError, SolverError, UnexpectedError
+from service.cycle.planning import learn
+from service.cycle.planning.compute import (
     check_plannable,
     compute,
     plan_problem,
     record_plan,
     warm_start_u,
 )
-from service.cycle.decision import Decision, finish_version
-from service.cycle.errors import CycleError, LearningRejectedError, SolverError, UnexpectedError
-from service.cycle.inputs import CycleInputs, reward_weights_of
-from service.cycle.stacking import stack, take
+from service.cycle.planning.decision import Decision, finish_version
+from service.cycle.planning.stacking import stack, take
+from service.cycle.storage.inputs import CycleInputs, reward_weights_of
 from service.cycle.timing import PhaseTimer
-from service.timeutil import iso
 
 log = logging.getLogger("bldgctl.cycle")
 

@@ -1,6 +1,6 @@
 """Steps 2–7 of the cycle on loaded inputs: the agent's calls, no database.
 
-The outcome is a :class:`~service.cycle.decision.Decision`: what to store (a new
+The outcome is a :class:`~service.cycle.planning.decision.Decision`: what to store (a new
 parameter version, the learning watermark, the rejection run, the calibration mark) and
 either a plan or the failure that makes the hour fall back. Learning that succeeded
 before a later step failed is kept: a stale thermostat reading does not throw away an
@@ -13,13 +13,12 @@ import logging
 
 import numpy as np
 import torch
+from controller.units import HOUR_S
 from numpy.typing import NDArray
 
-from controller import agent
+from controller.agent import hourly as agent
 from controller.learning import PlanningProblems
-from controller.resample import HOUR_S
-from service.cycle import learn
-from service.cycle.decision import Decision, finish_version
+from service.core.timeutil import iso
 from service.cycle.errors import (
     CycleError,
     ForecastMissingError,
@@ -30,10 +29,11 @@ from service.cycle.errors import (
     StaleTemperatureError,
     UnexpectedError,
 )
-from service.cycle.inputs import CycleInputs, home_problem_options, reward_weights_of
-from service.cycle.readings import ImplausibleReadingError
+from service.cycle.planning import learn
+from service.cycle.planning.decision import Decision, finish_version
+from service.cycle.storage.inputs import CycleInputs, home_problem_options, reward_weights_of
+from service.cycle.storage.readings import ImplausibleReadingError
 from service.cycle.timing import PhaseTimer
-from service.timeutil import iso
 
 log = logging.getLogger("bldgctl.cycle")
 
@@ -153,8 +153,8 @@ def check_plannable(inputs: CycleInputs) -> None:
 
 def plan_problem(inputs: CycleInputs) -> PlanningProblems:
     """This hour's planning problem of one building (a batch of one); the fleet's batched
-    cycle (:mod:`service.cycle.batch`) stacks these, so every per-building rule of the
-    problem (targets, bounds, forecast) lives here or in :func:`controller.agent.hour_problem`.
+    cycle (:mod:`service.cycle.scheduling.fleet_hour`) stacks these, so every per-building rule of the
+    problem (targets, bounds, forecast) lives here or in :func:`controller.agent.hourly.hour_problem`.
     Call :func:`check_plannable` first."""
     assert inputs.x0_c is not None
     fc = inputs.forecast

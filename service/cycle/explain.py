@@ -11,10 +11,10 @@ from typing import Any
 from zoneinfo import ZoneInfo
 
 import numpy as np
+from controller.units import HOUR_S
 from numpy.typing import NDArray
 
-from controller.resample import HOUR_S
-from service.cycle.inputs import CycleInputs, lockouts
+from service.cycle.storage.inputs import CycleInputs, lockouts
 
 _ON_KW = 0.05  # below this a power counts as off in words
 _NEAR_C = 0.3  # within this the temperature counts as on target

@@ -4,7 +4,7 @@ Only telemetry before the hour is read (``ts < at``), so a replay of a past hour
 the live cycle saw then. The parameters are those of the newest version learned from data
 before the hour (an operator's version counts as learned before any hour). A
 steady-state building reads only the recent hourly rows its hour uses, any other the
-whole ``cycle_history_days`` (:mod:`service.cycle.window`).
+whole ``cycle_history_days`` (:mod:`service.cycle.storage.window`).
 """
 
 from __future__ import annotations
@@ -18,22 +18,24 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 import torch
+from controller.units import HOUR_S
 from numpy.typing import NDArray
 from sqlalchemy.orm import Session
 
 from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
 from controller.learning import RewardWeights
-from controller.resample import HOUR_S, HourlySeries
-from service.cycle.readings import WINDOW_S, reading_problem, stuck_hours_many
-from service.cycle.timing import PhaseTimer
-from service.cycle.window import (
+from controller.resample import HourlySeries
+from service.core.errors import NotFoundError
+from service.core.settings import Settings
+from service.cycle.storage.readings import WINDOW_S, reading_problem, stuck_hours_many
+from service.cycle.storage.window import (
     ambiguous_runs,
     full_history_h,
     history_starts,
     needs_calibration,
 )
+from service.cycle.timing import PhaseTimer
 from service.db.models import Building, ParamVersion, Plan
-from service.errors import NotFoundError
 from service.repo.buildings import get_buildings
 from service.repo.forecasts import (
     PERSISTENCE_DAYS,
@@ -52,7 +54,6 @@ from service.repo.telemetry import (
     get_samples_many,
     newest_sample_ts_many,
 )
-from service.settings import Settings
 
 PLAN_HOURS = 24
 INITIAL_FIT = "initial-fit"
@@ -114,7 +115,7 @@ class CycleInputs:
     rejections: int
     needs_calibration: bool
     previous_u_kw: NDArray[np.float64] | None  # (24, 2) last hour's MPC plan, shifted
-    # Home rules (service.repo.home, controller.agent_home).
+    # Home rules (service.repo.home, controller.agent.problem).
     home: HomeSettings = field(default_factory=HomeSettings)
     plan_target_source: tuple[str, ...] = ()  # per step: hold | away | schedule
     schedule_target_c: NDArray[np.float64] | None = None  # the comfort schedule alone
@@ -145,7 +146,7 @@ def reward_weights_of(inputs: CycleInputs) -> RewardWeights:
 
 
 def home_problem_options(inputs: CycleInputs) -> dict[str, Any]:
-    """The home's keyword arguments of :func:`controller.agent.hour_problem` (a batch of
+    """The home's keyword arguments of :func:`controller.agent.hourly.hour_problem` (a batch of
     one): hourly price, Eq. 7 prices, comfort band, lockouts, cap, minimum modulation,
     away steps."""
     h = inputs.home
@@ -272,11 +273,11 @@ def load_inputs_many(
     ids = [b for b in ids if b in buildings]
     if not ids:
         return {}, errors
-    # Who may need the whole history is decided before reading it (service.cycle.window).
+    # Who may need the whole history is decided before reading it (service.cycle.storage.window).
     fitted = buildings_with_reason(session, building_ids=ids, reason=INITIAL_FIT)
     starts = history_starts(buildings, ids, fitted=fitted, hour_ts=hour_ts, settings=settings)
     histories, past = _read_hourly(session, ids, starts, hour_ts, settings)
-    span = max(WINDOW_S, settings.cycle_x0_max_age_s)
+    span = max(WINDOW_S, settings.cycle.x0_max_age_s)
     samples = get_samples_many(session, building_ids=ids, start_ts=hour_ts - span, end_ts=hour_ts)
     without = [b for b in ids if not samples[b]]
     newest = (
@@ -299,7 +300,7 @@ def load_inputs_many(
     out: dict[str, CycleInputs] = {}
     for b in ids:
         try:
-            recent = [x for x in samples[b] if x[0] >= hour_ts - settings.cycle_x0_max_age_s]
+            recent = [x for x in samples[b] if x[0] >= hour_ts - settings.cycle.x0_max_age_s]
             out[b] = _assemble(
                 buildings[b], hour_ts=hour_ts, settings=settings, history=histories[b],
                 recent=recent, window=[x for x in samples[b] if x[0] >= hour_ts - WINDOW_S],
@@ -324,12 +325,12 @@ def _read_hourly(
     read of the hourly rows serves a building's history and its persistence).
 
     A building read from the short start whose stuck rule may depend on older hours
-    (:func:`~service.cycle.window.ambiguous_runs`) is read again from the full start, so
+    (:func:`~service.cycle.storage.window.ambiguous_runs`) is read again from the full start, so
     its history is exactly the full read's newest hours.
     """
     past_lo, past_hi = persistence_span(hour_ts, PLAN_HOURS, PERSISTENCE_DAYS)
     full = hour_ts - full_history_h(settings) * HOUR_S
-    needed_h = settings.cycle_online_window_h + 1
+    needed_h = settings.cycle.online_window_h + 1
     histories: dict[str, HourlySeries] = {}
     weather: dict[str, tuple[Any, Any, Any]] = {}
     todo = dict(starts)
@@ -438,7 +439,7 @@ def _assemble(
         x0_c=None if last is None else float(last[1]),
         x0_ts=None if last is None else int(last[0]),
         newest_sample_ts=newest_ts,
-        x0_max_age_s=settings.cycle_x0_max_age_s,
+        x0_max_age_s=settings.cycle.x0_max_age_s,
         forecast=forecast,
         plan_target_c=plan_target,
         version=None if version is None else version_state(version),

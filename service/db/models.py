@@ -66,7 +66,7 @@ class Building(Base):
     calibrated_w_c: Mapped[float | None] = mapped_column(Float, nullable=True)
     calibrated_w_e: Mapped[float | None] = mapped_column(Float, nullable=True)
     calibrated_w_d: Mapped[float | None] = mapped_column(Float, nullable=True)
-    # Run of counted online-update rejections (revision 0003); see controller.agent.
+    # Run of counted online-update rejections (revision 0003); see controller.agent.hourly.
     online_rejections: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     # Equipment and comfort settings (revision 0004); None: no such limit.
     power_cap_kw: Mapped[float | None] = mapped_column(Float, nullable=True)  # HP + backup

@@ -11,12 +11,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from controller.units import HOUR_S
 from numpy.typing import NDArray
 from sqlalchemy import Table, select
 from sqlalchemy.orm import Session
 
 from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
-from controller.resample import HOUR_S
 from service.db.models import AwayPeriod, Building, EnergyPrice, Hold
 from service.repo._sql import id_in, id_slices, upsert_rows
 from service.repo.audit import add_audit

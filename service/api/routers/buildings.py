@@ -13,7 +13,7 @@ from service.api.deps import Access, ClockDep, SessionDep, building_access, role
 from service.api.home_schemas import HOMEOWNER_SETTINGS, BuildingPatch, settings_errors
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import BuildingCreate, BuildingOut
-from service.errors import InvalidError
+from service.core.errors import InvalidError
 from service.plan_events import notify_plans_changed
 from service.repo.buildings import create_building, list_buildings
 from service.repo.home import SETTING_COLUMNS, update_settings

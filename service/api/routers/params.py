@@ -5,18 +5,18 @@ confident it is, what is poorly identified and what was left out."""
 
 from typing import Annotated, Any
 
+from controller.model.params import STATE_NAMES, STATE_UNITS, ParamBounds
 from fastapi import APIRouter, Depends, Query, Request
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from controller.params import STATE_NAMES, STATE_UNITS, ParamBounds
 from service.api.auth import OPERATOR_ONLY
 from service.api.deps import Access, SessionDep, building_access
 from service.api.params_exclusions import exclusions_in_words, learning_exclusions
 from service.api.problem import ProblemError
+from service.core.timeutil import iso
 from service.db.models import ParamVersion
 from service.repo.params import latest_param_version, list_param_versions
-from service.timeutil import iso
 
 COST_UNITS = {"O": "1/°C²", "R1": "1/kW²", "R2": "1/kW²"}
 
