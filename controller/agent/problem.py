@@ -56,6 +56,12 @@ class HourProblem(PlanningProblems):
         (B,) minimum heat-pump modulation, kW (0: none).
     power_cap_kw:
         (B,) household cap on P_HP + P_BH, kW (inf: none).
+    min_indoor_c:
+        (B,) comfort floor, °C: no plan predicts below it (:mod:`controller.comfort_floor`;
+        None: none).
+    u_floor_max_kw:
+        (B, T, 2) the bounds the floor's repair may plan up to (backup heat regardless of
+        the balance point), kW.
     """
 
     comfort_target_c: Tensor | None = None
@@ -65,6 +71,8 @@ class HourProblem(PlanningProblems):
     w_d: Tensor | None = None
     hp_min_kw: Tensor | None = None
     power_cap_kw: Tensor | None = None
+    min_indoor_c: Tensor | None = None
+    u_floor_max_kw: Tensor | None = None
 
     @property
     def has_tariff(self) -> Tensor:

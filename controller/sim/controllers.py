@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from controller.comfort_floor import enforce_floor
 from controller.kpis import CostWeights
 from controller.model.params import CostParams, ThermalParams
 from controller.model.thermal import CopModel
@@ -74,6 +75,8 @@ class MpcController:
         horizon_h: int = 24,
         weights: CostWeights | None = None,
         equipment: Equipment | None = None,
+        min_indoor_c: FloatArray | None = None,
+        calibrate: NDArray[np.bool_] | None = None,
     ) -> None:
         if params.batch_size != cost.batch_size or params.batch_size != len(u_max_kw):
             raise ValueError("mpc: θ_state, θ_cost and limits need one row per house")
@@ -81,11 +84,22 @@ class MpcController:
         self.weights = weights
         self.equipment = equipment or Equipment()
         self.u_max = torch.as_tensor(np.asarray(u_max_kw, dtype=float))
+        # Comfort floor per house, °C (controller.comfort_floor); None: none.
+        self.min_indoor_c = (
+            None
+            if min_indoor_c is None
+            else torch.as_tensor(np.asarray(min_indoor_c, dtype=float)).reshape(-1)
+        )
+        # Houses whose θ_cost is calibrated to ``weights`` at the first hour
+        # (controller.sim_calibration); the others keep ``cost``.
+        self.calibrate = None if calibrate is None or not np.any(calibrate) else calibrate
         self._u_prev: torch.Tensor | None = None
 
     def act(self, obs: Observation) -> tuple[FloatArray, FloatArray]:
         """Plan from the measured temperature; apply the first hour's powers."""
         B, H = self.params.batch_size, self.horizon_h
+        if self.calibrate is not None:
+            self._calibrate(obs.t_h, obs.env)
         forecast = obs.env.hourly_forecast(obs.t_h, H)
 
         def rows(values: FloatArray) -> torch.Tensor:
@@ -114,9 +128,32 @@ class MpcController:
                 cop=self.cop,
                 u_init=u_init,
             )
-        self._u_prev = solution.u
-        u0 = solution.u[:, 0].numpy()
+            u_plan = solution.u
+            if self.min_indoor_c is not None:
+                _, u_plan = enforce_floor(
+                    self.params, torch.as_tensor(np.asarray(obs.t_in_c, dtype=float)),
+                    rows(forecast.t_out_c), rows(forecast.q_sol_wm2), solution.x, solution.u,
+                    self.min_indoor_c, self.u_max[:, None, :].expand(B, H, 2), cop=self.cop,
+                )  # fmt: skip
+        self._u_prev = u_plan
+        u0 = u_plan[:, 0].numpy()
         return u0[:, 0].copy(), u0[:, 1].copy()
+
+    def _calibrate(self, t_h: float, env: Environment) -> None:
+        """θ_cost of the houses in ``self.calibrate``, calibrated to the run's prices."""
+        from controller.sim_calibration import calibrate_sim_cost
+
+        assert self.calibrate is not None
+        weights = self.weights or CostWeights()
+        with torch.enable_grad():
+            cost = calibrate_sim_cost(
+                self.params, env, weights, self.u_max, t_h, self.cop, [self.cost]
+            )
+        mask = torch.as_tensor(np.asarray(self.calibrate, dtype=bool))
+        self.cost = CostParams(
+            *(torch.where(mask, getattr(cost, n), getattr(self.cost, n)) for n in ("O", "R1", "R2"))
+        )
+        self.calibrate = None
 
     def _act_with_tariff(
         self,
@@ -139,7 +176,7 @@ class MpcController:
             rows(forecast.q_sol_wm2), rows(forecast.x_target_c), self.u_max,
             price_usd_per_kwh=rows(price), w_c=torch.full((B,), weights.w_c, dtype=torch.float64),
             w_d=torch.full((B,), weights.w_d, dtype=torch.float64),
-            away_steps=torch.as_tensor(np.tile(away, (B, 1))),
+            away_steps=torch.as_tensor(np.tile(away, (B, 1))), min_indoor_c=self.min_indoor_c,
             **self.equipment.hour_problem_options(B),
         )  # fmt: skip
         model = agent.AgentModel(self.params, CalibrationState.start(self.cost))
@@ -200,8 +237,10 @@ def _mpc(
     cost = CostParams(*(torch.cat([getattr(c, n) for c in costs]) for n in ("O", "R1", "R2")))
     params = ThermalParams.from_dicts([h.theta_state for h in houses])
     return MpcController(
-        params, cost, truth.u_max_kw, houses[0].cop(), weights=weights, equipment=equipment
-    )
+        params, cost, truth.u_max_kw, houses[0].cop(), weights=weights, equipment=equipment,
+        min_indoor_c=np.array([h.min_indoor_c for h in houses]),
+        calibrate=np.array([h.theta_cost is None for h in houses]),
+    )  # fmt: skip
 
 
 _REGISTRY: dict[str, _Entry] = {

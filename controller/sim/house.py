@@ -13,6 +13,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
 from controller.model.cop import ConstantCop, StaffellCop, cop_from_name
 from controller.model.params import COST_NAMES, STATE_NAMES, CostParams, ThermalParams
 from controller.model.schedule import ComfortSchedule, ScheduleError
@@ -20,7 +21,7 @@ from controller.model.schedule import ComfortSchedule, ScheduleError
 EXAMPLE_HOUSE = "example_house.json"
 _TOP_KEYS = frozenset(
     {"name", "description", "theta_state", "p_hp_max_kw", "p_bh_max_kw", "cop", "simulator"}
-    | {"theta_cost", "schedule"}
+    | {"theta_cost", "schedule", "min_indoor_c"}
 )
 _SIM_KEYS = frozenset({"sensor_noise_std_c", "internal_gains_kw", "C_m", "seed"})
 
@@ -64,6 +65,7 @@ class House:
     simulator: SimulatorOptions = field(default_factory=SimulatorOptions)
     theta_cost: dict[str, float] | None = None
     schedule: ComfortSchedule = field(default_factory=ComfortSchedule.day_night)
+    min_indoor_c: float = DEFAULT_MIN_INDOOR_C  # comfort floor of the MPC controllers, °C
 
     def thermal_params(self) -> ThermalParams:
         """θ_state as a batch of one."""
@@ -179,6 +181,9 @@ def house_from_dict(raw: Mapping[str, Any], source: str = "house") -> House:
             simulator=_simulator(raw.get("simulator")),
             theta_cost=_theta_cost(raw.get("theta_cost")),
             schedule=schedule,
+            min_indoor_c=_number(
+                raw.get("min_indoor_c", DEFAULT_MIN_INDOOR_C), "min_indoor_c", low=-math.inf
+            ),
         )
     except HouseError as exc:
         raise HouseError(f"{source}: {exc}") from None

@@ -12,6 +12,7 @@ from typing import Annotated
 
 from pydantic import AfterValidator, BaseModel, Field
 
+from controller.model.schedule import ComfortSchedule
 from service.api.schemas import (
     BalancePointC,
     ComfortBandC,
@@ -19,6 +20,7 @@ from service.api.schemas import (
     HpLockoutC,
     HpMinKw,
     IsoDatetime,
+    MinIndoorC,
     PowerCapKw,
     ScheduleIn,
     SetpointC,
@@ -104,13 +106,37 @@ class BuildingPatch(_Strict):
         ),
     )
 
+    min_indoor_c: MinIndoorC | None = None
 
-HOMEOWNER_SETTINGS = frozenset({"comfort_band_c", "comfort_schedule_c"})
+
+HOMEOWNER_SETTINGS = frozenset({"comfort_band_c", "comfort_schedule_c", "min_indoor_c"})
 
 
-def settings_errors(values: dict[str, float | None], p_hp_max_kw: float) -> list[FieldError]:
-    """Rules across the settings (each field's own range is checked by its model)."""
+def lowest_setpoint_c(schedule: ScheduleIn) -> float:
+    """The lowest setpoint (°C) of a schedule in its wire form, over every day."""
+    s = ComfortSchedule.from_wire(schedule)
+    return min(min(day) for day in (s.weekly_c or (s.hourly_c,)))
+
+
+def settings_errors(
+    values: dict[str, float | None],
+    p_hp_max_kw: float,
+    comfort_schedule_c: ScheduleIn | None = None,
+) -> list[FieldError]:
+    """Rules across the settings (each field's own range is checked by its model);
+    ``comfort_schedule_c``: the building's schedule (its wire form), for the comfort floor."""
     errors = []
+    floor = values.get("min_indoor_c")
+    if floor is not None and comfort_schedule_c:
+        lowest = lowest_setpoint_c(comfort_schedule_c)
+        if floor > lowest:
+            errors.append(
+                FieldError(
+                    "min_indoor_c",
+                    f"must not exceed the lowest comfort-schedule setpoint ({lowest:g} °C): "
+                    "the floor is a limit below the schedule, not a second schedule",
+                )
+            )
     cap, hp_min = values.get("power_cap_kw"), values.get("hp_min_kw")
     bal, hp_low = values.get("bh_lockout_above_c"), values.get("hp_lockout_below_c")
     if hp_min is not None and hp_min > p_hp_max_kw:

@@ -11,9 +11,12 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
+from controller.learning import RewardWeights
 from controller.resample import HourlySeries
 from controller.units import HOUR_S
 from service.repo.forecasts import ForecastWindow
+from service.repo.home import min_indoor_of
 
 if TYPE_CHECKING:
     from service.db.models import Building
@@ -45,13 +48,14 @@ class HomeSettings:
     hp_lockout_below_c: float | None = None
     hp_min_kw: float | None = None
     comfort_band_c: float = 0.0
+    min_indoor_c: float = DEFAULT_MIN_INDOOR_C  # comfort floor, °C
 
     @classmethod
     def of(cls, b: Building) -> HomeSettings:
         return cls(
             power_cap_kw=b.power_cap_kw, bh_lockout_above_c=b.bh_lockout_above_c,
             hp_lockout_below_c=b.hp_lockout_below_c, hp_min_kw=b.hp_min_kw,
-            comfort_band_c=float(b.comfort_band_c or 0.0),
+            comfort_band_c=float(b.comfort_band_c or 0.0), min_indoor_c=min_indoor_of(b),
         )  # fmt: skip
 
 
@@ -98,6 +102,17 @@ class CycleInputs:
         return self.learned_until_ts is None or last > self.learned_until_ts
 
 
+def reward_weights_of(inputs: CycleInputs) -> RewardWeights:
+    """The Eq. 7 prices θ_cost is calibrated against: the building's w_c and w_d, and as
+    w_e the mean of the plan window's posted hourly prices where some were posted (the
+    prices actually in force; their shape enters each plan through κ), else its flat w_e."""
+    w_c, w_e, w_d = inputs.weights
+    price = inputs.plan_price_usd_per_kwh
+    if inputs.prices_posted and price is not None and len(price):
+        w_e = max(float(np.mean(price)), 0.0)  # Eq. 7's w_e is ≥ 0; negative hours average in
+    return RewardWeights(w_c, w_e, w_d)
+
+
 def home_problem_options(inputs: CycleInputs) -> dict[str, Any]:
     """The home's keyword arguments of :func:`controller.agent.hourly.hour_problem` (a batch of
     one): hourly price, Eq. 7 prices, comfort band, lockouts, cap, minimum modulation,
@@ -115,6 +130,7 @@ def home_problem_options(inputs: CycleInputs) -> dict[str, Any]:
         "w_c": one(inputs.weights[0], 0.2),
         "w_d": one(inputs.weights[2], 0.8),
         "band_c": one(h.comfort_band_c, 0.0),
+        "min_indoor_c": one(h.min_indoor_c, DEFAULT_MIN_INDOOR_C),
         "hp_lockout_below_c": one(h.hp_lockout_below_c, float("nan")),
         "bh_lockout_above_c": one(h.bh_lockout_above_c, float("nan")),
         "power_cap_kw": one(h.power_cap_kw, float("inf")),

@@ -8,6 +8,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 
+from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
 from service.api.auth import OPERATOR_ONLY, PRICE, Principal
 from service.api.deps import (
     BUILDING_ID_PATTERN,
@@ -17,7 +18,12 @@ from service.api.deps import (
     building_access,
     role_access,
 )
-from service.api.home_schemas import HOMEOWNER_SETTINGS, BuildingPatch, settings_errors
+from service.api.home_schemas import (
+    HOMEOWNER_SETTINGS,
+    BuildingPatch,
+    lowest_setpoint_c,
+    settings_errors,
+)
 from service.api.paging import buildings_page, link_next, relative_url
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import BuildingCreate, BuildingOut
@@ -45,7 +51,11 @@ def create(
         if errors:
             raise InvalidError("physically implausible theta_state", errors)
     settings = {n: getattr(body, n) for n in SETTING_COLUMNS}
-    errors = settings_errors(settings, body.p_hp_max_kw)
+    if "min_indoor_c" not in body.model_fields_set:  # the default never exceeds the schedule
+        settings["min_indoor_c"] = min(
+            DEFAULT_MIN_INDOOR_C, lowest_setpoint_c(body.comfort_schedule_c)
+        )
+    errors = settings_errors(settings, body.p_hp_max_kw, body.comfort_schedule_c)
     if errors:
         raise InvalidError("inconsistent equipment settings", errors)
     building = create_building(
@@ -121,8 +131,12 @@ def patch(
             "invalid comfort schedule",
             [FieldError("comfort_schedule_c", "must be a schedule, not null")],
         )
+    if "min_indoor_c" in sent and sent["min_indoor_c"] is None:
+        sent["min_indoor_c"] = DEFAULT_MIN_INDOOR_C
     merged = {n: getattr(b, n) for n in SETTING_COLUMNS} | sent
-    errors = settings_errors(merged, float(b.p_hp_max_kw))
+    errors = settings_errors(
+        merged, float(b.p_hp_max_kw), schedule if schedule is not None else b.comfort_schedule_c
+    )
     if errors:
         raise InvalidError("inconsistent equipment settings", errors)
     update_settings(

@@ -36,11 +36,11 @@ from typing import Any
 import torch
 
 from controller.agent import hourly as agent
-from controller.learning import LearningError, PlanningProblems, RewardWeights, identifiability
+from controller.learning import LearningError, PlanningProblems, identifiability
 from controller.units import HOUR_S
 from service.core.timeutil import iso
 from service.cycle.errors import CycleError, LearningRejectedError, SolverError, UnexpectedError
-from service.cycle.hour_inputs import CycleInputs
+from service.cycle.hour_inputs import CycleInputs, reward_weights_of
 from service.cycle.planning import learn, model_structure
 from service.cycle.planning.compute import (
     check_plannable,
@@ -177,7 +177,7 @@ def _steady_batch(
         w for w in works if w.alive and w.inputs.calibration_mode == "online" and w.inputs.new_hours
     ]
     with timer.phase("calibrate"):
-        for group in _groups(calibrating, lambda w: w.inputs.weights):
+        for group in _groups(calibrating, lambda w: reward_weights_of(w.inputs)):
             _calibrate(group, cfg)
     with timer.phase("solve"):
         alive = [w for w in works if w.alive and not model_structure.is_two_node(w.d)]
@@ -288,7 +288,7 @@ def _learn_two_node(works: list[_Work], cfg: agent.AgentConfig, window_h: int) -
 
 
 def _calibrate(group: list[_Work], cfg: agent.AgentConfig) -> None:
-    weights = RewardWeights(*group[0].inputs.weights)
+    weights = reward_weights_of(group[0].inputs)
     try:
         model = stack([w.model for w in group])
         problem = stack([w.hour_problem for w in group])

@@ -16,7 +16,7 @@ import torch
 from numpy.typing import NDArray
 
 from controller.agent import hourly as agent
-from controller.learning import PlanningProblems, RewardWeights
+from controller.learning import PlanningProblems
 from controller.units import HOUR_S
 from service.core.timeutil import iso
 from service.cycle.errors import (
@@ -30,7 +30,7 @@ from service.cycle.errors import (
     StaleTemperatureError,
     UnexpectedError,
 )
-from service.cycle.hour_inputs import CycleInputs, home_problem_options
+from service.cycle.hour_inputs import CycleInputs, home_problem_options, reward_weights_of
 from service.cycle.planning import learn, model_structure
 from service.cycle.planning.decision import Decision, finish_version
 from service.cycle.timing import PhaseTimer
@@ -71,7 +71,7 @@ def _learn_and_plan(
     online_window_h: int,
 ) -> None:
     v = inputs.version
-    weights = RewardWeights(*inputs.weights)
+    weights = reward_weights_of(inputs)
     last_hour = inputs.hour_ts - HOUR_S
     if not inputs.fitted:
         covered = inputs.covered_hours
