@@ -38,10 +38,10 @@ from controller.savings import (
     savings_pct_band,
     simulate_baseline,
 )
-from controller.savings_sim import steps_of_run
 from controller.sim.closed_loop import Environment, run_closed_loop
 from controller.sim.controllers import build_controller
 from controller.sim.house import example_house_path, house_from_dict
+from controller.sim.savings import steps_of_run
 from controller.sim.simulator import TrueHouse
 from controller.sim.thermostat import ThermostatController
 from controller.sim.weather import load_weather

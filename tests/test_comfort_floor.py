@@ -1,4 +1,4 @@
-"""The comfort floor in the plan (controller.comfort_floor through agent.plan): no plan
+"""The comfort floor in the plan (controller.agent.comfort_floor through agent.plan): no plan
 predicts below ``min_indoor_c`` when the equipment can hold it, backup heat is used past
 the balance point when the heat pump alone cannot, and a house below the floor recovers
 at full power."""
@@ -10,7 +10,7 @@ import torch
 from numpy.testing import assert_allclose
 
 from controller.agent import hourly as agent
-from controller.comfort_floor import enforce_floor
+from controller.agent.comfort_floor import enforce_floor
 from controller.learning import CalibrationState
 from controller.model.params import CostParams, ParamBounds, ThermalParams
 from controller.model.thermal import simulate_hours

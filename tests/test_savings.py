@@ -25,10 +25,10 @@ from controller.savings import (
     savings_pct_band,
     simulate_baseline,
 )
-from controller.savings_sim import estimate_run, steps_of_run
 from controller.sim.closed_loop import ClosedLoopResult, Environment, run_closed_loop
 from controller.sim.controllers import build_controller
 from controller.sim.house import load_house
+from controller.sim.savings import estimate_run, steps_of_run
 from controller.sim.simulator import TrueHouse
 from controller.sim.thermostat import ThermostatController
 from controller.sim.weather import load_weather

@@ -1,5 +1,5 @@
 """``bldgctl simulate --controller mpc`` calibrates θ_cost to the run's own prices
-(controller.sim_calibration): with the peak free (``--w-d 0``) it plans with another
+(controller.sim.calibration): with the peak free (``--w-d 0``) it plans with another
 θ_cost than the defaults' and costs no more than with the θ_cost derived from the prices
 (the one it used before), and a time-of-use tariff is calibrated and run too."""
 
@@ -13,11 +13,11 @@ import torch
 from typer.testing import CliRunner
 
 from controller.kpis import CostWeights
+from controller.sim.calibration import calibrate_sim_cost, calibration_problem_starts
 from controller.sim.closed_loop import Environment
 from controller.sim.controllers import default_cost_params
 from controller.sim.house import load_house
 from controller.sim.weather import load_weather
-from controller.sim_calibration import calibrate_sim_cost, calibration_problem_starts
 from service.cli.main import _register, app
 
 HOUSE = load_house(None)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from controller.agent.comfort_floor import DEFAULT_MIN_INDOOR_C, enforce_floor, floor_target
 from controller.agent.config import AgentConfig, AgentError, AgentModel
 from controller.agent.fit import InitialFit, calibration_problems, initial_fit, recalibrate
 from controller.agent.problem import (
@@ -23,7 +24,6 @@ from controller.agent.problem import (
     equipment_bounds,
     stack_problems,
 )
-from controller.comfort_floor import DEFAULT_MIN_INDOOR_C, enforce_floor, floor_target
 from controller.learning import (
     CalibrationState,
     HourlyData,
@@ -184,7 +184,7 @@ def hour_problem(
 
     min_indoor_c:
         (B,) the comfort floor, °C (default: none): the MPC tracks the target raised to it,
-        and no plan predicts below it (:mod:`controller.comfort_floor`).
+        and no plan predicts below it (:mod:`controller.agent.comfort_floor`).
 
     Returns
     -------

@@ -57,7 +57,7 @@ class HourProblem(PlanningProblems):
     power_cap_kw:
         (B,) household cap on P_HP + P_BH, kW (inf: none).
     min_indoor_c:
-        (B,) comfort floor, °C: no plan predicts below it (:mod:`controller.comfort_floor`;
+        (B,) comfort floor, °C: no plan predicts below it (:mod:`controller.agent.comfort_floor`;
         None: none).
     u_floor_max_kw:
         (B, T, 2) the bounds the floor's repair may plan up to (backup heat regardless of

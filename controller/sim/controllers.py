@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from controller.comfort_floor import enforce_floor
+from controller.agent.comfort_floor import enforce_floor
 from controller.kpis import CostWeights
 from controller.model.params import CostParams, ThermalParams
 from controller.model.thermal import CopModel
@@ -84,14 +84,14 @@ class MpcController:
         self.weights = weights
         self.equipment = equipment or Equipment()
         self.u_max = torch.as_tensor(np.asarray(u_max_kw, dtype=float))
-        # Comfort floor per house, °C (controller.comfort_floor); None: none.
+        # Comfort floor per house, °C (controller.agent.comfort_floor); None: none.
         self.min_indoor_c = (
             None
             if min_indoor_c is None
             else torch.as_tensor(np.asarray(min_indoor_c, dtype=float)).reshape(-1)
         )
         # Houses whose θ_cost is calibrated to ``weights`` at the first hour
-        # (controller.sim_calibration); the others keep ``cost``.
+        # (controller.sim.calibration); the others keep ``cost``.
         self.calibrate = None if calibrate is None or not np.any(calibrate) else calibrate
         self._u_prev: torch.Tensor | None = None
 
@@ -141,7 +141,7 @@ class MpcController:
 
     def _calibrate(self, t_h: float, env: Environment) -> None:
         """θ_cost of the houses in ``self.calibrate``, calibrated to the run's prices."""
-        from controller.sim_calibration import calibrate_sim_cost
+        from controller.sim.calibration import calibrate_sim_cost
 
         assert self.calibrate is not None
         weights = self.weights or CostWeights()

@@ -13,7 +13,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
+from controller.agent.comfort_floor import DEFAULT_MIN_INDOOR_C
 from controller.model.cop import ConstantCop, StaffellCop, cop_from_name
 from controller.model.params import COST_NAMES, STATE_NAMES, CostParams, ThermalParams
 from controller.model.schedule import ComfortSchedule, ScheduleError

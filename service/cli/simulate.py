@@ -536,7 +536,7 @@ def _savings_estimates(
     import numpy as np
 
     from controller.savings import figures
-    from controller.savings_sim import estimate_run, steps_of_run
+    from controller.sim.savings import estimate_run, steps_of_run
 
     steps = steps_of_run(results["thermostat"], weights)
     every = np.ones(steps.n_steps, dtype=bool)

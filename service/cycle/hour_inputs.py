@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
+from controller.agent.comfort_floor import DEFAULT_MIN_INDOOR_C
 from controller.learning import RewardWeights
 from controller.resample import HourlySeries
 from controller.units import HOUR_S

@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 from sqlalchemy import Table, select
 from sqlalchemy.orm import Session
 
-from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
+from controller.agent.comfort_floor import DEFAULT_MIN_INDOOR_C
 from controller.units import HOUR_S
 from service.db.models import AwayPeriod, Building, EnergyPrice, Hold
 from service.repo._sql import id_in, id_slices, upsert_rows

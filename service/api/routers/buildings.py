@@ -8,7 +8,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 
-from controller.comfort_floor import DEFAULT_MIN_INDOOR_C
+from controller.agent.comfort_floor import DEFAULT_MIN_INDOOR_C
 from service.api.auth import OPERATOR_ONLY, PRICE, Principal
 from service.api.deps import (
     BUILDING_ID_PATTERN,
