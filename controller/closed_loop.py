@@ -9,10 +9,11 @@ observation carries the telemetry posted so far and perfect weather forecasts.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import pandas as pd
@@ -121,6 +122,8 @@ class ClosedLoopResult:
     # (N+1,) whether the target at each boundary is an away period's (one-sided
     # discomfort in the KPIs); None: no away periods
     away: NDArray[np.bool_] | None = None
+    # What the field gateway did (controller.field.FieldStats); None: no field conditions
+    field_stats: Any = None
 
 
 def run_closed_loop(
@@ -154,24 +157,37 @@ def run_closed_loop(
     sim = HouseSimulator(truth, env.weather, t0_h, n_steps, x0, dt_h)
     B = truth.batch_size
     stamps = env.weather.timestamps(sim.t_h)
+    # Field conditions (controller.field.FieldEnvironment): faults and the gateway mode.
+    conditions = getattr(env, "field", None)
+    gateway = None
+    if conditions is not None:
+        from controller.field import FieldGateway
+
+        conditions.prepare(sim)
+        gateway = FieldGateway(conditions, controller, truth.u_max_kw)
     started = time.perf_counter()
     u_hp, u_bh = np.zeros(B), np.zeros(B)
+
+    def observe(k: int) -> Observation:
+        t_h = float(sim.t_h[k])
+        return Observation(
+            step=k - n_warm,
+            t_h=t_h,
+            ts=stamps[k],
+            t_in_c=sim.measured_t_in_c(),
+            t_out_c=np.full(B, sim.t_out_c[k]),
+            q_sol_wm2=np.full(B, sim.q_sol_wm2[k]),
+            target_c=float(env.schedule.at_hours([t_h])[0]),
+            env=env,
+            true_state=sim.state.copy(),
+            history=sim.telemetry,
+        )
+
     for k in range(n_steps):
-        if k % every == 0:
-            t_h = float(sim.t_h[k])
-            obs = Observation(
-                step=k - n_warm,
-                t_h=t_h,
-                ts=stamps[k],
-                t_in_c=sim.measured_t_in_c(),
-                t_out_c=np.full(B, sim.t_out_c[k]),
-                q_sol_wm2=np.full(B, sim.q_sol_wm2[k]),
-                target_c=float(env.schedule.at_hours([t_h])[0]),
-                env=env,
-                true_state=sim.state.copy(),
-                history=sim.telemetry,
-            )
-            u_hp, u_bh = controller.act(obs)
+        if gateway is not None:
+            u_hp, u_bh = gateway.powers(k, k % every == 0, functools.partial(observe, k))
+        elif k % every == 0:
+            u_hp, u_bh = controller.act(observe(k))
         sim.step(u_hp, u_bh)
         if progress is not None:
             progress(k + 1, n_steps)
@@ -190,6 +206,7 @@ def run_closed_loop(
         dt_h=dt_h,
         wall_s=time.perf_counter() - started,
         away=_away_flags(env.schedule, sim.t_h[kept]),
+        field_stats=None if gateway is None else gateway.stats,
     )
 
 

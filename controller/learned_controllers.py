@@ -162,8 +162,9 @@ def hourly_series(
 
     ``t_h`` (N,) is the clock time of each telemetry row (hours); t0_h and t1_h are whole.
     """
-    values = np.stack([getattr(telemetry, name)[0] for name in CHANNELS], axis=1)
-    ts_s = np.round((t_h + _CLOCK_OFFSET_H) * 3600.0).astype(np.int64)
+    keep = telemetry.kept(0)  # lost rows (controller.field) never reach the agent
+    values = np.stack([getattr(telemetry, name)[0] for name in CHANNELS], axis=1)[keep]
+    ts_s = np.round((np.asarray(t_h)[keep] + _CLOCK_OFFSET_H) * 3600.0).astype(np.int64)
     return resample_hourly(
         ts_s,
         values,
@@ -231,6 +232,7 @@ class LearnedMpcController:
         self._rows: list[dict[str, Any]] = []
         self.shaped: ShapedCalibrationState | None = None
         self.shaped_info: dict[str, float] = {}
+        self.last_hour_plan: Any = None  # controller.field.HourPlanTrace of the last plan
 
     # -- the first call: history and initial fit --------------------------------------
 
@@ -368,6 +370,7 @@ class LearnedMpcController:
         else:
             u_plan = self._plan_shaped(obs.t_h, problem, u_init, row)
         self._u_prev = u_plan
+        self._trace_plan(obs, u_plan, forecast)
         u0 = u_plan[:, 0]
         if self.explore is not None:
             u0 = self.explore.perturb(u0, torch.zeros_like(self.u_max), self.u_max, self._hour)
@@ -375,6 +378,26 @@ class LearnedMpcController:
         self._hour += 1
         u = u0.numpy()
         return u[:, 0].copy(), u[:, 1].copy()
+
+    def _trace_plan(self, obs: Observation, u_plan: torch.Tensor, forecast: Any) -> None:
+        """Keep the first planned hour for a setpoint-only gateway (controller.field): the
+        model's end-of-hour temperature under the planned powers and the forecast."""
+        from controller.field import HourPlanTrace
+        from controller.model import simulate_hours
+
+        assert self.model is not None
+        x0 = np.asarray(obs.t_in_c, dtype=float)
+
+        def first(values: FloatArray) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(values, dtype=float)[None, :1])
+
+        with torch.no_grad():
+            x1 = simulate_hours(
+                self.model.params, torch.as_tensor(x0), u_plan[:, :1],
+                first(forecast.t_out_c), first(forecast.q_sol_wm2), cop=self.cop,
+            )  # fmt: skip
+        u0 = u_plan[:, 0].numpy().copy()
+        self.last_hour_plan = HourPlanTrace(x0, x1[:, 0].numpy().copy(), u0)
 
     def _plan_shaped(
         self,

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -91,6 +91,7 @@ class MpcController:
         self.equipment = equipment or Equipment()
         self.u_max = torch.as_tensor(np.asarray(u_max_kw, dtype=float))
         self._u_prev: torch.Tensor | None = None
+        self.last_hour_plan: Any = None  # controller.field.HourPlanTrace of the last plan
 
     def act(self, obs: Observation) -> tuple[FloatArray, FloatArray]:
         """Plan from the measured temperature; apply the first hour's powers."""
@@ -124,8 +125,16 @@ class MpcController:
                 u_init=u_init,
             )
         self._u_prev = solution.u
+        self._trace(obs, solution.x, solution.u)
         u0 = solution.u[:, 0].numpy()
         return u0[:, 0].copy(), u0[:, 1].copy()
+
+    def _trace(self, obs: Observation, x: torch.Tensor, u: torch.Tensor) -> None:
+        """Keep the first planned hour for a setpoint-only gateway (controller.field)."""
+        from controller.field import HourPlanTrace
+
+        x0 = np.asarray(obs.t_in_c, dtype=float)
+        self.last_hour_plan = HourPlanTrace(x0, x[:, 0].numpy().copy(), u[:, 0].numpy().copy())
 
     def _act_with_tariff(
         self,
@@ -154,6 +163,7 @@ class MpcController:
         model = agent.AgentModel(self.params, CalibrationState.start(self.cost))
         plan = agent.plan(model, problem, u_init=u_init, cop=self.cop)
         self._u_prev = plan.u_kw
+        self._trace(obs, plan.x_c, plan.u_kw)
         u0 = plan.u_kw[:, 0].numpy()
         return u0[:, 0].copy(), u0[:, 1].copy()
 

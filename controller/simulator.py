@@ -161,11 +161,20 @@ class Telemetry:
     q_sol_wm2: FloatArray  # (B, N)
     p_hp_kw: FloatArray  # (B, N)
     p_bh_kw: FloatArray  # (B, N)
+    # (B, N) whether each row reached the controller (lost samples, controller.field);
+    # None: every row did
+    received: NDArray[np.bool_] | None = None
+
+    def kept(self, house: int = 0) -> NDArray[np.bool_]:
+        """(N,) whether each of one house's rows was received."""
+        n = self.t_in_c.shape[1]
+        return np.ones(n, dtype=bool) if self.received is None else self.received[house]
 
     def frame(self, house: int = 0) -> pd.DataFrame:
-        """One house's rows as a DataFrame with columns :data:`TELEMETRY_COLUMNS`."""
-        columns = {n: getattr(self, n)[house] for n in TELEMETRY_COLUMNS[1:]}
-        return pd.DataFrame({"ts": self.ts, **columns})
+        """One house's received rows as a DataFrame with columns :data:`TELEMETRY_COLUMNS`."""
+        keep = self.kept(house)
+        columns = {n: getattr(self, n)[house][keep] for n in TELEMETRY_COLUMNS[1:]}
+        return pd.DataFrame({"ts": self.ts[keep], **columns})
 
     def rows(self, house: int = 0) -> list[dict[str, str | float]]:
         """One house's rows as JSON-ready dicts, ``ts`` in ISO 8601 with its UTC offset."""
@@ -211,6 +220,9 @@ class HouseSimulator:
         B = truth.batch_size
         noise = [np.random.default_rng(s).standard_normal(n_steps + 1) for s in truth.seeds]
         self.noise_c = truth.noise_std_c[:, None] * np.stack(noise)
+        # Field faults (controller.field): reading resolution (0: exact) and received rows.
+        self.sensor_resolution_c = 0.0
+        self.received: NDArray[np.bool_] | None = None
         self.z = np.zeros((B, n_steps + 1, truth.n_states))  # true states at step boundaries
         self.z[:, 0] = truth.initial_state(np.asarray(t_in0_c, dtype=float))
         self.u_kw = np.zeros((B, n_steps, 2))
@@ -227,7 +239,11 @@ class HouseSimulator:
 
     def measured_t_in_c(self) -> FloatArray:
         """(B,) indoor temperature the thermostat reports now, with sensor noise."""
-        return self.z[:, self.k, 0] + self.noise_c[:, self.k]
+        return self._read(self.z[:, self.k, 0] + self.noise_c[:, self.k])
+
+    def _read(self, t_c: FloatArray) -> FloatArray:
+        q = self.sensor_resolution_c
+        return t_c if q <= 0 else np.round(t_c / q) * q
 
     def step(self, p_hp_kw: FloatArray | float, p_bh_kw: FloatArray | float) -> FloatArray:
         """Apply powers (clipped to [0, limit]) for one step; returns the applied (B, 2)."""
@@ -250,9 +266,10 @@ class HouseSimulator:
         n = max(k - start, 0)
         return Telemetry(
             ts=self.weather.timestamps(self.t_h[steps]),
-            t_in_c=self.z[:, steps, 0] + self.noise_c[:, steps],
+            t_in_c=self._read(self.z[:, steps, 0] + self.noise_c[:, steps]),
             t_out_c=np.broadcast_to(self.t_out_c[steps], (B, n)).copy(),
             q_sol_wm2=np.broadcast_to(self.q_sol_wm2[steps], (B, n)).copy(),
             p_hp_kw=self.u_kw[:, steps, 0].copy(),
             p_bh_kw=self.u_kw[:, steps, 1].copy(),
+            received=None if self.received is None else self.received[:, steps].copy(),
         )

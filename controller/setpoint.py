@@ -1,0 +1,136 @@
+r"""From an hourly power plan to the setpoint an ordinary thermostat needs to realise it.
+
+A setpoint-only gateway (a Home Assistant climate entity, a smart thermostat) cannot apply
+a power; it sets the thermostat's setpoint and leaves the power to the thermostat's own
+loop. Serving the plan's end-of-hour temperature :math:`x_1` as the setpoint realises a
+plan badly: a plan that pre-heats at full power gets a thermostat that throttles as the
+room nears :math:`x_1`, and a plan that coasts (no heat, the room cooling from
+:math:`x_0` to :math:`x_1`) gets a thermostat that heats as soon as the room dips below
+:math:`x_1`'s rounded value.
+
+Over one hour of constant (zero-order-hold) power the planned air temperature of the
+one- and two-node models moves monotonically from :math:`x_0` (hour start) to
+:math:`x_1` (hour end), so :math:`[\min(x_0, x_1), \max(x_0, x_1)]` is the planned
+temperature range over the hour. With :math:`P_{HP}, P_{BH}` the hour's planned powers
+and :math:`P_{HP}^{max}` the heat-pump limit, the hour is
+
+* **coast** (:math:`P_{HP} + P_{BH} \le \epsilon`): the setpoint lies ``coast_margin_c``
+  below the lowest planned temperature of the hour, rounded down, so a thermostat
+  following it stays off the whole hour;
+* **pre-heat** (:math:`P_{HP} \ge (1 - \text{saturation}) P_{HP}^{max}`, or backup
+  planned: :math:`P_{BH} \ge \text{backup\_min\_share}\,P_{BH}^{max}`): the setpoint lies ``boost_margin_c`` (``backup_margin_c`` when backup heat is
+  planned) above the highest planned temperature, rounded up, so the thermostat runs at
+  its limit all hour — and, with backup allowed, its staged backup comes in;
+* **track** (otherwise): the setpoint is :math:`x_1`, rounded to the nearest step; the
+  thermostat's own PI loop delivers the partial power that holds it.
+
+``backup_allowed`` is whether the plan uses backup heat in the hour (a trickle below
+``backup_min_share`` of the limit, which a staged heater cannot deliver, does not count). Setpoints are
+rounded to ``step_c`` (a thermostat takes 0.5 °C steps; 0 keeps them unrounded).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+SetpointMode = Literal["coast", "pre-heat", "track"]
+
+
+@dataclass(frozen=True)
+class SetpointConfig:
+    """How a plan's hour becomes a thermostat setpoint (see the module docstring).
+
+    Attributes
+    ----------
+    step_c:
+        Setpoint resolution, °C (0: unrounded).
+    coast_margin_c:
+        How far below the hour's lowest planned temperature a coasting setpoint lies, °C.
+    boost_margin_c:
+        How far above the hour's highest planned temperature a pre-heat setpoint lies, °C.
+    backup_margin_c:
+        The same when the plan uses backup heat (a staged thermostat needs a larger error
+        before its backup stages switch on), °C.
+    saturation:
+        Relative distance to the heat-pump limit within which an hour counts as full power.
+    backup_min_share:
+        Share of the backup limit from which planned backup heat counts as used.
+    off_kw:
+        Total planned power (kW) at or below which the hour counts as off.
+    """
+
+    step_c: float = 0.5
+    coast_margin_c: float = 0.5
+    boost_margin_c: float = 1.0
+    backup_margin_c: float = 2.0
+    saturation: float = 0.05
+    backup_min_share: float = 0.1
+    off_kw: float = 1e-3
+
+    def __post_init__(self) -> None:
+        values = (self.step_c, self.coast_margin_c, self.boost_margin_c, self.backup_margin_c)
+        if not all(math.isfinite(v) and v >= 0 for v in values):
+            raise ValueError("setpoint margins and step_c must be finite and ≥ 0")
+        if not 0 <= self.saturation < 1 or not 0 <= self.backup_min_share <= 1:
+            raise ValueError("saturation must lie in [0, 1), backup_min_share in [0, 1]")
+        if not self.off_kw >= 0:
+            raise ValueError("off_kw must be ≥ 0")
+
+
+@dataclass(frozen=True)
+class HourSetpoint:
+    """The setpoint served for one hour of a plan and why."""
+
+    setpoint_c: float
+    backup_allowed: bool
+    mode: SetpointMode
+
+    def describe(self) -> str:
+        """A clause for the plan's reason, e.g. ``thermostat setpoint 22.5 °C (pre-heat)``."""
+        return f"thermostat setpoint {self.setpoint_c:g} °C ({self.mode})"
+
+
+def round_setpoint(value_c: float, step_c: float, how: Literal["nearest", "up", "down"]) -> float:
+    """``value_c`` on the grid of ``step_c`` (°C; 0: unchanged), rounded as asked."""
+    if step_c <= 0:
+        return float(value_c)
+    units = value_c / step_c
+    whole = {"nearest": round(units), "up": math.ceil(units - 1e-9),
+             "down": math.floor(units + 1e-9)}[how]  # fmt: skip
+    return round(whole * step_c, 6)
+
+
+def hour_setpoint(
+    x0_c: float,
+    x1_c: float,
+    p_hp_kw: float,
+    p_bh_kw: float,
+    p_hp_max_kw: float,
+    p_bh_max_kw: float,
+    config: SetpointConfig | None = None,
+) -> HourSetpoint:
+    r"""The setpoint that makes a thermostat realise one planned hour.
+
+    Parameters
+    ----------
+    x0_c, x1_c:
+        Planned (estimated) indoor temperature at the start and at the end of the hour, °C.
+    p_hp_kw, p_bh_kw:
+        The hour's planned heat-pump and backup electrical powers, kW.
+    p_hp_max_kw, p_bh_max_kw:
+        Heat-pump and backup electrical power limits, kW.
+    config:
+        Margins and rounding (:class:`SetpointConfig`).
+    """
+    cfg = config or SetpointConfig()
+    low, high = min(x0_c, x1_c), max(x0_c, x1_c)
+    backup = p_bh_kw > max(cfg.off_kw, cfg.backup_min_share * p_bh_max_kw)
+    if p_hp_kw + p_bh_kw <= cfg.off_kw:
+        value = round_setpoint(low - cfg.coast_margin_c, cfg.step_c, "down")
+        return HourSetpoint(value, False, "coast")
+    if backup or p_hp_kw >= (1.0 - cfg.saturation) * p_hp_max_kw:
+        margin = cfg.backup_margin_c if backup else cfg.boost_margin_c
+        return HourSetpoint(round_setpoint(high + margin, cfg.step_c, "up"), backup, "pre-heat")
+    return HourSetpoint(round_setpoint(x1_c, cfg.step_c, "nearest"), False, "track")
