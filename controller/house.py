@@ -39,6 +39,12 @@ from controller.params import COST_NAMES, STATE_NAMES, CostParams, ThermalParams
 from controller.schedule import ComfortSchedule, ScheduleError
 
 EXAMPLE_HOUSE = "example_house.json"
+#: Houses shipped in ``controller/data/``, by the name :func:`load_house` also takes.
+SHIPPED_HOUSES: dict[str, str] = {
+    "example": EXAMPLE_HOUSE,
+    "two-node": "two_node_house.json",
+    "heavy-two-node": "heavy_two_node_house.json",
+}
 _TOP_KEYS = frozenset(
     {"name", "description", "theta_state", "p_hp_max_kw", "p_bh_max_kw", "cop", "simulator"}
     | {"theta_cost", "schedule"}
@@ -210,8 +216,18 @@ def example_house_path() -> Path:
     return Path(str(resources.files("controller") / "data" / EXAMPLE_HOUSE))
 
 
+def shipped_house_path(name: str) -> Path:
+    """Path of a shipped house (:data:`SHIPPED_HOUSES`) by name."""
+    return Path(str(resources.files("controller") / "data" / SHIPPED_HOUSES[name]))
+
+
 def load_house(path: str | Path | None = None) -> House:
-    """Read and validate a house file; ``None`` loads the shipped example house."""
+    """Read and validate a house file; ``None`` loads the shipped example house, and a
+    name of :data:`SHIPPED_HOUSES` (that is not a file) the shipped house of that name."""
+    shipped = isinstance(path, str) and path in SHIPPED_HOUSES and not Path(path).exists()
+    if shipped:
+        assert isinstance(path, str)
+        path = shipped_house_path(path)
     file = example_house_path() if path is None else Path(path)
     try:
         raw = json.loads(file.read_text(encoding="utf-8"))

@@ -17,16 +17,18 @@ and :math:`P_{HP}^{max}` the heat-pump limit, the hour is
 * **coast** (:math:`P_{HP} + P_{BH} \le \epsilon`): the setpoint lies ``coast_margin_c``
   below the lowest planned temperature of the hour, rounded down, so a thermostat
   following it stays off the whole hour;
-* **pre-heat** (:math:`P_{HP} \ge (1 - \text{saturation}) P_{HP}^{max}`, or backup
-  planned: :math:`P_{BH} \ge \text{backup\_min\_share}\,P_{BH}^{max}`): the setpoint lies ``boost_margin_c`` (``backup_margin_c`` when backup heat is
-  planned) above the highest planned temperature, rounded up, so the thermostat runs at
-  its limit all hour — and, with backup allowed, its staged backup comes in;
+* **pre-heat** (the heat pump within ``saturation`` of its limit,
+  :math:`P_{HP} \ge (1 - \text{saturation}) P_{HP}^{max}`, or backup planned,
+  :math:`P_{BH} \ge \text{backup\_min\_share}\,P_{BH}^{max}`): the setpoint lies
+  ``boost_margin_c`` (``backup_margin_c`` when backup heat is planned) above the highest
+  planned temperature, rounded up, so the thermostat runs at its limit all hour — and,
+  with backup allowed, its staged backup comes in;
 * **track** (otherwise): the setpoint is :math:`x_1`, rounded to the nearest step; the
   thermostat's own PI loop delivers the partial power that holds it.
 
 ``backup_allowed`` is whether the plan uses backup heat in the hour (a trickle below
-``backup_min_share`` of the limit, which a staged heater cannot deliver, does not count). Setpoints are
-rounded to ``step_c`` (a thermostat takes 0.5 °C steps; 0 keeps them unrounded).
+``backup_min_share`` of the limit, which a staged heater cannot deliver, does not count).
+Setpoints are rounded to ``step_c`` (a thermostat takes 0.5 °C steps; 0 keeps them unrounded).
 """
 
 from __future__ import annotations
@@ -56,7 +58,12 @@ class SetpointConfig:
     saturation:
         Relative distance to the heat-pump limit within which an hour counts as full power.
     backup_min_share:
-        Share of the backup limit from which planned backup heat counts as used.
+        Share of the backup limit from which planned backup heat counts as used (a staged
+        heater delivers its power in stages; a smaller planned trickle is left to the heat
+        pump).
+    end_of_hour_only:
+        Serve the planned end-of-hour temperature, rounded, in every hour (the naive
+        translation, kept for comparison), backup allowed as planned.
     off_kw:
         Total planned power (kW) at or below which the hour counts as off.
     """
@@ -66,7 +73,8 @@ class SetpointConfig:
     boost_margin_c: float = 1.0
     backup_margin_c: float = 2.0
     saturation: float = 0.05
-    backup_min_share: float = 0.1
+    backup_min_share: float = 0.5
+    end_of_hour_only: bool = False
     off_kw: float = 1e-3
 
     def __post_init__(self) -> None:
@@ -126,6 +134,9 @@ def hour_setpoint(
     """
     cfg = config or SetpointConfig()
     low, high = min(x0_c, x1_c), max(x0_c, x1_c)
+    if cfg.end_of_hour_only:
+        on = p_bh_kw > cfg.off_kw
+        return HourSetpoint(round_setpoint(x1_c, cfg.step_c, "nearest"), on, "track")
     backup = p_bh_kw > max(cfg.off_kw, cfg.backup_min_share * p_bh_max_kw)
     if p_hp_kw + p_bh_kw <= cfg.off_kw:
         value = round_setpoint(low - cfg.coast_margin_c, cfg.step_c, "down")
