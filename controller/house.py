@@ -224,10 +224,8 @@ def shipped_house_path(name: str) -> Path:
 def load_house(path: str | Path | None = None) -> House:
     """Read and validate a house file; ``None`` loads the shipped example house, and a
     name of :data:`SHIPPED_HOUSES` (that is not a file) the shipped house of that name."""
-    shipped = isinstance(path, str) and path in SHIPPED_HOUSES and not Path(path).exists()
-    if shipped:
-        assert isinstance(path, str)
-        path = shipped_house_path(path)
+    if path is not None and str(path) in SHIPPED_HOUSES and not Path(path).exists():
+        path = shipped_house_path(str(path))
     file = example_house_path() if path is None else Path(path)
     try:
         raw = json.loads(file.read_text(encoding="utf-8"))

@@ -136,3 +136,42 @@ def test_away_prints_the_return_temperature_comfort_target_and_energy(
     assert float(found["comfort"]) > 15.0
     features = json.loads((out / "kpis.json").read_text())["home_features"]
     assert_allclose(features["away0_kwh"], kwh, rtol=1e-9)
+
+
+def test_field_run_with_a_setpoint_gateway_on_an_epw_excerpt(
+    runner: CliRunner, tmp_path: Path
+) -> None:
+    out = tmp_path / "field"
+    weather = str(Path(__file__).parent / "data" / "stockholm_january.epw")
+    args = ["simulate", "--compare", "thermostat,oracle,mpc", "--days", "1", "--start-day", "15"]
+    args += ["--warmup-hours", "0", "--house", "two-node", "--weather", weather, "--field"]
+    args += ["--gateway", "setpoint", "--no-outages", "--sensor-seed", "7", "--out", str(out)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "forecast on (seed 0), sensor on (seed 7), lost on (seed 2), outages off" in (
+        result.output
+    )
+    mpc = json.loads((out / "mpc" / "kpis.json").read_text())
+    assert mpc["house"] == "two-node" and mpc["field"]["gateway"] == "setpoint"
+    assert mpc["field"]["outages"] is None and mpc["field"]["sensor"]["seed"] == 7
+    assert mpc["field_stats"]["steps"] == {"setpoint": 288}
+    assert sum(mpc["field_stats"]["setpoint_modes"].values()) == 24
+    oracle = json.loads((out / "oracle" / "kpis.json").read_text())
+    assert "field_stats" not in oracle  # the oracle keeps perfect information
+    series = pd.read_csv(out / "mpc" / "timeseries.csv")
+    measured = series["t_in_measured_c"].to_numpy()
+    assert_allclose(measured * 10, (measured * 10).round(), atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("args", "option"),
+    [(["--gateway", "modbus"], "--gateway"), (["--field", "--field-seed", "-1"], "--field-seed"),
+     (["--field", "--outage-seed", "x"], "--outage-seed")],
+)  # fmt: skip
+def test_bad_field_options_are_one_line(
+    runner: CliRunner, tmp_path: Path, args: list[str], option: str
+) -> None:
+    result = runner.invoke(app, ["simulate", *args, "--out", str(tmp_path / "x")])
+    assert result.exit_code == 2
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and option in lines[0], result.output

@@ -27,6 +27,7 @@ if TYPE_CHECKING:  # the heavy imports (torch, matplotlib, pvlib) wait for the c
     from rich.table import Table
 
     from controller.closed_loop import ClosedLoopResult, Controller, Environment
+    from controller.field import FieldConditions
     from controller.house import House
     from controller.kpis import CostWeights, Kpis
     from controller.learned_controllers import LearnedMpcController
@@ -140,6 +141,67 @@ def _write_run(
     }
     (out / "kpis.json").write_text(json.dumps(document, indent=2) + "\n", encoding="utf-8")
     _timeseries(result, weights).to_csv(out / "timeseries.csv", index=False, float_format="%.10g")
+
+
+def _parse_field(
+    on: bool,
+    switches: dict[str, bool | None],
+    seed_text: str,
+    seeds: dict[str, str | None],
+    gateway: str,
+) -> FieldConditions:
+    """The field conditions of the options: ``--field`` turns every fault on, each switch
+    overrides it for its fault; fault i is seeded ``--field-seed`` + i unless its own seed
+    is given."""
+    from controller.field import (
+        FAULTS,
+        GATEWAY_MODES,
+        FieldConditions,
+        ForecastErrors,
+        GatewayOutages,
+        LostSamples,
+        SensorFaults,
+    )
+
+    if gateway not in GATEWAY_MODES:
+        raise _OptionError("--gateway", f"expected power or setpoint, got {gateway!r}")
+    base = int(_number("--field-seed", seed_text, 0, 2**31, steps_per_unit=1))
+    kinds = {"forecast": ForecastErrors, "sensor": SensorFaults, "lost": LostSamples,
+             "outages": GatewayOutages}  # fmt: skip
+    options = {"forecast": "--forecast-seed", "sensor": "--sensor-seed",
+               "lost": "--lost-seed", "outages": "--outage-seed"}  # fmt: skip
+    faults: dict[str, Any] = {}
+    for i, name in enumerate(FAULTS):
+        wanted = on if switches[name] is None else bool(switches[name])
+        text = seeds[name]
+        seed = base + i if text is None else int(_number(options[name], text, 0, 2**31, 1))
+        faults[name] = kinds[name](seed=seed) if wanted else None
+    return FieldConditions(**faults, gateway=gateway)
+
+
+def _field_line(conditions: FieldConditions) -> str:
+    """One line naming the field conditions of a run."""
+    from controller.field import FAULTS
+
+    parts = []
+    for name in FAULTS:
+        fault = getattr(conditions, name)
+        parts.append(f"{name} off" if fault is None else f"{name} on (seed {fault.seed})")
+    return f"field conditions: {', '.join(parts)}; gateway {conditions.gateway}"
+
+
+def _field_stats(result: ClosedLoopResult) -> dict[str, Any]:
+    """What a field run's gateway did, over the scored period (JSON-ready)."""
+    stats = result.field_stats
+    t0 = float(result.t_h[0])
+    modes: dict[str, int] = {}
+    for s in stats.setpoints:
+        modes[s.mode] = modes.get(s.mode, 0) + 1
+    return {
+        "steps": dict(stats.steps),
+        "outage_hours": sum(1 for h in stats.outage_hours_h if h >= t0),
+        "setpoint_modes": modes,
+    }
 
 
 def _learned_meta(
@@ -403,7 +465,9 @@ def simulate(
     start_day: str = typer.Option("11", "--start-day", metavar="N", help="First day, 1–365."),
     days: str = typer.Option("14", "--days", metavar="N", help="Length of the run in days."),
     house_file: Path | None = typer.Option(
-        None, "--house", help="House JSON file (default: the shipped example house)."
+        None,
+        "--house",
+        help="House JSON file, or a shipped house: example (default), two-node, heavy-two-node.",
     ),
     w_c: str = typer.Option("0.2", "--w-c", metavar="X", help="Discomfort price, $/(°C·h)."),
     w_e: str = typer.Option("0.15", "--w-e", metavar="X", help="Energy price, $/kWh."),
@@ -458,6 +522,44 @@ def simulate(
         metavar="START_H:END_H@SETPOINT_C",
         help="Temporary hold, hours from the run start.",
     ),
+    field: bool = typer.Option(
+        False,
+        "--field",
+        help="Field conditions: forecast errors, sensor noise and rounding, lost samples and "
+        "gateway outages (each also on or off by its own switch).",
+    ),
+    forecast_errors: bool | None = typer.Option(
+        None,
+        "--forecast-errors/--no-forecast-errors",
+        help="Forecast errors growing with lead time (σ 0.6 °C at 1 h to 2.5 °C at 24 h; "
+        "daily lognormal irradiance factor, σ 0.35).",
+    ),
+    sensor_faults: bool | None = typer.Option(
+        None,
+        "--sensor-faults/--no-sensor-faults",
+        help="Indoor sensor noise σ 0.15 °C, readings rounded to 0.1 °C.",
+    ),
+    lost_samples: bool | None = typer.Option(
+        None, "--lost-samples/--no-lost-samples", help="3 % of the 5-minute samples lost."
+    ),
+    outages: bool | None = typer.Option(
+        None,
+        "--outages/--no-outages",
+        help="One 4-hour gateway outage a week: the gateway runs the fallback schedule.",
+    ),
+    field_seed: str = typer.Option(
+        "0", "--field-seed", metavar="N", help="Seed of the field faults (fault i: N + i)."
+    ),
+    forecast_seed: str | None = typer.Option(None, "--forecast-seed", metavar="N"),
+    sensor_seed: str | None = typer.Option(None, "--sensor-seed", metavar="N"),
+    lost_seed: str | None = typer.Option(None, "--lost-seed", metavar="N"),
+    outage_seed: str | None = typer.Option(None, "--outage-seed", metavar="N"),
+    gateway: str = typer.Option(
+        "power",
+        "--gateway",
+        help="power: the planned powers are applied; setpoint: the house's PI thermostat "
+        "with staged backup follows the setpoint and backup_allowed derived from the plan.",
+    ),
     out: Path = typer.Option(Path("simulation"), "--out", help="Output directory."),
 ) -> None:
     """Simulate controllers on a house and weather; write KPIs, time series and plots."""
@@ -465,6 +567,15 @@ def simulate(
 
     try:
         names = _parse_controllers(controller, compare)
+        conditions = _parse_field(
+            field,
+            {"forecast": forecast_errors, "sensor": sensor_faults, "lost": lost_samples,
+             "outages": outages},
+            field_seed,
+            {"forecast": forecast_seed, "sensor": sensor_seed, "lost": lost_seed,
+             "outages": outage_seed},
+            gateway,
+        )  # fmt: skip
         first_day = _number("--start-day", start_day, 1, 365, steps_per_unit=1)
         n_days = _number("--days", days, 0, 366, steps_per_unit=288, open_low=True)
         warmup_h = _number("--warmup-hours", warmup_hours, 0, 720, steps_per_unit=1)
@@ -517,7 +628,10 @@ def simulate(
             [] if hold_period is None else [hold_period],
             [] if away_period is None else [away_period],
         )
-        _run(names, year, house, weights, int(first_day), n_days, warmup_h, out, learned, home)
+        _run(
+            names, year, house, weights, int(first_day), n_days, warmup_h, out, learned, home,
+            conditions,
+        )  # fmt: skip
     except (RuntimeError, ValueError, OSError) as exc:
         # A solver that fails (OracleError, MpcConvergenceError) or an unwritable output.
         text = str(exc).strip()
@@ -536,6 +650,7 @@ def _run(
     out: Path,
     learned: dict[str, Any] | None = None,
     home: _Home | None = None,
+    conditions: FieldConditions | None = None,
 ) -> None:
     from rich.console import Console
     from rich.progress import (
@@ -567,6 +682,11 @@ def _run(
     if home.holds or home.away:  # every controller and the KPIs see the effective target
         schedule = OverrideSchedule.wrap(house.schedule, home.holds, home.away)
     env = Environment(year, schedule)
+    if conditions is not None and conditions.active:
+        from controller.field import FieldEnvironment
+
+        env = FieldEnvironment(year, schedule, field=conditions)
+    perfect_env = Environment(year, schedule)  # the oracle knows the true weather
     truth = TrueHouse.from_houses([house])
     meta = {
         "house": house.name,
@@ -576,6 +696,8 @@ def _run(
         "warmup_hours": warmup_h,
         "step_minutes": 5,
     }
+    if conditions is not None and conditions.active:
+        meta["field"] = conditions.describe()
     results: dict[str, ClosedLoopResult] = {}
     kpis: dict[str, Kpis] = {}
     wall: dict[str, float] = {}
@@ -588,7 +710,8 @@ def _run(
                 name, [house], truth, env, weights, options, equipment=home.equipment
             )
         else:
-            ctrl = build_controller(name, [house], truth, env, weights, home.equipment)
+            run_env = perfect_env if name == "oracle" else env
+            ctrl = build_controller(name, [house], truth, run_env, weights, home.equipment)
         with Progress(
             TextColumn(f"[bold]{name:>10}"),
             BarColumn(),
@@ -605,8 +728,9 @@ def _run(
                     bar.update(task, completed=done / total)
 
             result = run_closed_loop(
-                truth, env, ctrl, start_day, days, progress=advance, warmup_h=warmup_h
-            )
+                truth, perfect_env if name == "oracle" else env, ctrl, start_day, days,
+                progress=advance, warmup_h=warmup_h,
+            )  # fmt: skip
         results[name], kpis[name] = result, compute_kpis(result, weights)
         wall[name] = time.perf_counter() - started
         run_meta = dict(meta)
@@ -616,6 +740,8 @@ def _run(
             )
         if isinstance(ctrl, MpcController):
             run_meta["theta_cost"] = ctrl.cost.to_dicts()[0]
+        if result.field_stats is not None:
+            run_meta["field_stats"] = _field_stats(result)
         run_dir = out / name if len(names) > 1 else out
         if isinstance(ctrl, LearnedMpcController):
             run_meta.update(_learned_meta(ctrl, env, start_day, days))
@@ -639,4 +765,14 @@ def _run(
         console.print(line)
     for line in _feature_lines(results, home.equipment, house, home.holds, home.away):
         console.print(line, markup=False)
+    if conditions is not None and conditions.active:
+        console.print(_field_line(conditions), markup=False)
+        for name, result in results.items():
+            if result.field_stats is not None:
+                stats = _field_stats(result)
+                console.print(
+                    f"{name}: gateway steps {stats['steps']}, outage hours "
+                    f"{stats['outage_hours']}, setpoint modes {stats['setpoint_modes']}",
+                    markup=False,
+                )
     console.print(f"wrote {out}/")
