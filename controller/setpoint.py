@@ -99,6 +99,16 @@ class HourSetpoint:
         """A clause for the plan's reason, e.g. ``thermostat setpoint 22.5 °C (pre-heat)``."""
         return f"thermostat setpoint {self.setpoint_c:g} °C ({self.mode})"
 
+    def describe_mode(self) -> str:
+        """A clause for the plan's reason that holds whatever the setpoint's rounding."""
+        return {
+            "coast": "a thermostat's setpoint lies below the planned temperature, so it "
+            "stays off (coast)",
+            "pre-heat": "a thermostat's setpoint lies above the planned temperature, so it "
+            "heats at its limit (pre-heat)",
+            "track": "a thermostat's setpoint is the planned end-of-hour temperature (track)",
+        }[self.mode]
+
 
 def round_setpoint(value_c: float, step_c: float, how: Literal["nearest", "up", "down"]) -> float:
     """``value_c`` on the grid of ``step_c`` (°C; 0: unchanged), rounded as asked."""

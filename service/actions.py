@@ -15,6 +15,7 @@ from zoneinfo import ZoneInfo
 from sqlalchemy.orm import Session
 
 from controller.resample import HOUR_S
+from controller.setpoint import SetpointConfig, hour_setpoint, round_setpoint
 from service.db.models import Building, Plan
 from service.repo.forecasts import forecast_window
 from service.repo.home import Overrides, active_hold, overrides
@@ -196,11 +197,15 @@ def action_from_plan(plan: Plan) -> Action:
     )
 
 
-def carried_over_action(plan: Plan, *, hour_ts: int) -> Action | None:
+def carried_over_action(
+    plan: Plan, *, hour_ts: int, u_max_kw: tuple[float, float] | None = None
+) -> Action | None:
     """The action for ``hour_ts`` taken from an earlier MPC plan's later step, if it has one.
 
-    The setpoint is the planned indoor temperature at the end of that hour, as for the
-    plan's own first hour.
+    The setpoint is the one a thermostat needs to realise that step
+    (:func:`controller.setpoint.hour_setpoint`, from the planned temperatures at its start
+    and end and its powers, with the building's limits ``u_max_kw``), as for the plan's
+    own first hour; without the limits, the planned end-of-hour temperature.
     """
     base = action_from_plan(plan)
     remaining = tuple(s for s in base.plan if s.ts >= hour_ts)
@@ -209,9 +214,16 @@ def carried_over_action(plan: Plan, *, hour_ts: int) -> Action | None:
     step = remaining[0]
     p_hp, p_bh = step.p_hp_kw, step.p_bh_kw
     total = (p_hp or 0.0) + (p_bh or 0.0)
+    before = [s for s in base.plan if s.ts == hour_ts - HOUR_S]
+    setpoint = step.t_in_c
+    if u_max_kw is not None and before:
+        setpoint = hour_setpoint(
+            before[0].t_in_c, step.t_in_c, p_hp or 0.0, p_bh or 0.0, *u_max_kw,
+            SetpointConfig(step_c=0.0),
+        ).setpoint_c  # fmt: skip
     return replace(
         base,
-        setpoint_c=step.t_in_c,
+        setpoint_c=setpoint,
         hvac_mode="heat" if total > _ON_KW else "off",
         p_hp_kw=p_hp,
         p_bh_kw=p_bh,
@@ -246,14 +258,36 @@ def current_action(
 
 
 def current_action_span(
-    session: Session, *, building: Building, at_ts: int, carry_over_h: int = 3
+    session: Session,
+    *,
+    building: Building,
+    at_ts: int,
+    carry_over_h: int = 3,
+    setpoint_step_c: float | None = None,
 ) -> tuple[Action, tuple[int, int]]:
     """:func:`current_action` and the span ``[lo, hi)`` (epoch s) holding ``at_ts`` over
     which, with the stored data unchanged, it returns exactly this action.
 
     The span lies within the hour of ``at_ts``; see :func:`constant_span` for why the
-    answer can change inside an hour at all.
+    answer can change inside an hour at all. With ``setpoint_step_c`` (°C, the setting
+    ``BLDGCTL_SETPOINT_STEP_C``) the setpoints served — the hour's and the fallback
+    schedule's — are rounded to that step, as thermostats take them.
     """
+    action, span = _current_action_span(session, building, at_ts, carry_over_h)
+    if not setpoint_step_c:
+        return action, span
+    step = float(setpoint_step_c)
+    schedule = tuple(
+        replace(s, setpoint_c=round_setpoint(s.setpoint_c, step, "nearest"))
+        for s in action.fallback_schedule
+    )
+    rounded = round_setpoint(action.setpoint_c, step, "nearest")
+    return replace(action, setpoint_c=rounded, fallback_schedule=schedule), span
+
+
+def _current_action_span(
+    session: Session, building: Building, at_ts: int, carry_over_h: int
+) -> tuple[Action, tuple[int, int]]:
     ov = _hour_overrides(session, building, at_ts)
     span = constant_span(building, ov, at_ts)
     plan = get_plan(session, building_id=building.id, hour_ts=at_ts)
@@ -276,7 +310,10 @@ def current_action_span(
     earlier = latest_plan_covering(
         session, building_id=building.id, hour_ts=hour, max_age_h=carry_over_h
     )
-    carried = None if earlier is None else carried_over_action(earlier, hour_ts=hour)
+    limits = (float(building.p_hp_max_kw), float(building.p_bh_max_kw))
+    carried = (
+        None if earlier is None else carried_over_action(earlier, hour_ts=hour, u_max_kw=limits)
+    )
     if carried is not None:
         return replace(carried, fallback_schedule=schedule), span
     if latest_param_version(session, building_id=building.id) is None:

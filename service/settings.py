@@ -52,6 +52,15 @@ class Settings(BaseSettings):
             "MPC plan made at most this many hours before; 0 serves the fallback instead."
         ),
     )
+    setpoint_step_c: float = Field(
+        default=0.5,
+        ge=0,
+        le=5,
+        description=(
+            "/action serves setpoint_c (and the fallback schedule's setpoints) rounded to "
+            "this step, °C, as thermostats take them; 0: unrounded."
+        ),
+    )
     action_cache_ttl_s: float = Field(
         default=5.0,
         ge=0,

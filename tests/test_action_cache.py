@@ -27,7 +27,7 @@ H = 3600
 URL = "/v1/buildings/house-1/action"
 H0 = 1_705_298_400  # 2024-01-15 06:00 UTC: a whole hour
 # Asia/Kolkata is UTC+5:30: its local hours, and so the comfort schedule, turn at :30 UTC.
-SCHEDULE = [17.0 + 0.25 * k for k in range(24)]
+SCHEDULE = [17.0 + 0.5 * k for k in range(24)]  # whole steps of BLDGCTL_SETPOINT_STEP_C
 
 
 def iso(ts: int) -> str:

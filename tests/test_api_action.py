@@ -91,7 +91,8 @@ def test_hour_without_its_own_plan_is_carried_over_from_the_last_plan(
     client: TestClient, app: FastAPI, gw: dict[str, str]
 ) -> None:
     # The cycle for an hour runs a few minutes into it; until then the previous plan's
-    # step for that hour serves, with the planned end-of-hour temperature as setpoint.
+    # step for that hour serves, with the setpoint a thermostat needs to realise it: a
+    # partial power tracks the planned end-of-hour temperature, rounded to 0.5 °C.
     with app.state.sessionmaker() as s:
         steps = [PlanStep(NOW_H + k * H, 1.0 + 0.1 * k, 0.0, 20.0 + 0.1 * k) for k in range(24)]
         save_plan(
@@ -102,7 +103,7 @@ def test_hour_without_its_own_plan_is_carried_over_from_the_last_plan(
     body = client.get(URL, headers=gw, params={"at": iso(NOW_H + 2 * H + 60)}).json()
     assert body["source"] == "mpc"
     assert body["valid_from"] == iso(NOW_H + 2 * H) and body["valid_until"] == iso(NOW_H + 3 * H)
-    assert body["setpoint_c"] == pytest.approx(20.2) and body["p_hp_kw"] == pytest.approx(1.2)
+    assert body["setpoint_c"] == 20.0 and body["p_hp_kw"] == pytest.approx(1.2)
     assert body["plan"][0]["ts"] == iso(NOW_H + 2 * H) and len(body["plan"]) == 22
     assert body["reason"].startswith(f"from the plan made for {iso(NOW_H)}")
     assert len(body["fallback_schedule"]) == 24
@@ -142,3 +143,35 @@ def test_fallback_across_dst_uses_local_hours() -> None:
     local = [datetime.fromtimestamp(s.ts, ZoneInfo(b.timezone)).hour for s in action.plan]
     assert [s.t_in_c for s in action.plan] == [float(h) for h in local]
     assert action.valid_from == ts and action.generated_at == ts
+
+
+def test_setpoints_are_served_rounded_to_the_configured_step(
+    client: TestClient, app: FastAPI, gw: dict[str, str]
+) -> None:
+    _store_plan(app, NOW_H, 20.683)
+    body = client.get(URL, headers=gw, params={"at": iso(NOW_H + 60)}).json()
+    assert body["setpoint_c"] == 20.5  # BLDGCTL_SETPOINT_STEP_C, default 0.5 °C
+    assert all(s["setpoint_c"] * 2 == round(s["setpoint_c"] * 2) for s in body["fallback_schedule"])
+    assert body["plan"][0]["t_in_c"] == 20.683  # the plan itself is as planned
+    app.state.settings = app.state.settings.model_copy(update={"setpoint_step_c": 0.0})
+    raw = client.get(URL, headers=gw, params={"at": iso(NOW_H + 60)}).json()
+    assert raw["setpoint_c"] == 20.683
+
+
+def test_a_carried_over_hour_serves_the_setpoint_that_realises_it(
+    client: TestClient, app: FastAPI, gw: dict[str, str]
+) -> None:
+    # Hour 1 coasts (no power, 21.4 → 20.3 °C), hour 2 pre-heats at the 3 kW limit.
+    powers = [1.0, 0.0, 3.0] + [1.0] * 21
+    temps = [21.4, 20.3, 21.6] + [21.0] * 21
+    with app.state.sessionmaker() as s:
+        steps = [PlanStep(NOW_H + k * H, powers[k], 0.0, temps[k]) for k in range(24)]
+        save_plan(
+            s, building_id="house-1", hour_ts=NOW_H, source="mpc", setpoint_c=21.4,
+            p_hp_kw=1.0, p_bh_kw=0.0, steps=steps, reason="plan", generated_ts=NOW_H,
+        )  # fmt: skip
+        s.commit()
+    coast = client.get(URL, headers=gw, params={"at": iso(NOW_H + H + 60)}).json()
+    assert coast["setpoint_c"] == 20.0 and coast["hvac_mode"] == "off"  # below 20.3 all hour
+    boost = client.get(URL, headers=gw, params={"at": iso(NOW_H + 2 * H + 60)}).json()
+    assert boost["setpoint_c"] == 22.5 and boost["backup_allowed"] is False

@@ -24,6 +24,7 @@ from controller.closed_loop import Environment
 from controller.house import load_house
 from controller.model import simulate_hours
 from controller.params import ParamBounds, ThermalParams
+from controller.setpoint import SetpointConfig, hour_setpoint
 from controller.simulator import TrueHouse
 from controller.thermostat import thermostat_history
 from controller.weather import load_weather
@@ -160,7 +161,7 @@ def test_first_fit_publishes_plausible_parameters_and_an_mpc_plan(db_url: str) -
         assert plan.forecast_sources == ["persistence"] * 24
         x = np.array([s["t_in_c"] for s in plan.steps])
         u = np.array([[s["p_hp_kw"], s["p_bh_kw"]] for s in plan.steps])
-        assert plan.setpoint_c == x[0] and (plan.p_hp_kw, plan.p_bh_kw) == tuple(u[0])
+        assert (plan.p_hp_kw, plan.p_bh_kw) == tuple(u[0])
         assert ((u >= 0) & (u <= np.array([3.0, 6.0]) + 1e-9)).all()
         # The stored plan obeys the published model on its forecast (persistence: the
         # same hours one day earlier) from the newest indoor sample.
@@ -177,6 +178,10 @@ def test_first_fit_publishes_plausible_parameters_and_an_mpc_plan(db_url: str) -
             theta, torch.tensor([x0], dtype=torch.float64), row(u), row(t_out), row(q_sol)
         )
         assert_allclose(x, ref[0].numpy(), atol=0.02)
+        # The setpoint is the one a thermostat needs to realise the first hour.
+        served = hour_setpoint(x0, x[0], *u[0], 3.0, 6.0, SetpointConfig(step_c=0.0))
+        assert plan.setpoint_c == pytest.approx(served.setpoint_c, abs=1e-3)
+        assert plan.reason.endswith(f"({served.mode}).")
         assert out.action_json()["setpoint_c"] == plan.setpoint_c
         assert set(out.phases_s) >= {"resample", "fit", "learn", "calibrate", "forecast"}
         assert out.phases_s["fit"] > 0 and out.phases_s["learn"] == 0

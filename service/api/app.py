@@ -160,7 +160,7 @@ def create_app(
         # While the app runs (never through a disposed engine), a change notice reads
         # the changed buildings' answers again at the clock's time (tests replace it).
         state.action_cache.reload = lambda b, carry: action.load_action(
-            state.sessionmaker, b, state.clock.now_ts(), carry
+            state.sessionmaker, b, state.clock.now_ts(), carry, state.settings.setpoint_step_c
         )
         state.principal_cache.revalidate = lambda token: verify_in_database(
             state.sessionmaker, token

@@ -17,6 +17,7 @@ from sqlalchemy import Table
 from sqlalchemy.orm import Session
 
 from controller.resample import HOUR_S
+from controller.setpoint import SetpointConfig, hour_setpoint
 from service.actions import (
     Action,
     action_from_plan,
@@ -61,8 +62,14 @@ def _mpc_plan(inputs: CycleInputs, d: Decision, version: int | None, now_ts: int
         p_hp_max_kw=inputs.u_max_kw[0], timezone=inputs.timezone, persistence_hours=persistence,
         **explain_context(inputs),
     )  # fmt: skip
+    # The setpoint a thermostat needs to realise the first hour (rounded in /action).
+    served = hour_setpoint(
+        inputs.x0_c, float(x[0]), float(u[0, 0]), float(u[0, 1]), *inputs.u_max_kw,
+        SetpointConfig(step_c=0.0),
+    )  # fmt: skip
+    reason = reason[:-1] + "; " + served.describe_mode() + "."
     return {
-        "source": "mpc", "setpoint_c": float(x[0]), "p_hp_kw": float(u[0, 0]),
+        "source": "mpc", "setpoint_c": round(served.setpoint_c, 3), "p_hp_kw": float(u[0, 0]),
         "p_bh_kw": float(u[0, 1]), "steps": steps, "reason": reason,
         "generated_ts": now_ts, "param_version": version,
     }  # fmt: skip

@@ -37,17 +37,23 @@ def etag_matches(header: str | None, etag: str) -> bool:
 
 
 def load_action(
-    factory: sessionmaker[Session], building_id: str, at_ts: int, carry_over_h: int
+    factory: sessionmaker[Session],
+    building_id: str,
+    at_ts: int,
+    carry_over_h: int,
+    setpoint_step_c: float | None = None,
 ) -> CachedAction:
-    """The serialized action at ``at_ts`` and the span it is exact for (database; 404)."""
+    """The serialized action at ``at_ts`` and the span it is exact for (database; 404);
+    setpoints rounded to ``setpoint_step_c`` (°C)."""
     with factory() as session:
         try:
             building = get_building(session, building_id=building_id)
         except NotFoundError as exc:
             raise ProblemError(404, str(exc)) from None
         action, (lo, hi) = current_action_span(
-            session, building=building, at_ts=at_ts, carry_over_h=carry_over_h
-        )
+            session, building=building, at_ts=at_ts, carry_over_h=carry_over_h,
+            setpoint_step_c=setpoint_step_c,
+        )  # fmt: skip
     body = json.dumps(action.as_json(), separators=(",", ":"), sort_keys=True).encode()
     etag = '"' + hashlib.sha256(body).hexdigest()[:32] + '"'
     return CachedAction(body=body, etag=etag, source=action.source, lo_ts=lo, hi_ts=hi)
@@ -75,12 +81,15 @@ def make_router(*, single: bool) -> APIRouter:
         bid = access.building_id
         if at is not None:  # a chosen time: always from the database
             at_ts = to_epoch(at)
-            found = await run_in_threadpool(load_action, factory, bid, at_ts, carry)
+            found = await run_in_threadpool(
+                load_action, factory, bid, at_ts, carry, settings.setpoint_step_c
+            )
         else:
             now = clock.now_ts()
             cache: ActionCache = state.action_cache
+            step = settings.setpoint_step_c
             found = await cache.get_or_load(
-                bid, carry, now, lambda: load_action(factory, bid, now, carry)
+                bid, carry, now, lambda: load_action(factory, bid, now, carry, step)
             )
         return action_response(found, settings, state.metrics, request.headers.get("if-none-match"))
 
