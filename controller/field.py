@@ -267,13 +267,16 @@ class FieldConditions:
 
     def prepare(self, sim: HouseSimulator) -> None:
         """Give a fresh simulator this run's sensor and lost-row faults."""
-        B, n = sim.truth.batch_size, sim.n_steps
-        t0_h = float(sim.t_h[0])
-        if self.sensor is not None:
-            sim.noise_c = self.sensor.noise_c(B, n + 1, t0_h)
-            sim.sensor_resolution_c = self.sensor.resolution_c
+        self.prepare_sensor(sim)
         if self.lost is not None:
-            sim.received = self.lost.received(B, n, t0_h)
+            sim.received = self.lost.received(sim.truth.batch_size, sim.n_steps, float(sim.t_h[0]))
+
+    def prepare_sensor(self, sim: HouseSimulator) -> None:
+        """Give a fresh simulator this run's sensor faults (noise and resolution)."""
+        if self.sensor is not None:
+            B, n = sim.truth.batch_size, sim.n_steps
+            sim.noise_c = self.sensor.noise_c(B, n + 1, float(sim.t_h[0]))
+            sim.sensor_resolution_c = self.sensor.resolution_c
 
 
 @dataclass(frozen=True)

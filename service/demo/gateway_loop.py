@@ -20,6 +20,18 @@ Every 5 minutes of simulated time, at the step boundary ``T``, the gateway
 3. steps the house 5 minutes with those powers and posts the telemetry row (buffered:
    ``post_every_steps`` rows per request).
 
+With ``field`` (:class:`controller.field.FieldConditions`) it behaves as gateways do in
+the field, with the same seeded faults as the in-process simulator: the forecast it posts
+carries :class:`~controller.field.ForecastErrors` (issued at the top of the hour); each
+row is lost with :class:`~controller.field.LostSamples`' probability; during a
+:class:`~controller.field.GatewayOutages` outage it makes no request at all, runs its
+local thermostat on the last ``fallback_schedule`` it received (the hour's setpoint and
+``backup_allowed``; the house's comfort schedule if it never got one) and buffers its
+rows until the outage ends; and a ``setpoint`` gateway applies no power: its thermostat
+follows ``setpoint_c`` whatever the source, with backup heat only if ``backup_allowed``
+and nothing if ``hvac_mode`` is ``off`` — a Home Assistant climate entity. (The sensor
+faults are the house's: :class:`service.demo.house.SimulatedHouse`.)
+
 The client is any ``httpx.Client``: real HTTP to a running server, or
 :func:`service.demo.transport.in_process_client` for the ASGI app in this process.
 :func:`run_with_clock` paces the loop against a :class:`service.clock.Clock` (the demo);
@@ -37,12 +49,13 @@ from typing import Any, Literal
 
 import httpx
 
+from controller.field import FieldConditions
 from controller.thermostat import ThermostatConfig, ThermostatController
 from service.clock import Clock
 from service.demo.house import HOUR_S, STEP_S, Sample, SimulatedHouse
 from service.timeutil import iso, parse_aware
 
-Mode = Literal["mpc", "held", "fallback"]
+Mode = Literal["mpc", "held", "fallback", "setpoint", "outage"]
 _RETRY_STATUS = frozenset({500, 502, 503, 504})
 
 
@@ -82,6 +95,7 @@ class GatewayStats:
     duplicates: int = 0
     rejected: int = 0
     requests: int = 0
+    lost: int = 0  # rows lost on the way (field conditions)
 
     def fallback_hour_share(self, since_ts: int | None = None) -> float:
         """Share of hours (from ``since_ts``) whose final answer was a fallback."""
@@ -115,6 +129,9 @@ class VirtualGateway:
         Tuning of the local fallback thermostat.
     stop:
         Set to end the retries of a request at once (:class:`GatewayStoppedError`).
+    field:
+        Field conditions: forecast errors, lost rows, outages and the gateway mode (the
+        module docstring); ``None``: a perfect gateway that applies powers.
     """
 
     def __init__(
@@ -130,6 +147,7 @@ class VirtualGateway:
         retries: int = 5,
         thermostat: ThermostatConfig | None = None,
         stop: threading.Event | None = None,
+        field: FieldConditions | None = None,
     ) -> None:
         if post_every_steps < 1 or forecast_hours < 1 or hold_plan_h < 0:
             raise ValueError("post_every_steps, forecast_hours ≥ 1 and hold_plan_h ≥ 0 needed")
@@ -141,6 +159,7 @@ class VirtualGateway:
         self.stop = stop or threading.Event()
         self.thermostat = ThermostatController(house.u_max_kw, thermostat)
         self.stats = GatewayStats()
+        self.field = field or FieldConditions()
         self._buffer: list[Sample] = []
         self._forecast_hour: int | None = None
         self._etag: str | None = None
@@ -186,6 +205,13 @@ class VirtualGateway:
     def post_forecast(self, hour_ts: int) -> None:
         """Post the perfect forecast for ``forecast_hours`` hours from ``hour_ts``."""
         hours = self.house.hourly_forecast(hour_ts, self.forecast_hours)
+        errors = self.field.forecast
+        if errors is not None:
+            dt_out, factor = errors.draw(self.house.t_h(hour_ts), len(hours))
+            hours = [
+                (h, t + float(d), q * float(f))
+                for (h, t, q), d, f in zip(hours, dt_out, factor, strict=True)
+            ]
         body = {
             "issued_at": iso(hour_ts),
             "hours": [{"ts": iso(h), "t_out_c": t, "q_sol_wm2": q} for h, t, q in hours],
@@ -207,16 +233,45 @@ class VirtualGateway:
 
     # --- the loop -----------------------------------------------------------------------
     def prepare_hour(self) -> None:
-        """At the top of an hour: post the rows so far and the forecast (once per hour)."""
+        """At the top of an hour: post the rows so far and the forecast (once per hour);
+        nothing while cut off."""
         ts = self.house.now_ts
+        if self.cut_off(ts):
+            return
         hour = ts // HOUR_S * HOUR_S
         if self._forecast_hour != hour:
             self.flush()
             self.post_forecast(hour)
 
+    def cut_off(self, ts: int | None = None) -> bool:
+        """Whether the gateway is in an outage at ``ts`` (default: now)."""
+        outages = self.field.outages
+        ts = self.house.now_ts if ts is None else ts
+        return outages is not None and outages.active(self.house.t_h(ts))
+
+    def _local(self, setpoint: float, backup: bool, off: bool) -> tuple[float, float]:
+        """The local thermostat's powers toward ``setpoint`` (kW)."""
+        p_hp_arr, p_bh_arr = self.thermostat.act(self.house.observation(setpoint))
+        p_hp = 0.0 if off else float(p_hp_arr[0])
+        return p_hp, float(p_bh_arr[0]) if backup and not off else 0.0
+
+    def _outage_step(self, ts: int) -> Decision:
+        """Cut off: the last fallback_schedule's hour, else the house's comfort schedule."""
+        hour = ts // HOUR_S * HOUR_S
+        self.stats.hour_source[hour] = "outage"
+        steps = [] if self._action is None else self._action.get("fallback_schedule", [])
+        setpoint, backup = self.house.schedule_target_c(ts), True
+        for entry in steps:
+            if parse_aware(str(entry["ts"])) <= hour:
+                setpoint, backup = float(entry["setpoint_c"]), bool(entry["backup_allowed"])
+        p_hp, p_bh = self._local(setpoint, backup, False)
+        return Decision(ts, "outage", p_hp, p_bh, "outage", "gateway cut off")
+
     def decide(self) -> Decision:
         """Read the action for the present step and choose the powers (module docstring)."""
         ts = self.house.now_ts
+        if self.cut_off(ts):
+            return self._outage_step(ts)
         if ts % HOUR_S == 0:
             self.prepare_hour()
         action = self.read_action(ts)
@@ -224,6 +279,10 @@ class VirtualGateway:
         hour = ts // HOUR_S * HOUR_S
         self.stats.hour_source[hour] = source
         off = action.get("hvac_mode") == "off"
+        if self.field.gateway == "setpoint":
+            backup = bool(action.get("backup_allowed", True))
+            p_hp, p_bh = self._local(float(action["setpoint_c"]), backup, off)
+            return Decision(ts, "setpoint", p_hp, p_bh, source, reason)
         if source == "mpc" and action.get("p_hp_kw") is not None:
             self._held = action
             p_hp, p_bh = float(action["p_hp_kw"]), float(action.get("p_bh_kw") or 0.0)
@@ -241,12 +300,17 @@ class VirtualGateway:
         """Step the house 5 minutes with the decided powers and queue its telemetry row."""
         if decision.ts != self.house.now_ts:
             raise ValueError(f"decision for {decision.ts} applied at {self.house.now_ts}")
+        t_h = self.house.t_h(decision.ts)
         sample = self.house.step(decision.p_hp_kw, decision.p_bh_kw)
         self.stats.steps[decision.mode] += 1
         if decision.mode == "fallback":
             self.stats.fallback_reasons[decision.reason] += 1
-        self._buffer.append(sample)
-        if len(self._buffer) >= self.post_every_steps:
+        lost = self.field.lost
+        if lost is not None and not lost.keep(t_h):
+            self.stats.lost += 1
+        else:
+            self._buffer.append(sample)
+        if len(self._buffer) >= self.post_every_steps and not self.cut_off():
             self.flush()
         return sample
 
@@ -262,7 +326,8 @@ class VirtualGateway:
             decision = self.step()
             if on_step is not None:
                 on_step(decision)
-        self.flush()
+        if not self.cut_off():
+            self.flush()
 
     def _held_step(self, hour: int) -> tuple[float, float] | None:
         held = self._held

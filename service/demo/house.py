@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.closed_loop import Environment, Observation
+from controller.field import FieldConditions
 from controller.house import House
 from controller.kpis import CostWeights, Kpis, kpis_from_series
 from controller.simulator import SIM_DT_H, HouseSimulator, Telemetry, TrueHouse
@@ -87,6 +88,9 @@ class SimulatedHouse:
         Calendar year the weather clock is placed in.
     chunk_steps:
         Steps simulated per chunk.
+    field:
+        Field conditions (:mod:`controller.field`); the house applies their sensor faults
+        (noise in place of the house file's, rounding), the gateway the others.
     """
 
     def __init__(
@@ -98,12 +102,13 @@ class SimulatedHouse:
         t_in0_c: float | None = None,
         year: int = NOMINAL_YEAR,
         chunk_steps: int = 288,
+        field: FieldConditions | None = None,
     ) -> None:
         if start_ts % STEP_S:
             raise ValueError(f"start_ts: must be a 5-minute boundary, got {start_ts}")
         if chunk_steps < 1:
             raise ValueError(f"chunk_steps: must be ≥ 1, got {chunk_steps}")
-        self.house, self.weather = house, weather
+        self.house, self.weather, self.field = house, weather, field
         self.truth = TrueHouse.from_houses([house])
         self.env = Environment(weather, house.schedule)
         self.epoch_ts = weather_epoch_ts(weather, year)
@@ -232,6 +237,8 @@ class SimulatedHouse:
             SIM_DT_H,
         )  # fmt: skip
         sim.z[:, 0] = state  # carry the mass node too, not only the air
+        if self.field is not None:
+            self.field.prepare_sensor(sim)
         return sim
 
     def _record_boundary(self) -> None:

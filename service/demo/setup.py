@@ -114,11 +114,15 @@ def post_thermostat_history(
     """
     house = gateway.house
     thermostat = thermostat or ThermostatController(house.u_max_kw)
+    lost = gateway.field.lost  # field conditions: rows lost on the way
     batch: list[Sample] = []
     while house.now_ts < until_ts:
+        t_h = house.t_h(house.now_ts)
         obs = house.observation(house.schedule_target_c(house.now_ts))
         p_hp, p_bh = thermostat.act(obs)
-        batch.append(house.step(float(p_hp[0]), float(p_bh[0])))
+        sample = house.step(float(p_hp[0]), float(p_bh[0]))
+        if lost is None or lost.keep(t_h):
+            batch.append(sample)
         if len(batch) >= batch_steps:
             gateway.post_samples(batch)
             batch = []
