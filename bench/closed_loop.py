@@ -10,6 +10,12 @@ oracle (true model, perfect forecast, hourly LP) controls the other, so all thre
 from the same true state and see the same weather.
 
     .venv/bin/python bench/closed_loop.py [--history-days 14] [--days 14] [--start-day 11]
+        [--gateway power|setpoint] [--field [--field-seed N]]
+
+``--gateway setpoint`` is a setpoint-only gateway (its thermostat follows ``setpoint_c``);
+``--field`` turns on the field conditions of :mod:`controller.field` (forecast errors,
+sensor noise and rounding, lost samples, one 4-hour gateway outage a week), for the
+closed loop and the thermostat's history alike; the oracle keeps perfect information.
 
 Prints cost, discomfort, energy and peak for each controller (Eq. 7 prices w_e 0.15 $/kWh,
 w_c 0.2 $/°C·h, w_d 0.8 $/kW per daily peak), the fallback share, the cycle times, and the
@@ -29,6 +35,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from controller.field import GATEWAY_MODES, FieldConditions
 from controller.house import load_house
 from controller.kpis import CostWeights, Kpis
 from controller.oracle import OracleController
@@ -81,12 +88,22 @@ def main(argv: list[str] | None = None) -> int:
         help="The building's θ_cost calibration (online: the API's default).",
     )  # fmt: skip
     parser.add_argument("--json", type=Path, default=None, help="Also write the figures here.")
+    parser.add_argument("--gateway", choices=GATEWAY_MODES, default="power")
+    parser.add_argument("--field", action="store_true", help="Field conditions on.")
+    parser.add_argument("--field-seed", type=int, default=0)
     args = parser.parse_args(argv)
 
     house_file, weather = load_house(args.house), load_weather(args.weather)
     loop_start = day_start_ts(weather, args.start_day)
     loop_end = loop_start + args.days * 24 * HOUR_S
-    house = SimulatedHouse(house_file, weather, loop_start - args.history_days * 24 * HOUR_S)
+    field = (
+        FieldConditions.on(args.field_seed, args.gateway)
+        if args.field
+        else FieldConditions(gateway=args.gateway)
+    )
+    house = SimulatedHouse(
+        house_file, weather, loop_start - args.history_days * 24 * HOUR_S, field=field
+    )
 
     with tempfile.TemporaryDirectory() as tmp:
         url = f"sqlite:///{Path(tmp) / 'bench.db'}"
@@ -101,8 +118,9 @@ def main(argv: list[str] | None = None) -> int:
         keys = create_demo_keys(factory, BUILDING)
         with in_process_client(app) as client:
             gateway = VirtualGateway(
-                client, house, key=keys.gateway, building_id=BUILDING, post_every_steps=12
-            )
+                client, house, key=keys.gateway, building_id=BUILDING, post_every_steps=12,
+                field=field,
+            )  # fmt: skip
             thermostat = post_thermostat_history(gateway, loop_start)
             loop_step = house.record.n_steps
             therm = Twin(house.fork(), copy.deepcopy(thermostat))
@@ -139,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     ours, base, best = (kpis[k].cost_usd for k in ("closed loop", "thermostat", "oracle"))
     first_mpc = next((i for i, r in enumerate(records) if r.source == "mpc"), len(records))
-    after_fit = records[first_mpc:]
+    cut = {h for h, s in gateway.stats.hour_source.items() if s == "outage"}
+    after_fit = [r for r in records[first_mpc:] if r.hour_ts not in cut]  # outside outages
     fallback_share = sum(r.source == "fallback" for r in after_fit) / max(len(after_fit), 1)
     cycle_s = [r.wall_s for r in records]
     later_s = [r.wall_s for r in records[1:]] or cycle_s
@@ -151,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         "closed_loop_days": args.days,
         "start_day": args.start_day,
         "calibration_mode": args.calibration_mode,
+        "field": field.describe(),
+        "outage_hours": len(cut),
         "weights": WEIGHTS.to_dict(),
         "kpis": {name: k.to_dict() for name, k in kpis.items()},
         "cost_vs_thermostat": ours / base - 1.0,
