@@ -150,7 +150,7 @@ def run_cell(cell: Cell, opts: dict[str, Any]) -> dict[str, Any]:
                 fallback_hours=fell, outage_hours=len(cut),
                 hours_outside_outages=round(24 * days) - len(cut),
                 gateway_steps=dict(stats.steps),
-                setpoint_modes=_modes(stats.setpoints),
+                setpoint_modes=stats.setpoint_modes(t_start),
             )  # fmt: skip
         results[name] = row
         out["t_out_mean_c"] = float(result.t_out_c.mean())
@@ -160,13 +160,6 @@ def run_cell(cell: Cell, opts: dict[str, Any]) -> dict[str, Any]:
     out["wall_s"] = time.perf_counter() - started
     out["goals"] = goals(cell, results, float(opts["min_indoor_c"]))
     return out
-
-
-def _modes(setpoints: list[Any]) -> dict[str, int]:
-    modes: dict[str, int] = {}
-    for s in setpoints:
-        modes[s.mode] = modes.get(s.mode, 0) + 1
-    return modes
 
 
 def goals(cell: Cell, rows: dict[str, dict[str, Any]], min_indoor_c: float) -> dict[str, bool]:

@@ -324,6 +324,15 @@ class FieldStats:
     steps: dict[str, int] = field(default_factory=dict)
     outage_hours_h: list[float] = field(default_factory=list)  # clock hours cut off
     setpoints: list[HourSetpoint] = field(default_factory=list)
+    setpoint_hours_h: list[float] = field(default_factory=list)  # clock hour of each
+
+    def setpoint_modes(self, since_h: float = -np.inf) -> dict[str, int]:
+        """How many hours (and houses) got each setpoint mode from clock hour ``since_h``."""
+        modes: dict[str, int] = {}
+        for s, t in zip(self.setpoints, self.setpoint_hours_h, strict=True):
+            if t >= since_h:
+                modes[s.mode] = modes.get(s.mode, 0) + 1
+        return modes
 
     def count(self, mode: str) -> None:
         self.steps[mode] = self.steps.get(mode, 0) + 1
@@ -384,6 +393,7 @@ class FieldGateway:
             if self.conditions.gateway == "setpoint" and trace is not None:
                 hours = setpoints_for(trace, self.u_max_kw, self.conditions.setpoint)
                 self.stats.setpoints.extend(hours)
+                self.stats.setpoint_hours_h.extend([obs.t_h] * len(hours))
                 self.setpoint_c = np.array([h.setpoint_c for h in hours])
                 self.backup_allowed = np.array([h.backup_allowed for h in hours])
             else:

@@ -194,13 +194,10 @@ def _field_stats(result: ClosedLoopResult) -> dict[str, Any]:
     """What a field run's gateway did, over the scored period (JSON-ready)."""
     stats = result.field_stats
     t0 = float(result.t_h[0])
-    modes: dict[str, int] = {}
-    for s in stats.setpoints:
-        modes[s.mode] = modes.get(s.mode, 0) + 1
     return {
         "steps": dict(stats.steps),
         "outage_hours": sum(1 for h in stats.outage_hours_h if h >= t0),
-        "setpoint_modes": modes,
+        "setpoint_modes": stats.setpoint_modes(t0),
     }
 
 
