@@ -241,6 +241,29 @@ def table(cells: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def markdown(cells: list[dict[str, Any]]) -> str:
+    """The cells as a Markdown table (docs/experiments.md): bldgctl against both baselines."""
+    lines = [
+        "| house | climate | tariff | gateway | cost $ (thermostat / oracle) | vs thermostat "
+        "| vs oracle | energy kWh | backup kWh | discomfort °C·h | T min °C (thermostat) "
+        "| fallback h (outage h) | goals met | wall s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in cells:
+        r, t, o = (c["controllers"][n] for n in ("bldgctl", "thermostat", "oracle"))
+        met = sum(c["goals"].values())
+        lines.append(
+            f"| {c['cell']['house']} | {c['cell']['climate']} | {c['cell']['tariff']} "
+            f"| {c['cell']['gateway']} | {r['cost_usd']:.2f} ({t['cost_usd']:.2f} / "
+            f"{o['cost_usd']:.2f}) | {100 * (r['cost_usd'] / t['cost_usd'] - 1):+.1f} % "
+            f"| {100 * (r['cost_usd'] / o['cost_usd'] - 1):+.1f} % | {r['energy_kwh']:.0f} "
+            f"| {r['backup_kwh']:.1f} | {r['discomfort_degch']:.1f} | {r['t_min_c']:.2f} "
+            f"({t['t_min_c']:.2f}) | {r['fallback_hours']} ({r.get('outage_hours', 0)}) "
+            f"| {met}/{len(c['goals'])} | {c['wall_s']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--houses", default=",".join(HOUSES))
@@ -257,7 +280,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=1, help="Cells run in parallel.")
     parser.add_argument("--weather-dir", type=Path, default=DEFAULT_WEATHER_DIR)
     parser.add_argument("--json", type=Path, default=None, help="Also write every figure here.")
+    parser.add_argument(
+        "--markdown", type=Path, default=None, help="Also write the cells as a Markdown table."
+    )
+    parser.add_argument(
+        "--from-json", type=Path, nargs="+", default=None, metavar="JSON",
+        help="Print (and --markdown) the cells of earlier --json files instead of running.",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    if args.from_json:
+        earlier = [c for p in args.from_json for c in json.loads(p.read_text())["cells"]]
+        print(table(earlier))
+        if args.markdown is not None:
+            args.markdown.write_text(markdown(earlier) + "\n")
+        return 0
     cells = [
         Cell(h, c, t, g)
         for h in _axis(args.houses, HOUSES, "--houses")
@@ -291,6 +327,8 @@ def main(argv: list[str] | None = None) -> int:
     all_met = all(all(c["goals"].values()) for c in done)
     print(f"{sum(all(c['goals'].values()) for c in done)} of {len(done)} cells meet every goal; "
           f"wall {time.perf_counter() - started:.0f} s")  # fmt: skip
+    if args.markdown is not None:
+        args.markdown.write_text(markdown(done) + "\n")
     if args.json is not None:
         document = {"argv": sys.argv[1:] if argv is None else argv, "options": opts,
                     "cells": done, "all_goals_met": all_met}  # fmt: skip

@@ -81,3 +81,20 @@ def test_one_cell_runs_and_writes_json(tmp_path: Path, capsys: pytest.CaptureFix
     modes = rows["bldgctl"]["setpoint_modes"]
     assert sum(modes.values()) == 24 - rows["bldgctl"]["outage_hours"]
     assert len(cell["goals"]) == 4 and cell["wall_s"] > 0
+
+
+def test_earlier_json_prints_and_renders_markdown(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cell = field.Cell("example", "mild", "eq7", "power")
+    rows = _rows(95.0, 100.0, 90.0, 17.0, 0)
+    document = {"cells": [{"cell": cell.__dict__, "controllers": rows, "wall_s": 12.0,
+                           "goals": field.goals(cell, rows, 16.0)}]}  # fmt: skip
+    path = tmp_path / "cells.json"
+    path.write_text(json.dumps(document))
+    md = tmp_path / "cells.md"
+    assert field.main(["--from-json", str(path), "--markdown", str(md)]) == 0
+    assert "vs thermostat -5.0 %, vs oracle +5.6 %" in capsys.readouterr().out
+    lines = md.read_text().splitlines()
+    assert len(lines) == 3 and lines[2].startswith("| example | mild | eq7 | power | 95.00")
+    assert "| 4/4 | 12 |" in lines[2]
