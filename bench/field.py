@@ -319,6 +319,10 @@ def main(argv: list[str] | None = None) -> int:
         for future in as_completed(futures):
             result = future.result()
             done.append(result)
+            if args.json is not None:  # after every cell: a run cut short keeps its cells
+                partial = {"argv": sys.argv[1:] if argv is None else argv, "options": opts,
+                           "cells": done, "complete": False}  # fmt: skip
+                args.json.write_text(json.dumps(partial, indent=2) + "\n")
             print(f"[{len(done)}/{len(cells)}] {futures[future].label} in "
                   f"{result['wall_s']:.0f} s", file=sys.stderr, flush=True)  # fmt: skip
     order = {c.label: i for i, c in enumerate(cells)}
@@ -331,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
         args.markdown.write_text(markdown(done) + "\n")
     if args.json is not None:
         document = {"argv": sys.argv[1:] if argv is None else argv, "options": opts,
-                    "cells": done, "all_goals_met": all_met}  # fmt: skip
+                    "cells": done, "all_goals_met": all_met, "complete": True}  # fmt: skip
         args.json.write_text(json.dumps(document, indent=2) + "\n")
     return 0
 
