@@ -19,7 +19,9 @@ issue #17:
 
   (σ₁ = 0.6 °C, σ₂₄ = 2.5 °C, ρ = 0.9 per hour, :math:`z_0, \varepsilon_k \sim N(0, 1)`),
   and the irradiance of each calendar day in the horizon is off by one lognormal factor
-  :math:`\hat Q_{sol} = Q_{sol}\exp(s\,\zeta_d - s^2/2)`, s = 0.35 (mean-preserving).
+  :math:`\hat Q_{sol} = \min(Q_{sol}\exp(s\,\zeta_d - s^2/2),\ 1361)`, s = 0.35
+  (mean-preserving before the cap at the solar constant, which only the sunniest hours
+  of a factor well above 1 reach).
   The draws depend only on the seed and the issue time, so a forecast is the same however
   often it is asked for.
 * :class:`SensorFaults` — the indoor reading is the true air temperature plus white
@@ -69,6 +71,7 @@ GATEWAY_MODES: tuple[GatewayMode, ...] = ("power", "setpoint")
 FAULTS = ("forecast", "sensor", "lost", "outages")
 _STEPS_PER_H = 12
 _MASK63 = (1 << 63) - 1
+GHI_MAX_WM2 = 1361.0  # the solar constant: no forecast irradiance lies above it
 
 
 def _stream(seed: int, kind: int, *keys: float) -> np.random.Generator:
@@ -133,9 +136,14 @@ class ForecastErrors:
     def apply(self, issue_h: float, forecast: HourlyForecast) -> HourlyForecast:
         """``forecast`` (issued at ``issue_h``) with the errors of :meth:`draw`."""
         dt_out, factor = self.draw(issue_h, int(forecast.t_out_c.shape[0]))
-        return replace(
-            forecast, t_out_c=forecast.t_out_c + dt_out, q_sol_wm2=forecast.q_sol_wm2 * factor
-        )
+        q_sol = self.irradiance(forecast.q_sol_wm2, factor)
+        return replace(forecast, t_out_c=forecast.t_out_c + dt_out, q_sol_wm2=q_sol)
+
+    @staticmethod
+    def irradiance(q_sol_wm2: FloatArray, factor: FloatArray) -> FloatArray:
+        """Forecast irradiance (W/m²): the true one times the factor, at most the solar
+        constant."""
+        return np.minimum(np.asarray(q_sol_wm2, dtype=float) * factor, GHI_MAX_WM2)
 
 
 @dataclass(frozen=True)

@@ -219,3 +219,10 @@ def test_epw_excerpts_cover_three_january_weeks(file: str, low: float) -> None:
     year = load_weather(str(DATA / file))
     assert year.hours == 21 * 24
     assert low < year.t_out_c.min() < -10.0 and year.t_out_c.mean() < 1.0
+
+
+def test_forecast_irradiance_never_exceeds_the_solar_constant() -> None:
+    q = np.full(24, 1300.0)
+    capped = ForecastErrors.irradiance(q, np.full(24, 1.5))
+    assert capped.max() == 1361.0
+    assert np.allclose(ForecastErrors.irradiance(q, np.full(24, 0.5)), 650.0)

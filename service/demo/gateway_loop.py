@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import httpx
+import numpy as np
 
 from controller.field import FieldConditions
 from controller.thermostat import ThermostatConfig, ThermostatController
@@ -208,9 +209,10 @@ class VirtualGateway:
         errors = self.field.forecast
         if errors is not None:
             dt_out, factor = errors.draw(self.house.t_h(hour_ts), len(hours))
+            q_sol = errors.irradiance(np.array([q for _, _, q in hours]), factor)
             hours = [
-                (h, t + float(d), q * float(f))
-                for (h, t, q), d, f in zip(hours, dt_out, factor, strict=True)
+                (h, t + float(d), float(q))
+                for (h, t, _), d, q in zip(hours, dt_out, q_sol, strict=True)
             ]
         body = {
             "issued_at": iso(hour_ts),
