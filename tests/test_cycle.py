@@ -179,7 +179,9 @@ def test_first_fit_publishes_plausible_parameters_and_an_mpc_plan(db_url: str) -
         )
         assert_allclose(x, ref[0].numpy(), atol=0.02)
         # The setpoint is the one a thermostat needs to realise the first hour.
-        served = hour_setpoint(x0, x[0], *u[0], 3.0, 6.0, SetpointConfig(step_c=0.0))
+        served = hour_setpoint(
+            x0, float(x[0]), float(u[0, 0]), float(u[0, 1]), 3.0, 6.0, SetpointConfig(step_c=0.0)
+        )
         assert plan.setpoint_c == pytest.approx(served.setpoint_c, abs=1e-3)
         assert plan.reason.endswith(f"({served.mode}).")
         assert out.action_json()["setpoint_c"] == plan.setpoint_c
