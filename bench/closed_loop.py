@@ -35,13 +35,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+from controller.sim.house import load_house
+from controller.sim.oracle import OracleController
+from controller.sim.weather import load_weather
+from service.core.clock import ManualClock
+from service.core.settings import Settings
+
 from controller.field import GATEWAY_MODES, FieldConditions
-from controller.house import load_house
 from controller.kpis import CostWeights, Kpis
-from controller.oracle import OracleController
-from controller.weather import load_weather
 from service.api.app import create_app
-from service.clock import ManualClock
 from service.db.migrate import upgrade_url
 from service.demo.counterfactual import Twin
 from service.demo.gateway_loop import VirtualGateway
@@ -49,7 +51,6 @@ from service.demo.house import HOUR_S, SimulatedHouse, day_start_ts
 from service.demo.replay import CycleRecord, run_hourly_loop
 from service.demo.setup import create_demo_building, create_demo_keys, post_thermostat_history
 from service.demo.transport import in_process_client
-from service.settings import Settings
 
 BUILDING = "bench"
 WEIGHTS = CostWeights(w_e=0.15, w_c=0.2, w_d=0.8)

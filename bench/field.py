@@ -1,7 +1,7 @@
 """Field-grade matrix (issue #17): houses × climates × tariffs × gateways, field conditions on.
 
 Every cell runs ``--history-days`` of thermostat history, then ``--days`` under bldgctl —
-the service's hourly agent (:class:`controller.learned_controllers.LearnedMpcController`,
+the service's hourly agent (:class:`controller.sim.learned.LearnedMpcController`,
 ``mpc-online``: the API's default online calibration) in process, or with ``--path api``
 the daemon itself through its REST API (``bench/closed_loop.py``; Eq. 7 tariff only) —
 and compares it with the PI thermostat (the same field conditions: its noisy sensor; an
@@ -76,8 +76,9 @@ class Cell:
 
 
 def _weights(tariff: str) -> Any:
+    from controller.sim.tariffs import load_tariff
+
     from controller.kpis import CostWeights
-    from controller.tariffs import load_tariff
 
     if tariff == "eq7":
         return CostWeights(w_e=0.15, w_c=0.2, w_d=0.8)
@@ -96,14 +97,15 @@ def run_cell(cell: Cell, opts: dict[str, Any]) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
-    from controller.closed_loop import Environment, run_closed_loop
+    from controller.sim.closed_loop import Environment, run_closed_loop
+    from controller.sim.controllers import build_controller
+    from controller.sim.house import load_house
+    from controller.sim.learned import LearnedOptions, build_learned_controller
+    from controller.sim.simulator import TrueHouse
+    from controller.sim.weather import load_weather
+
     from controller.field import FieldConditions, FieldEnvironment
-    from controller.house import load_house
     from controller.kpis import compute_kpis
-    from controller.learned_controllers import LearnedOptions, build_learned_controller
-    from controller.sim_controllers import build_controller
-    from controller.simulator import TrueHouse
-    from controller.weather import load_weather
 
     started = time.perf_counter()
     house = load_house(cell.house)

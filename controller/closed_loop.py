@@ -19,9 +19,9 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from controller.schedule import ComfortSchedule
-from controller.simulator import SIM_DT_H, HouseSimulator, Telemetry, TrueHouse
-from controller.weather import WeatherYear, step_times_h
+from controller.model.schedule import ComfortSchedule
+from controller.sim.simulator import SIM_DT_H, HouseSimulator, Telemetry, TrueHouse
+from controller.sim.weather import WeatherYear, step_times_h
 
 FloatArray = NDArray[np.float64]
 ProgressCallback = Callable[[int, int], None]
@@ -212,7 +212,7 @@ def run_closed_loop(
 
 def _away_flags(schedule: ComfortSchedule, t_h: FloatArray) -> NDArray[np.bool_] | None:
     """(N+1,) away flags of an override schedule at ``t_h``; None when it has none (a plain
-    comfort schedule: :class:`controller.overrides.OverrideSchedule` imports this module)."""
+    comfort schedule: :class:`controller.sim.overrides.OverrideSchedule` imports this module)."""
     away_at_hours = getattr(schedule, "away_at_hours", None)
     if away_at_hours is None:
         return None

@@ -2,7 +2,7 @@ r"""Field conditions for simulated runs: the faults a real house, sensor and gat
 
 Each fault is a small, seeded, reusable component; :class:`FieldConditions` bundles them
 with the gateway mode, and :class:`FieldEnvironment` carries them through
-:func:`controller.closed_loop.run_closed_loop` (in-process runs) and
+:func:`controller.sim.closed_loop.run_closed_loop` (in-process runs) and
 :class:`service.demo.house.SimulatedHouse` / :mod:`service.demo.gateway_loop` (runs
 through the API), so both paths apply the same faults. The defaults are the magnitudes of
 issue #17:
@@ -36,7 +36,7 @@ issue #17:
   and reaches the controller after the outage.
 * ``gateway`` — ``power`` applies the planned powers; ``setpoint`` is a setpoint-only
   gateway: the house's own PI thermostat with staged backup
-  (:class:`controller.thermostat.ThermostatController`) follows the setpoint and
+  (:class:`controller.sim.thermostat.ThermostatController`) follows the setpoint and
   ``backup_allowed`` that :func:`controller.setpoint.hour_setpoint` derives from the
   controller's plan every hour.
 
@@ -56,13 +56,13 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.closed_loop import Environment, HourlyForecast, Observation
 from controller.setpoint import HourSetpoint, SetpointConfig, hour_setpoint
-from controller.thermostat import ThermostatConfig, ThermostatController
+from controller.sim.closed_loop import Environment, HourlyForecast, Observation
+from controller.sim.thermostat import ThermostatConfig, ThermostatController
 
 if TYPE_CHECKING:
-    from controller.closed_loop import Controller
-    from controller.simulator import HouseSimulator
+    from controller.sim.closed_loop import Controller
+    from controller.sim.simulator import HouseSimulator
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -289,7 +289,7 @@ class FieldConditions:
 
 @dataclass(frozen=True)
 class FieldEnvironment(Environment):
-    """An :class:`~controller.closed_loop.Environment` whose forecasts carry the field's
+    """An :class:`~controller.sim.closed_loop.Environment` whose forecasts carry the field's
     errors and whose closed-loop runs apply its faults."""
 
     field: FieldConditions = field(default_factory=FieldConditions)

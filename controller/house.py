@@ -19,8 +19,8 @@ Layout (see ``controller/data/example_house.json``)::
       "schedule": {"day_c": 21, "night_c": 18}             # optional, or {"hourly_c": [24 values]}
     }
 
-Units follow :mod:`controller.params`. With ``C_m`` set, the true house has a second state
-node: the thermal mass starts at ``T_m`` and evolves (see :mod:`controller.simulator`),
+Units follow :mod:`controller.model.params`. With ``C_m`` set, the true house has a second state
+node: the thermal mass starts at ``T_m`` and evolves (see :mod:`controller.sim.simulator`),
 which the controller's one-node model cannot represent — a deliberate model mismatch.
 """
 
@@ -34,9 +34,9 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from controller.cop import ConstantCop, StaffellCop, cop_from_name
-from controller.params import COST_NAMES, STATE_NAMES, CostParams, ThermalParams
-from controller.schedule import ComfortSchedule, ScheduleError
+from controller.model.cop import ConstantCop, StaffellCop, cop_from_name
+from controller.model.params import COST_NAMES, STATE_NAMES, CostParams, ThermalParams
+from controller.model.schedule import ComfortSchedule, ScheduleError
 
 EXAMPLE_HOUSE = "example_house.json"
 #: Houses shipped in ``controller/data/``, by the name :func:`load_house` also takes.

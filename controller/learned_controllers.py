@@ -1,6 +1,6 @@
 r"""Learned controllers in the simulator: the service's hourly agent in closed loop.
 
-Three controllers are registered with :func:`controller.sim_controllers.register_controller`
+Three controllers are registered with :func:`controller.sim.controllers.register_controller`
 (importing this module registers them):
 
 * ``imitation`` — imitation learning (Eq. 6) on the thermostat history, then θ_state
@@ -10,12 +10,12 @@ Three controllers are registered with :func:`controller.sim_controllers.register
 * ``mpc-online`` — starts from the imitation θ_cost and takes one Eq. 7 gradient step on
   each hour's plan (online calibration).
 
-Every step is the service's own code, :mod:`controller.agent`: the first call fits the
+Every step is the service's own code, :mod:`controller.agent.hourly`: the first call fits the
 model on ``history_days`` days of telemetry that the reactive thermostat
-(:func:`controller.thermostat.thermostat_history`) posts from the same house and weather
+(:func:`controller.sim.thermostat.thermostat_history`) posts from the same house and weather
 in the days *before* the run (warm-up included); every hour it then resamples the
 telemetry posted so far (:func:`controller.resample.resample_hourly`, as the service does
-on ingest), updates θ_state with the held-out guard (:func:`controller.agent.update_state`),
+on ingest), updates θ_state with the held-out guard (:func:`controller.agent.hourly.update_state`),
 calibrates θ_cost in ``online`` mode, plans 24 hours and applies the first.
 
 With ``perfect_model`` θ_state is the house file's true θ_state and is never updated
@@ -41,9 +41,7 @@ import pandas as pd
 import torch
 from numpy.typing import NDArray
 
-from controller import agent
-from controller.closed_loop import Controller, Environment, Observation, run_closed_loop
-from controller.house import House
+from controller.agent import hourly as agent
 from controller.kpis import CostWeights
 from controller.learning import (
     Exploration,
@@ -63,12 +61,14 @@ from controller.learning.shaping import (
     shaped_initial_calibration,
     shaped_online_step,
 )
-from controller.overrides import Equipment, away_steps
-from controller.params import COST_NAMES, STATE_NAMES, CostParams, ThermalParams
+from controller.model.params import COST_NAMES, STATE_NAMES, CostParams, ThermalParams
 from controller.resample import CHANNELS, HourlySeries, resample_hourly
-from controller.sim_controllers import MpcController, register_controller
-from controller.simulator import SIM_DT_H, Telemetry, TrueHouse
-from controller.thermostat import thermostat_history
+from controller.sim.closed_loop import Controller, Environment, Observation, run_closed_loop
+from controller.sim.controllers import MpcController, register_controller
+from controller.sim.house import House
+from controller.sim.overrides import Equipment, away_steps
+from controller.sim.simulator import SIM_DT_H, Telemetry, TrueHouse
+from controller.sim.thermostat import thermostat_history
 
 FloatArray = NDArray[np.float64]
 Calibration = Literal["imitation", "initial", "online"]
@@ -145,7 +145,7 @@ def reward_weights(weights: CostWeights) -> RewardWeights:
 
 
 def tariff_options(weights: CostWeights, t_h: float, horizon_h: int) -> dict[str, torch.Tensor]:
-    """Hourly prices and Eq. 7 prices of the plan (:func:`controller.agent.hour_problem`)
+    """Hourly prices and Eq. 7 prices of the plan (:func:`controller.agent.hourly.hour_problem`)
     for ``horizon_h`` hours from clock time ``t_h``."""
     price = weights.energy_price(t_h + np.arange(horizon_h, dtype=float))
     return {
@@ -188,7 +188,7 @@ def _join(history: HourlySeries, run: HourlySeries) -> HourlySeries:
 
 
 class LearnedMpcController:
-    """The agent of :mod:`controller.agent` acting hourly on one simulated house."""
+    """The agent of :mod:`controller.agent.hourly` acting hourly on one simulated house."""
 
     period_h = 1.0
 
@@ -383,7 +383,7 @@ class LearnedMpcController:
         """Keep the first planned hour for a setpoint-only gateway (controller.field): the
         model's end-of-hour temperature under the planned powers and the forecast."""
         from controller.field import HourPlanTrace
-        from controller.model import simulate_hours
+        from controller.model.thermal import simulate_hours
 
         assert self.model is not None
         x0 = np.asarray(obs.t_in_c, dtype=float)

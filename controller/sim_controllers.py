@@ -7,13 +7,13 @@ learned controller (imitation, mpc-initial, mpc-online) registers a factory with
 The MPC plans 24 hours every hour with :func:`controller.mpc.mpc_plan` on the house's
 θ_state (its one-node model: constant T_m, no internal gains) from the *measured* indoor
 temperature and a perfect hourly weather forecast, and applies the first hour. Under an
-hourly tariff, or with equipment limits (:class:`controller.overrides.Equipment`: power
+hourly tariff, or with equipment limits (:class:`controller.sim.overrides.Equipment`: power
 cap, lockouts, minimum modulation), it plans with the agent's hourly problem
-(:func:`controller.agent.hour_problem`, :mod:`controller.agent_home`), as the service does.
+(:func:`controller.agent.hourly.hour_problem`, :mod:`controller.agent.problem`), as the service does.
 Holds and away periods reach every controller through the environment's schedule
-(:class:`controller.overrides.OverrideSchedule`); with away hours in the horizon the MPC
+(:class:`controller.sim.overrides.OverrideSchedule`); with away hours in the horizon the MPC
 plans with the agent's problem too, whose discomfort is one-sided on those hours
-(:func:`controller.overrides.away_steps`, :mod:`controller.one_sided`).
+(:func:`controller.sim.overrides.away_steps`, :mod:`controller.solver.one_sided`).
 """
 
 from __future__ import annotations
@@ -26,7 +26,11 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from controller.closed_loop import (
+from controller.kpis import CostWeights
+from controller.model.params import CostParams, ThermalParams
+from controller.model.thermal import CopModel
+from controller.mpc import mpc_plan
+from controller.sim.closed_loop import (
     ClosedLoopResult,
     Controller,
     Environment,
@@ -34,16 +38,12 @@ from controller.closed_loop import (
     Observation,
     run_closed_loop,
 )
-from controller.house import House
-from controller.kpis import CostWeights
-from controller.model import CopModel
-from controller.mpc import mpc_plan
-from controller.oracle import OracleController
-from controller.overrides import Equipment, away_steps
-from controller.params import CostParams, ThermalParams
-from controller.simulator import TrueHouse
-from controller.thermostat import ThermostatController
-from controller.weather import WeatherYear
+from controller.sim.house import House
+from controller.sim.oracle import OracleController
+from controller.sim.overrides import Equipment, away_steps
+from controller.sim.simulator import TrueHouse
+from controller.sim.thermostat import ThermostatController
+from controller.sim.weather import WeatherYear
 
 FloatArray = NDArray[np.float64]
 
@@ -147,7 +147,7 @@ class MpcController:
     ) -> tuple[FloatArray, FloatArray]:
         """The agent's plan with the hourly price term (κ calibrated against Eq. 7), the
         equipment limits and one-sided discomfort on the ``away`` steps (H,)."""
-        from controller import agent
+        from controller.agent import hourly as agent
         from controller.learning import CalibrationState
 
         B, H = self.params.batch_size, self.horizon_h

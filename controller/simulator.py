@@ -1,6 +1,6 @@
 r"""Ground-truth house simulator: exact zero-order-hold steps of 5 minutes, batched.
 
-The true house obeys the 2R1C energy balance of :mod:`controller.model` with two departures
+The true house obeys the 2R1C energy balance of :mod:`controller.model.thermal` with two departures
 the controller's model does not know about:
 
 * unmodelled internal gains :math:`Q_{int}` (kW) into the air node, and optionally
@@ -13,7 +13,7 @@ the controller's model does not know about:
     C_m \dot T_m = \frac{T - T_m}{R_m}.
 
 Without :math:`C_m` the mass temperature is the constant θ_state ``T_m`` and the step is
-:func:`controller.model.discretise` at ``dt_h = 5/60``. With it, the state is
+:func:`controller.model.thermal.discretise` at ``dt_h = 5/60``. With it, the state is
 :math:`z = (T, T_m)` and :math:`\dot z = A_c z + b\,(\ldots)/C` is discretised exactly:
 :math:`A_d = e^{A_c \Delta t}` and :math:`\Gamma = \int_0^{\Delta t} e^{A_c s} ds`, both read
 off one matrix exponential of :math:`\begin{bmatrix}A_c & I\\ 0 & 0\end{bmatrix}\Delta t`.
@@ -35,10 +35,10 @@ import pandas as pd
 import torch
 from numpy.typing import ArrayLike, NDArray
 
-from controller.house import House
-from controller.model import CopModel, discretise
-from controller.params import ThermalParams
-from controller.weather import WeatherYear
+from controller.model.params import ThermalParams
+from controller.model.thermal import CopModel, discretise
+from controller.sim.house import House
+from controller.sim.weather import WeatherYear
 
 SIM_DT_H = 5.0 / 60.0
 TELEMETRY_COLUMNS = ("ts", "t_in_c", "t_out_c", "q_sol_wm2", "p_hp_kw", "p_bh_kw")

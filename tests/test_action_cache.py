@@ -13,17 +13,17 @@ from datetime import UTC, datetime
 from typing import Any
 
 import pytest
-from conftest import BUILDING, auth
+from controller.units import HOUR_S as H
 from fastapi import FastAPI
+from service.core.clock import ManualClock
 from starlette.testclient import TestClient
+from tests.helpers.api import BUILDING, auth
 
 from service.api.action_cache import ActionCache, CachedAction
-from service.clock import ManualClock
 from service.plan_events import notify_plans_changed
 from service.repo.home import add_away
 from service.repo.plans import PlanStep, save_plan
 
-H = 3600
 URL = "/v1/buildings/house-1/action"
 H0 = 1_705_298_400  # 2024-01-15 06:00 UTC: a whole hour
 # Asia/Kolkata is UTC+5:30: its local hours, and so the comfort schedule, turn at :30 UTC.

@@ -8,9 +8,10 @@ from typing import Any
 from zoneinfo import ZoneInfo
 
 import pytest
-from conftest import auth
+from controller.units import HOUR_S as H
 from fastapi import FastAPI
 from starlette.testclient import TestClient
+from tests.helpers.api import auth
 
 from service.actions import comfort_setpoint_c, fallback_action
 from service.db.models import Building
@@ -18,7 +19,6 @@ from service.plan_events import notify_plans_changed
 from service.repo.params import add_param_version
 from service.repo.plans import PlanStep, save_plan
 
-H = 3600
 URL = "/v1/buildings/house-1/action"
 NOW_H = int(time.time()) // H * H
 

@@ -8,13 +8,13 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from controller.sim.controllers import simulate_controller
+from controller.sim.house import example_house_path, load_house
+from controller.sim.weather import load_weather
 from numpy.testing import assert_allclose
 from typer.testing import CliRunner
 
-from controller.house import example_house_path, load_house
 from controller.kpis import CostWeights, compute_kpis
-from controller.sim_controllers import simulate_controller
-from controller.weather import load_weather
 from service.cli.main import _register, app
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

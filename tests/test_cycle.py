@@ -16,28 +16,28 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from controller.model.params import ParamBounds, ThermalParams
+from controller.model.thermal import simulate_hours
+from controller.sim.closed_loop import Environment
+from controller.sim.house import load_house
+from controller.sim.simulator import TrueHouse
+from controller.sim.thermostat import thermostat_history
+from controller.sim.weather import load_weather
+from controller.units import HOUR_S as H
 from numpy.testing import assert_allclose
+from service.core.settings import Settings
+from service.cycle.scheduling.runner import run_cycle, run_due_cycles
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from controller.closed_loop import Environment
-from controller.house import load_house
-from controller.model import simulate_hours
-from controller.params import ParamBounds, ThermalParams
 from controller.setpoint import SetpointConfig, hour_setpoint
-from controller.simulator import TrueHouse
-from controller.thermostat import thermostat_history
-from controller.weather import load_weather
-from service.cycle.runner import run_cycle, run_due_cycles
 from service.db.engine import make_engine
 from service.db.models import Building, CycleRun, ParamVersion, Plan
 from service.db.session import make_sessionmaker
 from service.repo.buildings import create_building, set_discomfort_price
 from service.repo.forecasts import store_forecast
 from service.repo.telemetry import Sample, add_samples
-from service.settings import Settings
 
-H = 3600
 TZ = "Etc/GMT+5"  # the weather file's fixed UTC-5, so local hours match the simulation
 HOUSE = load_house()
 # Small iteration counts keep a first fit to about a second; the defaults are larger.
@@ -327,7 +327,7 @@ def test_one_buildings_bad_data_does_not_touch_another(
 
 
 def test_an_operators_theta_plans_early_and_starts_the_first_fit(tmp_path: Path) -> None:
-    from controller import agent
+    from controller.agent import hourly as agent
     from controller.learning import state_loss
     from service.db.migrate import upgrade_url
     from service.repo.params import add_param_version

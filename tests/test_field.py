@@ -7,8 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from controller.sim.closed_loop import Environment, Observation, run_closed_loop
+from controller.sim.controllers import build_controller
+from controller.sim.house import SHIPPED_HOUSES, House, SimulatorOptions, load_house
+from controller.sim.learned import hourly_series
+from controller.sim.simulator import TrueHouse
+from controller.sim.weather import load_weather
 
-from controller.closed_loop import Environment, Observation, run_closed_loop
 from controller.field import (
     FieldConditions,
     FieldEnvironment,
@@ -17,13 +22,8 @@ from controller.field import (
     LostSamples,
     SensorFaults,
 )
-from controller.house import SHIPPED_HOUSES, House, SimulatorOptions, load_house
 from controller.kpis import CostWeights, compute_kpis
-from controller.learned_controllers import hourly_series
 from controller.setpoint import SetpointConfig, hour_setpoint, round_setpoint
-from controller.sim_controllers import build_controller
-from controller.simulator import TrueHouse
-from controller.weather import load_weather
 
 DATA = Path(__file__).parent / "data"
 WEIGHTS = CostWeights()

@@ -8,6 +8,9 @@ from collections.abc import Iterator
 import httpx
 import numpy as np
 import pytest
+from controller.sim.house import House, load_house
+from controller.sim.thermostat import ThermostatController
+from controller.sim.weather import WeatherYear, load_weather
 from fastapi import FastAPI
 from numpy.testing import assert_allclose
 
@@ -18,9 +21,6 @@ from controller.field import (
     LostSamples,
     SensorFaults,
 )
-from controller.house import House, load_house
-from controller.thermostat import ThermostatController
-from controller.weather import WeatherYear, load_weather
 from service.demo.gateway_loop import VirtualGateway
 from service.demo.house import HOUR_S, SimulatedHouse, day_start_ts
 from service.demo.setup import create_demo_building, create_demo_keys, post_thermostat_history

@@ -1,7 +1,7 @@
 """The FastAPI application: ``create_app(settings)``.
 
 Application state (``app.state``): ``settings``, ``engine``, ``sessionmaker``, ``metrics``,
-``clock`` (every "now" of the API, :mod:`service.clock`), ``action_cache`` and
+``clock`` (every "now" of the API, :mod:`service.core.clock`), ``action_cache`` and
 ``principal_cache`` (in-process caches of ``/action`` and of key checks), ``scheduler``
 (None until the hourly cycle sets one; ``/readyz`` reports it) and ``lifespan_hooks``: async context
 managers ``hook(app)`` entered at start-up in order and exited at shutdown, so later
@@ -28,7 +28,7 @@ from service.api.auth import verify_in_database
 from service.api.auth_cache import PrincipalCache
 from service.api.fast_action import ActionFastPath
 from service.api.logs import redact_keys_in_logs
-from service.api.metrics import Metrics, RequestMetricsMiddleware
+from service.api.metrics import RequestMetricsMiddleware
 from service.api.problem import install_problem_handlers, problem_response, problem_responses
 from service.api.routers import (
     action,
@@ -44,11 +44,12 @@ from service.api.routers import (
     telemetry,
 )
 from service.api.routers.dashboard import install as install_dashboard
-from service.clock import Clock, SystemClock
+from service.core.clock import Clock, SystemClock
+from service.core.metrics import Metrics
+from service.core.settings import Settings
 from service.db.engine import make_engine
 from service.db.session import make_sessionmaker, session_scope
 from service.repo.keys import create_key, has_operator_key
-from service.settings import Settings
 
 log = logging.getLogger("bldgctl.app")
 LifespanHook = Callable[[FastAPI], AbstractAsyncContextManager[None]]
@@ -190,17 +191,17 @@ def create_app(
     app.state.clock = clock or SystemClock()
     # Served from memory for up to the TTLs; this process's writes invalidate at once.
     app.state.action_cache = ActionCache(
-        ttl_s=settings.action_cache_ttl_s, max_entries=settings.action_cache_max_entries
+        ttl_s=settings.action.cache_ttl_s, max_entries=settings.action.cache_max_entries
     )
     app.state.action_cache.listen()
-    app.state.principal_cache = PrincipalCache(ttl_s=settings.auth_cache_ttl_s)
+    app.state.principal_cache = PrincipalCache(ttl_s=settings.auth.cache_ttl_s)
     app.state.principal_cache.listen()
     app.state.scheduler = None
     app.state.lifespan_hooks = [bootstrap_operator_key, redact_keys_in_logs, *lifespan_hooks]
 
     install_problem_handlers(app)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
-    if settings.action_fast_path:
+    if settings.action.fast_path:
         app.fast_path = ActionFastPath(app.state)
     app.add_middleware(RequestMetricsMiddleware, metrics=app.state.metrics)
     # Routes match in order of inclusion, one by one: the gateways' poll of /action,

@@ -20,19 +20,19 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
-from service.cli.main import app
+from service.cli.app import app
 
 if TYPE_CHECKING:  # the heavy imports (torch, matplotlib, pvlib) wait for the command
     import pandas as pd
+    from controller.sim.closed_loop import ClosedLoopResult, Controller, Environment
+    from controller.sim.house import House
+    from controller.sim.learned import LearnedMpcController
+    from controller.sim.overrides import Equipment, Override
+    from controller.sim.weather import WeatherYear
     from rich.table import Table
 
-    from controller.closed_loop import ClosedLoopResult, Controller, Environment
     from controller.field import FieldConditions
-    from controller.house import House
     from controller.kpis import CostWeights, Kpis
-    from controller.learned_controllers import LearnedMpcController
-    from controller.overrides import Equipment, Override
-    from controller.weather import WeatherYear
 
 _TABLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("cost_usd", "cost $", "{:.2f}"),
@@ -55,10 +55,10 @@ class _OptionError(Exception):
 
 
 def _parse_controllers(controller: str, compare: str | None) -> list[str]:
-    from controller.sim_controllers import controller_names
+    from controller.sim.controllers import controller_names
 
     # Importing the module registers the learned controllers (imitation, mpc-*).
-    importlib.import_module("controller.learned_controllers")
+    importlib.import_module("controller.sim.learned")
 
     option = "--compare" if compare else "--controller"
     names = [n.strip() for n in (compare or controller).split(",") if n.strip()]
@@ -87,8 +87,8 @@ def _parse_theta_cost(text: str | None) -> dict[str, float] | None:
 def _load_inputs(
     weather: str, house_file: Path | None, theta_cost: str | None
 ) -> tuple[WeatherYear, House]:
-    from controller.house import House, HouseError, load_house
-    from controller.weather import WeatherError, load_weather
+    from controller.sim.house import House, HouseError, load_house
+    from controller.sim.weather import WeatherError, load_weather
 
     try:
         year = load_weather(weather)
@@ -207,9 +207,8 @@ def _learned_meta(
     """What a learned run adds to kpis.json: its options, initial fit, final θ and, for a
     learned θ_state, its state losses on the week after the run under the thermostat."""
     import torch
-
-    from controller.learned_controllers import heldout_losses
-    from controller.params import CostParams, ThermalParams
+    from controller.model.params import CostParams, ThermalParams
+    from controller.sim.learned import heldout_losses
 
     frame = ctrl.trajectory()
     state = [n for n in ("C", "R_m", "R_out", "T_m", "eta", "alpha")]
@@ -263,8 +262,7 @@ def _tariff_lines(
     """Under an hourly tariff: each controller's energy share in the cheap hours, and its
     cost gap to the oracle when the oracle ran."""
     import numpy as np
-
-    from controller.tariffs import cheap_hour_share
+    from controller.sim.tariffs import cheap_hour_share
 
     if np.size(weights.w_e) < 2:
         return []
@@ -343,7 +341,7 @@ def _parse_span(
 ) -> Override | None:
     """``START:END@TARGET_C`` in units of ``unit_h`` hours from the run start, as clock
     hours; within the run and a target in [5, 35] °C."""
-    from controller.overrides import Override
+    from controller.sim.overrides import Override
 
     if text is None:
         return None
@@ -371,7 +369,7 @@ def _parse_span(
 def _parse_equipment(
     house: House, cap: str | None, hp_below: str | None, bh_above: str | None, hp_min: str | None
 ) -> Equipment:
-    from controller.overrides import Equipment
+    from controller.sim.overrides import Equipment
 
     values: dict[str, float] = {}
     if cap is not None:
@@ -397,7 +395,7 @@ def _feature_lines(
     away: list[Override],
 ) -> list[str]:
     """One line per active home feature and controller: what the feature did."""
-    from controller.overrides import home_feature_effects
+    from controller.sim.overrides import home_feature_effects
 
     lines = []
     for name, result in results.items():
@@ -605,7 +603,7 @@ def simulate(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
 
-    from controller.tariffs import TariffError, load_tariff
+    from controller.sim.tariffs import TariffError, load_tariff
 
     try:
         w_e_tariff = load_tariff(tariff, prices["--w-e"])
@@ -649,6 +647,17 @@ def _run(
     home: _Home | None = None,
     conditions: FieldConditions | None = None,
 ) -> None:
+    from controller.sim.closed_loop import Environment, run_closed_loop
+    from controller.sim.controllers import MpcController, build_controller
+    from controller.sim.learned import (
+        LEARNED,
+        LearnedMpcController,
+        LearnedOptions,
+        build_learned_controller,
+    )
+    from controller.sim.overrides import Equipment, OverrideSchedule, home_feature_effects
+    from controller.sim.plots import write_plots
+    from controller.sim.simulator import TrueHouse
     from rich.console import Console
     from rich.progress import (
         BarColumn,
@@ -658,18 +667,7 @@ def _run(
         TimeRemainingColumn,
     )
 
-    from controller.closed_loop import Environment, run_closed_loop
     from controller.kpis import COMFORT_ASSUMPTIONS, compute_kpis
-    from controller.learned_controllers import (
-        LEARNED,
-        LearnedMpcController,
-        LearnedOptions,
-        build_learned_controller,
-    )
-    from controller.overrides import Equipment, OverrideSchedule, home_feature_effects
-    from controller.plots import write_plots
-    from controller.sim_controllers import MpcController, build_controller
-    from controller.simulator import TrueHouse
 
     # A pipe or a file gets a wide table rather than rich's 80-column default.
     console = Console() if sys.stdout.isatty() else Console(width=160)

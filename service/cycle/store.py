@@ -13,10 +13,10 @@ from dataclasses import replace
 from typing import Any, cast
 
 import numpy as np
+from controller.units import HOUR_S
 from sqlalchemy import Table
 from sqlalchemy.orm import Session
 
-from controller.resample import HOUR_S
 from controller.setpoint import SetpointConfig, hour_setpoint
 from service.actions import (
     Action,
@@ -25,12 +25,12 @@ from service.actions import (
     fallback_schedule,
     fallback_span,
 )
-from service.cycle.decision import Decision, NewVersion
+from service.core.errors import InvalidError, NotFoundError
 from service.cycle.errors import FitError
-from service.cycle.explain import explain_context, explain_plan
-from service.cycle.inputs import CycleInputs
+from service.cycle.planning.decision import Decision, NewVersion
+from service.cycle.planning.explain import explain_context, explain_plan
+from service.cycle.storage.inputs import CycleInputs
 from service.db.models import CycleRun, Plan
-from service.errors import InvalidError, NotFoundError
 from service.repo._sql import upsert_rows
 from service.repo.buildings import get_buildings, set_calibrated
 from service.repo.forecasts import forecast_windows

@@ -14,7 +14,7 @@ Every 5 minutes of simulated time, at the step boundary ``T``, the gateway
      scheduler has stored the new plan (and an hour the daemon was too busy to plan), as
      a real gateway keeps following its last plan for a while;
    * ``fallback`` — otherwise: a local reactive thermostat
-     (:class:`controller.thermostat.ThermostatController`) toward ``setpoint_c``, with
+     (:class:`controller.sim.thermostat.ThermostatController`) toward ``setpoint_c``, with
      backup heat only if ``backup_allowed``, nothing at all if ``hvac_mode`` is ``off``;
 
 3. steps the house 5 minutes with those powers and posts the telemetry row (buffered:
@@ -34,7 +34,7 @@ faults are the house's: :class:`service.demo.house.SimulatedHouse`.)
 
 The client is any ``httpx.Client``: real HTTP to a running server, or
 :func:`service.demo.transport.in_process_client` for the ASGI app in this process.
-:func:`run_with_clock` paces the loop against a :class:`service.clock.Clock` (the demo);
+:func:`run_with_clock` paces the loop against a :class:`service.core.clock.Clock` (the demo);
 :meth:`VirtualGateway.run_until` runs it as fast as possible (the test and benchmark,
 which run the hourly cycle themselves between hours).
 """
@@ -49,12 +49,12 @@ from typing import Any, Literal
 
 import httpx
 import numpy as np
+from controller.sim.thermostat import ThermostatConfig, ThermostatController
 
 from controller.field import FieldConditions
-from controller.thermostat import ThermostatConfig, ThermostatController
-from service.clock import Clock
+from service.core.clock import Clock
+from service.core.timeutil import iso, parse_aware
 from service.demo.house import HOUR_S, STEP_S, Sample, SimulatedHouse
-from service.timeutil import iso, parse_aware
 
 Mode = Literal["mpc", "held", "fallback", "setpoint", "outage"]
 _RETRY_STATUS = frozenset({500, 502, 503, 504})

@@ -1,6 +1,6 @@
 r"""The true house of the demo, stepped 5 minutes at a time on the service's clock.
 
-:class:`controller.simulator.HouseSimulator` needs its number of steps up front; the demo
+:class:`controller.sim.simulator.HouseSimulator` needs its number of steps up front; the demo
 and the closed-loop runs are open-ended and interleave the house with HTTP requests, so
 :class:`SimulatedHouse` runs it in chunks (a day each by default), carrying the full true
 state — air and, if modelled, the thermal mass — from one chunk to the next.
@@ -24,15 +24,15 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
+from controller.sim.closed_loop import Environment, Observation
+from controller.sim.house import House
+from controller.sim.simulator import SIM_DT_H, HouseSimulator, Telemetry, TrueHouse
+from controller.sim.weather import NOMINAL_YEAR, WeatherYear, day_start_h
 from numpy.typing import NDArray
 
-from controller.closed_loop import Environment, Observation
 from controller.field import FieldConditions
-from controller.house import House
 from controller.kpis import CostWeights, Kpis, kpis_from_series
-from controller.simulator import SIM_DT_H, HouseSimulator, Telemetry, TrueHouse
-from controller.weather import NOMINAL_YEAR, WeatherYear, day_start_h
-from service.timeutil import iso
+from service.core.timeutil import iso
 
 STEP_S = 300
 HOUR_S = 3600
@@ -200,7 +200,7 @@ class SimulatedHouse:
         """Perfect forecast: (hour start, mean °C, mean W/m²) of ``hours`` hours from ``hour_ts``.
 
         The means are over the 5-minute values the simulator will hold in each hour, as in
-        :meth:`controller.closed_loop.Environment.hourly_forecast`.
+        :meth:`controller.sim.closed_loop.Environment.hourly_forecast`.
         """
         if hour_ts % HOUR_S:
             raise ValueError(f"hour_ts: must be the start of an hour, got {hour_ts}")

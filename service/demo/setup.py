@@ -11,11 +11,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from controller.sim.house import House
+from controller.sim.thermostat import ThermostatController
 from sqlalchemy import Engine, MetaData, delete, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from controller.house import House
-from controller.thermostat import ThermostatController
 from service.db.models import ApiKey, Building
 from service.db.session import now_ts, session_scope
 from service.demo.gateway_loop import VirtualGateway

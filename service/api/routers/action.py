@@ -18,14 +18,14 @@ from service.actions import current_action_span
 from service.api.action_cache import ActionCache, CachedAction
 from service.api.auth import READ_ACTION
 from service.api.deps import ScopedAccess, scoped_access
-from service.api.metrics import Metrics
 from service.api.problem import ProblemError
 from service.api.schemas import IsoDatetime
-from service.clock import Clock
-from service.errors import NotFoundError
+from service.core.clock import Clock
+from service.core.errors import NotFoundError
+from service.core.metrics import Metrics
+from service.core.settings import Settings
+from service.core.timeutil import to_epoch
 from service.repo.buildings import get_building
-from service.settings import Settings
-from service.timeutil import to_epoch
 
 
 def etag_matches(header: str | None, etag: str) -> bool:
@@ -76,7 +76,7 @@ def make_router(*, single: bool) -> APIRouter:
         state = request.app.state
         settings: Settings = state.settings
         clock: Clock = state.clock
-        carry = settings.action_carry_over_h
+        carry = settings.action.carry_over_h
         factory = state.sessionmaker
         bid = access.building_id
         if at is not None:  # a chosen time: always from the database
@@ -111,7 +111,7 @@ def build_action_response(found: CachedAction, settings: Settings, not_modified:
     The one place both the route and :mod:`service.api.fast_action` build it."""
     headers = {
         "ETag": found.etag,
-        "Cache-Control": f"private, max-age={settings.action_max_age_s}, must-revalidate",
+        "Cache-Control": f"private, max-age={settings.action.max_age_s}, must-revalidate",
         "Vary": "Authorization",
     }
     if not_modified:
