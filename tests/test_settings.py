@@ -73,6 +73,7 @@ NEW_VARIABLES: list[tuple[str, str, str, Any]] = [
     ("BLDGCTL_RETENTION_PURGE_ENABLED", "false", "retention.purge_enabled", False),
     ("BLDGCTL_RATE_LIMIT_RPS", "5", "rate_limit.rps", 5.0),
     ("BLDGCTL_RATE_LIMIT_BURST", "50", "rate_limit.burst", 50),
+    ("BLDGCTL_SETPOINT_STEP_C", "0.1", "setpoint_step_c", 0.1),
 ]
 VARIABLES = OLD_VARIABLES + NEW_VARIABLES
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -94,6 +94,7 @@ class MpcController:
         # (controller.sim.calibration); the others keep ``cost``.
         self.calibrate = None if calibrate is None or not np.any(calibrate) else calibrate
         self._u_prev: torch.Tensor | None = None
+        self.last_hour_plan: Any = None  # controller.field.HourPlanTrace of the last plan
 
     def act(self, obs: Observation) -> tuple[FloatArray, FloatArray]:
         """Plan from the measured temperature; apply the first hour's powers."""
@@ -128,14 +129,15 @@ class MpcController:
                 cop=self.cop,
                 u_init=u_init,
             )
-            u_plan = solution.u
+            x_plan, u_plan = solution.x, solution.u
             if self.min_indoor_c is not None:
-                _, u_plan = enforce_floor(
+                x_plan, u_plan = enforce_floor(
                     self.params, torch.as_tensor(np.asarray(obs.t_in_c, dtype=float)),
                     rows(forecast.t_out_c), rows(forecast.q_sol_wm2), solution.x, solution.u,
                     self.min_indoor_c, self.u_max[:, None, :].expand(B, H, 2), cop=self.cop,
                 )  # fmt: skip
         self._u_prev = u_plan
+        self._trace(obs, x_plan, u_plan)
         u0 = u_plan[:, 0].numpy()
         return u0[:, 0].copy(), u0[:, 1].copy()
 
@@ -154,6 +156,13 @@ class MpcController:
             *(torch.where(mask, getattr(cost, n), getattr(self.cost, n)) for n in ("O", "R1", "R2"))
         )
         self.calibrate = None
+
+    def _trace(self, obs: Observation, x: torch.Tensor, u: torch.Tensor) -> None:
+        """Keep the first planned hour for a setpoint-only gateway (controller.field)."""
+        from controller.field import HourPlanTrace
+
+        x0 = np.asarray(obs.t_in_c, dtype=float)
+        self.last_hour_plan = HourPlanTrace(x0, x[:, 0].numpy().copy(), u[:, 0].numpy().copy())
 
     def _act_with_tariff(
         self,
@@ -182,6 +191,7 @@ class MpcController:
         model = agent.AgentModel(self.params, CalibrationState.start(self.cost))
         plan = agent.plan(model, problem, u_init=u_init, cop=self.cop)
         self._u_prev = plan.u_kw
+        self._trace(obs, plan.x_c, plan.u_kw)
         u0 = plan.u_kw[:, 0].numpy()
         return u0[:, 0].copy(), u0[:, 1].copy()
 

@@ -319,6 +319,15 @@ class Settings(BaseSettings):
     sqlite_busy_timeout_ms: int = Field(
         default=5000, ge=0, description="How long a SQLite writer waits for a lock before failing."
     )
+    setpoint_step_c: float = Field(
+        default=0.5,
+        ge=0,
+        le=5,
+        description=(
+            "/action serves setpoint_c (and the fallback schedule's setpoints) rounded to "
+            "this step, °C, as thermostats take them; 0: unrounded."
+        ),
+    )
     sqlite_synchronous: Literal["FULL", "NORMAL"] = Field(
         default="FULL",
         description=(
