@@ -13,7 +13,7 @@ from the same true state and see the same weather.
         [--gateway power|setpoint] [--field [--field-seed N]]
 
 ``--gateway setpoint`` is a setpoint-only gateway (its thermostat follows ``setpoint_c``);
-``--field`` turns on the field conditions of :mod:`controller.field` (forecast errors,
+``--field`` turns on the field conditions of :mod:`controller.sim.field` (forecast errors,
 sensor noise and rounding, lost samples, one 4-hour gateway outage a week), for the
 closed loop and the thermostat's history alike; the oracle keeps perfect information.
 
@@ -35,8 +35,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from controller.field import GATEWAY_MODES, FieldConditions
 from controller.kpis import CostWeights, Kpis
+from controller.sim.field import GATEWAY_MODES, FieldConditions
 from controller.sim.house import load_house
 from controller.sim.oracle import OracleController
 from controller.sim.weather import load_weather

@@ -96,10 +96,10 @@ def run_cell(cell: Cell, opts: dict[str, Any]) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
-    from controller.field import FieldConditions, FieldEnvironment
     from controller.kpis import compute_kpis
     from controller.sim.closed_loop import Environment, run_closed_loop
     from controller.sim.controllers import build_controller
+    from controller.sim.field import FieldConditions, FieldEnvironment
     from controller.sim.house import load_house
     from controller.sim.learned import LearnedOptions, build_learned_controller
     from controller.sim.simulator import TrueHouse

@@ -1,4 +1,4 @@
-"""Field conditions (controller.field) and the plan-to-setpoint translation."""
+"""Field conditions (controller.sim.field) and the plan-to-setpoint translation."""
 
 from __future__ import annotations
 
@@ -8,7 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.field import (
+from controller.kpis import CostWeights, compute_kpis
+from controller.setpoint import SetpointConfig, hour_setpoint, round_setpoint
+from controller.sim.closed_loop import Environment, Observation, run_closed_loop
+from controller.sim.controllers import build_controller
+from controller.sim.field import (
     FieldConditions,
     FieldEnvironment,
     ForecastErrors,
@@ -16,10 +20,6 @@ from controller.field import (
     LostSamples,
     SensorFaults,
 )
-from controller.kpis import CostWeights, compute_kpis
-from controller.setpoint import SetpointConfig, hour_setpoint, round_setpoint
-from controller.sim.closed_loop import Environment, Observation, run_closed_loop
-from controller.sim.controllers import build_controller
 from controller.sim.house import SHIPPED_HOUSES, House, SimulatorOptions, load_house
 from controller.sim.learned import hourly_series
 from controller.sim.simulator import TrueHouse

@@ -11,7 +11,7 @@ import pytest
 from fastapi import FastAPI
 from numpy.testing import assert_allclose
 
-from controller.field import (
+from controller.sim.field import (
     FieldConditions,
     ForecastErrors,
     GatewayOutages,

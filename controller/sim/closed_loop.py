@@ -122,7 +122,7 @@ class ClosedLoopResult:
     # (N+1,) whether the target at each boundary is an away period's (one-sided
     # discomfort in the KPIs); None: no away periods
     away: NDArray[np.bool_] | None = None
-    # What the field gateway did (controller.field.FieldStats); None: no field conditions
+    # What the field gateway did (controller.sim.field.FieldStats); None: no field conditions
     field_stats: Any = None
 
 
@@ -177,11 +177,11 @@ def run_closed_loop(
     sim = HouseSimulator(truth, env.weather, t0_h, n_steps, x0, dt_h)
     B = truth.batch_size
     stamps = env.weather.timestamps(sim.t_h)
-    # Field conditions (controller.field.FieldEnvironment): faults and the gateway mode.
+    # Field conditions (controller.sim.field.FieldEnvironment): faults and the gateway mode.
     conditions = getattr(env, "field", None)
     gateway = None
     if conditions is not None:
-        from controller.field import FieldGateway
+        from controller.sim.field import FieldGateway
 
         conditions.prepare(sim)
         gateway = FieldGateway(conditions, controller, truth.u_max_kw)

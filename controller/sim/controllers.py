@@ -94,7 +94,7 @@ class MpcController:
         # (controller.sim.calibration); the others keep ``cost``.
         self.calibrate = None if calibrate is None or not np.any(calibrate) else calibrate
         self._u_prev: torch.Tensor | None = None
-        self.last_hour_plan: Any = None  # controller.field.HourPlanTrace of the last plan
+        self.last_hour_plan: Any = None  # controller.sim.field.HourPlanTrace of the last plan
 
     def act(self, obs: Observation) -> tuple[FloatArray, FloatArray]:
         """Plan from the measured temperature; apply the first hour's powers."""
@@ -158,8 +158,8 @@ class MpcController:
         self.calibrate = None
 
     def _trace(self, obs: Observation, x: torch.Tensor, u: torch.Tensor) -> None:
-        """Keep the first planned hour for a setpoint-only gateway (controller.field)."""
-        from controller.field import HourPlanTrace
+        """Keep the first planned hour for a setpoint-only gateway (controller.sim.field)."""
+        from controller.sim.field import HourPlanTrace
 
         x0 = np.asarray(obs.t_in_c, dtype=float)
         self.last_hour_plan = HourPlanTrace(x0, x[:, 0].numpy().copy(), u[:, 0].numpy().copy())

@@ -152,7 +152,7 @@ def hourly_series(
     t0_h, t1_h:
         Whole hours that bound the series.
     """
-    keep = telemetry.kept(0)  # lost rows (controller.field) never reach the agent
+    keep = telemetry.kept(0)  # lost rows (controller.sim.field) never reach the agent
     values = np.stack([getattr(telemetry, name)[0] for name in CHANNELS], axis=1)[keep]
     ts_s = np.round((np.asarray(t_h)[keep] + _CLOCK_OFFSET_H) * 3600.0).astype(np.int64)
     return resample_hourly(
@@ -222,7 +222,7 @@ class LearnedMpcController:
         self._rows: list[dict[str, Any]] = []
         self.shaped: ShapedCalibrationState | None = None
         self.shaped_info: dict[str, float] = {}
-        self.last_hour_plan: Any = None  # controller.field.HourPlanTrace of the last plan
+        self.last_hour_plan: Any = None  # controller.sim.field.HourPlanTrace of the last plan
 
     # -- the first call: history and initial fit --------------------------------------
 
@@ -371,10 +371,10 @@ class LearnedMpcController:
         return u[:, 0].copy(), u[:, 1].copy()
 
     def _trace_plan(self, obs: Observation, u_plan: torch.Tensor, forecast: Any) -> None:
-        """Keep the first planned hour for a setpoint-only gateway (controller.field): the
+        """Keep the first planned hour for a setpoint-only gateway (controller.sim.field): the
         model's end-of-hour temperature under the planned powers and the forecast."""
-        from controller.field import HourPlanTrace
         from controller.model.thermal import simulate_hours
+        from controller.sim.field import HourPlanTrace
 
         assert self.model is not None
         x0 = np.asarray(obs.t_in_c, dtype=float)

@@ -151,7 +151,7 @@ class Telemetry:
     q_sol_wm2: FloatArray  # (B, N)
     p_hp_kw: FloatArray  # (B, N)
     p_bh_kw: FloatArray  # (B, N)
-    # (B, N) whether each row reached the controller (lost samples, controller.field);
+    # (B, N) whether each row reached the controller (lost samples, controller.sim.field);
     # None: every row did
     received: NDArray[np.bool_] | None = None
 
@@ -210,7 +210,7 @@ class HouseSimulator:
         B = truth.batch_size
         noise = [np.random.default_rng(s).standard_normal(n_steps + 1) for s in truth.seeds]
         self.noise_c = truth.noise_std_c[:, None] * np.stack(noise)
-        # Field faults (controller.field): reading resolution (0: exact) and received rows.
+        # Field faults (controller.sim.field): reading resolution (0: exact) and received rows.
         self.sensor_resolution_c = 0.0
         self.received: NDArray[np.bool_] | None = None
         self.z = np.zeros((B, n_steps + 1, truth.n_states))  # true states at step boundaries

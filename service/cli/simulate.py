@@ -26,9 +26,9 @@ if TYPE_CHECKING:  # the heavy imports (torch, matplotlib, pvlib) wait for the c
     import pandas as pd
     from rich.table import Table
 
-    from controller.field import FieldConditions
     from controller.kpis import CostWeights, Kpis
     from controller.sim.closed_loop import ClosedLoopResult, Controller, Environment
+    from controller.sim.field import FieldConditions
     from controller.sim.house import House
     from controller.sim.learned import LearnedMpcController
     from controller.sim.overrides import Equipment, Override
@@ -153,7 +153,7 @@ def _parse_field(
     """The field conditions of the options: ``--field`` turns every fault on, each switch
     overrides it for its fault; fault i is seeded ``--field-seed`` + i unless its own seed
     is given."""
-    from controller.field import (
+    from controller.sim.field import (
         FAULTS,
         GATEWAY_MODES,
         FieldConditions,
@@ -181,7 +181,7 @@ def _parse_field(
 
 def _field_line(conditions: FieldConditions) -> str:
     """One line naming the field conditions of a run."""
-    from controller.field import FAULTS
+    from controller.sim.field import FAULTS
 
     parts = []
     for name in FAULTS:
@@ -717,7 +717,7 @@ def _run(
         schedule = OverrideSchedule.wrap(house.schedule, home.holds, home.away)
     env = Environment(year, schedule)
     if conditions is not None and conditions.active:
-        from controller.field import FieldEnvironment
+        from controller.sim.field import FieldEnvironment
 
         env = FieldEnvironment(year, schedule, field=conditions)
     perfect_env = Environment(year, schedule)  # the oracle knows the true weather

@@ -20,11 +20,11 @@ Every 5 minutes of simulated time, at the step boundary ``T``, the gateway
 3. steps the house 5 minutes with those powers and posts the telemetry row (buffered:
    ``post_every_steps`` rows per request).
 
-With ``field`` (:class:`controller.field.FieldConditions`) it behaves as gateways do in
+With ``field`` (:class:`controller.sim.field.FieldConditions`) it behaves as gateways do in
 the field, with the same seeded faults as the in-process simulator: the forecast it posts
-carries :class:`~controller.field.ForecastErrors` (issued at the top of the hour); each
-row is lost with :class:`~controller.field.LostSamples`' probability; during a
-:class:`~controller.field.GatewayOutages` outage it makes no request at all, runs its
+carries :class:`~controller.sim.field.ForecastErrors` (issued at the top of the hour); each
+row is lost with :class:`~controller.sim.field.LostSamples`' probability; during a
+:class:`~controller.sim.field.GatewayOutages` outage it makes no request at all, runs its
 local thermostat on the last ``fallback_schedule`` it received (the hour's setpoint and
 ``backup_allowed``; the house's comfort schedule if it never got one) and buffers its
 rows until the outage ends; and a ``setpoint`` gateway applies no power: its thermostat
@@ -50,7 +50,7 @@ from typing import Any, Literal
 import httpx
 import numpy as np
 
-from controller.field import FieldConditions
+from controller.sim.field import FieldConditions
 from controller.sim.thermostat import ThermostatConfig, ThermostatController
 from service.core.clock import Clock
 from service.core.timeutil import iso, parse_aware

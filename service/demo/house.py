@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.field import FieldConditions
 from controller.kpis import CostWeights, Kpis, kpis_from_series
 from controller.sim.closed_loop import Environment, Observation
+from controller.sim.field import FieldConditions
 from controller.sim.house import House
 from controller.sim.simulator import SIM_DT_H, HouseSimulator, Telemetry, TrueHouse
 from controller.sim.weather import NOMINAL_YEAR, WeatherYear, day_start_h
@@ -89,7 +89,7 @@ class SimulatedHouse:
     chunk_steps:
         Steps simulated per chunk.
     field:
-        Field conditions (:mod:`controller.field`); the house applies their sensor faults
+        Field conditions (:mod:`controller.sim.field`); the house applies their sensor faults
         (noise in place of the house file's, rounding), the gateway the others.
     """
 
