@@ -24,6 +24,7 @@ from service.timeutil import iso
 
 PLAN_HOURS = 24
 _ON_KW = 1e-6  # below this a planned power counts as off
+_WORDS_ON_KW = 0.05  # below this a power is "off" in words (as in the plan's own reason)
 
 
 @dataclass(frozen=True)
@@ -219,11 +220,23 @@ def carried_over_action(plan: Plan, *, hour_ts: int) -> Action | None:
         valid_from=hour_ts,
         valid_until=hour_ts + HOUR_S,
         reason=(
-            f"from the plan made for {iso(plan.hour_ts)}: this hour's cycle has not run yet. "
-            + plan.reason
+            f"from the plan made for {iso(plan.hour_ts)}: this hour's cycle has not run yet; "
+            + carried_step_words(step)
         ),
         plan=remaining,
     )
+
+
+def carried_step_words(step: PlanStep) -> str:
+    """The served step of a carried-over plan in words: its own powers and temperature.
+
+    The stored plan's reason describes that plan's first hour, whose powers (the backup
+    heater's above all) need not be the ones this later step serves, so it is not reused.
+    """
+    p_hp, p_bh = step.p_hp_kw or 0.0, step.p_bh_kw or 0.0
+    hp = f"heat pump at {p_hp:.1f} kW" if p_hp >= _WORDS_ON_KW else "heat pump off"
+    bh = f"backup heater at {p_bh:.1f} kW" if p_bh >= _WORDS_ON_KW else "backup off"
+    return f"its step for this hour: {hp}, {bh}, {step.t_in_c:.1f} °C expected by the hour's end"
 
 
 def current_action(

@@ -23,7 +23,7 @@ from service.db.models import Building
 from service.errors import FieldError, InvalidError
 from service.repo.telemetry import Sample, add_samples
 from service.timeutil import EARLIEST_TS, TimestampError, parse_aware
-from service.units import INDOOR, OUTDOOR, TemperatureKind, celsius_problem
+from service.units import INDOOR, OUTDOOR, TemperatureKind, celsius_problem, kilowatt_problem
 
 NUMERIC = ("t_in_c", "t_out_c", "q_sol_wm2", "p_hp_kw", "p_bh_kw")
 REQUIRED = ("ts", *NUMERIC)
@@ -224,8 +224,8 @@ def _first_problem(
         if not low <= value <= high:
             return name, f"must lie in [{low:g}, {high:g}]"
         limit = limits.get(name)
-        if limit is not None and value > limit:
-            return name, f"above the building's limit of {limit:g} kW"
+        if limit is not None and (problem := kilowatt_problem(value, limit)) is not None:
+            return name, problem
     return None
 
 

@@ -51,3 +51,19 @@ def celsius_problem(value: float, kind: TemperatureKind, action: str = "send °C
     if not kind.low_c <= value <= kind.high_c:
         return f"must lie in [{kind.low_c:g}, {kind.high_c:g}] °C"
     return None
+
+
+def kilowatt_problem(value: float, limit_kw: float) -> str | None:
+    """Why a power ``value`` (kW) above the equipment's ``limit_kw`` is refused (None: not
+    above it). A value ten times the limit or more that is within it once read as watts is
+    named so: 1500 in a kW field is almost surely a 1.5 kW reading sent in W, while 3.5
+    against a 3 kW limit is just too much."""
+    if value <= limit_kw:
+        return None
+    message = f"above the building's limit of {limit_kw:g} kW"
+    if value >= 10.0 * limit_kw and value / 1000.0 <= limit_kw:
+        message += (
+            f": it looks like watts ({value:g} W = {value / 1000.0:g} kW); send kW "
+            "(divide by 1000)"
+        )
+    return message

@@ -114,12 +114,20 @@ def field_path(loc: Sequence[str | int]) -> str:
     return out or "body"
 
 
+NO_OFFSET = (
+    "must carry a UTC offset, e.g. 2024-01-15T06:00:00Z or 2024-01-15T07:00:00+01:00 "
+    "(a timestamp without one is ambiguous)"
+)
+
+
 def _validation_errors(exc: RequestValidationError) -> list[FieldError]:
     out = []
     for e in exc.errors():
         if e.get("type") == "json_invalid":  # loc is ("body", character position)
             error = (e.get("ctx") or {}).get("error", "invalid")
             out.append(FieldError("body", f"must be JSON: {error} at position {e['loc'][-1]}"))
+        elif e.get("type") == "timezone_aware":  # pydantic's words give no example
+            out.append(FieldError(field_path(e.get("loc", ())), NO_OFFSET))
         else:
             out.append(FieldError(field_path(e.get("loc", ())), str(e.get("msg", "invalid"))))
     return out

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from controller.params import COST_NAMES, STATE_NAMES, STATE_UNITS, ParamBounds
 from controller.resample import HOUR_S
 from service.db.models import Building, ParamVersion, Plan
 from service.repo.params import list_param_versions
+from service.repo.telemetry import sample_span
 from service.timeutil import iso
 
 COST_UNITS = {"O": "1/°C²", "R1": "1/kW²", "R2": "1/kW²"}
@@ -84,6 +85,19 @@ def _span(kind: str, start: int, end: int, reason: str) -> dict[str, Any]:
     }
 
 
+def history_start_ts(session: Session, building: Building) -> int:
+    """The hour (epoch s) the building's history begins: its creation, or its first stored
+    sample or plan if that is earlier."""
+    first_plan = session.scalar(
+        select(func.min(Plan.hour_ts)).where(Plan.building_id == building.id)
+    )
+    span = sample_span(session, building_id=building.id)
+    starts = [int(building.created_ts)]
+    starts += [] if first_plan is None else [int(first_plan)]
+    starts += [] if span is None else [span[0]]
+    return min(starts) // HOUR_S * HOUR_S
+
+
 def fallback_events(
     session: Session, *, building: Building, start_ts: int, end_ts: int
 ) -> dict[str, Any]:
@@ -91,9 +105,11 @@ def fallback_events(
 
     ``kind`` is ``fallback`` (the cycle stored a fallback plan, with its reason) or
     ``no-plan`` (nothing stored for the hour, so ``/action`` answered with the fallback).
-    Hours before the building was created are not counted.
+    Hours before the building's history begins are not counted: its creation, or its
+    first stored sample or plan where that is earlier (history posted or replayed from
+    before the building was created, as in the demo, whose clock is simulated).
     """
-    first = max(start_ts, building.created_ts // HOUR_S * HOUR_S) // HOUR_S * HOUR_S
+    first = max(start_ts, history_start_ts(session, building)) // HOUR_S * HOUR_S
     end = -(-end_ts // HOUR_S) * HOUR_S
     stmt = select(Plan.hour_ts, Plan.source, Plan.reason).where(
         Plan.building_id == building.id, Plan.hour_ts >= first, Plan.hour_ts < end

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Install one Home Assistant release from PyPI into its own venv, with the requirements of
+# the integrations the bldgctl package uses (pinned by the release's package_constraints.txt).
+#   deploy/homeassistant/install_ha.sh VERSION PYTHON VENV
+# e.g. deploy/homeassistant/install_ha.sh 2024.12.5 python3.12 /tmp/ha-2024.12
+set -euo pipefail
+version=${1:?Home Assistant version}
+python=${2:?python interpreter}
+venv=${3:?venv directory}
+if [ ! -x "$venv/bin/hass" ]; then
+  "$python" -m venv "$venv"
+  "$venv/bin/pip" install -q --upgrade pip wheel
+  "$venv/bin/pip" install -q "homeassistant==$version"
+fi
+pkg=$("$venv/bin/python" -c 'import homeassistant, os; print(os.path.dirname(homeassistant.__file__))')
+constraints="$pkg/package_constraints.txt"
+# The integrations the package and the check's configuration load.
+reqs=$("$venv/bin/python" - "$pkg" <<'PY'
+import json, sys, pathlib
+pkg = pathlib.Path(sys.argv[1])
+names = ["rest", "rest_command", "template", "automation", "climate", "generic_thermostat",
+         "input_boolean", "input_number", "persistent_notification", "sensor", "switch",
+         "http", "api", "script", "homeassistant", "frontend_disabled"]
+reqs = []
+for n in names:
+    m = pkg / "components" / n / "manifest.json"
+    if m.exists():
+        reqs += json.loads(m.read_text()).get("requirements", [])
+print(" ".join(sorted(set(reqs))))
+PY
+)
+if [ -n "$reqs" ]; then
+  # shellcheck disable=SC2086
+  "$venv/bin/pip" install -q -c "$constraints" $reqs
+fi
+"$venv/bin/hass" --version
