@@ -63,7 +63,6 @@ def kilowatt_problem(value: float, limit_kw: float) -> str | None:
     message = f"above the building's limit of {limit_kw:g} kW"
     if value >= 10.0 * limit_kw and value / 1000.0 <= limit_kw:
         message += (
-            f": it looks like watts ({value:g} W = {value / 1000.0:g} kW); send kW "
-            "(divide by 1000)"
+            f": it looks like watts ({value:g} W = {value / 1000.0:g} kW); send kW (divide by 1000)"
         )
     return message

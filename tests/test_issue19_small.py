@@ -96,9 +96,9 @@ def test_fallback_events_count_history_older_than_the_building_row(session: Sess
         p_bh_max_kw=0.0, created_ts=NOW_H - 5 * H,
     )  # fmt: skip
     new = get_building(session, building_id="new")
-    assert fallback_events(session, building=new, start_ts=NOW_H - 48 * H, end_ts=NOW_H)[
-        "hours"
-    ] == 5
+    assert (
+        fallback_events(session, building=new, start_ts=NOW_H - 48 * H, end_ts=NOW_H)["hours"] == 5
+    )
 
 
 @pytest.mark.parametrize(
