@@ -3,8 +3,9 @@
 A real server (uvicorn in a thread on a free loopback port) serves a SQLite database
 seeded like the demo building. The tests sign in as an operator and as a homeowner, check
 that every chart draws its data, that the console stays clean, that the key never appears
-in a URL, and that changing w_c on the page changes the stored value. Screenshots of each
-page go to ``out/screenshots/`` (git-ignored) for review.
+in a URL, and that the homeowner's page (its own: no operator-only card) changes w_c, the
+hold, away periods and the comfort band in the database, and shows °F when asked.
+Screenshots of each page go to ``out/screenshots/`` (git-ignored) for review.
 
 Playwright drives ``/usr/bin/chromium`` (never a downloaded browser); without it, or
 without the ``playwright`` package, these tests skip and say why.
@@ -12,14 +13,17 @@ without the ``playwright`` package, these tests skip and say why.
 
 from __future__ import annotations
 
+import json
 import shutil
 import socket
 import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
+from urllib.parse import parse_qs, urlparse
 
 import pytest
 import uvicorn
@@ -107,12 +111,13 @@ class Watched:
     page: Any
     errors: list[str] = field(default_factory=list)
     urls: list[str] = field(default_factory=list)
+    refused: list[tuple[int, str]] = field(default_factory=list)  # (status, url) of 4xx/5xx
     auth_headers: int = 0
 
 
 @pytest.fixture
 def watched(browser: Any) -> Iterator[Watched]:
-    context = browser.new_context(viewport={"width": 1280, "height": 900})
+    context = browser.new_context(viewport={"width": 1280, "height": 900}, timezone_id="UTC")
     page = context.new_page()
     page.set_default_timeout(TIMEOUT_MS)
     w = Watched(page)
@@ -125,6 +130,7 @@ def watched(browser: Any) -> Iterator[Watched]:
     page.on("console", lambda m: w.errors.append(m.text) if m.type == "error" else None)
     page.on("pageerror", lambda exc: w.errors.append(f"uncaught: {exc}"))
     page.on("request", on_request)
+    page.on("response", lambda r: w.refused.append((r.status, r.url)) if r.status >= 400 else None)
     yield w
     context.close()
 
@@ -153,6 +159,12 @@ def _charts(page: Any) -> dict[str, dict[str, Any]]:
     }))"""
     charts: dict[str, dict[str, Any]] = page.evaluate(script)
     return charts
+
+
+def _only_the_missing_savings_failed(w: Watched) -> None:
+    """The console's only errors are the 404s of the savings endpoint this daemon lacks."""
+    assert all("404" in e for e in w.errors), w.errors
+    assert all(status == 404 and "/savings?" in url for status, url in w.refused), w.refused
 
 
 def _key_never_in_urls(w: Watched, site: Site) -> None:
@@ -187,15 +199,33 @@ def test_operator_fleet_and_building(site: Site, watched: Watched) -> None:
     assert charts["param-C"]["x"] == site.seeded.versions
     assert page.locator(".kpi[data-kpi='since the first data']").inner_text().count("$") >= 1
     assert "not identified" in page.locator(".param[data-param='eta']").inner_text()
+    eta = page.locator(".param[data-param='eta']").inner_text()
+    assert "efficiency of the backup heater" in eta
+    # Indoor and target on their own axis, outdoor on another.
+    scales = page.evaluate(
+        "() => window.bldgctlCharts['history-temperature'].series.slice(1).map(s => s.scale)"
+    )
+    assert scales == ["in", "in", "out"]
+    assert page.locator("#plan-reason").inner_text().startswith("Why: ")
+    # The savings endpoint is not in this daemon (yet): the card says so, it is no 403.
+    assert "Savings not available yet" in page.locator("#savings-unavailable").inner_text()
     events = page.locator("#events-table").inner_text()
     assert "solver did not converge" in events and "no-plan" in events
     assert not page.locator(".notice.forbidden").count()
     _shot(page, "2-building-operator")
-    assert watched.errors == []
+    _only_the_missing_savings_failed(watched)
     _key_never_in_urls(watched, site)
 
 
-def test_homeowner_sees_plan_and_sets_w_c(site: Site, watched: Watched) -> None:
+OPERATOR_ONLY_PATHS = ("/telemetry", "/kpis", "/params", "/events", "/fleet")
+
+
+def _local(ts: int) -> str:
+    """``datetime-local`` text of ``ts`` in the browser's zone (the context runs in UTC)."""
+    return datetime.fromtimestamp(ts, UTC).strftime("%Y-%m-%dT%H:%M")
+
+
+def test_homeowner_page_is_the_homes_own(site: Site, watched: Watched) -> None:
     page = watched.page
     page.goto(f"{site.url}/dashboard")
     page.wait_for_selector("body[data-loaded='signin']")
@@ -203,26 +233,153 @@ def test_homeowner_sees_plan_and_sets_w_c(site: Site, watched: Watched) -> None:
     page.click("#signin-form button[type=submit]")
     page.wait_for_selector("#signin-error:has-text('does not know this key')")
     _sign_in(watched, site, "homeowner")
-    page.wait_for_selector("body[data-loaded='building']")
-    assert page.url.endswith(f"#/b/{site.seeded.building_id}")
+    page.wait_for_selector("body[data-loaded='home']")
+    bid = site.seeded.building_id
+    assert page.url.endswith(f"#/b/{bid}")
+    # No card the key cannot use: no 403 on the page, no operator-only endpoint asked.
+    assert not page.locator(".notice.forbidden").count()
+    api_urls = [u for u in watched.urls if "/v1/" in u]
+    assert api_urls and not [u for u in api_urls if any(x in u for x in OPERATOR_ONLY_PATHS)]
     charts = _charts(page)
     assert set(charts) == {"plan"} and charts["plan"]["points"][0] == 24
-    forbidden = page.locator(".notice.forbidden")
-    assert forbidden.count() == 4  # KPIs, history, parameters, events: operator only
-    assert "403" in forbidden.first.inner_text()
+    # Now: indoor (the newest sample), setpoint and the reason, also for an MPC plan.
+    assert "°C" in page.locator("#now-indoor").inner_text()
+    assert page.locator("#now-reason").inner_text() == "Why: mpc plan (seeded)"
+    assert "bldgctl's plan" in page.locator("#now-mode").inner_text()
+    assert "Savings not available yet" in page.locator("#savings-unavailable").inner_text()
+    _shot(page, "3-home-celsius")
+
+    # The price of discomfort.
     plan_loads = sum("/plan" in u for u in watched.urls)
     page.fill("#wc-input", "0.55")
     page.click("#wc-save")
     page.wait_for_selector("#wc-status:has-text('Saved')")
     with site.app.state.sessionmaker() as session:
-        building = get_building(session, building_id=site.seeded.building_id)
-        assert building.w_c == pytest.approx(0.55)
-        assert building.calibration_needed
+        building = get_building(session, building_id=bid)
+        assert building.w_c == pytest.approx(0.55) and building.calibration_needed
     assert sum("/plan" in u for u in watched.urls) > plan_loads  # the plan was reloaded
-    assert "Recalibration pending" in page.locator("#plan-text").inner_text()
-    _shot(page, "3-building-homeowner")
+
+    # The comfort band (a homeowner setting), in °C.
+    page.fill("#band-input", "0.5")
+    page.click("#band-save")
+    page.wait_for_selector("#band-status:has-text('Saved')")
+    with site.app.state.sessionmaker() as session:
+        assert get_building(session, building_id=bid).comfort_band_c == pytest.approx(0.5)
+
+    # A hold: the answer switches to it at once, and it can be ended.
+    now = int(time.time())
+    page.fill("#hold-setpoint", "22.5")
+    page.fill("#hold-until", _local(now + 3 * 3600))
+    page.click("#hold-save")
+    page.wait_for_selector("#hold-active")
+    assert "22.5 °C" in page.locator("#hold-active").inner_text()
+    page.wait_for_selector("#now-mode:has-text('your hold')")
+    assert "hold at 22.5 °C" in page.locator("#now-reason").inner_text()
+
+    # An away period, listed once saved.
+    page.fill("#away-start", _local(now + 2 * 86400))
+    page.fill("#away-end", _local(now + 5 * 86400))
+    page.fill("#away-setpoint", "15")
+    page.click("#away-save")
+    page.wait_for_selector("#away-table")
+    with site.app.state.sessionmaker() as session:
+        from service.repo.home import list_away
+
+        rows = list_away(session, building_id=bid, after_ts=now)
+        assert [r.setpoint_c for r in rows] == [15.0]
+        assert abs(rows[0].start_ts - (now + 2 * 86400)) < 60
+
+    # The comfort floor and the schedule: the page shows the controls and says what the
+    # daemon answered, whether or not it has those settings yet.
+    page.fill("#floor-input", "17")
+    page.click("#floor-save")
+    page.wait_for_selector("#floor-status:has-text('aved')")  # Saved / Not saved
+    inputs = page.locator("#schedule-grid input")
+    assert inputs.count() == 24
+    page.click("#schedule-save")
+    page.wait_for_selector("#schedule-status:has-text('aved')")
+    _shot(page, "4-home-controls")
+
+    # °F on the page, kept across a reload; the API stays °C.
+    page.select_option("#unit-select", "°F")
+    page.wait_for_selector("#now-setpoint:has-text('°F')")
+    assert "72.5 °F" in page.locator("#hold-active").inner_text()  # 22.5 °C
+    assert "°F" in page.locator("#now-reason").inner_text()
+    first_hour = float(page.locator("#schedule-grid input").first.input_value())
+    with site.app.state.sessionmaker() as session:
+        sched = get_building(session, building_id=bid).comfort_schedule_c
+    assert first_hour == pytest.approx(sched[0] * 1.8 + 32, abs=0.06)
+    page.fill("#band-input", "1.8")  # ± 1.8 °F = ± 1 °C
+    page.click("#band-save")
+    page.wait_for_selector("#band-status:has-text('1.8 °F')")
+    with site.app.state.sessionmaker() as session:
+        assert get_building(session, building_id=bid).comfort_band_c == pytest.approx(1.0)
+    page.reload()
+    page.wait_for_selector("body[data-loaded='home']")
+    assert "°F" in page.locator("#now-indoor").inner_text()
+    page.click("#hold-end")
+    page.wait_for_selector("#hold-none")
+    _shot(page, "5-home-fahrenheit")
+    page.select_option("#unit-select", "°C")
+
     page.goto(f"{site.url}/dashboard#/b/empty")  # not this key's building
     page.wait_for_selector(".notice.forbidden:has-text('This key may not see this building')")
-    # The only console errors are Chromium's notes on the refused key and the 403 answers.
-    assert watched.errors and all("401" in e or "403" in e for e in watched.errors)
+    # The only console errors are Chromium's notes on the refused key, the missing
+    # savings endpoint (404), the daemon's refusals of settings it lacks and the 403.
+    assert watched.errors and all(
+        any(c in e for c in ("401", "403", "404", "422")) for e in watched.errors
+    )
+    # 404: no savings endpoint here, or no hold in force; 403/422: a setting this daemon
+    # does not let a homeowner change (yet), or another building.
+    allowed = [(401, "/whoami"), (403, "/empty/"), (404, "/savings?"), (404, "/hold"),
+               (422, "/v1/buildings/demo"), (403, "/v1/buildings/demo")]  # fmt: skip
+    assert all(
+        any(status == c and part in url for c, part in allowed) for status, url in watched.refused
+    ), watched.refused
     _key_never_in_urls(watched, site)
+
+
+# A test double of the savings endpoint (another branch builds it): the shape its
+# contract names, served by route interception, to check that the page shows it.
+FAKE_SAVINGS = {
+    "building_id": "demo", "period": "month", "currency": "USD",
+    "method": "calibrated simulation of the previous thermostat (IPMVP Option D)",
+    "periods": [{
+        "start": "2026-12-01T00:00:00-05:00", "end": "2027-01-01T00:00:00-05:00",
+        "phase": "controlled", "bill_usd": 81.25, "energy_kwh": 541.7, "backup_kwh": 12.0,
+        "discomfort_degc_h": 3.5,
+        "baseline": {"bill_usd": 97.1, "energy_kwh": 647.3, "backup_kwh": 40.2,
+                     "discomfort_degc_h": 6.0},
+        "savings_usd": 15.85, "savings_pct": 16.3, "savings_pct_band": [12.1, 20.4],
+    }],
+    "totals": {},
+}  # fmt: skip
+
+
+def test_homeowner_page_shows_the_savings(site: Site, watched: Watched) -> None:
+    page = watched.page
+    asked: list[str] = []
+
+    def fake(route: Any) -> None:
+        asked.append(route.request.url)
+        route.fulfill(status=200, content_type="application/json", body=json.dumps(FAKE_SAVINGS))
+
+    page.route("**/v1/buildings/*/savings?*", fake)
+    _sign_in(watched, site, "homeowner")
+    page.wait_for_selector("body[data-loaded='home']")
+    page.wait_for_selector("#savings-headline")
+    assert "You saved $15.85 (16.3 %)" in page.locator("#savings-headline").inner_text()
+    assert "between 12.1 and 20.4 %" in page.locator("#savings-headline").inner_text()
+    table = page.locator("#savings-table").inner_text()
+    assert "$81.25" in table and "without bldgctl: $97.10" in table
+    assert "Option D" in page.locator("#month").inner_text()
+    # It asks for this month, by months, from the month's start in the building's zone.
+    query = parse_qs(urlparse(asked[0]).query)
+    assert query["period"] == ["month"]
+    assert query["from"][0].endswith("-01T00:00:00-05:00") or query["from"][0].endswith(
+        "-01T00:00:00-04:00"
+    )
+    _shot(page, "6-home-savings")
+    # Console errors: only the 404 of GET …/hold (no hold in force).
+    assert all("404" in e for e in watched.errors)
+    assert all(s == 404 and url.endswith("/hold") for s, url in watched.refused), watched.refused

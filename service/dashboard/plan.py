@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session
 from service.actions import current_action
 from service.dashboard.series import local_hours
 from service.db.models import Building
+from service.repo.telemetry import get_samples, sample_span
 from service.timeutil import iso
 
 
@@ -47,4 +48,28 @@ def plan_view(session: Session, *, building: Building, at_ts: int) -> dict[str, 
         "calibration_needed": bool(building.calibration_needed),
         "p_hp_max_kw": building.p_hp_max_kw,
         "p_bh_max_kw": building.p_bh_max_kw,
+        **home_settings(building),
+        **indoor_now(session, building_id=building.id),
     }
+
+
+def home_settings(building: Building) -> dict[str, Any]:
+    """The settings a homeowner may change, as the page shows them: the comfort schedule
+    (°C per local hour), the comfort band half-width (°C) and the comfort floor
+    ``min_indoor_c`` (°C; None where unset or where this daemon has no such setting)."""
+    return {
+        "comfort_schedule_c": [float(v) for v in building.comfort_schedule_c],
+        "comfort_band_c": float(building.comfort_band_c or 0.0),
+        "min_indoor_c": getattr(building, "min_indoor_c", None),
+    }
+
+
+def indoor_now(session: Session, *, building_id: str) -> dict[str, Any]:
+    """The newest stored indoor and outdoor temperature (°C) and when they were read."""
+    span = sample_span(session, building_id=building_id)
+    if span is None:
+        return {"t_in_now_c": None, "t_out_now_c": None, "sample_at": None}
+    sample = get_samples(session, building_id=building_id, start_ts=span[1], end_ts=span[1] + 1)
+    if not sample:
+        return {"t_in_now_c": None, "t_out_now_c": None, "sample_at": None}
+    return {"t_in_now_c": sample[0][1], "t_out_now_c": sample[0][2], "sample_at": iso(span[1])}

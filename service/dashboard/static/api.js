@@ -19,10 +19,11 @@ export function clearKey() {
 }
 
 export class ApiError extends Error {
-  constructor(status, detail) {
+  constructor(status, detail, errors = []) {
     super(detail);
     this.status = status;
     this.detail = detail;
+    this.errors = errors; // the problem document's [{field, rule}], if any
   }
 }
 
@@ -43,13 +44,15 @@ export async function api(path, { method = "GET", body } = {}) {
   }
   if (!response.ok) {
     let detail = response.statusText;
+    let errors = [];
     try {
       const problem = await response.json();
       detail = problem.detail || detail;
+      errors = Array.isArray(problem.errors) ? problem.errors : [];
     } catch {
       // not a problem document: keep the status text
     }
-    throw new ApiError(response.status, detail);
+    throw new ApiError(response.status, detail, errors);
   }
   return response.status === 204 ? null : response.json();
 }

@@ -78,7 +78,7 @@ async function start() {
   signout.hidden = false;
   nav.replaceChildren(me.role === "operator" && me.building_id === null
     ? el("a", { href: "#/" }, "Fleet")
-    : el("a", { href: `#/b/${encodeURIComponent(me.building_id)}` }, "My building"));
+    : el("a", { href: `#/b/${encodeURIComponent(me.building_id)}` }, me.role === "homeowner" ? "My home" : "My building"));
   await route();
 }
 

@@ -1,10 +1,26 @@
-// One building: plan and w_c (homeowner and operator); the last days, KPIs, learned
-// parameters and fallback events (operator only: the API answers 403 to other keys).
+// One building, the operator's page: plan and w_c, this month's savings, the last days,
+// KPIs, learned parameters and fallback events. A homeowner key gets its home's own page
+// instead (home.js), which calls none of the operator-only endpoints.
 
 import { api, dashboardPath } from "./api.js";
 import { costChart, historyCharts, paramChart, planChart } from "./charts.js";
 import { el, fmt, fmtSig, fmtTime, notice } from "./dom.js";
+import { renderHome } from "./home.js";
 import { priceSection } from "./price.js";
+import { loadSavings } from "./savings.js";
+
+// θ_state and θ_cost in plain words (Eq. 3 of the paper and the LQR cost).
+export const PARAM_WORDS = {
+  C: "heat capacity of the indoor air and furnishings",
+  R_m: "resistance between the air and the building's mass",
+  R_out: "resistance to the outdoors (insulation)",
+  T_m: "temperature of the building's mass",
+  eta: "efficiency of the backup heater",
+  alpha: "solar aperture (effective window area)",
+  O: "weight on temperature error",
+  R1: "weight on heat-pump power",
+  R2: "weight on backup-heater power",
+};
 
 const DAYS = 7;
 
@@ -22,7 +38,7 @@ function planSummary(p) {
   ];
   return [
     el("p", { id: "plan-summary" }, bits.join("")),
-    p.source === "mpc" ? null : el("p", { class: "small muted reason" }, p.reason),
+    el("p", { class: "small muted reason", id: "plan-reason" }, `Why: ${p.reason}`),
     p.calibration_needed
       ? el("p", { class: "small warn" },
         "Recalibration pending: the next cycle recalibrates the controller to the current prices.")
@@ -100,7 +116,7 @@ async function loadParams(box, id, timeZone) {
       const chartBox = el("div", { class: "chart small-chart", id: `chart-param-${name}` });
       const weak = p.identified[last] === false || p.at_bound[last];
       grid.append(el("div", { class: `param ${weak ? "weak" : ""}`, "data-param": name },
-        el("h3", {}, `${name} = ${fmtSig(p.value[last], p.unit)}`),
+        el("h3", {}, `${PARAM_WORDS[name] || name} (${name}) = ${fmtSig(p.value[last], p.unit)}`),
         el("p", { class: "small muted" }, `bounds [${fmtSig(p.bounds[0])}, ${fmtSig(p.bounds[1])}] ${p.unit}`),
         el("p", { class: `small ${weak ? "warn" : "ok-text"}` }, identText(p, last)),
         chartBox));
@@ -144,6 +160,10 @@ async function loadEvents(box, id, timeZone) {
 }
 
 export async function renderBuilding(main, id, me) {
+  if (me.role !== "operator") {
+    await renderHome(main, id, me);
+    return;
+  }
   const title = el("h1", {}, `Building ${id}`);
   main.replaceChildren(title, el("p", { class: "muted" }, "Loading…"));
   let plan;
@@ -175,11 +195,13 @@ export async function renderBuilding(main, id, me) {
   const history = el("div", {}, el("p", { class: "muted" }, "Loading…"));
   const params = el("div", {}, el("p", { class: "muted" }, "Loading…"));
   const events = el("div", {}, el("p", { class: "muted" }, "Loading…"));
+  const savings = el("div", {}, el("p", { class: "muted" }, "Loading…"));
   main.replaceChildren(
     title,
     el("div", { class: "two" },
       section("plan", "Next 24 hours", planText, planBox),
       priceSection({ buildingId: id, plan, role: me.role, reloadPlan })),
+    section("month", "This month: bill and savings", savings),
     section("kpis", "Cost, energy and discomfort so far", kpis),
     section("history", `Last ${DAYS} days`, history),
     section("params", "Learned parameters (θ_state with bounds and identifiability, θ_cost)", params),
@@ -191,6 +213,7 @@ export async function renderBuilding(main, id, me) {
     loadHistory(history, id),
     loadParams(params, id, plan.timezone),
     loadEvents(events, id, plan.timezone),
+    loadSavings(savings, id, plan.timezone),
   ]);
   document.body.dataset.loaded = "building";
 }

@@ -94,18 +94,26 @@ function maxOf(...arrays) {
   return m;
 }
 
-// The last days: indoor vs target, outdoor (one °C axis); stacked powers below.
+// The last days: indoor vs target on their own axis (left), outdoor on another (right),
+// so that tracking within a degree stays visible next to a −10…20 °C outdoor swing;
+// stacked powers below.
 export function historyCharts(tempBox, powerBox, t, timeZone) {
   const temps = makeChart("history-temperature", tempBox, {
     ...timeOptions(timeZone),
-    title: "Indoor temperature against the target, outdoor temperature",
+    title: "Indoor temperature against the target (left axis), outdoor temperature (right axis)",
     series: [
       {},
-      { label: "indoor", stroke: COLORS.indoor, width: 2, value: num(1, "°C") },
-      { label: "target", stroke: COLORS.target, dash: [6, 4], paths: stepped, value: num(1, "°C") },
-      { label: "outdoor", stroke: COLORS.outdoor, value: num(1, "°C") },
+      { label: "indoor", stroke: COLORS.indoor, width: 2, value: num(1, "°C"), scale: "in" },
+      { label: "target", stroke: COLORS.target, dash: [6, 4], paths: stepped, value: num(1, "°C"),
+        scale: "in" },
+      { label: "outdoor", stroke: COLORS.outdoor, value: num(1, "°C"), scale: "out" },
     ],
-    axes: [{}, axis("temperature", "°C")],
+    scales: { in: { auto: true }, out: { auto: true } },
+    axes: [
+      {},
+      axis("indoor and target", "°C", { scale: "in", stroke: COLORS.indoor }),
+      axis("outdoor", "°C", { scale: "out", side: 1, grid: { show: false }, stroke: COLORS.outdoor }),
+    ],
   }, [t.ts, t.t_in_c, t.target_c, t.t_out_c]);
   const { total, series } = stackedPower(t.p_hp_kw, t.p_bh_kw);
   const top = maxOf(total, t.p_hp_kw) || 1;
@@ -121,13 +129,15 @@ export function historyCharts(tempBox, powerBox, t, timeZone) {
 }
 
 // The next 24 hours: planned temperature and target; planned powers stacked (right axis).
-export function planChart(box, p) {
+// ``toUnit`` (optional) maps °C to the page's display unit named ``unit``.
+export function planChart(box, p, { unit = "°C", toUnit = (c) => c } = {}) {
+  const conv = (a) => a.map((v) => (v === null || v === undefined ? null : toUnit(v)));
   const mpc = p.source === "mpc";
   // An MPC plan predicts T_in at the end of each planned hour; a fallback plan lists the
   // schedule's setpoint for each hour, held over it.
   const x = [...p.ts, p.ts.length ? p.ts[p.ts.length - 1] + 3600 : 0];
   const hold = (a) => [...a, a.length ? a[a.length - 1] : null];
-  const planned = mpc ? [null, ...p.t_in_c] : hold(p.t_in_c);
+  const planned = conv(mpc ? [null, ...p.t_in_c] : hold(p.t_in_c));
   const hp = hold(p.p_hp_kw.map((v) => (v === null ? null : v)));
   const bh = hold(p.p_bh_kw.map((v) => (v === null ? null : v)));
   const { total, series } = stackedPower(hp, bh);
@@ -143,21 +153,21 @@ export function planChart(box, p) {
         stroke: COLORS.indoor,
         width: 2,
         paths: mpc ? undefined : stepped,
-        value: num(1, "°C"),
+        value: num(1, unit),
         scale: "°C",
       },
       { label: "target", stroke: COLORS.target, dash: [6, 4], paths: stepped,
-        value: num(1, "°C"), scale: "°C" },
+        value: num(1, unit), scale: "°C" },
       ...series,
     ],
     bands: [{ series: [4, 3], fill: COLORS.backupFill }],
     scales: { kW: { range: () => [0, top * 1.15] } },
     axes: [
       {},
-      axis("temperature", "°C", { scale: "°C" }),
+      axis("temperature", unit, { scale: "°C" }),
       axis("power", "kW", { scale: "kW", side: 1, grid: { show: false } }),
     ],
-  }, [x, planned, hold(p.target_c), hp, total]);
+  }, [x, planned, conv(hold(p.target_c)), hp, total]);
 }
 
 // One θ_state parameter over its versions: the value, and its physical bounds where they
