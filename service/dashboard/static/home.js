@@ -32,7 +32,9 @@ export function unitText(text, unit = getUnit()) {
 // The first field rule of a refused request, else its detail.
 function why(err) {
   if (err instanceof ApiError && err.errors.length) {
-    return err.errors.map((e) => `${e.field}: ${e.rule}`).join("; ");
+    return err.errors.map((e) => (/extra inputs are not permitted/i.test(e.rule)
+      ? `this daemon does not have the setting ${e.field} yet`
+      : `${e.field}: ${e.rule}`)).join("; ");
   }
   return err.message;
 }
