@@ -18,14 +18,20 @@ constraints="$pkg/package_constraints.txt"
 reqs=$("$venv/bin/python" - "$pkg" <<'PY'
 import json, sys, pathlib
 pkg = pathlib.Path(sys.argv[1])
-names = ["rest", "rest_command", "template", "automation", "climate", "generic_thermostat",
-         "input_boolean", "input_number", "persistent_notification", "sensor", "switch",
-         "http", "api", "script", "homeassistant", "frontend_disabled"]
-reqs = []
-for n in names:
+# frontend: Home Assistant starts in recovery mode without it.
+todo = ["rest", "rest_command", "template", "automation", "climate", "generic_thermostat",
+        "input_boolean", "input_text", "persistent_notification", "sensor", "switch", "http",
+        "logger", "frontend"]
+seen, reqs = set(), []
+while todo:
+    n = todo.pop()
     m = pkg / "components" / n / "manifest.json"
-    if m.exists():
-        reqs += json.loads(m.read_text()).get("requirements", [])
+    if n in seen or not m.exists():
+        continue
+    seen.add(n)
+    manifest = json.loads(m.read_text())
+    reqs += manifest.get("requirements", [])
+    todo += manifest.get("dependencies", []) + manifest.get("after_dependencies", [])
 print(" ".join(sorted(set(reqs))))
 PY
 )
