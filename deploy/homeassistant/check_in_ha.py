@@ -51,6 +51,14 @@ INDOOR_C = 20.0  # the check's indoor sensor
 OUTDOOR_C = 5.0
 
 
+def num(value: Any) -> float | None:
+    """A reported state as a number (the report's templates render text)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return None
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -79,13 +87,13 @@ class Collector:
                 self.end_headers()
                 self.wfile.write(data)
 
-            def do_GET(self) -> None:  # noqa: N802
+            def do_GET(self) -> None:
                 if self.path.endswith("/action") and collector.action is not None:
                     self._send(200, collector.action)
                 else:
                     self._send(404, {"detail": "not here"})
 
-            def do_POST(self) -> None:  # noqa: N802
+            def do_POST(self) -> None:
                 body = json.loads(self.rfile.read(int(self.headers["Content-Length"])) or b"{}")
                 if self.path.startswith("/report"):
                     collector.reports.append(body)
@@ -320,7 +328,7 @@ def metric_run(hass: Path, root: Path, check: Checks) -> None:
 
         def done() -> bool:
             r = collector.last()
-            return bool(r) and r.get("climate_temperature") == 22.5 and bool(stored())
+            return bool(r) and num(r.get("climate_temperature")) == 22.5 and bool(stored())
 
         log = run_hass(hass, cfg, 150, done)
         r = collector.last()
@@ -329,7 +337,7 @@ def metric_run(hass: Path, root: Path, check: Checks) -> None:
               r.get("setpoint"))  # fmt: skip
         check(r.get("climate") == "heat", "metric: the climate entity, started off, heats",
               r.get("climate"))  # fmt: skip
-        check(r.get("climate_temperature") == 22.5, "metric: climate temperature 22.5 °C",
+        check(num(r.get("climate_temperature")) == 22.5, "metric: climate temperature 22.5 °C",
               r.get("climate_temperature"))  # fmt: skip
         want_backup = "on" if action["backup_allowed"] else "off"
         check(r.get("backup") == want_backup, f"metric: backup switch {want_backup} "
@@ -379,15 +387,18 @@ def fahrenheit_run(hass: Path, root: Path, check: Checks) -> None:
 
         def done() -> bool:
             r = collector.last()
-            return r.get("climate_temperature") == want_f and bool(collector.telemetry)
+            t = num(r.get("climate_temperature"))
+            return t is not None and abs(t - want_f) <= 0.5 and bool(collector.telemetry)
 
         log = run_hass(hass, cfg, 170, done)
         r = collector.last()
         check(r.get("setpoint_unit") == "°F" and r.get("setpoint") == "68.0",
               "°F: sensor.bldgctl_setpoint 20 °C shows as 68.0 °F",
               (r.get("setpoint"), r.get("setpoint_unit")))  # fmt: skip
-        check(r.get("climate_temperature") == want_f,
-              f"°F: past valid_until + grace the fail-safe sets 19 °C = {want_f} °F",
+        # A °F thermostat keeps whole degrees (generic_thermostat: precision 1 °F).
+        t = num(r.get("climate_temperature"))
+        check(t is not None and abs(t - want_f) <= 0.5,
+              f"°F: past valid_until + grace the fail-safe sets 19 °C = {want_f} °F (±0.5)",
               r.get("climate_temperature"))  # fmt: skip
         check(r.get("backup") == "off", "°F: fail-safe holds the backup heater off",
               r.get("backup"))  # fmt: skip
