@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import jinja2
+import pytest
 import yaml
 from packaging.specifiers import SpecifierSet
 
@@ -193,22 +194,28 @@ def _secret(value: Any) -> str:
     return value.value
 
 
-def _render_payload(template: str) -> bytes:
-    """The telemetry payload as Home Assistant would render it for sample readings."""
+def _render_payload(template: str, unit: str = "°C") -> bytes:
+    """The telemetry payload as Home Assistant would render it for sample readings, on a
+    system in ``unit`` (the climate entity and the outdoor sensor read in that unit)."""
+    f = unit == "°F"
     states = {
-        "sensor.outdoor_temperature": "-3.5",
+        "sensor.outdoor_temperature": "25.7" if f else "-3.5",
         "sensor.solar_irradiance": "unavailable",  # no irradiance sensor: posts 0
         "sensor.heat_pump_power": "1250",
         "sensor.backup_heater_power": "0",
+    }
+    attrs = {
+        ("climate.heat_pump", "current_temperature"): 68.9 if f else 20.5,
+        ("sensor.bldgctl_setpoint", "unit_of_measurement"): unit,
+        ("sensor.bldgctl_fail_safe_schedule", "unit"): unit,
+        ("sensor.outdoor_temperature", "unit_of_measurement"): unit,
     }
     env = jinja2.Environment(undefined=jinja2.StrictUndefined)
     env.filters["to_json"] = json.dumps
     env.globals.update(
         now=lambda: datetime(2025, 1, 15, 7, 5, 42, 123, tzinfo=UTC),
         states=lambda entity: states[entity],
-        state_attr=lambda entity, attr: {("climate.heat_pump", "current_temperature"): 20.5}[
-            (entity, attr)
-        ],
+        state_attr=lambda entity, attr: attrs[(entity, attr)],
     )
     return env.from_string(template).render().encode()
 
@@ -216,8 +223,10 @@ def _render_payload(template: str) -> bytes:
 def test_home_assistant_package() -> None:
     pkg = _ha("bldgctl.yaml")
     secrets = _ha("secrets.example.yaml")
-    (rest,) = pkg["rest"]
+    rest, savings = pkg["rest"]
     assert secrets[_secret(rest["resource"])].endswith("/action")
+    assert "/savings?period=month" in secrets[_secret(savings["resource_template"])]
+    assert secrets[_secret(savings["headers"]["Authorization"])].startswith("Bearer bldg_")
     auth_secret = _secret(rest["headers"]["Authorization"])
     assert secrets[auth_secret].startswith("Bearer bldg_")
     (sensor,) = rest["sensor"]
@@ -234,11 +243,17 @@ def test_home_assistant_package() -> None:
     ts, t_in, t_out, q_sol, p_hp, p_bh, _ = sample
     assert ts == int(datetime(2025, 1, 15, 7, 5, tzinfo=UTC).timestamp())
     assert (t_in, t_out, q_sol, p_hp, p_bh) == (20.5, -3.5, 0.0, 1.25, 0.0)
+    # A °F system posts °C: 68.9 °F indoors = 20.5 °C, 25.7 °F outdoors = −3.5 °C.
+    (sample_f,) = parse_body(_render_payload(command["payload"], "°F"), "application/json")
+    assert sample_f[1:3] == pytest.approx((20.5, -3.5), abs=0.01)
 
     automations = {a["id"]: a for a in pkg["automation"]}
     post = automations["bldgctl_post_telemetry"]
     assert post["triggers"] == [{"trigger": "time_pattern", "minutes": "/5"}]
-    assert [a["action"] for a in post["actions"]] == ["rest_command.bldgctl_telemetry"]
+    assert post["actions"][0]["action"] == "rest_command.bldgctl_telemetry"
+    # Rejections come back in a 200 body: the automation surfaces them.
+    assert post["actions"][0]["response_variable"] == "posted"
+    assert "persistent_notification.create" in yaml.safe_dump(post["actions"][1:])
     apply = automations["bldgctl_apply_action"]
     assert any(t.get("entity_id") == "sensor.bldgctl_setpoint" for t in apply["triggers"])
     calls = yaml.safe_dump(apply["actions"])

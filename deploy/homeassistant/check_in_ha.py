@@ -48,6 +48,9 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 BLDGCTL = str(Path(sys.executable).parent / "bldgctl")  # the project venv's CLI
 INDOOR_C = 20.0  # the check's indoor sensor
+# Errors of this machine, not of the package: the camera component (a frontend
+# dependency) looks for the libturbojpeg system library on 2025.x.
+ENVIRONMENT_ERRORS = ("libturbojpeg",)
 OUTDOOR_C = 5.0
 
 
@@ -239,6 +242,12 @@ class Checks:
         self.failed += not ok
 
 
+def package_errors(log: str) -> list[str]:
+    """ERROR lines of a Home Assistant log, less this machine's (ENVIRONMENT_ERRORS)."""
+    lines = [ln for ln in log.splitlines() if " ERROR " in ln]
+    return [ln for ln in lines if not any(e in ln for e in ENVIRONMENT_ERRORS)]
+
+
 def check_config(hass: Path, cfg: Path, check: Checks) -> None:
     out = subprocess.run(
         [str(hass), "--script", "check_config", "-c", str(cfg)],
@@ -354,7 +363,7 @@ def metric_run(hass: Path, root: Path, check: Checks) -> None:
         if rows:
             check(abs(rows[-1]["t_in_c"] - INDOOR_C) < 0.01, "metric: stored t_in_c °C",
                   rows[-1]["t_in_c"])  # fmt: skip
-        errors = [ln for ln in log.splitlines() if " ERROR " in ln and "savings" not in ln]
+        errors = package_errors(log)
         check(not errors, "metric: no ERROR in Home Assistant's log", errors[:5])
     finally:
         collector.close()
@@ -408,7 +417,7 @@ def fahrenheit_run(hass: Path, root: Path, check: Checks) -> None:
             check(abs(sent[-1]["t_in_c"] - INDOOR_C) < 0.05
                   and abs(sent[-1]["t_out_c"] - OUTDOOR_C) < 0.05,
                   "°F: telemetry posted in °C", sent[-1])  # fmt: skip
-        errors = [ln for ln in log.splitlines() if " ERROR " in ln and "savings" not in ln]
+        errors = package_errors(log)
         check(not errors, "°F: no ERROR in Home Assistant's log", errors[:5])
     finally:
         collector.close()
