@@ -2,8 +2,10 @@
 
 The page never carries a key in a URL: it asks for one, keeps it in ``sessionStorage``
 and sends it as ``Authorization: Bearer`` from ``fetch``. Roles are the API's: a
-homeowner key reads its building's plan and sets w_c (``…/discomfort-price``); telemetry,
-KPIs, parameters, fallback events and the fleet are operator-only (403 otherwise).
+homeowner key reads its building's plan (with the newest indoor reading and its comfort
+settings) and gets the home's own page, which calls only what that key may use (w_c,
+hold, away, the comfort settings, savings); telemetry, KPIs, parameters, fallback events
+and the fleet are operator-only (403 otherwise).
 """
 
 from __future__ import annotations
