@@ -140,3 +140,28 @@ def test_kilowatt_problem_only_hints_watts_where_they_fit() -> None:
     assert "watts" not in (kilowatt_problem(3.5, 3.0) or "")  # just over: not watts
     assert "watts" in (kilowatt_problem(2900.0, 3.0) or "")
     assert "watts" not in (kilowatt_problem(9000.0, 3.0) or "")  # 9 kW: too much either way
+
+
+def test_plan_view_carries_the_homes_now_and_settings(
+    client: TestClient, make_key: Any, gw: dict[str, str]
+) -> None:
+    # The homeowner's page reads everything it shows from endpoints a homeowner key may
+    # use: the plan view carries the newest indoor reading and the comfort settings.
+    home = auth(make_key("homeowner", "house-1"))
+    url = "/v1/dashboard/buildings/house-1/plan"
+    empty = client.get(url, headers=home).json()
+    assert (empty["t_in_now_c"], empty["sample_at"]) == (None, None)
+    samples = [
+        {"ts": iso(NOW_H - H + 300 * k), "t_in_c": 19.0 + 0.1 * k, "t_out_c": 2.0,
+         "q_sol_wm2": 0.0, "p_hp_kw": 1.0, "p_bh_kw": 0.0}
+        for k in range(3)
+    ]  # fmt: skip
+    assert client.post("/v1/buildings/house-1/telemetry", json={"samples": samples},
+                       headers=gw).json()["accepted"] == 3  # fmt: skip
+    patched = client.patch("/v1/buildings/house-1", json={"comfort_band_c": 0.5}, headers=home)
+    assert patched.status_code == 200, patched.text
+    view = client.get(url, headers=home).json()
+    assert view["t_in_now_c"] == pytest.approx(19.2) and view["t_out_now_c"] == 2.0
+    assert view["sample_at"] == iso(NOW_H - H + 600)
+    assert view["comfort_band_c"] == 0.5 and len(view["comfort_schedule_c"]) == 24
+    assert "min_indoor_c" in view  # None until the daemon has a comfort floor
