@@ -72,10 +72,13 @@ rest:
     sensor:
       - name: bldgctl savings this month
         unique_id: bldgctl_savings_month
-        value_template: "{{ (value_json.periods | last).savings_usd }}"
+        # A 404 body (no savings report yet) has no periods: unavailable, no error.
+        value_template: >-
+          {% set p = value_json.periods if value_json is mapping and value_json.periods is defined
+             else [] %}{{ p[-1].savings_usd if p else '' }}
         availability: >-
-          {{ value_json is defined and value_json.periods is defined and value_json.periods
-             and (value_json.periods | last).savings_usd is number }}
+          {% set p = value_json.periods if value_json is mapping and value_json.periods is defined
+             else [] %}{{ p | count > 0 and p[-1].savings_usd is number }}
         unit_of_measurement: "USD"
         json_attributes:
           - periods
