@@ -17,8 +17,8 @@ root with the project's Python (it starts ``bldgctl serve``). Steps, each printe
    source entities exist, and the posted telemetry is stored in bldgctl.
 3. US customary (°F) system, against a stub ``/action`` whose ``valid_until`` is past:
    the setpoint sensor shows °F, the fail-safe applies the current hour of the last
-   ``fallback_schedule`` in °F with the backup heater held off, and the telemetry the
-   stub receives is in °C.
+   ``fallback_schedule`` in °F with the backup heater held off, the savings sensor takes
+   the stub report's ``savings_usd``, and the telemetry the stub receives is in °C.
 
 For the live runs the check's copy of the package posts telemetry every 20 s instead of
 every 5 minutes; nothing else in it changes. Home Assistant's states are read back by a
@@ -72,10 +72,12 @@ class Collector:
     """A local HTTP server: POST /report (states from Home Assistant), and, as the stub
     daemon, GET /action and POST /telemetry."""
 
-    def __init__(self, action: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self, action: dict[str, Any] | None = None, savings: dict[str, Any] | None = None
+    ) -> None:
         self.reports: list[dict[str, Any]] = []
         self.telemetry: list[dict[str, Any]] = []
-        self.action = action
+        self.action, self.savings = action, savings
         collector = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -93,6 +95,8 @@ class Collector:
             def do_GET(self) -> None:
                 if self.path.endswith("/action") and collector.action is not None:
                     self._send(200, collector.action)
+                elif "/savings?" in self.path and collector.savings is not None:
+                    self._send(200, collector.savings)
                 else:
                     self._send(404, {"detail": "not here"})
 
@@ -139,6 +143,7 @@ def configuration(unit_system: str, report_url: str, http_port: int) -> str:
         "climate_temperature": "{{ state_attr('climate.heat_pump', 'temperature') }}",
         "climate_current": "{{ state_attr('climate.heat_pump', 'current_temperature') }}",
         "backup": "{{ states('switch.backup_heater') }}",
+        "savings": "{{ states('sensor.bldgctl_savings_this_month') }}",
     }
     payload = json.dumps(report)
     return f"""
@@ -385,7 +390,31 @@ def fahrenheit_run(hass: Path, root: Path, check: Checks) -> None:
         "plan": [{"ts": s["ts"], "p_hp_kw": None, "p_bh_kw": None, "t_in_c": s["setpoint_c"]}
                  for s in schedule], "fallback_schedule": schedule,
     }  # fmt: skip
-    collector = Collector(action)
+    # The savings report's shape (GET …/savings), as the stub's answer.
+    savings = {
+        "building_id": "house-1",
+        "period": "month",
+        "currency": "USD",
+        "method": "check stub",
+        "totals": {},
+        "periods": [
+            {
+                "start": hour.replace(day=1).isoformat(),
+                "end": now.isoformat(),
+                "phase": "controlled",
+                "bill_usd": 81.25,
+                "energy_kwh": 541.7,
+                "backup_kwh": 12.0,
+                "discomfort_degc_h": 3.5,
+                "baseline": None,
+                "savings_usd": 15.85,
+                "savings_pct": 16.3,
+            return (t is not None and abs(t - want_f) <= 0.5 and bool(collector.telemetry)
+                    and r.get("savings") == "15.85")
+            }
+        ],
+    }
+    collector = Collector(action, savings)
     base = f"http://127.0.0.1:{collector.port}"
     keys = {"gateway": "bldg_stub_gateway", "homeowner": "bldg_stub_homeowner"}
     try:
@@ -411,6 +440,8 @@ def fahrenheit_run(hass: Path, root: Path, check: Checks) -> None:
               r.get("climate_temperature"))  # fmt: skip
         check(r.get("backup") == "off", "°F: fail-safe holds the backup heater off",
               r.get("backup"))  # fmt: skip
+        check(r.get("savings") == "15.85", "°F: sensor.bldgctl_savings_this_month = savings_usd",
+              r.get("savings"))  # fmt: skip
         sent = [s for body in collector.telemetry for s in body.get("samples", [])]
         check(bool(sent), "°F: telemetry posted", len(sent))
         if sent:
