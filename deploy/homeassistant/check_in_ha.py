@@ -409,8 +409,7 @@ def fahrenheit_run(hass: Path, root: Path, check: Checks) -> None:
                 "baseline": None,
                 "savings_usd": 15.85,
                 "savings_pct": 16.3,
-            return (t is not None and abs(t - want_f) <= 0.5 and bool(collector.telemetry)
-                    and r.get("savings") == "15.85")
+                "savings_pct_band": None,
             }
         ],
     }
@@ -426,7 +425,8 @@ def fahrenheit_run(hass: Path, root: Path, check: Checks) -> None:
         def done() -> bool:
             r = collector.last()
             t = num(r.get("climate_temperature"))
-            return t is not None and abs(t - want_f) <= 0.5 and bool(collector.telemetry)
+            near = t is not None and abs(t - want_f) <= 0.5
+            return near and bool(collector.telemetry) and r.get("savings") == "15.85"
 
         log = run_hass(hass, cfg, 170, done)
         r = collector.last()
