@@ -186,6 +186,9 @@ automation:
       - trigger: state
         entity_id: sensor.bldgctl_setpoint
         attribute: backup_allowed
+      - trigger: state
+        entity_id: climate.heat_pump
+        attribute: current_temperature
       - trigger: homeassistant
         event: start
     conditions:
@@ -217,10 +220,15 @@ automation:
                   hvac_mode: "off"
         default:
           # set_hvac_mode first: integrations such as generic_thermostat ignore an
-          # hvac_mode inside set_temperature, so an off thermostat would stay off.
+          # hvac_mode inside set_temperature, so an off thermostat would stay off. An off
+          # one is switched to heat only while the room is below the setpoint, so a
+          # summer answer (the comfort schedule in thermostat mode) turns nothing on.
           - if:
               - condition: template
-                value_template: "{{ states('climate.heat_pump') != 'heat' }}"
+                value_template: >-
+                  {% set t = state_attr('climate.heat_pump', 'current_temperature') %}
+                  {{ states('climate.heat_pump') != 'heat' and (t is not number
+                     or t < states('sensor.bldgctl_setpoint') | float) }}
             then:
               - action: climate.set_hvac_mode
                 target:
