@@ -194,6 +194,12 @@ automation:
     conditions:
       - condition: template
         value_template: "{{ states('sensor.bldgctl_setpoint') | is_number }}"
+      # A stale answer (valid_until plus the fail-safe's grace period has passed) is the
+      # fail-safe's to handle: the two never apply different setpoints in turn.
+      - condition: template
+        value_template: >-
+          {% set until = state_attr('sensor.bldgctl_setpoint', 'valid_until') | as_datetime %}
+          {{ until is none or now() < until + timedelta(seconds=300) }}
     actions:
       - if:
           - condition: template
@@ -282,7 +288,9 @@ automation:
       last fallback_schedule (heating only, as above).
     mode: single
     variables:
-      grace_s: 300 # a healthy daemon's next answer comes within a minute of valid_until
+      # A healthy daemon's next answer comes within a minute of valid_until. The apply
+      # automation's condition uses the same 300 s.
+      grace_s: 300
     triggers:
       - trigger: time_pattern
         minutes: "/1"
