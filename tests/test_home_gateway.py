@@ -89,3 +89,12 @@ def test_home_assistant_examples_use_https() -> None:
     assert urls and all(u.startswith("https://") for u in urls)
     readme = (ROOT / "deploy" / "homeassistant" / "README.md").read_text(encoding="utf-8")
     assert "heating only" in readme.lower() and "2024.12.5" in readme and "°F" in readme
+
+
+def test_home_assistant_stale_answer_is_the_fail_safes() -> None:
+    # Past valid_until plus the grace period, the apply automation does nothing, so it and
+    # the fail-safe never apply different setpoints (or backup states) in turn.
+    automations = {a["id"]: a for a in _ha("bldgctl.yaml")["automation"]}
+    grace = automations["bldgctl_fail_safe"]["variables"]["grace_s"]
+    conditions = _dump(automations["bldgctl_apply_action"]["conditions"])
+    assert f"now() < until + timedelta(seconds={grace})" in conditions
