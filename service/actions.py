@@ -12,15 +12,15 @@ from datetime import UTC, datetime
 from typing import Any
 from zoneinfo import ZoneInfo
 
+from controller.units import HOUR_S
 from sqlalchemy.orm import Session
 
-from controller.resample import HOUR_S
+from service.core.timeutil import iso
 from service.db.models import Building, Plan
 from service.repo.forecasts import forecast_window
 from service.repo.home import Overrides, active_hold, overrides
 from service.repo.params import latest_param_version
 from service.repo.plans import PlanStep, get_plan, latest_plan_covering
-from service.timeutil import iso
 
 PLAN_HOURS = 24
 _ON_KW = 1e-6  # below this a planned power counts as off

@@ -19,17 +19,17 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
+from service.core.errors import FieldError, InvalidError
+from service.core.timeutil import EARLIEST_TS, TimestampError, parse_aware
+from service.core.units import INDOOR, OUTDOOR, TemperatureKind, celsius_problem, kilowatt_problem
 from service.db.models import Building
-from service.errors import FieldError, InvalidError
 from service.repo.telemetry import Sample, add_samples
-from service.timeutil import EARLIEST_TS, TimestampError, parse_aware
-from service.units import INDOOR, OUTDOOR, TemperatureKind, celsius_problem, kilowatt_problem
 
 NUMERIC = ("t_in_c", "t_out_c", "q_sol_wm2", "p_hp_kw", "p_bh_kw")
 REQUIRED = ("ts", *NUMERIC)
 # Physical plausibility of each channel: closed range (°C, °C, W/m², kW, kW). A heated
 # room above 45 °C or outdoor air above 50 °C is not a reading but a mistake, most often
-# °F sent as °C, which the rejection says (service.units).
+# °F sent as °C, which the rejection says (service.core.units).
 TEMPERATURES: dict[str, TemperatureKind] = {"t_in_c": INDOOR, "t_out_c": OUTDOOR}
 RANGES: dict[str, tuple[float, float]] = {
     "t_in_c": (INDOOR.low_c, INDOOR.high_c),

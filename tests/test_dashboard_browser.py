@@ -27,12 +27,12 @@ from urllib.parse import parse_qs, urlparse
 
 import pytest
 import uvicorn
-from test_dashboard_data import Seeded, seed_demo_like
+from service.core.settings import Settings
+from tests.helpers.dashboard import Seeded, seed_demo_like
 
 from service.api.app import create_app
 from service.repo.buildings import create_building, get_building
 from service.repo.keys import create_key
-from service.settings import Settings
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_FLAGS = [

@@ -2,7 +2,7 @@
 
 No Docker engine or systemd runs here, so the files are checked statically: the
 Dockerfile's install steps against the Makefile's and the README's, every ``BLDGCTL_*``
-variable against :class:`service.settings.Settings`, the compose file and the Home
+variable against :class:`service.core.settings.Settings`, the compose file and the Home
 Assistant package as YAML (the telemetry payload template is rendered and fed to the real
 ingest parser), and the systemd unit's keys.
 """
@@ -21,10 +21,10 @@ import jinja2
 import pytest
 import yaml
 from packaging.specifiers import SpecifierSet
+from service.core.settings import Settings
 
 from service.api.app import create_app
 from service.ingest import REQUIRED, parse_body
-from service.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKERFILE = (ROOT / "Dockerfile").read_text()

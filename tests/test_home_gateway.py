@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import yaml
-from test_deploy_files import _ha
+from test_deploy_files import _ha  # UNRESOLVED
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -15,18 +15,18 @@ from datetime import UTC, datetime
 from typing import Any
 
 import pytest
-from conftest import auth
+from controller.units import HOUR_S as H
 from fastapi import FastAPI
+from service.core.units import kilowatt_problem
 from sqlalchemy.orm import Session
 from starlette.testclient import TestClient
+from tests.helpers.api import auth
 
 from service.dashboard.history import fallback_events
 from service.repo.buildings import create_building
 from service.repo.plans import PlanStep, save_plan
 from service.repo.telemetry import add_samples
-from service.units import kilowatt_problem
 
-H = 3600
 NOW_H = int(time.time()) // H * H
 
 

@@ -16,7 +16,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.errors import ConflictError, FieldError, InvalidError, NotFoundError
+from service.core.errors import ConflictError, FieldError, InvalidError, NotFoundError
 
 MEDIA_TYPE = "application/problem+json"
 TYPE_BASE = "urn:bldgctl:problem:"

@@ -9,15 +9,15 @@ from __future__ import annotations
 
 from typing import Any
 
+from controller.model.params import COST_NAMES, STATE_NAMES, STATE_UNITS, ParamBounds
+from controller.units import HOUR_S
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from controller.params import COST_NAMES, STATE_NAMES, STATE_UNITS, ParamBounds
-from controller.resample import HOUR_S
+from service.core.timeutil import iso
 from service.db.models import Building, ParamVersion, Plan
 from service.repo.params import list_param_versions
 from service.repo.telemetry import sample_span
-from service.timeutil import iso
 
 COST_UNITS = {"O": "1/°C²", "R1": "1/kW²", "R2": "1/kW²"}
 NO_PLAN_REASON = "no plan stored for these hours: /action served the comfort-schedule fallback"

@@ -13,10 +13,10 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from service.actions import current_action
+from service.core.timeutil import iso
 from service.dashboard.series import local_hours
 from service.db.models import Building
 from service.repo.telemetry import get_samples, sample_span
-from service.timeutil import iso
 
 
 def plan_view(session: Session, *, building: Building, at_ts: int) -> dict[str, Any]:

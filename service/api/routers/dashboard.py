@@ -13,11 +13,11 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any
 
+from controller.units import HOUR_S
 from fastapi import APIRouter, Depends, FastAPI, Query
 from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
-from controller.resample import HOUR_S
 from service.api.auth import OPERATOR_ONLY, PRICE, Principal
 from service.api.deps import (
     Access,
@@ -29,15 +29,15 @@ from service.api.deps import (
 )
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import IsoDatetime
+from service.core.errors import FieldError
+from service.core.timeutil import to_epoch
 from service.dashboard import STATIC_DIR
 from service.dashboard.fleet import FRESH_S, fleet_rows
 from service.dashboard.history import fallback_events, param_history
 from service.dashboard.plan import plan_view
 from service.dashboard.series import kpis_between, telemetry_window
-from service.errors import FieldError
 from service.repo.buildings import list_buildings
 from service.repo.telemetry import sample_span
-from service.timeutil import to_epoch
 
 DAY_S = 24 * HOUR_S
 LATEST_TS = 4_102_444_800  # 2100-01-01: later windows are typos, not data
