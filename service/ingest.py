@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session
 
 from service.core.errors import FieldError, InvalidError
 from service.core.timeutil import EARLIEST_TS, TimestampError, parse_aware
-from service.core.units import INDOOR, OUTDOOR, TemperatureKind, celsius_problem
+from service.core.units import INDOOR, OUTDOOR, TemperatureKind, celsius_problem, kilowatt_problem
 from service.db.models import Building
 from service.repo.telemetry import Sample, add_samples
 
@@ -259,8 +259,8 @@ def _first_problem(
         if not low <= value <= high:
             return name, f"must lie in [{low:g}, {high:g}]"
         limit = limits.get(name)
-        if limit is not None and value > limit:
-            return name, f"above the building's limit of {limit:g} kW"
+        if limit is not None and (problem := kilowatt_problem(value, limit)) is not None:
+            return name, problem
     return None
 
 
