@@ -2,7 +2,7 @@
 simulated thermostat histories (houses drawn inside the physical bounds, 3–14 days,
 sensor noise and 0.1 °C rounding) the true value of each parameter lies inside its
 interval in at least 90 % of the fits (controller.experiments.coverage; the full study
-is bench/coverage.py)."""
+is bench/confidence_coverage.py)."""
 
 from __future__ import annotations
 

@@ -9,7 +9,7 @@ ones. For comparison, the coverage of the plain Gauss–Newton statement this re
 (θ ± 1.96 σ̂ √diag((JᵀJ)⁻¹), independent residuals, no bounds). Goal: every parameter's
 coverage ≥ 90 %.
 
-Run: ``.venv/bin/python bench/coverage.py`` (about a minute per 100 fits on one core).
+Run: ``.venv/bin/python bench/confidence_coverage.py`` (about a minute per 100 fits on one core).
 """
 
 from __future__ import annotations
