@@ -1,44 +1,16 @@
-r"""Savings against the previous controller, by calibrated simulation (IPMVP Option D).
+"""Savings against the previous controller, by calibrated simulation (IPMVP Option D).
 
 The *baseline* is what the building's previous controller — the reactive PI thermostat
 of :mod:`controller.sim.thermostat` on the same comfort targets — would have used on the same
-weather. It is estimated from the learned model, calibrated to the metered data:
+weather. It is estimated from the learned model, calibrated to the metered data: an
+unmodelled heat per clock hour makes the model reproduce the metered hours
+(:func:`calibrate_heat`), the calibrated model runs in closed loop with the thermostat
+(:func:`simulate_baseline`), and a 90 % band comes from members at ±1 standard error of
+θ_state (:func:`parameter_members`) and the estimate's error on thermostat history
+(:func:`history_error`, :func:`bill_sigma_usd`). Bills (:func:`figures`) are energy at the
+hourly prices plus the demand price on each day's peak; discomfort is reported, never priced.
 
-1. **Calibration.** Over each clock hour :math:`j` of N equal steps of Δt (5 minutes),
-   the learned 2R1C model of :func:`controller.model.thermal.discretise`,
-   :math:`T_{k+1} = A_k T_k + B_k u_k + f_k + g_k\,q_j`, is run from the measured indoor
-   temperature at the hour's start under the metered powers :math:`u_k`. The unmodelled
-   heat :math:`q_j` (kW: internal gains, occupants, model error) is the constant that
-   makes it end at the measured temperature of the next hour's start,
-
-   .. math::
-
-       q_j = \frac{\tilde T_{j+1} - \hat T_{j+1}(q = 0)}{\sum_{i} \big(\prod_{l>i} A_l\big)
-       g_i}\ ,
-
-   with :math:`\tilde T` the mean of the three readings around each hour boundary
-   (sensor noise averages, a linear trend cancels). With :math:`q_j` the model reproduces
-   the metered hours exactly.
-2. **Counterfactual.** The same model with the same :math:`q_j`, outdoor temperature and
-   irradiance is run in closed loop with the thermostat (:class:`ThermostatConfig`
-   defaults) every 5 minutes from the measured temperature at the first step.
-3. **Uncertainty.** The counterfactual is repeated with each θ_state parameter at ±1
-   standard error (:func:`parameter_members`; each member is recalibrated, step 1), giving
-   :math:`\sigma_{param}^2 = \sum_j \big((B_{j+} - B_{j-})/2\big)^2` of a period's baseline
-   bill :math:`B`. Where thermostat history (before bldgctl took over) is at hand, the
-   estimate is also run on it and compared, day by day, with the metered bill: the mean
-   relative error :math:`\bar e` and its scatter :math:`s` over those days give the
-   model's prediction error :math:`\sigma_{pred}^2 = (\bar e^2 + s^2/n_{days}) B^2` of a
-   period of :math:`n_{days}` days. The band is the 90 % interval
-   :math:`B \pm 1.645\,\sigma` with :math:`\sigma^2 = \sigma_{param}^2 + \sigma_{pred}^2`,
-   read through :math:`100\,(B - A)/B` for the savings percentage (A: the metered bill).
-
-Bills (:func:`figures`) are energy at the hourly prices plus, where a demand price
-:math:`w_d > 0` is configured, :math:`w_d` times each local calendar day's peak of
-hourly-mean power. Discomfort (°C·h) is that of the hourly-mean indoor temperature
-against the hour's mean target, less the comfort band, one-sided in away periods; it is
-reported, never priced, so a change of the discomfort price w_c does not re-price the
-past.
+Derivations and details: docs/experiments.md, "The savings estimate, step by step".
 """
 
 from __future__ import annotations
@@ -123,10 +95,12 @@ class MeteredSteps:
 
     @property
     def n_steps(self) -> int:
+        """Number of steps N."""
         return int(self.t_in_c.shape[0])
 
     @property
     def per_hour(self) -> int:
+        """Number of steps per clock hour."""
         return round(1.0 / self.dt_h)
 
     def hour(self) -> IntArray:
@@ -209,7 +183,8 @@ def calibrate_heat(
     steps: MeteredSteps, params: ThermalParams, cop: CopModel = DEFAULT_COP
 ) -> FloatArray:
     """(M, H) unmodelled heat per hour (kW) that makes each member's model reproduce the
-    metered hours (step 1 of the module docstring); the last hour repeats the one before."""
+    metered hours (step 1 of docs/experiments.md, "The savings estimate, step by step");
+    the last hour repeats the one before."""
     a, bu, f, g = _dynamics(steps, params, cop)
     m, per, n_h = a.shape[0], steps.per_hour, steps.n_steps // steps.per_hour
     u = np.stack([steps.p_hp_kw, steps.p_bh_kw], axis=-1)  # (N, 2)
@@ -237,7 +212,24 @@ def simulate_baseline(
     members: tuple[str, ...] | None = None,
 ) -> Baseline:
     """The counterfactual thermostat run of every member of ``params`` (M,) on ``steps``
-    (steps 1 and 2 of the module docstring); ``u_max_kw``: heat-pump and backup limits."""
+    (steps 1 and 2 of docs/experiments.md, "The savings estimate, step by step").
+
+    Parameters
+    ----------
+    steps:
+        The building's metered steps (N,).
+    params:
+        (M,) θ_state of the members (member 0: the learned θ_state).
+    u_max_kw:
+        Heat-pump and backup-heater limits, kW.
+    cop:
+        COP model of the heat pump.
+    config:
+        The thermostat's options, its period equal to ``steps.dt_h``; defaults to
+        :class:`~controller.sim.thermostat.ThermostatConfig` with that period.
+    members:
+        (M,) labels of the members (default: ``"nominal"``, then empty labels).
+    """
     # Imported here: the daemon's API imports this module and must start without the
     # simulator's dependencies (pvlib), which the thermostat module pulls in.
     from controller.sim.thermostat import ThermostatConfig, ThermostatController
@@ -289,7 +281,25 @@ def figures(
     comfort_band_c: float = 0.0,
 ) -> Figures:
     """Bill, energy, backup energy and discomfort over the steps in ``mask`` (N,) of runs
-    with powers and temperatures (M, N) (module docstring; whole hours in the mask)."""
+    with powers and temperatures (M, N) (docs/experiments.md, "The savings estimate, step by
+    step"; whole hours in the mask).
+
+    Parameters
+    ----------
+    steps:
+        The building's metered steps (N,): prices, targets, away periods, days, step length.
+    p_hp_kw, p_bh_kw:
+        (M, N) heat-pump and backup electrical power over each step, kW ((N,): one run).
+    t_in_c:
+        (M, N) indoor temperature at each step's start, °C ((N,): one run).
+    mask:
+        (N,) bool: the steps counted, whole clock hours.
+    w_d_usd_per_kw:
+        Demand price, $/kW on each local calendar day's peak of hourly-mean power
+        (0: no demand charge).
+    comfort_band_c:
+        Comfort band, °C: only the gap to the target beyond it is discomfort.
+    """
     p_hp, p_bh, t_in = (np.atleast_2d(np.asarray(x, dtype=float)) for x in (p_hp_kw, p_bh_kw,
                                                                               t_in_c))  # fmt: skip
     m = p_hp.shape[0]
@@ -340,7 +350,19 @@ def history_error(
     w_d_usd_per_kw: float,
 ) -> PredictionError | None:
     """:class:`PredictionError` of the nominal member over the whole local days in
-    ``history`` (N,: steps under the previous controller); None without such days."""
+    ``history`` (N,: steps under the previous controller); None without such days.
+
+    Parameters
+    ----------
+    steps:
+        The building's metered steps (N,), thermostat history included.
+    baseline:
+        The counterfactual run on ``steps``; only its nominal member (0) is used.
+    history:
+        (N,) bool: the steps under the previous controller.
+    w_d_usd_per_kw:
+        Demand price, $/kW on each local calendar day's peak of hourly-mean power.
+    """
     errors = []
     for day in np.unique(steps.day[history]):
         in_day = steps.day == day
@@ -367,7 +389,20 @@ def bill_sigma_usd(
     error: PredictionError | None,
 ) -> float:
     """σ of a period's baseline bill ($) from the members' bills (M,) and the prediction
-    error over a period of ``days`` days (step 3 of the module docstring)."""
+    error over a period of ``days`` days (step 3 of docs/experiments.md, "The savings
+    estimate, step by step").
+
+    Parameters
+    ----------
+    baseline_bill_usd:
+        (M,) the period's baseline bill of each member, $ (member 0: nominal).
+    members:
+        (M,) labels of the members, as :func:`parameter_members` gives them.
+    days:
+        Length of the period, days.
+    error:
+        The estimate's error on thermostat history (None: none at hand, not included).
+    """
     nominal = float(baseline_bill_usd[0])
     var = 0.0
     index = {label: i for i, label in enumerate(members)}
@@ -383,7 +418,20 @@ def bill_sigma_usd(
 def savings_pct_band(
     baseline_bill_usd: float, bill_usd: float, sigma_usd: float, z: float = Z_90
 ) -> tuple[float, float] | None:
-    """[lo, hi] of 100·(B − A)/B for the baseline bill B ± z·σ (None when B ≤ 0)."""
+    """[lo, hi] of 100·(B − A)/B for the baseline bill B ± z·σ (None when B ≤ 0 or
+    B − z·σ ≤ 0).
+
+    Parameters
+    ----------
+    baseline_bill_usd:
+        The period's baseline bill B, $.
+    bill_usd:
+        The period's metered bill A, $.
+    sigma_usd:
+        σ of the baseline bill, $ (:func:`bill_sigma_usd`).
+    z:
+        Normal quantile of the band (default: the two-sided 90 % one).
+    """
     low_b, high_b = baseline_bill_usd - z * sigma_usd, baseline_bill_usd + z * sigma_usd
     if baseline_bill_usd <= 0 or low_b <= 0:
         return None

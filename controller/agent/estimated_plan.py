@@ -63,6 +63,10 @@ def equivalent_problem(
         This hour's problem; its ``t_out_c`` and ``q_sol_wm2`` (B, T) are the forecast.
     mass_c:
         (B, T) mass temperature at the start of each step, °C.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
     """
     dyn = discretise_two_node(params, problem.t_out_c, problem.q_sol_wm2, dt_h, cop)
     a00, a01, b0 = dyn.Ad[:, 0, 0], dyn.Ad[:, 0, 1], dyn.b[:, 0]
@@ -104,6 +108,28 @@ def plan_estimated(
     ``model`` supplies θ_cost (its θ_state is not used: ``params`` is the model);
     ``problem.x0_c`` is the air temperature now. Returns x (B, T): the two-node rollout
     of the planned u (B, T, 2) from (x0, T_m estimate) with the disturbance held.
+
+    Parameters
+    ----------
+    model:
+        The agent's model of B buildings; only its θ_cost is used.
+    params:
+        The two-node model (or 2R1C, 1/C_m = 0), (B,) each.
+    estimate:
+        The filter's estimate now: mass temperature (°C) and disturbance (kW), (B,) each.
+    problem:
+        This hour's planning problem, one per building: ``x0_c`` (B,) the air temperature
+        now (°C), the forecast ``t_out_c``, ``q_sol_wm2`` (B, T).
+    config:
+        Options; defaults to :class:`~controller.agent.config.AgentConfig`.
+    u_init:
+        (B, T, 2) warm start of the first pass's QP, kW (default: none).
+    cop:
+        COP model of the heat pump.
+    passes:
+        Most plan-and-rollout passes along the mass trajectory, ≥ 1.
+    mass_tol_c:
+        The passes stop once the mass trajectory moves by less than this, °C.
 
     Raises
     ------

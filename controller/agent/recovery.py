@@ -6,10 +6,10 @@ day badly (:func:`controller.agent.hourly.update_state` asks for the fallback), 
 changed in a way small steps cannot follow: a new occupant's habits, a renovation, a mass
 that the 2R1C cannot represent. :func:`reidentify` then refits from scratch: both
 structures (:mod:`controller.learning.structure`), on each of several windows of the newest
-hours (old data of a house that changed mislead), from the model in use and from a
-neutral start, and keeps, per building, the candidate with the lowest held-out multi-step
-error. It succeeds when that error is at most the guard's ``max_mse_c2``; falling back is
-what remains when it does not, and the reason names the step that failed.
+hours (old data of a house that changed mislead), from the model in use, and keeps, per
+building, the candidate with the lowest held-out multi-step error. It succeeds when that
+error is at most the guard's ``max_mse_c2``; falling back is what remains when it does
+not, and the reason names the step that failed.
 """
 
 from __future__ import annotations
@@ -95,6 +95,12 @@ def reidentify(
         (B,) θ_state in use, the start of the fits.
     max_mse_c2:
         Held-out multi-step MSE (°C²) a candidate must not exceed (the guard's threshold).
+    config:
+        Windows, hours held out and fit options; defaults to :class:`RecoveryConfig`.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
     """
     cfg = config or RecoveryConfig()
     B, N = data.t_in_c.shape
@@ -239,6 +245,24 @@ def learn_hour(
     filter run over the history, worse than ``rejection_max_mse_c2`` counts). Where the
     run reaches ``max_rejections``, :func:`reidentify` refits on the whole ``history``;
     only where it fails does the hour fall back.
+
+    Parameters
+    ----------
+    last:
+        The model in use, each field (B,) (1/C_m = 0: a 2R1C building).
+    history:
+        (B, N) the whole hourly history available, newest hour last.
+    window_h:
+        Newest hours the 2R1C buildings' online update learns from.
+    rejections:
+        (B,) int: the run of counted rejections before this hour.
+    config:
+        Options of the agent (guard thresholds, ``max_rejections``); defaults to
+        :class:`~controller.agent.config.AgentConfig`.
+    recovery_config:
+        Options of the re-identification; defaults to :class:`RecoveryConfig`.
+    cop:
+        COP model of the heat pump.
     """
     cfg = config or AgentConfig()
     B, N = history.t_in_c.shape

@@ -182,6 +182,25 @@ def fit_structure(
     and C_m starts at ``init_c_m`` (B,) kWh/°C if given, else at every multiple of C in
     ``config.c_m_starts`` (the lowest criterion wins).
 
+    Parameters
+    ----------
+    data:
+        (B, N) hourly readings and inputs to fit.
+    init:
+        (B,) θ_state to start from (for the two-node model ``T_m`` is the mass
+        temperature at hour 0, °C).
+    structure:
+        ``"2R1C"`` or ``"two-node"``.
+    config:
+        Options; defaults to :class:`StructureConfig`.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+    init_c_m:
+        (B,) starting mass capacitance C_m, kWh/°C (two-node only; default: the
+        multiples ``config.c_m_starts`` of C).
+
     Raises
     ------
     TwoNodeError
@@ -308,7 +327,28 @@ def choose_structure(
     cop: CopModel = DEFAULT_COP,
 ) -> StructureChoice:
     """Fit both structures on all but the newest hours, compare their held-out multi-step
-    MSE, refit the chosen one on all hours. ``init`` (B,) starts both fits."""
+    MSE, refit the chosen one on all hours. ``init`` (B,) starts both fits.
+
+    Parameters
+    ----------
+    data:
+        (B, N) hourly readings and inputs; the newest min(``config.holdout_h``, N // 3)
+        hours are held out for the choice.
+    init:
+        (B,) θ_state that starts both fits (the two-node fit's ``T_m`` starts at the first
+        observed indoor reading, °C, within its bounds).
+    config:
+        Options; defaults to :class:`StructureConfig`.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+
+    Raises
+    ------
+    TwoNodeError
+        When the data are too few to hold out any hours.
+    """
     cfg = config or StructureConfig()
     B, N = data.t_in_c.shape
     hold = min(cfg.holdout_h, N // 3)

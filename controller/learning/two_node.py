@@ -1,9 +1,11 @@
 r"""The two-node grey-box model (air and thermal mass) and its augmented Kalman filter.
 
 State :math:`z = (T, T_m)` in °C, an integrating input disturbance :math:`d` in kW into
-the air node; the 2R1C of :mod:`controller.model.thermal` is the case :math:`1/C_m = 0`. The
-equations, the exact discretisation and the filter are derived in ``docs/model.md``.
+the air node; the 2R1C of :mod:`controller.model.thermal` is the case :math:`1/C_m = 0`.
 Every tensor has the building first.
+
+Derivations and details: docs/model.md, "The two-node model: exact discretisation, augmented
+Kalman filter".
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ class TwoNodeParams:
 
     @property
     def batch_size(self) -> int:
+        """Number of buildings B."""
         return self.base.batch_size
 
     @property
@@ -73,6 +76,7 @@ class TwoNodeParams:
         return [None if v == 0 else 1.0 / v for v in self.inv_c_m.tolist()]
 
     def select(self, index: Tensor | slice | list[int]) -> TwoNodeParams:
+        """The parameters of the buildings ``index`` selects."""
         return TwoNodeParams(self.base.select(index), self.inv_c_m[index])
 
 
@@ -98,8 +102,19 @@ class TwoNodeDynamics:
     drive_kw: Tensor
 
     def step(self, z_c: Tensor, k: int, u_kw: Tensor, d_kw: Tensor) -> Tensor:
-        """(B, 2) state after step ``k`` from ``z_c`` (B, 2) under ``u_kw`` (B, 2), ``d_kw``
-        (B,)."""
+        """(B, 2) state (T, T_m) after step ``k``, °C.
+
+        Parameters
+        ----------
+        z_c:
+            (B, 2) state (air, mass temperature) at the start of the step, °C.
+        k:
+            Index of the step, 0 ≤ k < T.
+        u_kw:
+            (B, 2) electrical power of heat pump and backup heater over the step, kW.
+        d_kw:
+            (B,) input disturbance into the air node over the step, kW.
+        """
         q = (self.heat_per_kw[:, k] * u_kw).sum(-1) + self.drive_kw[:, k] + d_kw
         return torch.einsum("bij,bj->bi", self.Ad, z_c) + self.b * q[:, None]
 
@@ -162,8 +177,19 @@ def discretise_two_node(
 def rollout_two_node(
     dyn: TwoNodeDynamics, z0_c: Tensor, u_kw: Tensor, d_kw: Tensor | None = None
 ) -> Tensor:
-    """(B, T, 2) states after each step from ``z0_c`` (B, 2) under ``u_kw`` (B, T, 2) and
-    a constant disturbance ``d_kw`` (B,) (default 0)."""
+    """(B, T, 2) states (T, T_m) after each step, °C.
+
+    Parameters
+    ----------
+    dyn:
+        The discretised dynamics of B buildings over T steps.
+    z0_c:
+        (B, 2) initial state (air, mass temperature), °C.
+    u_kw:
+        (B, T, 2) electrical power of heat pump and backup heater per step, kW.
+    d_kw:
+        (B,) input disturbance into the air node, held over every step, kW (default 0).
+    """
     d = torch.zeros_like(z0_c[:, 0]) if d_kw is None else d_kw
     z, out = z0_c, []
     for k in range(u_kw.shape[1]):
@@ -252,8 +278,20 @@ def kalman_filter(
 
     The 2R1C buildings (1/C_m = 0) keep T_m at θ_state ``T_m`` (zero prior and process
     variance); without ``config.disturbance`` d stays 0. Unobserved hours are predicted
-    only. The recursion runs in NumPy (a few µs per step for any B); the result is not
-    differentiable.
+    only. The recursion runs in NumPy; the result is not differentiable.
+
+    Parameters
+    ----------
+    params:
+        θ_state and 1/C_m, each (B,); ``T_m`` is the mass temperature at the first hour.
+    data:
+        (B, N) hourly readings and inputs.
+    config:
+        Noise model; defaults to :class:`FilterConfig`.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
     """
     cfg = config or FilterConfig()
     B, N = data.t_in_c.shape
@@ -325,8 +363,25 @@ def multistep_errors(
 
     The filter runs causally over ``data``; from its posterior at hour ``s`` (it has seen
     the readings up to ``s`` only) the model is rolled out ``horizon_h`` hours under the
-    recorded inputs, d held. Returns the (B, S, H) errors prediction − reading and the
+    recorded inputs, d held. Returns the (B, S, H) errors prediction − reading (°C) and the
     (B, S, H) bool mask of the hours that count (observed, inside the data).
+
+    Parameters
+    ----------
+    params:
+        θ_state and 1/C_m, each (B,).
+    data:
+        (B, N) hourly readings and inputs.
+    starts:
+        (S,) int start hours, each in [0, N).
+    horizon_h:
+        Length H of each prediction, hours.
+    config:
+        Noise model of the filter; defaults to :class:`FilterConfig`.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
     """
     res = kalman_filter(params, data, config, dt_h=dt_h, cop=cop)
     with torch.no_grad():
@@ -363,9 +418,29 @@ def heldout_mse(
     dt_h: float = 1.0,
     cop: CopModel = DEFAULT_COP,
 ) -> MultiStep:
-    """(B,) mean squared error of the ``horizon_h``-step predictions started every
+    """(B,) mean squared error (°C²) of the ``horizon_h``-step predictions started every
     ``stride_h`` hours from hour ``first_h`` on (the held-out part; the filter before it
-    uses the readings up to each start only)."""
+    uses the readings up to each start only); NaN where no prediction counts.
+
+    Parameters
+    ----------
+    params:
+        θ_state and 1/C_m, each (B,).
+    data:
+        (B, N) hourly readings and inputs.
+    first_h:
+        First hour of the held-out part, 0 ≤ first_h < N − 1.
+    horizon_h:
+        Length of each prediction, hours.
+    stride_h:
+        Hours between two prediction starts.
+    config:
+        Noise model of the filter; defaults to :class:`FilterConfig`.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+    """
     N = data.hours
     starts = torch.arange(first_h, max(first_h, N - 1), stride_h)
     if starts.numel() == 0:
@@ -397,7 +472,21 @@ def estimate_now(
     dt_h: float = 1.0,
     cop: CopModel = DEFAULT_COP,
 ) -> Estimate:
-    """Run the filter over ``data`` and return the state after its last hour."""
+    """Run the filter over ``data`` and return the state after its last hour.
+
+    Parameters
+    ----------
+    params:
+        θ_state and 1/C_m, each (B,).
+    data:
+        (B, N) hourly readings and inputs.
+    config:
+        Noise model; defaults to :class:`FilterConfig`.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+    """
     with torch.no_grad():
         res = kalman_filter(params, data, config, dt_h=dt_h, cop=cop)
     var = torch.diagonal(res.end_covariance, dim1=1, dim2=2).clamp(min=0)
