@@ -1,34 +1,15 @@
-r"""From an hourly power plan to the setpoint an ordinary thermostat needs to realise it.
+"""From an hourly power plan to the setpoint an ordinary thermostat needs to realise it.
 
 A setpoint-only gateway (a Home Assistant climate entity, a smart thermostat) cannot apply
 a power; it sets the thermostat's setpoint and leaves the power to the thermostat's own
-loop. Serving the plan's end-of-hour temperature :math:`x_1` as the setpoint realises a
-plan badly: a plan that pre-heats at full power gets a thermostat that throttles as the
-room nears :math:`x_1`, and a plan that coasts (no heat, the room cooling from
-:math:`x_0` to :math:`x_1`) gets a thermostat that heats as soon as the room dips below
-:math:`x_1`'s rounded value.
+loop, and the plan's end-of-hour temperature as the setpoint realises a plan badly. Each
+hour is therefore a **coast** (no heat: the setpoint lies below the lowest planned
+temperature of the hour, rounded down), a **pre-heat** (the heat pump near its limit, or
+backup planned: above the highest planned temperature, rounded up) or a **track** (the
+planned end-of-hour temperature, rounded to the nearest step), with ``backup_allowed``
+whether the plan uses backup heat in the hour.
 
-Over one hour of constant (zero-order-hold) power the planned air temperature of the
-one- and two-node models moves monotonically from :math:`x_0` (hour start) to
-:math:`x_1` (hour end), so :math:`[\min(x_0, x_1), \max(x_0, x_1)]` is the planned
-temperature range over the hour. With :math:`P_{HP}, P_{BH}` the hour's planned powers
-and :math:`P_{HP}^{max}` the heat-pump limit, the hour is
-
-* **coast** (:math:`P_{HP} + P_{BH} \le \epsilon`): the setpoint lies ``coast_margin_c``
-  below the lowest planned temperature of the hour, rounded down, so a thermostat
-  following it stays off the whole hour;
-* **pre-heat** (the heat pump within ``saturation`` of its limit,
-  :math:`P_{HP} \ge (1 - \text{saturation}) P_{HP}^{max}`, or backup planned,
-  :math:`P_{BH} \ge \text{backup\_min\_share}\,P_{BH}^{max}`): the setpoint lies
-  ``boost_margin_c`` (``backup_margin_c`` when backup heat is planned) above the highest
-  planned temperature, rounded up, so the thermostat runs at its limit all hour — and,
-  with backup allowed, its staged backup comes in;
-* **track** (otherwise): the setpoint is :math:`x_1`, rounded to the nearest step; the
-  thermostat's own PI loop delivers the partial power that holds it.
-
-``backup_allowed`` is whether the plan uses backup heat in the hour (a trickle below
-``backup_min_share`` of the limit, which a staged heater cannot deliver, does not count).
-Setpoints are rounded to ``step_c`` (a thermostat takes 0.5 °C steps; 0 keeps them unrounded).
+Derivations and details: docs/gateway.md, "From a plan to a setpoint".
 """
 
 from __future__ import annotations
@@ -42,7 +23,8 @@ SetpointMode = Literal["coast", "pre-heat", "track"]
 
 @dataclass(frozen=True)
 class SetpointConfig:
-    """How a plan's hour becomes a thermostat setpoint (see the module docstring).
+    """How a plan's hour becomes a thermostat setpoint (docs/gateway.md, "From a plan to a
+    setpoint").
 
     Attributes
     ----------

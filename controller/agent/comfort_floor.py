@@ -1,30 +1,15 @@
-r"""The comfort floor: no plan predicts the house below ``min_indoor_c``.
+"""The comfort floor: no plan predicts the house below ``min_indoor_c``.
 
 Eq. 7 prices discomfort linearly, so a cheap discomfort price (or a forecast cold spell
-with the heat pump at its limit) can make the cheapest plan let a home cool far below
-its target. A home sets a floor :math:`\underline T` (default 16 °C) below which no plan
-may predict it. It enters the plan twice:
+with the heat pump at its limit) can make the cheapest plan let a home cool far below its
+target. A home sets a floor (default 16 °C) below which no plan may predict it. The MPC
+tracks the target raised to the floor (:func:`floor_target`); after the solve,
+:func:`enforce_floor` rolls the plan out on the model and raises power wherever a
+predicted temperature is below the floor, the heat pump first (latest step first), then
+the backup heater. Where even full power cannot keep the house above the floor, the
+repaired plan recovers as fast as the equipment allows: never a reason to fail.
 
-* the MPC tracks :math:`\max(x_{target,k}, \underline T)` (an away or hold target below
-  the floor is raised to it; :func:`floor_target`);
-* after the solve, a verification step (:func:`enforce_floor`) rolls the plan out on the
-  model and, wherever a predicted temperature :math:`x_{k+1}` is below the floor, raises
-  power until it is not: first the heat pump, latest step first (the cheapest heat: the
-  least time to leak away), from step k back to step 0, then the backup heater in the
-  same order. With :math:`x_{k+1} = A_k x_k + B_{u,k} u_k + f_k`, a power increase
-  :math:`\delta` at step :math:`j \le k` raises :math:`x_{k+1}` by
-  :math:`\delta\,B_{u,j}\prod_{i=j+1}^{k} A_i` (and every later temperature, since
-  :math:`A_i > 0` and :math:`B_u \ge 0`), so repairing the steps in time order never
-  breaks an earlier one. The heat pump is raised within its bound and the household cap,
-  and never into :math:`(0, P_{min})` (minimum modulation: a raise from off goes to at
-  least :math:`P_{min}`, or not at all). The backup heater is raised up to the bound
-  given as ``u_floor_max_kw``: that bound ignores the balance-point lockout, because
-  backup heat is allowed whenever the house is or is predicted to be below the floor.
-
-When even full power from now on cannot keep the house above the floor (it starts far
-below it, or the equipment is too small for the forecast cold), the repaired plan runs
-at full power where that helps, i.e. it recovers as fast as the equipment allows; the
-floor is then as close as the physics permits, never a reason to fail.
+Derivations and details: docs/learning.md, "The comfort floor".
 """
 
 from __future__ import annotations

@@ -81,7 +81,22 @@ def thermostat_histories(
 ) -> tuple[HourlyData, Tensor]:
     """Hourly thermostat histories of the houses: (data, (B,) days). Each house gets its
     own weather (mean −8…10 °C), setpoints (21 °C by day, 16–19 °C by night), limits
-    sized to its loss, history length (hours past it masked out) and sensor noise."""
+    sized to its loss, history length (hours past it masked out) and sensor noise.
+
+    Parameters
+    ----------
+    truth:
+        (B,) true θ_state of the houses.
+    seed:
+        Seed of the weather, setpoints, limits, lengths and noise.
+    min_days, max_days:
+        Range of the history lengths, whole days (each drawn uniformly; the data hold
+        ``max_days`` days plus one hour).
+    noise_c:
+        Standard deviation of the Gaussian sensor noise, °C.
+    resolution_c:
+        The readings are rounded to multiples of this, °C (0: not rounded).
+    """
     B = truth.batch_size
     gen = torch.Generator().manual_seed(seed + 1)
     n = max_days * 24 + 1
@@ -125,7 +140,20 @@ def thermostat_histories(
 def coverage_study(
     count: int, *, seed: int = 0, starts: int = 4, noise_c: float = 0.15
 ) -> tuple[CoverageResult, Identifiability]:
-    """Draw, simulate, fit and check ``count`` houses (see the module docstring)."""
+    """Draw, simulate, fit and check ``count`` houses (see the module docstring).
+
+    Parameters
+    ----------
+    count:
+        Number of houses B drawn (:func:`draw_houses`).
+    seed:
+        Seed of the houses and their histories.
+    starts:
+        Number of starts per house of the multi-start Levenberg–Marquardt fit
+        (:func:`~controller.learning.sysid.fit_state_multistart`).
+    noise_c:
+        Standard deviation of the Gaussian sensor noise, °C.
+    """
     truth = draw_houses(count, seed=seed)
     data, days = thermostat_histories(truth, seed=seed, noise_c=noise_c)
     cfg = SysIdConfig(optimizer="lm", epochs=30)

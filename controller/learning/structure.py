@@ -1,13 +1,15 @@
 r"""Fitting the 2R1C and the two-node model by multi-step prediction from filtered states,
 and choosing between them per building on held-out hours.
 
-Both structures are fitted by the same criterion (``docs/model.md``, "Identification"):
-the squared errors of open-loop predictions ``horizon_h`` hours ahead, each started from
-the augmented Kalman filter's state at a start hour (the filter has seen the readings up
-to that hour only), minimised by Levenberg–Marquardt over bounded raw coordinates (every
-parameter stays inside its physical range by construction) with a weak prior toward the
-start. The structure is chosen on the last ``holdout_h`` hours, which the fit has not
-seen: the two-node model only when it predicts them better by more than ``margin``.
+Both structures are fitted by the same criterion: the squared errors of open-loop
+predictions ``horizon_h`` hours ahead, each started from the augmented Kalman filter's
+state at a start hour (the filter has seen the readings up to that hour only), minimised
+by Levenberg–Marquardt over bounded raw coordinates (every parameter stays inside its
+physical range by construction) with a weak prior toward the start. The structure is
+chosen on the last ``holdout_h`` hours, which the fit has not seen: the two-node model
+only when it predicts them better by more than ``margin``.
+
+Derivations and details: docs/model.md, "Identification and the choice of structure".
 """
 
 from __future__ import annotations

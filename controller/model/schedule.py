@@ -1,19 +1,13 @@
 """Comfort schedule: the indoor target temperature x_target for each hour of the day.
 
 The target is piecewise constant over local clock hours: hour ``h`` (0–23) covers
-``[h:00, h+1:00)``. By default it is 21 °C from 06:00 to 22:00 and an 18 °C setback
-otherwise.
+``[h:00, h+1:00)``; by default 21 °C from 06:00 to 22:00 and an 18 °C setback otherwise.
+A schedule is one day of 24 targets for every day of the week, or a *weekly* schedule of
+seven such days (Monday first, :data:`WEEKDAYS`), with a backward-compatible wire form
+(:meth:`ComfortSchedule.from_wire`, :meth:`ComfortSchedule.to_wire`). The simulation clock
+``t_h`` is hours since 00:00 on 1 January 2023, a Sunday (:data:`CLOCK_EPOCH_WEEKDAY`).
 
-A schedule is either one day of 24 targets for every day of the week, or a *weekly*
-schedule of seven such days (Monday first, :data:`WEEKDAYS`). Its wire form
-(:meth:`ComfortSchedule.from_wire`, :meth:`ComfortSchedule.to_wire`) is backward
-compatible: a list of 24 values is the same every day; an object gives days by name
-(``"mon"`` … ``"sun"``) or by group (``"weekdays"``: Monday to Friday, ``"weekend"``:
-Saturday and Sunday), a day's own key winning over its group's, and every day covered.
-
-The simulation clock ``t_h`` (:meth:`ComfortSchedule.at_hours`) is hours since 00:00 on
-1 January of :data:`controller.sim.weather.NOMINAL_YEAR` (2023), a Sunday
-(:data:`CLOCK_EPOCH_WEEKDAY`); a schedule that is the same every day needs only the hour.
+Derivations and details: docs/model.md, "The comfort schedule".
 """
 
 from __future__ import annotations
@@ -100,7 +94,7 @@ class ComfortSchedule:
     def from_wire(cls, value: Any) -> ComfortSchedule:
         """From the API's form: 24 values (every day), or an object of days (``"mon"`` …
         ``"sun"``) and groups (``"weekdays"``, ``"weekend"``); a day's key wins over its
-        group's and every day must be covered (see the module docstring)."""
+        group's and every day must be covered (docs/model.md, "The comfort schedule")."""
         if isinstance(value, Mapping):
             keys = set(value)
             unknown = keys - set(WEEKDAYS) - set(DAY_GROUPS)
@@ -171,7 +165,8 @@ class ComfortSchedule:
 
     def at_hours(self, t_h: ArrayLike) -> NDArray[np.float64]:
         """Target (°C) at clock times ``t_h``, any shape: hours since any local midnight, or
-        for a weekly schedule since the clock's origin, a Sunday (module docstring)."""
+        for a weekly schedule since the clock's origin, a Sunday (docs/model.md, "The comfort
+        schedule")."""
         t = np.asarray(t_h, dtype=np.float64)
         hour = np.floor(np.mod(t, 24.0) + 1e-9).astype(int) % 24
         if self.weekly_c is None:

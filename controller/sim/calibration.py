@@ -1,31 +1,16 @@
-r"""θ_cost for the simulator's MPC, calibrated to the tariff and weights of the run.
+"""θ_cost for the simulator's MPC, calibrated to the tariff and weights of the run.
 
 ``bldgctl simulate --controller mpc`` plans with the house's θ_state; without a θ_cost in
 the house file (or ``--theta-cost``) it calibrates one against Eq. 7 with the run's own
 prices, the way the service calibrates a building against its configured prices
 (:func:`controller.learning.initial_calibration`, Appendix B.2): energy-only tariffs
-(:math:`w_d = 0`), time-of-use prices and the demand charge each get their own θ_cost,
-instead of one derived for the default weights.
+(w_d = 0), time-of-use prices and the demand charge each get their own θ_cost. The
+calibration runs on 24-hour problems from the days before the controller's first hour,
+with the tariff's mean energy price; the candidates (the starts, their calibrated θ_cost
+and scaled variants of the best) are then scored by running the MPC in closed loop on the
+model (:func:`closed_loop_reward`), and the best-scoring one per house is kept.
 
-Problems. ``windows`` 24-hour planning problems, one every ``stride_h`` hours, from the
-days before the controller's first hour (after it, when the weather year has too few
-hours before it): the house starts at the comfort target, the forecast is the weather of
-that day, the target the comfort schedule, the bounds the equipment's limits.
-
-Prices. θ_cost is calibrated with the Eq. 7 prices :math:`w_c`, :math:`w_d` and the mean
-energy price :math:`\bar w_e` of the tariff over the problems' hours; the tariff's shape
-enters every hourly plan through κ (:mod:`controller.agent.problem`), itself chosen against
-Eq. 7 with the hourly prices.
-
-Selection in closed loop. The calibration maximises the reward of open-loop 24-hour plans,
-but the MPC acts in receding horizon: a θ_cost that looks best over one plan (holding the
-target with backup heat once the peak is free, say) need not be best hour after hour.
-So the candidates — each start (:func:`initial_cost_guess` and those given), each start's
-calibrated θ_cost, and the best calibrated one with its comfort weight O and its backup
-weight R2 scaled by factors of 0.3–10 — are scored by running the MPC in closed loop on
-the model itself over the first ``score_h`` hours of the calibration days (hourly plans,
-the first hour applied, Eq. 7 with the hourly prices and a daily peak), and the
-best-scoring one per house is kept.
+Derivations and details: docs/simulation.md, "θ_cost for the simulator's MPC".
 """
 
 from __future__ import annotations
@@ -148,6 +133,26 @@ def closed_loop_reward(
     hourly problem (the tariff's κ included), applies the first hour and moves to the
     model's predicted temperature; it starts at the comfort target. The reward sums
     energy (hourly price), discomfort and each day's peak (w_d per kW of the day's max).
+
+    Parameters
+    ----------
+    params:
+        θ_state (B,), the model the MPC plans with and the house it runs on.
+    costs:
+        (K, B, 3) candidate θ_cost (O, R1, R2).
+    env:
+        Weather and comfort schedule.
+    weights:
+        The run's prices: w_c ($/°C/h), w_d ($/kW) and the energy tariff w_e ($/kWh, flat
+        or hourly).
+    u_max_kw:
+        (B, 2) equipment limits, kW.
+    t0_h:
+        Clock time of the first closed-loop hour, h.
+    hours:
+        Number of closed-loop hours scored.
+    cop:
+        COP model.
     """
     from controller.agent import hourly as agent
     from controller.learning import CalibrationState

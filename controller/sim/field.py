@@ -1,49 +1,17 @@
-r"""Field conditions for simulated runs: the faults a real house, sensor and gateway add.
+"""Field conditions for simulated runs: the faults a real house, sensor and gateway add.
 
 Each fault is a small, seeded, reusable component; :class:`FieldConditions` bundles them
 with the gateway mode, and :class:`FieldEnvironment` carries them through
 :func:`controller.sim.closed_loop.run_closed_loop` (in-process runs) and
 :class:`service.demo.house.SimulatedHouse` / :mod:`service.demo.gateway_loop` (runs
-through the API), so both paths apply the same faults. The defaults are the magnitudes of
-issue #17:
+through the API), so both paths apply the same faults: :class:`ForecastErrors` (growing
+with the lead time), :class:`SensorFaults` (noise and rounding), :class:`LostSamples`,
+:class:`GatewayOutages` (the gateway runs its fallback schedule meanwhile), and a ``power``
+or ``setpoint`` gateway (the house's PI thermostat follows the setpoint that
+:func:`controller.setpoint.hour_setpoint` derives from the plan). The defaults are the
+magnitudes of issue #17.
 
-* :class:`ForecastErrors` — the forecast a controller plans with departs from the weather
-  the house will see, more so the further ahead. For a forecast issued at clock time
-  :math:`t_0`, hour :math:`k` (lead :math:`L = k + 1` hours) gets
-
-  .. math::
-
-      \hat T_{out,k} = T_{out,k} + \sigma(L)\,z_k, \qquad
-      \sigma(L) = \sigma_1 + (\sigma_{24} - \sigma_1)\,\frac{L - 1}{23},\qquad
-      z_k = \rho z_{k-1} + \sqrt{1 - \rho^2}\,\varepsilon_k,
-
-  (σ₁ = 0.6 °C, σ₂₄ = 2.5 °C, ρ = 0.9 per hour, :math:`z_0, \varepsilon_k \sim N(0, 1)`),
-  and the irradiance of each calendar day in the horizon is off by one lognormal factor
-  :math:`\hat Q_{sol} = \min(Q_{sol}\exp(s\,\zeta_d - s^2/2),\ 1361)`, s = 0.35
-  (mean-preserving before the cap at the solar constant, which only the sunniest hours
-  of a factor well above 1 reach).
-  The draws depend only on the seed and the issue time, so a forecast is the same however
-  often it is asked for.
-* :class:`SensorFaults` — the indoor reading is the true air temperature plus white
-  Gaussian noise (σ 0.15 °C, in place of the house file's own sensor noise), rounded to
-  the sensor's resolution (0.1 °C).
-* :class:`LostSamples` — each 5-minute telemetry row is lost with probability 3 %
-  (independently); a lost row never reaches the controller.
-* :class:`GatewayOutages` — the gateway loses its connection ``per_week`` times a week
-  for ``duration_h`` hours (4 h), starting at a whole hour drawn uniformly in each
-  week of the clock. Meanwhile it runs the last ``fallback_schedule`` it received: its
-  local thermostat toward the comfort schedule, backup allowed; its telemetry is buffered
-  and reaches the controller after the outage.
-* ``gateway`` — ``power`` applies the planned powers; ``setpoint`` is a setpoint-only
-  gateway: the house's own PI thermostat with staged backup
-  (:class:`controller.sim.thermostat.ThermostatController`) follows the setpoint and
-  ``backup_allowed`` that :func:`controller.setpoint.hour_setpoint` derives from the
-  controller's plan every hour.
-
-Controllers that plan expose ``last_hour_plan`` (:class:`HourPlanTrace`) for the
-setpoint translation; a controller without one (the thermostat, the oracle) has its
-powers applied under either gateway. The thermostat baseline *is* the house's thermostat:
-an outage changes nothing for it.
+Derivations and details: docs/simulation.md, "Field conditions".
 """
 
 from __future__ import annotations
@@ -83,7 +51,7 @@ def _stream(seed: int, kind: int, *keys: float) -> np.random.Generator:
 
 @dataclass(frozen=True)
 class ForecastErrors:
-    """Forecast errors that grow with the lead time (module docstring).
+    """Forecast errors that grow with the lead time (docs/simulation.md, "Field conditions").
 
     Attributes
     ----------
@@ -148,7 +116,7 @@ class ForecastErrors:
 
 @dataclass(frozen=True)
 class SensorFaults:
-    """A noisy indoor sensor with a finite resolution (module docstring).
+    """A noisy indoor sensor with a finite resolution (docs/simulation.md, "Field conditions").
 
     Attributes
     ----------
@@ -295,6 +263,8 @@ class FieldEnvironment(Environment):
     field: FieldConditions = field(default_factory=FieldConditions)
 
     def hourly_forecast(self, t0_h: float, hours: int) -> HourlyForecast:
+        """The forecast for ``hours`` hours from ``t0_h``, with the field's forecast errors
+        (issued at ``t0_h``) where there are any."""
         perfect = super().hourly_forecast(t0_h, hours)
         errors = self.field.forecast
         return perfect if errors is None else errors.apply(t0_h, perfect)
@@ -343,6 +313,7 @@ class FieldStats:
         return modes
 
     def count(self, mode: str) -> None:
+        """Count one more 5-minute step in ``mode`` (``"outage"``, ``"setpoint"``, ``"power"``)."""
         self.steps[mode] = self.steps.get(mode, 0) + 1
 
 

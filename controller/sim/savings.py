@@ -67,7 +67,27 @@ def estimate_run(
     house: int = 0,
 ) -> RunEstimate:
     """The savings estimate of one house of ``result`` from the model ``theta_state`` (and
-    its relative standard errors) against the run's metered bill."""
+    its relative standard errors) against the run's metered bill.
+
+    Parameters
+    ----------
+    result:
+        The closed-loop run; its posted telemetry (5-minute steps, whole hours) is read.
+    weights:
+        The run's prices: the energy tariff ($/kWh) and the demand price w_d ($/kW).
+    theta_state:
+        The model's θ_state by name (units of :mod:`controller.model.params`).
+    u_max_kw:
+        Heat-pump and backup-heater limits, kW.
+    rel_se:
+        Relative standard error per parameter (see
+        :func:`controller.savings.parameter_members`; None: the nominal member only, so a
+        band of zero width).
+    cop:
+        COP model of the heat pump.
+    house:
+        Index of the house in ``result``.
+    """
     steps = steps_of_run(result, weights, house)
     params, members = parameter_members(theta_state, rel_se)
     base = simulate_baseline(steps, params, u_max_kw, cop, members=members)
