@@ -1,13 +1,15 @@
 r"""Fitting the 2R1C and the two-node model by multi-step prediction from filtered states,
 and choosing between them per building on held-out hours.
 
-Both structures are fitted by the same criterion (``docs/model.md``, "Identification"):
-the squared errors of open-loop predictions ``horizon_h`` hours ahead, each started from
-the augmented Kalman filter's state at a start hour (the filter has seen the readings up
-to that hour only), minimised by Levenberg–Marquardt over bounded raw coordinates (every
-parameter stays inside its physical range by construction) with a weak prior toward the
-start. The structure is chosen on the last ``holdout_h`` hours, which the fit has not
-seen: the two-node model only when it predicts them better by more than ``margin``.
+Both structures are fitted by the same criterion: the squared errors of open-loop
+predictions ``horizon_h`` hours ahead, each started from the augmented Kalman filter's
+state at a start hour (the filter has seen the readings up to that hour only), minimised
+by Levenberg–Marquardt over bounded raw coordinates (every parameter stays inside its
+physical range by construction) with a weak prior toward the start. The structure is
+chosen on the last ``holdout_h`` hours, which the fit has not seen: the two-node model
+only when it predicts them better by more than ``margin``.
+
+Derivations and details: docs/model.md, "Identification and the choice of structure".
 """
 
 from __future__ import annotations
@@ -182,6 +184,25 @@ def fit_structure(
     and C_m starts at ``init_c_m`` (B,) kWh/°C if given, else at every multiple of C in
     ``config.c_m_starts`` (the lowest criterion wins).
 
+    Parameters
+    ----------
+    data:
+        (B, N) hourly readings and inputs to fit.
+    init:
+        (B,) θ_state to start from (for the two-node model ``T_m`` is the mass
+        temperature at hour 0, °C).
+    structure:
+        ``"2R1C"`` or ``"two-node"``.
+    config:
+        Options; defaults to :class:`StructureConfig`.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+    init_c_m:
+        (B,) starting mass capacitance C_m, kWh/°C (two-node only; default: the
+        multiples ``config.c_m_starts`` of C).
+
     Raises
     ------
     TwoNodeError
@@ -308,7 +329,28 @@ def choose_structure(
     cop: CopModel = DEFAULT_COP,
 ) -> StructureChoice:
     """Fit both structures on all but the newest hours, compare their held-out multi-step
-    MSE, refit the chosen one on all hours. ``init`` (B,) starts both fits."""
+    MSE, refit the chosen one on all hours. ``init`` (B,) starts both fits.
+
+    Parameters
+    ----------
+    data:
+        (B, N) hourly readings and inputs; the newest min(``config.holdout_h``, N // 3)
+        hours are held out for the choice.
+    init:
+        (B,) θ_state that starts both fits (the two-node fit's ``T_m`` starts at the first
+        observed indoor reading, °C, within its bounds).
+    config:
+        Options; defaults to :class:`StructureConfig`.
+    dt_h:
+        Step length, hours.
+    cop:
+        COP model of the heat pump.
+
+    Raises
+    ------
+    TwoNodeError
+        When the data are too few to hold out any hours.
+    """
     cfg = config or StructureConfig()
     B, N = data.t_in_c.shape
     hold = min(cfg.holdout_h, N // 3)
