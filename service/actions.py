@@ -323,15 +323,22 @@ def current_action_span(
     schedule's — are rounded to that step, as thermostats take them.
     """
     action, span = _current_action_span(session, building, at_ts, carry_over_h)
+    return served(action, setpoint_step_c), span
+
+
+def served(action: Action, setpoint_step_c: float | None) -> Action:
+    """``action`` as ``/action`` serves it: its setpoints (the hour's and the fallback
+    schedule's) rounded to ``setpoint_step_c`` °C, as thermostats take them (None, 0: as
+    computed)."""
     if not setpoint_step_c:
-        return action, span
+        return action
     step = float(setpoint_step_c)
     schedule = tuple(
         replace(s, setpoint_c=round_setpoint(s.setpoint_c, step, "nearest"))
         for s in action.fallback_schedule
     )
     rounded = round_setpoint(action.setpoint_c, step, "nearest")
-    return replace(action, setpoint_c=rounded, fallback_schedule=schedule), span
+    return replace(action, setpoint_c=rounded, fallback_schedule=schedule)
 
 
 def _current_action_span(

@@ -20,8 +20,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from controller.model.params import ParamBounds, ThermalParams
 from controller.model.thermal import simulate_hours
-from controller.setpoint import SetpointConfig, hour_setpoint
+from controller.setpoint import SetpointConfig, hour_setpoint, round_setpoint
 from controller.units import HOUR_S
+from service.core.settings import Settings
 from service.cycle.scheduling.runner import run_cycle, run_due_cycles
 from service.db.engine import make_engine
 from service.db.models import Building, CycleRun
@@ -100,7 +101,9 @@ def test_first_fit_publishes_plausible_parameters_and_an_mpc_plan(db_url: str) -
         )
         assert plan.setpoint_c == pytest.approx(served.setpoint_c, abs=1e-3)
         assert plan.reason.endswith(f"({served.mode}).")
-        assert out.action_json()["setpoint_c"] == plan.setpoint_c
+        # The cycle answers what /action serves: the stored setpoint rounded to the step.
+        step = Settings().setpoint_step_c
+        assert out.action_json()["setpoint_c"] == round_setpoint(plan.setpoint_c, step, "nearest")
         assert set(out.phases_s) >= {"resample", "fit", "learn", "calibrate", "forecast"}
         assert out.phases_s["fit"] > 0 and out.phases_s["learn"] == 0
         with factory() as s:

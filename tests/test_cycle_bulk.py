@@ -218,7 +218,8 @@ def test_bad_buildings_cost_only_themselves(
         remove_listener(heard.append)
     out = {o.building_id: o for o in report.outcomes}
     assert set(report.skipped) == {"h3", "h4"}
-    assert isinstance(report.skipped["h3"], IndexError)
+    # The weekly schedule table of 0 setpoints cannot be read: its inputs fail, alone.
+    assert isinstance(report.skipped["h3"], ValueError)
     assert out["h2"].source == "fallback" and out["h2"].learning["fallback_kind"] == (
         "implausible-temperature"
     )

@@ -142,9 +142,7 @@ def test_buildings_calibrate_independently_in_one_batch() -> None:
     other = ThermalParams.create(C=4.0, R_m=3.0, R_out=8.0, T_m=18.0, eta=0.9, alpha=1.5)
     both_params = ThermalParams.from_tensor(torch.cat([TRUE.stack(), other.stack()]))
     p1 = _problems(building=1, seed=5)
-    both = PlanningProblems(
-        *(torch.cat([getattr(PROBLEMS, f), getattr(p1, f)]) for f in PROBLEMS.__dataclass_fields__)
-    )
+    both = PlanningProblems.concat([PROBLEMS, p1])
     weights = RewardWeights(w_c=0.2)
     cfg = InitialCalibrationConfig(max_iter=15)
     joint = initial_calibration(both_params, both, weights, config=cfg)

@@ -31,6 +31,7 @@ from service.db.models import (
     TelemetryHourly,
 )
 from service.db.session import make_sessionmaker
+from service.repo.keys import create_key
 from service.repo.params import newest_version_numbers
 from service.retention import (
     CALIBRATION_REASONS,
@@ -44,6 +45,7 @@ from service.retention import (
     purge_lock,
     versions_to_keep,
 )
+from tests.helpers.api import auth
 from tests.helpers.cycle import FAST, new_building, thermostat_samples
 
 DAYS = 8
@@ -405,6 +407,9 @@ def test_metrics_scrape_reads_one_index_entry_per_building(tmp_path: Path) -> No
             {"building_id": "b2", "version": k, "theta_state": THETA, "reason": "x",
              "created_ts": k} for k in range(1, 501)
         ])  # fmt: skip
+    with application.state.sessionmaker() as session:
+        token = create_key(session, role="operator")[1]  # /metrics needs an operator key
+        session.commit()
     statements: list[tuple[str, Any]] = []
 
     def _capture(_c: Any, _cur: Any, stmt: str, params: Any, _ctx: Any, _many: bool) -> None:
@@ -413,7 +418,7 @@ def test_metrics_scrape_reads_one_index_entry_per_building(tmp_path: Path) -> No
     event.listen(engine, "before_cursor_execute", _capture)
     try:
         with TestClient(application) as client:
-            body = client.get("/metrics").text
+            body = client.get("/metrics", headers=auth(token)).text
         assert 'bldgctl_parameter_versions{building="b2"} 500.0' in body
         event.remove(engine, "before_cursor_execute", _capture)
         plans = []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ from typer.testing import CliRunner
 from controller.kpis import CostWeights, compute_kpis
 from controller.model.schedule import ComfortSchedule
 from controller.sim.closed_loop import ClosedLoopResult, Environment, run_closed_loop
-from controller.sim.controllers import build_controller
+from controller.sim.controllers import build_controller, default_cost_params
 from controller.sim.house import load_house
 from controller.sim.overrides import (
     Equipment,
@@ -46,10 +47,14 @@ def _run(
     away: tuple[Override, ...] = (),
     weights: CostWeights | None = None,
 ) -> ClosedLoopResult:
-    schedule = OverrideSchedule.wrap(HOUSE.schedule, holds, away)
+    weights = weights or CostWeights()
+    # One price-derived θ_cost, as every run here compares home features, not calibrations
+    # (without a θ_cost the simulator calibrates one per run: tests/test_sim_calibration.py).
+    house = replace(HOUSE, theta_cost=default_cost_params(HOUSE, weights).to_dicts()[0])
+    schedule = OverrideSchedule.wrap(house.schedule, holds, away)
     env = Environment(YEAR, schedule)
-    truth = TrueHouse.from_houses([HOUSE])
-    ctrl = build_controller(name, [HOUSE], truth, env, weights or CostWeights(), equipment)
+    truth = TrueHouse.from_houses([house])
+    ctrl = build_controller(name, [house], truth, env, weights, equipment)
     return run_closed_loop(truth, env, ctrl, START_DAY, days)
 
 

@@ -77,10 +77,7 @@ def calibration_problems(
             for b in range(data.batch_size)
         ]
     )
-    problems = PlanningProblems.from_windows(win, u_max_kw)
-    fields = PlanningProblems.__dataclass_fields__
-    kept = {f: None if (v := getattr(problems, f)) is None else v[keep] for f in fields}
-    return PlanningProblems(**kept)  # type: ignore[arg-type]  # only away_steps may be None
+    return PlanningProblems.from_windows(win, u_max_kw).select(keep)
 
 
 def _best_calibration(

@@ -3,6 +3,8 @@ learning layer that planning, calibration, shaping and the away passes all take.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -57,6 +59,23 @@ class PlanningProblems:
             u_min_kw=torch.zeros_like(hi),
             u_max_kw=hi,
         )
+
+    def select(self, index: Tensor) -> PlanningProblems:
+        """The problems at ``index`` (an int64 index or a bool mask over P), every field."""
+        fields = dataclasses.fields(PlanningProblems)
+        parts = {f.name: None if (v := getattr(self, f.name)) is None else v[index] for f in fields}
+        return PlanningProblems(**parts)  # type: ignore[arg-type]  # only away_steps may be None
+
+    @staticmethod
+    def concat(batches: Sequence[PlanningProblems]) -> PlanningProblems:
+        """One batch of the problems of ``batches``, in order (``building`` kept as given);
+        ``away_steps`` is None unless every batch has it."""
+        parts: dict[str, Tensor | None] = {}
+        for f in dataclasses.fields(PlanningProblems):
+            values = [getattr(b, f.name) for b in batches]
+            present = [v for v in values if v is not None]
+            parts[f.name] = torch.cat(present) if len(present) == len(values) else None
+        return PlanningProblems(**parts)  # type: ignore[arg-type]
 
     @property
     def count(self) -> int:

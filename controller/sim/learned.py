@@ -272,9 +272,7 @@ class LearnedMpcController:
         win = cut_windows(data, target, cfg.horizon_h, cfg.calibration_stride_h)
         keep = torch.arange(win.count)[-cfg.calibration_windows :]
         problems = PlanningProblems.from_windows(win, self.u_max)
-        problems = PlanningProblems(
-            *(getattr(problems, f)[keep] for f in PlanningProblems.__dataclass_fields__)
-        )
+        problems = problems.select(keep)
         start_hour = torch.as_tensor(np.round(first_h + win.start[keep].numpy()) % 24)
         result = shaped_initial_calibration(
             self.model.params,

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field, replace
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.actions import Action
+from service.actions import Action, served
 from service.core.clock import Clock, SystemClock, hour_floor
 from service.core.errors import NotFoundError
 from service.core.settings import Settings
@@ -133,7 +133,9 @@ def _run_chunk(
         )  # fmt: skip
         share = {k: v / max(1, len(todo)) for k, v in timer.seconds.items()}
         with timer.phase("write"):
-            written = _write(factory, todo, decisions, started, clock, share, report)
+            written = _write(
+                factory, todo, decisions, started, clock, share, report, settings.setpoint_step_c
+            )
     share = {k: v / max(1, len(written)) for k, v in timer.seconds.items()}
     report.outcomes.extend(replace(o, phases_s=dict(share)) for o in written)
     return timer
@@ -147,6 +149,7 @@ def _write(
     clock: Clock,
     phases: dict[str, float],
     report: BatchReport,
+    setpoint_step_c: float,
 ) -> list[CycleOutcome]:
     pairs = list(zip(todo, decisions, strict=True))
     if not pairs:
@@ -160,7 +163,10 @@ def _write(
         log.exception("writing %d cycle outcomes in one transaction failed: one by one", len(pairs))
     else:
         notify_plans_changed(i.building_id for i in todo)  # after the commit
-        return [_outcome(i, d, *s, phases) for (i, d), s in zip(pairs, stored, strict=True)]
+        return [
+            _outcome(i, d, *s, phases, setpoint_step_c)
+            for (i, d), s in zip(pairs, stored, strict=True)
+        ]
     outcomes = []
     for inputs, d in pairs:
         try:
@@ -174,7 +180,7 @@ def _write(
             report.skipped[inputs.building_id] = exc
             continue
         notify_plans_changed([inputs.building_id])
-        outcomes.append(_outcome(inputs, d, *one, phases))
+        outcomes.append(_outcome(inputs, d, *one, phases, setpoint_step_c))
     return outcomes
 
 
@@ -184,7 +190,9 @@ def _outcome(
     action: Action,
     version: int | None,
     phases: dict[str, float],
+    setpoint_step_c: float,
 ) -> CycleOutcome:
+    """What the cycle did; its action as ``/action`` serves it (setpoints rounded)."""
     return CycleOutcome(
         building_id=inputs.building_id,
         hour_ts=inputs.hour_ts,
@@ -193,7 +201,7 @@ def _outcome(
         phases_s=dict(phases),
         param_version=version,
         learning=d.learning,
-        action=action.as_json(),
+        action=served(action, setpoint_step_c).as_json(),
     )
 
 
