@@ -84,9 +84,10 @@ def test_a_burst_of_hundreds_from_one_key_is_429(
         started = time.monotonic()
         statuses = [client.get(path, headers=operator).status_code for _ in range(300)]
         elapsed = time.monotonic() - started
-        allowed = 50 + 5.0 * elapsed + 1  # the burst, and what refilled meanwhile
+        # The burst less the one token the POST above took, and what refilled meanwhile.
+        allowed = 49 + 5.0 * elapsed + 1
         ok = sum(s == 200 for s in statuses)
-        assert 50 <= ok <= allowed, (ok, elapsed)
+        assert 49 <= ok <= allowed, (ok, elapsed)
         assert statuses.count(429) == 300 - ok
         refused = client.get(path, headers=operator)
         assert refused.status_code == 429

@@ -50,7 +50,9 @@ export function savingsView(s) {
   const headline = saved === null || saved === undefined
     ? el("p", { class: "big", id: "savings-headline" }, `Bill so far: $${fmt(p.bill_usd, 2)}`)
     : el("p", { class: "big", id: "savings-headline" },
-      `You saved $${fmt(saved, 2)} (${pct(p.savings_pct)})`,
+      saved >= 0
+        ? `You saved $${fmt(saved, 2)} (${pct(p.savings_pct)})`
+        : `You paid $${fmt(-saved, 2)} more (${pct(-p.savings_pct)})`,
       band ? el("span", { class: "small muted" }, ` likely between ${fmt(band[0], 1)} and ${fmt(band[1], 1)} %`) : null);
   return [
     headline,
