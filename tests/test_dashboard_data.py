@@ -258,6 +258,19 @@ def test_fleet_state(client: TestClient, seeded: Seeded, keys: dict[str, str]) -
     assert [r["id"] for r in scoped["buildings"]] == ["demo"]
 
 
+def test_fleet_is_paged(client: TestClient, seeded: Seeded, keys: dict[str, str]) -> None:
+    first = client.get("/v1/dashboard/fleet?limit=1", headers=auth(keys["operator"]))
+    assert first.status_code == 200, first.text
+    body = first.json()
+    assert [r["id"] for r in body["buildings"]] == ["demo"]
+    assert body["next"] == "/v1/dashboard/fleet?limit=1&after=demo"
+    assert first.headers["link"] == f'<{body["next"]}>; rel="next"'
+    last = _get(client, body["next"], keys["operator"])
+    assert [r["id"] for r in last["buildings"]] == ["other"] and last["next"] is None
+    too_many = client.get("/v1/dashboard/fleet?limit=1001", headers=auth(keys["operator"]))
+    assert too_many.status_code == 422 and "limit" in too_many.text
+
+
 def _scoped_operator(client: TestClient, keys: dict[str, str]) -> str:
     from service.repo.keys import create_key
 

@@ -13,13 +13,14 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, FastAPI, Query
+from fastapi import APIRouter, Depends, FastAPI, Query, Request, Response
 from fastapi.responses import FileResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from controller.units import HOUR_S
 from service.api.auth import OPERATOR_ONLY, PRICE, Principal
 from service.api.deps import (
+    BUILDING_ID_PATTERN,
     Access,
     ClockDep,
     PrincipalDep,
@@ -28,6 +29,7 @@ from service.api.deps import (
     building_access,
     role_access,
 )
+from service.api.paging import buildings_page, link_next, relative_url
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import IsoDatetime
 from service.core.errors import FieldError
@@ -37,7 +39,6 @@ from service.dashboard.fleet import FRESH_S, fleet_rows
 from service.dashboard.history import fallback_events, param_history
 from service.dashboard.plan import plan_view
 from service.dashboard.series import kpis_between, telemetry_window
-from service.repo.buildings import list_buildings
 from service.repo.telemetry import sample_span
 
 DAY_S = 24 * HOUR_S
@@ -85,11 +86,27 @@ def whoami(principal: PrincipalDep) -> dict[str, Any]:
 
 
 @router.get("/fleet")
-def fleet(principal: OperatorDep, session: SessionDep, clock: ClockDep) -> dict[str, Any]:
-    """Every building the operator key may see, with its state."""
+def fleet(
+    request: Request,
+    response: Response,
+    principal: OperatorDep,
+    session: SessionDep,
+    clock: ClockDep,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 200,
+    after: Annotated[
+        str | None,
+        Query(pattern=BUILDING_ID_PATTERN, description="Cursor: the last id of a page."),
+    ] = None,
+) -> dict[str, Any]:
+    """The buildings the operator key may see, with their state, by id and paged: ``next``
+    (and a relative ``Link: <…>; rel="next"`` header) names the next page, null on the
+    last."""
     only = None if principal.building_id is None else [principal.building_id]
-    rows = fleet_rows(session, list_buildings(session, only_ids=only), now_ts=clock.now_ts())
-    return {"fresh_after_s": FRESH_S, "buildings": rows}
+    page, cursor = buildings_page(session, only_ids=only, after_id=after, limit=limit)
+    rows = fleet_rows(session, page, now_ts=clock.now_ts())
+    nxt = None if cursor is None else relative_url(request, after=cursor)
+    link_next(response, nxt)
+    return {"fresh_after_s": FRESH_S, "buildings": rows, "next": nxt}
 
 
 @router.get(_BUILDING + "/telemetry")

@@ -45,14 +45,38 @@ export async function renderFleet(main) {
     main.replaceChildren(el("h1", {}, "Fleet"), notice(err, "the fleet"));
     return;
   }
+  const body = el("tbody", {}, data.buildings.map((b) => row(b, data.fresh_after_s)));
   const table = el("table", { class: "data fleet", id: "fleet-table" },
     el("thead", {}, el("tr", {},
       ["building", "data", "last cycle", "now serving", "θ_state", "w_c ($/°C·h)"].map((h) => el("th", {}, h)))),
-    el("tbody", {}, data.buildings.map((b) => row(b, data.fresh_after_s))));
+    body);
+  const count = el("p", { class: "muted", id: "fleet-count" });
+  let shown = data.buildings.length;
+  let next = data.next;
+  const more = el("button", { type: "button", id: "fleet-more" }, "More buildings");
+  const update = () => {
+    count.textContent = `${shown} building(s)${next ? " so far" : ""}. Data are fresh while the newest sample is at most ${data.fresh_after_s / 60} minutes old.`;
+    more.hidden = !next;
+  };
+  // The fleet is paged: each click loads the next page (the server's relative `next`).
+  more.addEventListener("click", async () => {
+    more.disabled = true;
+    try {
+      const page = await api(next.replace(/^\//, ""));
+      page.buildings.forEach((b) => body.append(row(b, page.fresh_after_s)));
+      shown += page.buildings.length;
+      next = page.next;
+    } catch (err) {
+      more.replaceWith(notice(err, "the next page of the fleet"));
+    }
+    more.disabled = false;
+    update();
+  });
+  update();
   main.replaceChildren(
     el("h1", {}, "Fleet"),
-    el("p", { class: "muted" }, `${data.buildings.length} building(s). Data are fresh while the newest sample is at most ${data.fresh_after_s / 60} minutes old.`),
-    data.buildings.length ? el("div", { class: "card scroll" }, table)
+    count,
+    data.buildings.length ? el("div", { class: "card scroll" }, table, more)
       : el("p", { class: "notice" }, "No buildings yet: create one with POST /v1/buildings."),
   );
 }
