@@ -148,3 +148,22 @@ def test_fast_answers_skip_fastapi(pair: tuple[TestClient, TestClient, FastAPI])
     assert reached == []
     assert f.get(URL, headers=gw, params={"at": "2024-01-15T05:30:00Z"}).status_code == 200
     assert reached == [URL]
+
+
+def test_a_failing_fast_path_leaves_the_answer_to_the_app(
+    pair: tuple[TestClient, TestClient, FastAPI], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An exception inside the fast path is logged and the app answers as without it."""
+    f, s, app = pair
+    op = _key(app, "operator", None)
+    assert f.post("/v1/buildings", json=BUILDING, headers=op).status_code == 201
+    gw = _key(app, "gateway", "house-1")
+    assert f.get(URL, headers=gw).status_code == 200  # fills the caches through the app
+    fast = app.fast_path  # type: ignore[attr-defined]
+    assert fast is not None
+
+    def broken(*_: Any) -> None:
+        raise RuntimeError("injected fast-path bug")
+
+    monkeypatch.setattr(fast, "_principal", broken)
+    assert _same(f, s, URL, gw) == 200

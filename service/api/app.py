@@ -78,8 +78,15 @@ class BldgctlApi(FastAPI):
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         fast = self.fast_path
-        if fast is not None and await fast.answer(scope, receive, send):
-            return
+        if fast is not None:
+            try:
+                if await fast.answer(scope, receive, send):
+                    return
+            except Exception:
+                # A bug in the fast path must not become uvicorn's 500 text/plain: it sends
+                # nothing before it can answer, so the app answers (its errors are
+                # problem+json).
+                log.exception("the /action fast path failed; the app answers instead")
         await super().__call__(scope, receive, send)
 
 
