@@ -10,16 +10,23 @@ resolves them against the URL it sent the request to.
 from __future__ import annotations
 
 from collections.abc import Collection
+from typing import Annotated
 from urllib.parse import urlencode
 
-from fastapi import Request, Response
+from fastapi import Query, Request, Response
 from sqlalchemy import and_, or_, select
 from sqlalchemy.orm import Session
 
-from service.api.deps import MAX_INT32
+from service.api.deps import BUILDING_ID_PATTERN, MAX_INT32
 from service.core.errors import FieldError, InvalidError
 from service.db.models import AwayPeriod, Building
 
+#: Page size of a building list (``GET /v1/buildings``, the fleet dashboard).
+BuildingLimit = Annotated[int, Query(ge=1, le=1000)]
+#: Cursor of a building list: the last id of the page before.
+BuildingAfter = Annotated[
+    str | None, Query(pattern=BUILDING_ID_PATTERN, description="Cursor: the last id of a page.")
+]
 #: Cursor of the away list: ``<start epoch s>-<id>`` of the last item of the page before.
 AWAY_CURSOR = r"^\d{1,12}-\d{1,10}$"
 

@@ -6,12 +6,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 
 from controller.agent.comfort_floor import DEFAULT_MIN_INDOOR_C
 from service.api.auth import OPERATOR_ONLY, PRICE, Principal
 from service.api.deps import (
-    BUILDING_ID_PATTERN,
     Access,
     ClockDep,
     SessionDep,
@@ -24,7 +23,13 @@ from service.api.home_schemas import (
     lowest_setpoint_c,
     settings_errors,
 )
-from service.api.paging import buildings_page, link_next, relative_url
+from service.api.paging import (
+    BuildingAfter,
+    BuildingLimit,
+    buildings_page,
+    link_next,
+    relative_url,
+)
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import BuildingCreate, BuildingOut
 from service.core.errors import FieldError, InvalidError
@@ -89,11 +94,8 @@ def list_all(
     response: Response,
     principal: OperatorDep,
     session: SessionDep,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    after: Annotated[
-        str | None,
-        Query(pattern=BUILDING_ID_PATTERN, description="Cursor: the last id of a page."),
-    ] = None,
+    limit: BuildingLimit = 100,
+    after: BuildingAfter = None,
 ) -> list[BuildingOut]:
     """The buildings the operator key may see, by id, paged: a ``Link: <…>; rel="next"``
     header (relative) names the next page."""

@@ -20,7 +20,6 @@ from fastapi.staticfiles import StaticFiles
 from controller.units import HOUR_S
 from service.api.auth import OPERATOR_ONLY, PRICE, Principal
 from service.api.deps import (
-    BUILDING_ID_PATTERN,
     Access,
     ClockDep,
     PrincipalDep,
@@ -29,7 +28,13 @@ from service.api.deps import (
     building_access,
     role_access,
 )
-from service.api.paging import buildings_page, link_next, relative_url
+from service.api.paging import (
+    BuildingAfter,
+    BuildingLimit,
+    buildings_page,
+    link_next,
+    relative_url,
+)
 from service.api.problem import ProblemError, problem_responses
 from service.api.schemas import IsoDatetime
 from service.core.errors import FieldError
@@ -92,11 +97,8 @@ def fleet(
     principal: OperatorDep,
     session: SessionDep,
     clock: ClockDep,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 200,
-    after: Annotated[
-        str | None,
-        Query(pattern=BUILDING_ID_PATTERN, description="Cursor: the last id of a page."),
-    ] = None,
+    limit: BuildingLimit = 200,
+    after: BuildingAfter = None,
 ) -> dict[str, Any]:
     """The buildings the operator key may see, with their state, by id and paged: ``next``
     (and a relative ``Link: <…>; rel="next"`` header) names the next page, null on the
