@@ -184,41 +184,12 @@ def _steady_batch(
         for group in _groups(alive, lambda w: w.inputs.previous_u_kw is None):
             _solve(group, cfg)
         two_node = [w for w in works if w.alive and model_structure.is_two_node(w.d)]
-        key = partial(_two_node_key)
-        for group in _groups(two_node, key):
-            _solve_two_node(group, cfg)
+        for group in _groups(two_node, _two_node_key):
+            _solve(group, cfg, _plan_two_node)
 
 
 def _two_node_key(w: _Work) -> Hashable:
     return (w.inputs.previous_u_kw is None, model_structure.history_hours(w.inputs))
-
-
-def _solve_two_node(group: list[_Work], cfg: agent.AgentConfig) -> None:
-    """Two-node buildings' plans from their state estimates, batched; bisected on failure
-    as :func:`_solve`."""
-    try:
-        problem = stack([w.hour_problem for w in group])
-        starts = [warm_start_u(w.inputs) for w in group]
-        u_init = None if starts[0] is None else stack(starts)
-        items = [(w.inputs, w.d) for w in group]
-        result = model_structure.plan_two_node_many(items, cfg, problem, u_init)
-    except Exception as exc:
-        if len(group) == 1:
-            w = group[0]
-            w.d.error = (
-                SolverError(str(exc))
-                if isinstance(exc, agent.AgentError)
-                else UnexpectedError(f"internal error ({type(exc).__name__}); see the daemon log")
-            )
-            if not isinstance(exc, agent.AgentError):
-                log.exception("solve of %s failed", w.inputs.building_id)
-            return
-        half = len(group) // 2
-        _solve_two_node(group[:half], cfg)
-        _solve_two_node(group[half:], cfg)
-        return
-    for j, w in enumerate(group):
-        record_plan(w.d, result, j)
 
 
 def _learn(works: list[_Work], cfg: agent.AgentConfig, window_h: int) -> None:
@@ -312,13 +283,29 @@ def _calibrate(group: list[_Work], cfg: agent.AgentConfig) -> None:
         _guard(w, record)
 
 
-def _solve(group: list[_Work], cfg: agent.AgentConfig) -> None:
+_Planner = Callable[[list["_Work"], agent.AgentConfig, Any, Any], Any]
+
+
+def _plan_2r1c(group: list[_Work], cfg: agent.AgentConfig, problem: Any, u_init: Any) -> Any:
+    """One batched plan on the buildings' 2R1C models."""
+    model = stack([w.model for w in group])
+    return agent.plan(model, problem, cfg, u_init=u_init)
+
+
+def _plan_two_node(group: list[_Work], cfg: agent.AgentConfig, problem: Any, u_init: Any) -> Any:
+    """One batched plan of two-node buildings from their state estimates."""
+    items = [(w.inputs, w.d) for w in group]
+    return model_structure.plan_two_node_many(items, cfg, problem, u_init)
+
+
+def _solve(group: list[_Work], cfg: agent.AgentConfig, planner: _Planner = _plan_2r1c) -> None:
+    """Plan ``group`` in one batch with ``planner``; on a failure, bisect, so the buildings
+    that solve keep their plans and the failing ones are found."""
     try:
-        model = stack([w.model for w in group])
         problem = stack([w.hour_problem for w in group])
         starts = [warm_start_u(w.inputs) for w in group]
         u_init = None if starts[0] is None else stack(starts)
-        result = agent.plan(model, problem, cfg, u_init=u_init)
+        result = planner(group, cfg, problem, u_init)
     except Exception as exc:
         if len(group) == 1:
             w = group[0]
@@ -330,10 +317,9 @@ def _solve(group: list[_Work], cfg: agent.AgentConfig) -> None:
             if not isinstance(exc, agent.AgentError):
                 log.exception("solve of %s failed", w.inputs.building_id)
             return
-        # Bisect: the buildings that solve keep their plans; the failing ones are found.
         half = len(group) // 2
-        _solve(group[:half], cfg)
-        _solve(group[half:], cfg)
+        _solve(group[:half], cfg, planner)
+        _solve(group[half:], cfg, planner)
         return
     for j, w in enumerate(group):
         record_plan(w.d, result, j)
